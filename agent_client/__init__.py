@@ -1,0 +1,1 @@
+"""ActiveNav agent client (see README.md)."""

@@ -1,0 +1,1 @@
+"""ActiveNav prediction server (see README.md)."""

@@ -1,0 +1,51 @@
+"""Shared fixtures: real servers on 127.0.0.1, port 0."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from protocol import Server, Session, decode_image, encode_image
+from protocol.errors import bad_argument
+from protocol.thread import ServerThread
+
+
+class ToyServer(Server):
+    """A server with a few ops that exercise the base: echo an image, add, fail, sleep."""
+
+    kind = "toy"
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.register("echo", self.echo)
+        self.register("add", self.add)
+        self.register("boom", self.boom)
+        self.register("nap", self.nap)
+
+    def echo(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        image = decode_image(request.get("image"), shape=(None, None, 3))
+        return {"image": encode_image(image), "sum": int(image.sum(dtype="int64"))}
+
+    def add(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        a, b = request.get("a"), request.get("b")
+        if not isinstance(a, int) or not isinstance(b, int):
+            raise bad_argument("a and b must be ints")
+        return {"sum": a + b}
+
+    def boom(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        raise RuntimeError("the handler fell over")
+
+    async def nap(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        await asyncio.sleep(float(request.get("seconds", 0.05)))
+        return {"slept": True}
+
+
+@pytest.fixture
+def toy_server() -> Iterator[tuple[str, int]]:
+    """A running ToyServer's address."""
+    thread = ServerThread(ToyServer(idle_timeout=30.0))
+    yield thread.start()
+    thread.stop()
