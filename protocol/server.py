@@ -118,7 +118,7 @@ class Server:
                     conn.abort()
         await self.on_shutdown()
 
-    def run(self, host: str = "127.0.0.1", port: int = 0, *, reuse_port: bool = False) -> None:
+    def run(self, host: str = "127.0.0.1", port: int = 0, *, reuse_port: bool = False, announce: bool = True) -> None:
         """Serve until SIGINT or SIGTERM. Prints `listening on HOST:PORT` as the first line on stdout."""
 
         async def main() -> None:
@@ -127,7 +127,8 @@ class Server:
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, stop.set)
-            print(f"listening on {bound_host}:{bound_port}", flush=True)
+            if announce:
+                print(f"listening on {bound_host}:{bound_port}", flush=True)
             await stop.wait()
             await self.shutdown()
 

@@ -1,0 +1,135 @@
+"""`simulator-server bench`: env steps per second in-process and over TCP, and render time alone.
+
+In-process: a seeded random policy steps the environment (physics + render + task logic + the frame);
+resets are not timed. Over TCP: the same random policy through `simulator-server serve`, with 1 and 4
+client processes, and with `--workers 2`. Figures are medians of 0.25 s windows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import statistics
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from simulator_server.config import ACTIONS, WorldConfig, replace_nested
+from simulator_server.env import NavigationEnv
+
+POLICY = np.array([0.55, 0.05, 0.2, 0.2])  # mostly forward, so the agent travels and meets walls
+
+
+def _windows(step: Any, seconds: float, window: float = 0.25) -> tuple[float, int]:
+    """Median steps/s over windows of `window` seconds, and the total steps."""
+    rates, total = [], 0
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        t0, n = time.perf_counter(), 0
+        while time.perf_counter() - t0 < window:
+            n += step()
+        rates.append(n / (time.perf_counter() - t0))
+        total += n
+    return statistics.median(rates), total
+
+
+def in_process(task: str, seconds: float, config: WorldConfig) -> dict[str, float]:
+    """Steps/s and render µs for one task in this process."""
+    env = NavigationEnv(task, config=config)
+    rng = np.random.default_rng(0)
+    seed = [0]
+    env.reset(seed=0)
+
+    def step() -> int:
+        actions = rng.choice(4, 64, p=POLICY)
+        done = 0
+        for a in actions:
+            _, _, terminated, truncated, _ = env.step(a)
+            done += 1
+            if terminated or truncated:
+                seed[0] += 1
+                env.reset(seed=seed[0])  # not timed: excluded below
+                break
+        return done
+
+    # time resets apart so they can be subtracted from the windows
+    t0 = time.perf_counter()
+    for s in range(20):
+        env.reset(seed=1000 + s)
+    reset_s = (time.perf_counter() - t0) / 20
+    rate, _ = _windows(step, seconds)
+    env.reset(seed=0)
+    world = env.world
+    samples = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(200):
+            world.render()
+        samples.append((time.perf_counter() - t0) / 200)
+    return {"steps_per_s": rate, "render_us": statistics.median(samples) * 1e6, "reset_ms": reset_s * 1e3}
+
+
+def _tcp_client(args: tuple[int, str, float, int]) -> float:
+    port, task, seconds, seed = args
+    from protocol import Client
+
+    rng = np.random.default_rng(seed)
+    with Client("127.0.0.1", port, name="bench") as client:
+        client.request("reset", task=task, seed=seed)
+        counter = [seed]
+
+        def step() -> int:
+            for a in rng.choice(4, 32, p=POLICY):
+                reply = client.request("step", action=ACTIONS[a])
+                if reply["terminated"] or reply["truncated"]:
+                    counter[0] += 1000
+                    client.request("reset", task=task, seed=counter[0])
+            return 32
+
+        rate, _ = _windows(step, seconds)
+    return rate
+
+
+def over_tcp(task: str, seconds: float, clients: int, workers: int) -> float:
+    """Total steps/s over TCP with `clients` client processes against a server with `workers` processes."""
+    cmd = [sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0", "--workers", str(workers)]
+    server = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout is not None
+        port = int(server.stdout.readline().rsplit(":", 1)[1])
+        with mp.get_context("spawn").Pool(clients) as pool:
+            rates = pool.map(_tcp_client, [(port, task, seconds, 17 + i) for i in range(clients)])
+        return float(sum(rates))
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the benchmark and print a table (and JSON)."""
+    results: dict[str, Any] = {"tasks": {}}
+    base = WorldConfig()
+    big = replace_nested(base, camera={"width": 160, "height": 120})
+    for task in args.tasks.split(","):
+        row = in_process(task, args.seconds, base)
+        row["steps_per_s_160x120"] = in_process(task, args.seconds, big)["steps_per_s"]
+        row["tcp_1_client"] = over_tcp(task, args.seconds, 1, 1)
+        row["tcp_4_clients"] = over_tcp(task, args.seconds, 4, 1)
+        row["tcp_4_clients_2_workers"] = over_tcp(task, args.seconds, 4, 2)
+        row["tcp_1_vs_in_process"] = row["tcp_1_client"] / row["steps_per_s"]
+        results["tasks"][task] = row
+        print(
+            f"{task:22s} in-process {row['steps_per_s']:7.0f} steps/s (160x120: {row['steps_per_s_160x120']:6.0f})"
+            f"  render {row['render_us']:5.0f} us  reset {row['reset_ms']:5.1f} ms"
+            f" | TCP 1 client {row['tcp_1_client']:6.0f} ({row['tcp_1_vs_in_process'] * 100:3.0f}%)"
+            f"  4 clients {row['tcp_4_clients']:6.0f}  4 clients/2 workers {row['tcp_4_clients_2_workers']:6.0f}",
+            flush=True,
+        )
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+    return 0

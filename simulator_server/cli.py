@@ -1,0 +1,176 @@
+"""`simulator-server`: serve sessions over TCP, benchmark, measure time limits, save example frames."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+
+from simulator_server.config import WorldConfig, replace_nested
+from simulator_server.tasks import TASKS
+from simulator_server.teacher import TEACHER_MODES
+
+
+def _add_camera(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--width", type=int, default=120, help="frame width in pixels (default 120)")
+    parser.add_argument("--height", type=int, default=90, help="frame height in pixels (default 90)")
+    parser.add_argument("--fov", type=float, default=60.0, help="horizontal field of view, degrees")
+
+
+def _config(args: argparse.Namespace) -> WorldConfig:
+    if args.width < 16 or args.height < 16 or args.height % 2:
+        raise SystemExit("frame must be at least 16x16 with an even height")
+    return replace_nested(WorldConfig(), camera={"width": args.width, "height": args.height, "fov_deg": args.fov})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (also used by tests that check docker-compose.yml against it)."""
+    parser = argparse.ArgumentParser(prog="simulator-server", description="The ActiveNav first-person simulator.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    serve = sub.add_parser("serve", help="serve one environment per TCP connection")
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=0, help="port (0 picks a free one; printed on stdout)")
+    serve.add_argument("--workers", type=int, default=1, help="processes sharing the port (SO_REUSEPORT)")
+    serve.add_argument("--idle-timeout", type=float, default=600.0, help="close connections idle this long (s)")
+    serve.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    _add_camera(serve)
+
+    bench = sub.add_parser("bench", help="steps/s in-process and over TCP")
+    bench.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
+    bench.add_argument("--tasks", default=",".join(TASKS), help="comma-separated tasks")
+    bench.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+
+    limits = sub.add_parser("time-limits", help="run the teacher on seeded rounds; print success and longest round")
+    limits.add_argument("--rounds", type=int, default=1000)
+    limits.add_argument("--first-seed", type=int, default=0)
+    limits.add_argument("--tasks", default=",".join(TASKS))
+    limits.add_argument("--modes", default=",".join(TEACHER_MODES))
+    limits.add_argument("--limit", type=int, default=5000, help="frames allowed while measuring")
+    limits.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    limits.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+
+    frames = sub.add_parser("frames", help="save example first-person and top-down frames of every task as PNG")
+    frames.add_argument("--out", default="docs", help="directory (default docs/)")
+    frames.add_argument("--seed", type=int, default=7)
+    _add_camera(frames)
+    return parser
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from simulator_server.server import SimulatorServer
+
+    config = _config(args)
+    if args.workers <= 1 or args.worker:
+        server = SimulatorServer(config, idle_timeout=args.idle_timeout)
+        server.run(args.host, args.port, reuse_port=args.worker, announce=True)
+        return 0
+    return _serve_workers(args)
+
+
+def _serve_workers(args: argparse.Namespace) -> int:
+    """N worker processes on one port: the parent reserves the port, the kernel spreads connections."""
+    import socket
+
+    reserve = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    reserve.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    reserve.bind((args.host, args.port))  # bound, never listening: it holds the port, takes no connections
+    host, port = reserve.getsockname()[:2]
+    argv = [sys.executable, "-m", "simulator_server.cli", "serve", "--worker", "--host", host, "--port", str(port),
+            "--idle-timeout", str(args.idle_timeout), "--width", str(args.width), "--height", str(args.height),
+            "--fov", str(args.fov)]  # fmt: skip
+    children = [subprocess.Popen(argv, stdout=subprocess.PIPE, text=True) for _ in range(args.workers)]
+    stopping = False
+
+    def stop(signum: int, frame: object) -> None:
+        nonlocal stopping
+        stopping = True
+        for child in children:
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    for child in children:
+        assert child.stdout is not None
+        line = child.stdout.readline()
+        if not line.startswith("listening on"):
+            stop(0, None)
+            raise SystemExit(f"a worker failed to start: {line!r}")
+    print(f"listening on {host}:{port}", flush=True)
+    codes = [child.wait() for child in children]
+    reserve.close()
+    return 0 if stopping or not any(codes) else 1
+
+
+def _frames(args: argparse.Namespace) -> int:
+    import cv2
+    import numpy as np
+
+    from simulator_server.env import NavigationEnv
+
+    os.makedirs(args.out, exist_ok=True)
+    config = _config(args)
+    for task in TASKS:
+        env = NavigationEnv(task, config=config)
+        frame, _ = env.reset(seed=args.seed)
+        shots = [frame]
+        done, n = False, 0
+        while not done:
+            frame, _, terminated, truncated, _ = env.step(env.teacher_action())
+            done = terminated or truncated
+            n += 1
+            if n % 30 == 0 and len(shots) < 3:
+                shots.append(frame)
+        shots += [shots[-1]] * (3 - len(shots))
+        strip = np.concatenate(shots, axis=1)
+        cv2.imwrite(os.path.join(args.out, f"{task}.png"), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(os.path.join(args.out, f"{task}_top.png"), cv2.cvtColor(env.render_top(200), cv2.COLOR_RGB2BGR))
+        print(f"{task}: {n} frames of teacher play -> {args.out}/{task}.png, {args.out}/{task}_top.png")
+    return 0
+
+
+def _time_limits(args: argparse.Namespace) -> int:
+    from simulator_server.timelimits import measure
+
+    results = []
+    for task in args.tasks.split(","):
+        for mode in args.modes.split(","):
+            summary = measure(task, mode, args.rounds, args.first_seed, args.limit, args.workers)
+            results.append(summary)
+            print(
+                f"{task:22s} {mode:7s} success {summary['success_rate'] * 100:6.2f}%"
+                f"  longest {summary['longest_success_frames']:5d}"
+                f"  mean {summary['mean_frames']:7.1f} frames  score {summary['mean_score']:.2f}"
+                f"  collisions/round {summary['collisions_per_round']:.2f}  -> limit {summary['suggested_limit']}",
+                flush=True,
+            )
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "serve":
+        return _serve(args)
+    if args.command == "bench":
+        from simulator_server.bench import main as bench_main
+
+        return bench_main(args)
+    if args.command == "time-limits":
+        return _time_limits(args)
+    if args.command == "frames":
+        return _frames(args)
+    parser.print_help()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

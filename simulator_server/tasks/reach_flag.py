@@ -1,0 +1,45 @@
+"""reach_flag: walk to the red flag.
+
+| | |
+|---|---|
+| room | rectangle or L, sides 6–20 m |
+| objects | one red flag on a pole, at least 1 m from the walls |
+| start | random free spot and heading, at least 2 m from the flag |
+| success | the agent's body within `reach` (0.25 m) of the flag: reward +1, terminated |
+| failure | none but the time limit (truncated) |
+| teacher target | the flag |
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from simulator_server.rooms import make_room
+from simulator_server.tasks.base import Outcome, Target, Task
+
+
+class ReachFlag(Task):
+    """Reach the red flag."""
+
+    name = "reach_flag"
+
+    def generate(self, rng: np.random.Generator) -> None:
+        """A room, a flag, the agent somewhere else."""
+        room = make_room(rng, self.config.room)
+        self.world.build(rng, room)
+        flag = room.sample_point(rng, margin=1.0)
+        start = room.sample_point(
+            rng, margin=self.config.agent.radius + 0.3, avoid=[(flag, self.config.task.min_target_distance)]
+        )
+        self.flag = self.world.add_object("flag", flag, 0.05, (220, 30, 30))
+        self.world.place_agent(start, rng.uniform(0, 2 * np.pi))
+
+    def targets(self) -> list[Target]:
+        """The flag."""
+        return [Target(0, self.flag.position, 0.25)]
+
+    def evaluate(self) -> Outcome:
+        """Success on reaching the flag."""
+        if self.reached(self.flag.position, self.flag.radius):
+            return Outcome(self.config.rewards.success, terminated=True, success=True, events=["reached_flag"])
+        return Outcome()

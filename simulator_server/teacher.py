@@ -1,0 +1,109 @@
+"""The teachers: optimal policies that know the hidden state, as the original simulator's.
+
+Steering rule: turn towards the next waypoint while the angle to it is at least `angle_tolerance_deg`,
+else go forward; never backward. Waypoints come from a shortest path around walls and obstacles.
+With no target to head for, search: turn left; after a full turn with nothing, walk somewhere new
+(an L-room's inner corner, which sees both arms, or a random far spot) and turn again.
+
+Modes:
+- `memory` (the paper's): a target once seen stays known, even after it leaves the view;
+- `visual`: only targets visible in the current frame count, so every label follows from the frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from simulator_server.config import FORWARD, TURN_LEFT, TURN_RIGHT
+from simulator_server.navigation import Planner
+from simulator_server.tasks.base import Task
+
+TEACHER_MODES = ("memory", "visual")
+
+
+class Teacher:
+    """The teacher of one round; call `observe()` after every frame, whoever acted."""
+
+    def __init__(self, task: Task, mode: str, rng: np.random.Generator) -> None:
+        if mode not in TEACHER_MODES:
+            raise ValueError(f"teacher mode {mode!r} is not one of {TEACHER_MODES}")
+        self.task = task
+        self.world = task.world
+        self.mode = mode
+        self.rng = rng
+        cfg = task.config
+        self.config = cfg.teacher
+        self.margin = cfg.agent.radius + cfg.teacher.clearance
+        self.planner = Planner(self.world.room, task.obstacles(), self.margin)
+        self.tolerance = math.radians(cfg.teacher.angle_tolerance_deg)
+        self.known: dict[int, np.ndarray] = {}
+        self.seen_now: dict[int, np.ndarray] = {}
+        self.search_frames = 0
+        self.explore_point: np.ndarray | None = None
+        self.observe()
+
+    def observe(self) -> None:
+        """Update what the teacher knows from the current frame."""
+        self.seen_now = {}
+        current = self.task.targets()
+        keys = {t.key for t in current}
+        self.known = {k: v for k, v in self.known.items() if k in keys}
+        for target in current:
+            if self.world.visible(target.position, target.half_width, target.on_floor):
+                self.seen_now[target.key] = target.position
+                self.known[target.key] = target.position
+        pool = self.known if self.mode == "memory" else self.seen_now
+        if pool or self.task.path_waypoint() is not None:
+            self.search_frames = 0
+            self.explore_point = None
+        else:
+            self.search_frames += 1
+
+    def action(self) -> int:
+        """The teacher's action for the current state (an id into `ACTIONS`)."""
+        p = self.world.position
+        waypoint = self.task.path_waypoint()
+        if waypoint is None:
+            pool = self.known if self.mode == "memory" else self.seen_now
+            if pool:
+                routes = [self.planner.route(p, goal) for goal in pool.values()]
+                waypoint = min(routes, key=lambda r: r[1])[0]
+            else:
+                waypoint = self._explore(p)
+                if waypoint is None:
+                    return TURN_LEFT
+        return self.steer(waypoint)
+
+    def steer(self, waypoint: np.ndarray) -> int:
+        """The original steering rule towards `waypoint`."""
+        d = waypoint - self.world.position
+        angle = (math.atan2(d[1], d[0]) - self.world.heading + math.pi) % (2 * math.pi) - math.pi
+        if abs(angle) >= self.tolerance:
+            return TURN_LEFT if angle > 0 else TURN_RIGHT
+        return FORWARD
+
+    def _explore(self, p: np.ndarray) -> np.ndarray | None:
+        if self.explore_point is not None and np.linalg.norm(self.explore_point - p) < 0.4:
+            self.explore_point = None
+            self.search_frames = 0  # arrived: look around again
+        if self.explore_point is None and self.search_frames >= self.config.explore_after_turns:
+            self.explore_point = self._pick_explore_point(p)
+        if self.explore_point is None:
+            return None
+        return self.planner.route(p, self.explore_point)[0]
+
+    def _pick_explore_point(self, p: np.ndarray) -> np.ndarray:
+        room = self.world.room
+        corners = [v + b * self.margin * 2.5 for v, b in zip(room.reflex, room.reflex_bisectors, strict=True)]
+        corners = [c for c in corners if room.clearance(c)[0] >= self.margin and np.linalg.norm(c - p) > 1.0]
+        if corners:
+            return corners[0]
+        x0, y0, x1, y1 = room.bounds
+        far = max(2.0, 0.4 * max(x1 - x0, y1 - y0))
+        avoid = [(c, r + self.margin) for c, r in self.task.obstacles()] + [(p, far)]
+        try:
+            return room.sample_point(self.rng, margin=self.margin + 0.3, avoid=avoid, tries=200)
+        except RuntimeError:
+            return room.sample_point(self.rng, margin=self.margin + 0.3)

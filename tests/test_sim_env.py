@@ -1,0 +1,161 @@
+"""The Gymnasium face: check_env, determinism, task rules, teachers."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import simulator_server
+from simulator_server.config import FORWARD, TURN_LEFT
+from simulator_server.env import EpisodeOver, NavigationEnv
+from simulator_server.tasks import TASKS
+
+
+@pytest.mark.parametrize("env_id", sorted(simulator_server.ENV_IDS))
+def test_check_env_passes(env_id: str) -> None:
+    env = gym.make(f"simulator_server:{env_id}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any checker warning fails the test
+        check_env(env.unwrapped, skip_render_check=False)
+    assert env.observation_space.shape == (90, 120, 3)
+    assert env.action_space.n == 4
+
+
+def test_top_render_mode() -> None:
+    env = gym.make("simulator_server:ActiveNav/ReachFlag-v0", render_mode="top")
+    env.reset(seed=0)
+    top = env.render()
+    assert top.ndim == 3 and top.shape[2] == 3 and max(top.shape[:2]) <= 256
+
+
+def rollout_hash(task: str, seed: int, steps: int = 60) -> str:
+    env = NavigationEnv(task)
+    frame, _ = env.reset(seed=seed)
+    digest = hashlib.sha256(frame.tobytes())
+    rng = np.random.default_rng(seed)
+    for a in rng.integers(0, 4, steps):
+        frame, _, terminated, truncated, info = env.step(a)
+        digest.update(frame.tobytes())
+        digest.update(repr(info["pose"]).encode())
+        if terminated or truncated:
+            frame, _ = env.reset(seed=seed + 1)
+    return digest.hexdigest()
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_same_seed_same_pixels_and_other_seed_other_pixels(task: str) -> None:
+    assert rollout_hash(task, 4) == rollout_hash(task, 4)
+    assert rollout_hash(task, 4) != rollout_hash(task, 5)
+
+
+def test_rollouts_are_identical_across_processes() -> None:
+    code = (
+        "from tests.test_sim_env import rollout_hash; from simulator_server.tasks import TASKS;"
+        "print(' '.join(rollout_hash(t, 9) for t in sorted(TASKS)))"
+    )
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+            for _ in range(2)]  # fmt: skip
+    assert runs[0] == runs[1]
+    assert runs[0].split() == [rollout_hash(t, 9) for t in sorted(TASKS)]
+
+
+def play_teacher(env: NavigationEnv, seed: int, mode: str = "memory") -> dict:
+    env.reset(seed=seed, options={"teacher": mode})
+    while True:
+        _, _, terminated, truncated, info = env.step(env.teacher_action())
+        if terminated or truncated:
+            return info
+
+
+@pytest.mark.parametrize("task", ["reach_flag", "follow_line", "reach_correct_object"])
+@pytest.mark.parametrize("mode", ["memory", "visual"])
+def test_teacher_succeeds_on_seeded_rounds(task: str, mode: str) -> None:
+    env = NavigationEnv(task)
+    results = [play_teacher(env, seed, mode)["success"] for seed in range(12)]
+    assert all(results), results
+
+
+def test_teacher_eats_disks() -> None:
+    env = NavigationEnv("eat_disks")
+    info = play_teacher(env, 3)
+    assert info["score"] >= 3 and info["frames"] == env.time_limit
+
+
+def test_teacher_never_goes_backward_and_labels_come_with_steps() -> None:
+    env = NavigationEnv("reach_correct_object")
+    _, info = env.reset(seed=2, options={"label": True})
+    label = info["teacher_action"]
+    for _ in range(100):
+        assert label != 1
+        _, _, terminated, truncated, info = env.step(label)
+        if terminated or truncated:
+            assert "teacher_action" not in info
+            break
+        label = info["teacher_action"]
+        assert label == env.teacher_action()
+
+
+def test_leaving_the_line_fails_the_round() -> None:
+    env = NavigationEnv("follow_line")
+    env.reset(seed=1)
+    for _ in range(30):
+        env.step(TURN_LEFT)  # face off the band
+    for _ in range(30):
+        _, reward, terminated, _, info = env.step(FORWARD)
+        if terminated:
+            break
+    assert terminated and not info["success"] and "left_line" in info["events"] and reward <= -1
+
+
+def test_touching_the_wrong_object_fails_the_round() -> None:
+    env = NavigationEnv("reach_correct_object")
+    for seed in range(20):
+        env.reset(seed=seed)
+        # walk straight at the wrong object, with the teacher's steering rule
+        for _ in range(500):
+            _, reward, terminated, _, info = env.step(env.teacher.steer(env.task.wrong.position))
+            if terminated:
+                break
+        if not info["success"]:  # the trophy may stand in the way on some seeds
+            break
+    assert terminated and not info["success"] and reward <= -1
+    assert any(e.startswith("reached_") and e != "reached_trophy" for e in info["events"])
+
+
+def test_stepping_after_the_end_is_an_error_not_a_penalty() -> None:
+    env = NavigationEnv("reach_flag")
+    env.reset(seed=0, options={"time_limit": 3})
+    for _ in range(3):
+        *_, truncated, info = env.step(TURN_LEFT)
+    assert truncated and info["frames"] == 3
+    with pytest.raises(EpisodeOver):
+        env.step(TURN_LEFT)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"task": "fly"}, "unknown task"),
+        ({"teacher": "psychic"}, "teacher mode"),
+        ({"render_mode": "x"}, "render_mode"),
+    ],
+)
+def test_bad_construction_is_a_clear_error(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        NavigationEnv(**{"task": "reach_flag", **kwargs})
+
+
+def test_bad_reset_options_and_actions_are_clear_errors() -> None:
+    env = NavigationEnv("reach_flag")
+    with pytest.raises(ValueError, match="unknown reset options"):
+        env.reset(seed=0, options={"colour": "blue"})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"not in 0\.\.3"):
+        env.step(7)

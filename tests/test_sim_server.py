@@ -1,0 +1,127 @@
+"""The simulator over real TCP: ops, equality with in-process frames, bad input, many sessions, workers."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from protocol import Client, ErrorCode, ProtocolError, decode_image
+from protocol.thread import ServerThread
+from simulator_server.config import ACTIONS
+from simulator_server.env import NavigationEnv
+from simulator_server.server import SimulatorServer
+
+
+@pytest.fixture(scope="module")
+def sim() -> Iterator[tuple[str, int]]:
+    thread = ServerThread(SimulatorServer())
+    yield thread.start()
+    thread.stop()
+
+
+def test_list_tasks(sim: tuple[str, int]) -> None:
+    with Client(*sim, expect="simulator") as client:
+        reply = client.request("list_tasks")
+    assert {t["name"] for t in reply["tasks"]} == {"reach_flag", "follow_line", "reach_correct_object", "eat_disks"}
+    assert reply["actions"] == list(ACTIONS) and reply["frame"]["shape"] == [90, 120, 3]
+    assert all(t["time_limit"] > 0 for t in reply["tasks"])
+
+
+def test_frames_over_tcp_equal_in_process_frames(sim: tuple[str, int]) -> None:
+    env = NavigationEnv("reach_correct_object")
+    local, _ = env.reset(seed=21, options={"label": True})
+    with Client(*sim) as client:
+        reply = client.request("reset", task="reach_correct_object", seed=21, label=True)
+        np.testing.assert_array_equal(decode_image(reply["frame"], shape=(90, 120, 3)), local)
+        action = reply["info"]["teacher_action"]
+        for _ in range(40):
+            local, reward, terminated, truncated, info = env.step(ACTIONS.index(action))
+            reply = client.request("step", action=action)
+            np.testing.assert_array_equal(decode_image(reply["frame"]), local)
+            assert reply["reward"] == reward and reply["info"]["pose"] == info["pose"]
+            if terminated or truncated:
+                break
+            assert client.request("teacher")["action"] == reply["info"]["teacher_action"]
+            action = reply["info"]["teacher_action"]
+        top = decode_image(client.request("render_top", size=128)["image"])
+        assert top.ndim == 3 and max(top.shape[:2]) <= 128
+
+
+@pytest.mark.parametrize(
+    ("op", "fields", "code"),
+    [
+        ("reset", {"task": "fly_to_the_moon", "seed": 1}, ErrorCode.NOT_FOUND),
+        ("reset", {"task": "reach_flag", "seed": -1}, ErrorCode.BAD_ARGUMENT),
+        ("reset", {"task": "reach_flag", "seed": "one"}, ErrorCode.BAD_ARGUMENT),
+        ("reset", {"task": "reach_flag", "seed": 1, "teacher": "psychic"}, ErrorCode.BAD_ARGUMENT),
+        ("reset", {"task": "reach_flag", "seed": 1, "time_limit": 0}, ErrorCode.BAD_ARGUMENT),
+        ("reset", {"seed": 1}, ErrorCode.BAD_ARGUMENT),
+        ("step", {"action": "forward"}, ErrorCode.NOT_READY),
+        ("teacher", {}, ErrorCode.NOT_READY),
+        ("render_top", {}, ErrorCode.NOT_READY),
+    ],
+)
+def test_bad_input_gets_typed_errors_and_the_session_goes_on(
+    sim: tuple[str, int], op: str, fields: dict, code: str
+) -> None:
+    with Client(*sim) as client:
+        with pytest.raises(ProtocolError) as info:
+            client.request(op, **fields)
+        assert info.value.code == code and info.value.message
+        client.request("reset", task="reach_flag", seed=1)
+        assert client.request("step", action="turn_left")["info"]["frames"] == 1
+
+
+def test_unknown_action_and_step_after_the_end(sim: tuple[str, int]) -> None:
+    with Client(*sim) as client:
+        client.request("reset", task="reach_flag", seed=3, time_limit=2)
+        with pytest.raises(ProtocolError) as info:
+            client.request("step", action="jump")
+        assert info.value.code == ErrorCode.BAD_ARGUMENT and "turn_left" in info.value.message
+        client.request("step", action="forward")
+        assert client.request("step", action="forward")["truncated"] is True
+        with pytest.raises(ProtocolError) as info:
+            client.request("step", action="forward")
+        assert info.value.code == ErrorCode.EPISODE_OVER
+        assert client.request("reset", task="eat_disks", seed=3)["time_limit"] > 0
+
+
+def test_many_sessions_are_independent(sim: tuple[str, int]) -> None:
+    clients = [Client(*sim, name=f"agent{i}") for i in range(16)]
+    try:
+        firsts = [decode_image(c.request("reset", task="reach_flag", seed=i % 4)["frame"]).copy()
+                  for i, c in enumerate(clients)]  # fmt: skip
+        for i, client in enumerate(clients):
+            np.testing.assert_array_equal(firsts[i], firsts[i % 4])
+            for _ in range(5):
+                client.request("step", action="turn_left")
+        poses = [c.request("step", action="turn_right")["info"]["frames"] for c in clients]
+        assert poses == [6] * 16
+    finally:
+        for client in clients:
+            client.close()
+
+
+def test_serve_with_two_workers_on_one_port() -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0", "--workers", "2"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("listening on 127.0.0.1:")
+        port = int(line.rsplit(":", 1)[1])
+        clients = [Client("127.0.0.1", port) for _ in range(6)]
+        for client in clients:
+            assert client.request("reset", task="reach_flag", seed=5)["info"]["frames"] == 0
+            client.close()
+        proc.terminate()
+        assert proc.wait(timeout=15) == 0
+    finally:
+        proc.kill()
