@@ -1,7 +1,7 @@
 """`simulator-server bench`: env steps per second in-process and over TCP, and render time alone.
 
 In-process: a seeded random policy steps the environment (physics + render + task logic + the frame);
-resets are not timed. Over TCP: the same random policy through `simulator-server serve`, with 1 and 4
+the time spent in resets is taken out. Over TCP: the same random policy through `simulator-server serve`, with 1 and 4
 client processes, and with `--workers 2`. Figures are medians of 0.25 s windows.
 """
 
@@ -25,14 +25,19 @@ POLICY = np.array([0.55, 0.05, 0.2, 0.2])  # mostly forward, so the agent travel
 
 
 def _windows(step: Any, seconds: float, window: float = 0.25) -> tuple[float, int]:
-    """Median steps/s over windows of `window` seconds, and the total steps."""
+    """Median steps/s over windows of `window` seconds, and the total steps.
+
+    `step()` returns `(steps, seconds spent on resets)`; reset time is taken out of each window.
+    """
     rates, total = [], 0
     end = time.perf_counter() + seconds
     while time.perf_counter() < end:
-        t0, n = time.perf_counter(), 0
+        t0, n, excluded = time.perf_counter(), 0, 0.0
         while time.perf_counter() - t0 < window:
-            n += step()
-        rates.append(n / (time.perf_counter() - t0))
+            k, r = step()
+            n += k
+            excluded += r
+        rates.append(n / (time.perf_counter() - t0 - excluded))
         total += n
     return statistics.median(rates), total
 
@@ -44,19 +49,20 @@ def in_process(task: str, seconds: float, config: WorldConfig) -> dict[str, floa
     seed = [0]
     env.reset(seed=0)
 
-    def step() -> int:
+    def step() -> tuple[int, float]:
         actions = rng.choice(4, 64, p=POLICY)
-        done = 0
+        done, reset_time = 0, 0.0
         for a in actions:
             _, _, terminated, truncated, _ = env.step(a)
             done += 1
             if terminated or truncated:
                 seed[0] += 1
-                env.reset(seed=seed[0])  # not timed: excluded below
+                t0 = time.perf_counter()
+                env.reset(seed=seed[0])
+                reset_time += time.perf_counter() - t0
                 break
-        return done
+        return done, reset_time
 
-    # time resets apart so they can be subtracted from the windows
     t0 = time.perf_counter()
     for s in range(20):
         env.reset(seed=1000 + s)
@@ -82,13 +88,16 @@ def _tcp_client(args: tuple[int, str, float, int]) -> float:
         client.request("reset", task=task, seed=seed)
         counter = [seed]
 
-        def step() -> int:
+        def step() -> tuple[int, float]:
+            reset_time = 0.0
             for a in rng.choice(4, 32, p=POLICY):
                 reply = client.request("step", action=ACTIONS[a])
                 if reply["terminated"] or reply["truncated"]:
                     counter[0] += 1000
+                    t0 = time.perf_counter()
                     client.request("reset", task=task, seed=counter[0])
-            return 32
+                    reset_time += time.perf_counter() - t0
+            return 32, reset_time
 
         rate, _ = _windows(step, seconds)
     return rate

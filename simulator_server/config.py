@@ -93,7 +93,7 @@ class TaskConfig:
 
     reach: float = 0.25  # gap between the agent's body and an object that counts as reaching it
     time_limits: dict[str, int] = field(
-        default_factory=lambda: {"reach_flag": 500, "follow_line": 500, "reach_correct_object": 500, "eat_disks": 500}
+        default_factory=lambda: {"reach_flag": 450, "follow_line": 250, "reach_correct_object": 450, "eat_disks": 500}
     )
     band_width: float = 1.0
     band_segment_min: float = 2.5

@@ -18,7 +18,7 @@ import numpy as np
 
 from simulator_server.config import FORWARD, TURN_LEFT, TURN_RIGHT
 from simulator_server.navigation import Planner
-from simulator_server.tasks.base import Task
+from simulator_server.tasks.base import Target, Task
 
 TEACHER_MODES = ("memory", "visual")
 
@@ -38,43 +38,51 @@ class Teacher:
         self.margin = cfg.agent.radius + cfg.teacher.clearance
         self.planner = Planner(self.world.room, task.obstacles(), self.margin)
         self.tolerance = math.radians(cfg.teacher.angle_tolerance_deg)
-        self.known: dict[int, np.ndarray] = {}
-        self.seen_now: dict[int, np.ndarray] = {}
+        self.known: dict[int, np.ndarray] = {}  # memory mode: every target seen so far
         self.search_frames = 0
         self.explore_point: np.ndarray | None = None
         self.observe()
 
     def observe(self) -> None:
-        """Update what the teacher knows from the current frame."""
-        self.seen_now = {}
+        """Update what the teacher remembers from the current frame (memory mode); cheap once all is known."""
+        if self.task.follows_path:
+            return
         current = self.task.targets()
-        keys = {t.key for t in current}
-        self.known = {k: v for k, v in self.known.items() if k in keys}
-        for target in current:
-            if self.world.visible(target.position, target.half_width, target.on_floor):
-                self.seen_now[target.key] = target.position
-                self.known[target.key] = target.position
-        pool = self.known if self.mode == "memory" else self.seen_now
-        if pool or self.task.path_waypoint() is not None:
+        if len(self.known) != len(current) or any(t.key not in self.known for t in current):
+            keys = {t.key for t in current}
+            self.known = {k: v for k, v in self.known.items() if k in keys}
+            if self.mode == "memory":
+                for target in current:
+                    if target.key not in self.known and self._visible(target):
+                        self.known[target.key] = target.position
+        if self.mode == "memory" and not self.known:
+            self.search_frames += 1
+        elif self.mode == "memory":
             self.search_frames = 0
             self.explore_point = None
-        else:
-            self.search_frames += 1
+
+    def _visible(self, target: Target) -> bool:
+        return self.world.visible(target.position, target.half_width, target.on_floor)
 
     def action(self) -> int:
         """The teacher's action for the current state (an id into `ACTIONS`)."""
         p = self.world.position
-        waypoint = self.task.path_waypoint()
-        if waypoint is None:
-            pool = self.known if self.mode == "memory" else self.seen_now
+        if self.task.follows_path:
+            return self.steer(self.task.path_waypoint())
+        if self.mode == "memory":
+            pool = list(self.known.values())
+        else:
+            pool = [t.position for t in self.task.targets() if self._visible(t)]
             if pool:
-                routes = [self.planner.route(p, goal) for goal in pool.values()]
-                waypoint = min(routes, key=lambda r: r[1])[0]
+                self.search_frames = 0
+                self.explore_point = None
             else:
-                waypoint = self._explore(p)
-                if waypoint is None:
-                    return TURN_LEFT
-        return self.steer(waypoint)
+                self.search_frames += 1
+        if pool:
+            routes = [self.planner.route(p, goal) for goal in pool]
+            return self.steer(min(routes, key=lambda r: r[1])[0])
+        waypoint = self._explore(p)
+        return TURN_LEFT if waypoint is None else self.steer(waypoint)
 
     def steer(self, waypoint: np.ndarray) -> int:
         """The original steering rule towards `waypoint`."""

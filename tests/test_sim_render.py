@@ -58,7 +58,7 @@ def test_the_flag_is_red_in_the_frame_when_the_teacher_faces_it() -> None:
     env = NavigationEnv("reach_flag")
     env.reset(seed=11)
     for _ in range(200):
-        if env.teacher.seen_now:
+        if env.teacher.known:
             break
         env.step(env.teacher_action())
     frame = env.frame.astype(int)

@@ -35,6 +35,7 @@ class Task:
 
     name: ClassVar[str] = ""
     has_success: ClassVar[bool] = True  # False where the round is scored, not won (eat_disks)
+    follows_path: ClassVar[bool] = False  # True where the teacher follows `path_waypoint()` (follow_line)
 
     def __init__(self, world: World) -> None:
         self.world = world

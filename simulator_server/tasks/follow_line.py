@@ -28,6 +28,7 @@ class FollowLine(Task):
     """Follow the band without leaving it."""
 
     name = "follow_line"
+    follows_path = True
 
     def generate(self, rng: np.random.Generator) -> None:
         """A room, the band with its arrows, the flag at its end, the agent at its start."""
