@@ -1,0 +1,155 @@
+"""Dynamic batching: many connections, one model, one inference thread.
+
+Requests queue up as `(frames, future)`. The batch loop takes what is queued (up to `max_batch` frames);
+if fewer clients are in the batch than have been active recently, it waits up to `max_wait_ms` for the
+others — waiting only when it can help. Inference runs in a worker thread, so the event loop keeps
+reading and answering connections meanwhile. The model is read once per batch, so `swap()` takes effect
+between batches and never inside one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from prediction_server.inference import Model, Prediction
+
+ACTIVE_WINDOW_S = 1.0  # a client that sent a request this recently counts as active
+
+
+@dataclass
+class _Request:
+    frames: np.ndarray
+    client: int
+    future: asyncio.Future[tuple[Prediction, Model]]
+    queued_at: float = field(default_factory=time.perf_counter)
+
+
+class Batcher:
+    """Batches `predict` calls from many clients onto `model`."""
+
+    def __init__(self, model: Model, max_batch: int = 64, max_wait_ms: float = 2.0, samples: int = 10_000) -> None:
+        self.model = model
+        self.max_batch = max_batch
+        self.max_wait = max_wait_ms / 1000
+        self.queue: collections.deque[_Request] = collections.deque()
+        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
+        self.last_seen: dict[int, float] = {}
+        self.batch_sizes: collections.Counter[int] = collections.Counter()
+        self.queue_times: collections.deque[float] = collections.deque(maxlen=samples)
+        self.compute_times: collections.deque[float] = collections.deque(maxlen=samples)
+        self.batches = 0
+        self._wake: asyncio.Event | None = None
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        """Start the batch loop on the running event loop."""
+        self._wake = asyncio.Event()
+        self._task = asyncio.get_running_loop().create_task(self._loop())
+
+    async def stop(self) -> None:
+        """Stop the loop and the worker thread."""
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        self.executor.shutdown(wait=True)
+
+    def swap(self, model: Model) -> None:
+        """Serve `model` from the next batch on."""
+        self.model = model
+
+    async def predict(self, frames: np.ndarray, client: int) -> tuple[Prediction, Model]:
+        """Queue frames (N, H, W, 3) from `client`; resolves to the prediction and the model that made it."""
+        future: asyncio.Future[tuple[Prediction, Model]] = asyncio.get_running_loop().create_future()
+        self.queue.append(_Request(frames, client, future))
+        self.last_seen[client] = time.monotonic()
+        assert self._wake is not None
+        self._wake.set()
+        return await future
+
+    def active_clients(self) -> int:
+        """Clients seen within the last second."""
+        now = time.monotonic()
+        for client in [c for c, t in self.last_seen.items() if now - t > ACTIVE_WINDOW_S]:
+            del self.last_seen[client]
+        return len(self.last_seen)
+
+    async def _loop(self) -> None:
+        assert self._wake is not None
+        loop = asyncio.get_running_loop()
+        while True:
+            if not self.queue:
+                self._wake.clear()
+                await self._wake.wait()
+            if self.max_wait > 0 and self._pending_frames() < self.max_batch:
+                deadline = loop.time() + self.max_wait
+                while (
+                    self._pending_frames() < self.max_batch
+                    and len({r.client for r in self.queue}) < self.active_clients()
+                    and loop.time() < deadline
+                ):
+                    self._wake.clear()
+                    try:
+                        async with asyncio.timeout(deadline - loop.time()):
+                            await self._wake.wait()
+                    except TimeoutError:
+                        break
+            batch: list[_Request] = []
+            count = 0
+            while self.queue and (not batch or count + len(self.queue[0].frames) <= self.max_batch):
+                request = self.queue.popleft()
+                batch.append(request)
+                count += len(request.frames)
+            model = self.model
+            frames = batch[0].frames if len(batch) == 1 else np.concatenate([r.frames for r in batch])
+            started = time.perf_counter()
+            try:
+                prediction = await loop.run_in_executor(self.executor, model.predict, frames)
+            except Exception as exc:
+                for request in batch:
+                    if not request.future.done():
+                        request.future.set_exception(exc)
+                continue
+            finished = time.perf_counter()
+            self.batches += 1
+            self.batch_sizes[count] += 1
+            self.compute_times.append(finished - started)
+            offset = 0
+            for request in batch:
+                n = len(request.frames)
+                self.queue_times.append(started - request.queued_at)
+                part = Prediction(
+                    prediction.probs[offset : offset + n],
+                    prediction.entropy[offset : offset + n],
+                    prediction.actions[offset : offset + n],
+                )
+                offset += n
+                if not request.future.done():
+                    request.future.set_result((part, model))
+
+    def _pending_frames(self) -> int:
+        return sum(len(r.frames) for r in self.queue)
+
+    def stats(self) -> dict:
+        """Batch-size histogram, queue depth, and p50/p95/p99 of queue and compute time (ms)."""
+
+        def percentiles(samples: collections.deque[float]) -> dict[str, float]:
+            if not samples:
+                return {"p50": 0.0, "p95": 0.0, "p99": 0.0}
+            arr = np.asarray(samples) * 1000
+            return {f"p{q}": round(float(np.percentile(arr, q)), 3) for q in (50, 95, 99)}
+
+        return {
+            "batches": self.batches,
+            "batch_sizes": {str(k): v for k, v in sorted(self.batch_sizes.items())},
+            "queue_depth": self._pending_frames(),
+            "queue_ms": percentiles(self.queue_times),
+            "compute_ms": percentiles(self.compute_times),
+        }

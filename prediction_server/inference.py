@@ -1,0 +1,82 @@
+"""A loaded model ready to answer: preprocessing, precision, the forward pass, probabilities, entropy."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from prediction_server.modelfile import ModelSpec, load_model
+from prediction_server.preprocess import PREPROCESSING
+
+PRECISIONS = ("bf16", "fp32")
+
+
+@dataclass
+class Prediction:
+    """Probabilities (N, A) over `action_names`, their natural-log entropy (N,), and the argmax actions."""
+
+    probs: np.ndarray
+    entropy: np.ndarray
+    actions: list[str]
+
+
+def entropy(probs: np.ndarray) -> np.ndarray:
+    """H = −Σ p ln p per row (natural log, as the original code; at most ln A)."""
+    p = np.clip(probs.astype(np.float64), 1e-12, 1.0)
+    return -(p * np.log(p)).sum(axis=-1)
+
+
+class Model:
+    """A network and everything about it; `predict()` takes raw RGB uint8 frames."""
+
+    def __init__(self, module: torch.nn.Module, spec: ModelSpec, version: str, name: str, precision: str = "bf16"):
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision {precision!r} is not one of {PRECISIONS}")
+        self.module = module.to(memory_format=torch.channels_last)
+        self.spec = spec
+        self.version = version
+        self.name = name
+        self.precision = precision
+        self.preprocess = PREPROCESSING[spec.preprocessing]
+        self.frame_shape = (*spec.input_shape, 3)
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str], precision: str = "bf16") -> Model:
+        """Load a model file (see `modelfile.load_model` for its errors)."""
+        module, spec, version = load_model(path)
+        return cls(module, spec, version, os.path.splitext(os.path.basename(os.fspath(path)))[0], precision)
+
+    def info(self) -> dict[str, Any]:
+        """What `model_info` reports."""
+        return {
+            "name": self.name,
+            "version": self.version,
+            "network": self.spec.network,
+            "action_names": list(self.spec.action_names),
+            "input_shape": list(self.frame_shape),
+            "preprocessing": self.spec.preprocessing,
+            "precision": self.precision,
+            "training": self.spec.training,
+        }
+
+    def logits(self, frames: np.ndarray) -> torch.Tensor:
+        """Raw outputs for a batch of frames (N, H, W, 3) uint8."""
+        x = self.preprocess(frames).contiguous(memory_format=torch.channels_last)
+        autocast = torch.autocast("cpu", dtype=torch.bfloat16) if self.precision == "bf16" else contextlib.nullcontext()
+        with torch.inference_mode(), autocast:
+            return self.module(x).float()
+
+    def predict(self, frames: np.ndarray) -> Prediction:
+        """Probabilities, entropies and argmax actions for a batch."""
+        probs = torch.softmax(self.logits(frames), dim=1).numpy()
+        names = self.spec.action_names
+        return Prediction(probs, entropy(probs), [names[i] for i in probs.argmax(axis=1)])
+
+    def warm_up(self, batch: int = 1) -> None:
+        """One forward pass, so the first real request does not pay for lazy initialisation."""
+        self.predict(np.zeros((batch, *self.frame_shape), dtype=np.uint8))

@@ -1,0 +1,100 @@
+"""The networks, by name. Each declares its preprocessing and its outputs; a model file names one of them.
+
+| name | input | layers |
+|---|---|---|
+| `paper_cnn` | 1×90×120 luminance | Table 1 of the paper: conv 20@7×9, pool 2, conv 50@5×5, pool 2, conv 70@4×5, |
+| | | pool 2 (tanh after each pooling, as the original code), fc 500 + ReLU, 3 outputs |
+| `rgb_cnn` | 3×90×120 RGB | the same layers on colour |
+| `small_cnn` | 1×90×120 luminance | conv 16@5×5 stride 2, conv 32@3×3/2, conv 32@3×3/2 (ReLU), fc 128, 3 outputs |
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+# The teacher never goes backward, so the networks choose among three actions (the paper's order).
+DEFAULT_ACTIONS = ("turn_left", "turn_right", "forward")
+
+
+class PaperCNN(nn.Module):
+    """Table 1 of the paper; `channels` 1 (luminance) or 3 (RGB)."""
+
+    def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 500):
+        super().__init__()
+        self.features = nn.Sequential(
+            nn.Conv2d(channels, 20, kernel_size=(7, 9)),
+            nn.MaxPool2d(2),
+            nn.Tanh(),
+            nn.Conv2d(20, 50, kernel_size=5),
+            nn.MaxPool2d(2),
+            nn.Tanh(),
+            nn.Conv2d(50, 70, kernel_size=(4, 5)),
+            nn.MaxPool2d(2),
+            nn.Tanh(),
+        )
+        with torch.no_grad():
+            flat = self.features(torch.zeros(1, channels, height, width)).numel()
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(flat, hidden), nn.ReLU(), nn.Linear(hidden, outputs))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Logits (N, outputs)."""
+        return self.head(self.features(x))
+
+
+class SmallCNN(nn.Module):
+    """A smaller, faster network with strided convolutions."""
+
+    def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 128):
+        super().__init__()
+        self.features = nn.Sequential(
+            nn.Conv2d(channels, 16, 5, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(16, 32, 3, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(32, 32, 3, stride=2),
+            nn.ReLU(),
+        )
+        with torch.no_grad():
+            flat = self.features(torch.zeros(1, channels, height, width)).numel()
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(flat, hidden), nn.ReLU(), nn.Linear(hidden, outputs))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Logits (N, outputs)."""
+        return self.head(self.features(x))
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """How to build a network and what it expects."""
+
+    name: str
+    build: Callable[..., nn.Module]
+    preprocessing: str
+    channels: int
+    defaults: dict[str, Any]
+
+
+NETWORKS: dict[str, NetworkSpec] = {
+    "paper_cnn": NetworkSpec("paper_cnn", PaperCNN, "luminance", 1, {"hidden": 500}),
+    "rgb_cnn": NetworkSpec("rgb_cnn", PaperCNN, "rgb", 3, {"hidden": 500}),
+    "small_cnn": NetworkSpec("small_cnn", SmallCNN, "luminance", 1, {"hidden": 128}),
+}
+
+
+def build_network(
+    name: str, *, height: int = 90, width: int = 120, outputs: int = 3, **hyperparameters: Any
+) -> nn.Module:
+    """A fresh network by name; unknown names and hyperparameters are clear errors."""
+    spec = NETWORKS.get(name)
+    if spec is None:
+        raise KeyError(f"unknown network {name!r}; networks are {sorted(NETWORKS)}")
+    params = {**spec.defaults, **hyperparameters}
+    unknown = set(params) - set(spec.defaults)
+    if unknown:
+        raise KeyError(f"network {name!r} has no hyperparameters {sorted(unknown)}; it has {sorted(spec.defaults)}")
+    return spec.build(channels=spec.channels, height=height, width=width, outputs=outputs, **params)

@@ -1,0 +1,23 @@
+"""Preprocessing belongs to the model: clients always send raw RGB uint8 frames (N, H, W, 3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+LUMINANCE = torch.tensor([0.2126, 0.7152, 0.0722], dtype=torch.float32) / 255.0
+
+
+def luminance(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """(N, H, W, 3) uint8 → (N, 1, H, W) float32 in [0, 1]: 0.2126 R + 0.7152 G + 0.0722 B."""
+    x = torch.as_tensor(frames)
+    return (x.to(torch.float32) @ LUMINANCE).unsqueeze(1)
+
+
+def rgb(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """(N, H, W, 3) uint8 → (N, 3, H, W) float32 in [0, 1]."""
+    x = torch.as_tensor(frames)
+    return x.permute(0, 3, 1, 2).to(torch.float32) / 255.0
+
+
+PREPROCESSING = {"luminance": luminance, "rgb": rgb}

@@ -1,0 +1,141 @@
+"""The prediction server: one model, many agents, dynamic batching, hot swap.
+
+Ops (see PROTOCOL.md): `hello`, `predict`, `predict_batch`, `model_info`, `load_model`, `stats`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+from pathlib import Path
+from typing import Any
+
+from prediction_server.batcher import Batcher
+from prediction_server.inference import Model, Prediction
+from prediction_server.modelfile import ModelFileError
+from protocol import ErrorCode, ProtocolError, Server, Session, decode_image
+from protocol.envelope import field
+from protocol.errors import bad_argument
+
+
+class PredictionServer(Server):
+    """Serves a `Model` through a `Batcher`; `load_model` swaps it for another from `models_dir`."""
+
+    kind = "predictor"
+
+    def __init__(
+        self,
+        model: Model,
+        *,
+        models_dir: str | os.PathLike[str],
+        max_batch: int = 64,
+        max_wait_ms: float = 2.0,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        self.models_dir = Path(models_dir).resolve()
+        self.batcher = Batcher(model, max_batch=max_batch, max_wait_ms=max_wait_ms)
+        self._swap_lock: asyncio.Lock | None = None
+        for op in ("predict", "predict_batch", "model_info", "load_model", "stats"):
+            self.register(op, getattr(self, f"op_{op}"))
+
+    async def start(self, host: str = "127.0.0.1", port: int = 0, *, reuse_port: bool = False) -> tuple[str, int]:
+        """Start the batch loop, then accept connections."""
+        self.batcher.start()
+        self._swap_lock = asyncio.Lock()
+        return await super().start(host, port, reuse_port=reuse_port)
+
+    async def on_shutdown(self) -> None:
+        """Stop the batch loop."""
+        await self.batcher.stop()
+
+    def limits(self) -> dict[str, Any]:
+        """Adds the batch limit and the frame shape."""
+        return {
+            **super().limits(),
+            "max_batch": self.batcher.max_batch,
+            "frame_shape": list(self.batcher.model.frame_shape),
+        }
+
+    @property
+    def model(self) -> Model:
+        """The model serving now."""
+        return self.batcher.model
+
+    # --- ops --------------------------------------------------------------------------------------------
+
+    async def op_predict(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        """One frame → action, probs, entropy, model."""
+        frame = decode_image(request.get("image"), name="image", shape=self.model.frame_shape)
+        prediction, model = await self.batcher.predict(frame[None], id(session))
+        return {**_result(prediction, 0, model), "model": {"name": model.name, "version": model.version}}
+
+    async def op_predict_batch(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        """N frames (N, H, W, 3) → one result per frame."""
+        frames = decode_image(request.get("images"), name="images", shape=(None, *self.model.frame_shape))
+        if not 1 <= len(frames) <= self.batcher.max_batch:
+            raise bad_argument(f"images holds {len(frames)} frames; send 1 to {self.batcher.max_batch}")
+        prediction, model = await self.batcher.predict(frames, id(session))
+        return {
+            "results": [_result(prediction, i, model) for i in range(len(frames))],
+            "model": {"name": model.name, "version": model.version},
+        }
+
+    def op_model_info(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        """The serving model's name, version, network, actions, input, training metadata."""
+        return self.model.info()
+
+    async def op_load_model(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        """Load, validate and warm up a model from the models directory, then swap it in between batches."""
+        path = self._confined(field(request, "path", str))
+        loop = asyncio.get_running_loop()
+        assert self._swap_lock is not None
+        async with self._swap_lock:
+            previous = self.model
+            try:
+                model = await loop.run_in_executor(None, _load_and_warm, path, previous.precision)
+            except ModelFileError as exc:
+                message = f"{exc}; still serving {previous.name} {previous.version}"
+                raise ProtocolError(ErrorCode.MODEL_ERROR, message) from None
+            if model.frame_shape != previous.frame_shape:
+                raise ProtocolError(
+                    ErrorCode.MODEL_ERROR,
+                    f"{path.name} takes frames {model.frame_shape}, the serving model {previous.frame_shape}; "
+                    "agents would break, so it was not swapped in",
+                )
+            self.batcher.swap(model)
+        self.counters["swaps"] += 1
+        return {"model": model.info(), "previous": {"name": previous.name, "version": previous.version}}
+
+    def op_stats(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        """Requests, errors, batching and latency figures."""
+        errors = {k.split(".", 1)[1]: v for k, v in self.counters.items() if k.startswith("error.")}
+        return {
+            "requests": self.counters["requests"],
+            "errors": errors,
+            "connections": self.counters["connections"],
+            "swaps": self.counters["swaps"],
+            "model": {"name": self.model.name, "version": self.model.version},
+            **self.batcher.stats(),
+        }
+
+    def _confined(self, raw: str) -> Path:
+        path = (self.models_dir / raw).resolve()
+        if os.path.commonpath([path, self.models_dir]) != str(self.models_dir):
+            raise bad_argument(f"model path {raw!r} is outside the models directory {self.models_dir}")
+        return path
+
+
+def _load_and_warm(path: Path, precision: str) -> Model:
+    model = Model.from_file(path, precision)
+    model.warm_up()
+    return model
+
+
+def _result(prediction: Prediction, i: int, model: Model) -> dict[str, Any]:
+    names = model.spec.action_names
+    return {
+        "action": prediction.actions[i],
+        "probs": {name: float(p) for name, p in zip(names, prediction.probs[i], strict=True)},
+        "entropy": float(prediction.entropy[i]),
+    }

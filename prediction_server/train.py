@@ -1,0 +1,187 @@
+"""Training: `prediction-server train --data DIR --network paper_cnn --out FILE [--init FILE]`.
+
+Loads the data sets into memory, maps their action names onto the network's outputs (samples with an
+action the network has no output for, i.e. `backward`, are dropped and counted), holds out whole
+episodes for validation, and trains with a progress bar, printing train loss / validation error / test
+error each epoch. The best model (lowest validation error) is saved atomically after each improvement, so
+a killed run leaves the last good model or none, never half a file. The same seed gives the same model.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shlex
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from prediction_server.modelfile import ModelSpec, load_model, save_model
+from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS
+from prediction_server.preprocess import PREPROCESSING
+from protocol.dataset import Samples, load_dataset
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on."""
+
+    data: list[str]
+    out: str
+    network: str | None = None  # default: paper_cnn, or the --init model's network
+    test: list[str] = field(default_factory=list)
+    init: str | None = None
+    epochs: int = 10
+    batch_size: int = 64
+    lr: float = 1e-3
+    optimizer: str = "adam"
+    momentum: float = 0.0
+    seed: int = 0
+    val_split: float = 0.1
+    precision: str = "bf16"
+    threads: int | None = None
+    weights_dtype: str = "float32"
+    quiet: bool = False
+
+
+def labelled(dirs: list[str], action_names: tuple[str, ...]) -> tuple[Samples, np.ndarray, int, list[str]]:
+    """Samples of the data sets, their labels as indices into `action_names`, how many were dropped."""
+    parts, labels, dropped = [], [], 0
+    for directory in dirs:
+        samples, manifest = load_dataset(directory)
+        mapping = np.array([action_names.index(a) if a in action_names else -1 for a in manifest["action_names"]])
+        y = mapping[samples.actions]
+        keep = y >= 0
+        dropped += int((~keep).sum())
+        parts.append(Samples(**{k: getattr(samples, k)[keep] for k in Samples.__dataclass_fields__}))
+        labels.append(y[keep])
+    return Samples.concatenate(parts), np.concatenate(labels), dropped, dirs
+
+
+def _autocast(precision: str) -> contextlib.AbstractContextManager[Any]:
+    return torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+
+
+def error_rate(
+    module: nn.Module, preprocess: Any, frames: np.ndarray, labels: np.ndarray, precision: str, batch: int = 256
+) -> float:
+    """Fraction of frames whose argmax differs from the label."""
+    if len(labels) == 0:
+        return float("nan")
+    module.eval()
+    wrong = 0
+    with torch.inference_mode(), _autocast(precision):
+        for i in range(0, len(labels), batch):
+            x = preprocess(frames[i : i + batch]).contiguous(memory_format=torch.channels_last)
+            wrong += int((module(x).float().argmax(1).numpy() != labels[i : i + batch]).sum())
+    return wrong / len(labels)
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Run training; returns the summary written into the model file's `training` metadata."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    if cfg.init:
+        module, spec, init_version = load_model(cfg.init)
+        if cfg.network and cfg.network != spec.network:
+            raise SystemExit(f"--init {cfg.init} is a {spec.network}, not the --network {cfg.network} asked for")
+        spec = ModelSpec(spec.network, spec.hyperparameters, spec.input_shape, spec.action_names)
+    else:
+        name = cfg.network or "paper_cnn"
+        if name not in NETWORKS:
+            raise SystemExit(f"unknown network {name!r}; networks are {sorted(NETWORKS)}")
+        init_version = None
+        spec = ModelSpec(name, {}, (90, 120), DEFAULT_ACTIONS)
+        module = spec.build()
+    module = module.to(memory_format=torch.channels_last)
+    preprocess = PREPROCESSING[spec.preprocessing]
+
+    samples, labels, dropped, _ = labelled(cfg.data, spec.action_names)
+    if tuple(samples.frames.shape[1:3]) != tuple(spec.input_shape):
+        raise SystemExit(f"data frames are {samples.frames.shape[1:3]}, the network takes {spec.input_shape}")
+    episodes = np.unique(samples.seed * 1_000_003 + samples.episode)
+    rng.shuffle(episodes)
+    n_val = int(round(len(episodes) * cfg.val_split)) if cfg.val_split > 0 and len(episodes) > 1 else 0
+    val_mask = np.isin(samples.seed * 1_000_003 + samples.episode, episodes[:n_val])
+    train_idx, val_idx = np.nonzero(~val_mask)[0], np.nonzero(val_mask)[0]
+    val_frames, val_labels = samples.frames[val_idx], labels[val_idx]
+    test_frames = test_labels = None
+    if cfg.test:
+        test, test_labels, _, _ = labelled(cfg.test, spec.action_names)
+        test_frames = test.frames
+
+    if cfg.optimizer == "sgd":
+        optimizer: torch.optim.Optimizer = torch.optim.SGD(module.parameters(), lr=cfg.lr, momentum=cfg.momentum)
+    elif cfg.optimizer == "adam":
+        optimizer = torch.optim.Adam(module.parameters(), lr=cfg.lr)
+    else:
+        raise SystemExit(f"optimizer {cfg.optimizer!r} is not sgd or adam")
+    loss_fn = nn.CrossEntropyLoss()
+    frames_t = torch.from_numpy(samples.frames)
+    labels_t = torch.from_numpy(labels.astype(np.int64))
+    history, best, best_epoch = [], float("inf"), -1
+    summary: dict[str, Any] = {}
+    for epoch in range(1, cfg.epochs + 1):
+        module.train()
+        order = train_idx[rng.permutation(len(train_idx))]
+        total, seen = 0.0, 0
+        started = time.perf_counter()
+        bar = tqdm(range(0, len(order), cfg.batch_size), desc=f"epoch {epoch}/{cfg.epochs}", unit="batch",
+                   leave=False, disable=cfg.quiet)  # fmt: skip
+        for i in bar:
+            idx = torch.from_numpy(order[i : i + cfg.batch_size])
+            x = preprocess(frames_t[idx]).contiguous(memory_format=torch.channels_last)
+            with _autocast(cfg.precision):
+                logits = module(x)
+            loss = loss_fn(logits.float(), labels_t[idx])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total += float(loss) * len(idx)
+            seen += len(idx)
+            bar.set_postfix(loss=f"{total / seen:.4f}")
+        train_time = time.perf_counter() - started
+        val_error = error_rate(module, preprocess, val_frames, val_labels, cfg.precision)
+        test_error = (
+            error_rate(module, preprocess, test_frames, test_labels, cfg.precision) if test_frames is not None else None
+        )
+        row = {
+            "epoch": epoch,
+            "train_loss": round(total / max(seen, 1), 5),
+            "val_error": None if np.isnan(val_error) else round(val_error, 5),
+            "test_error": None if test_error is None else round(test_error, 5),
+            "samples_per_s": round(seen / train_time, 1),
+        }
+        history.append(row)
+        if not cfg.quiet:
+            print(json.dumps(row), flush=True)
+        score = val_error if not np.isnan(val_error) else total / max(seen, 1)
+        if score <= best:
+            best, best_epoch = score, epoch
+            summary = {
+                "command": " ".join(shlex.quote(a) for a in sys.argv),
+                "config": asdict(cfg),
+                "data": cfg.data,
+                "test_data": cfg.test,
+                "samples": int(len(train_idx)),
+                "val_samples": int(len(val_idx)),
+                "dropped_samples": dropped,
+                "init": {"path": cfg.init, "version": init_version} if cfg.init else None,
+                "epochs": epoch,
+                "best_epoch": best_epoch,
+                "val_error": row["val_error"],
+                "test_error": row["test_error"],
+                "history": history,
+            }
+            spec.training = summary
+            summary["version"] = save_model(cfg.out, module, spec, cfg.weights_dtype)
+    summary["history"] = history
+    return summary

@@ -1,0 +1,239 @@
+"""Demonstration data sets on disk, shared by the agent client (writer) and the trainer (reader).
+
+A data set is a directory:
+
+    manifest.json          what is in it (written last, atomically)
+    shard-000000.npz       numpy arrays, one row per sample
+    shard-000001.npz       ...
+
+Each shard holds `frames` (N, H, W, 3) uint8 RGB, `actions` (N,) uint8 indices into the manifest's
+`action_names`, and per-sample `task` and `source` (unicode), `seed`, `episode` (int64) and `step`
+(int32). A shard is written under a temporary name and renamed, then the manifest is replaced the same
+way, so a killed writer leaves the data set as it was after its last complete shard. Shards the manifest
+does not list are ignored (and removed by a resuming writer). Readers check every shard against the
+manifest (sample count, SHA-256) and name the file that is wrong.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "activenav-dataset"
+VERSION = 1
+SOURCES = ("demo", "active", "dagger", "random")
+MANIFEST = "manifest.json"
+
+
+class DatasetError(Exception):
+    """A data set on disk is missing, corrupt or does not match what the reader expects."""
+
+
+@dataclass
+class Samples:
+    """Arrays of samples (all of the same length)."""
+
+    frames: np.ndarray
+    actions: np.ndarray
+    task: np.ndarray
+    source: np.ndarray
+    seed: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    @staticmethod
+    def concatenate(parts: Sequence[Samples]) -> Samples:
+        """One Samples from many."""
+        return Samples(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in Samples.__dataclass_fields__})
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+class DatasetWriter:
+    """Appends samples to a data set directory, a shard at a time.
+
+    `add()` buffers; `flush()` writes the buffer as a shard (call it at episode ends so shards hold whole
+    episodes); `close()` flushes. With `resume=True` an existing data set is continued.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike[str],
+        *,
+        action_names: Sequence[str],
+        frame_shape: Sequence[int],
+        shard_size: int = 1000,
+        resume: bool = False,
+    ) -> None:
+        self.directory = Path(directory)
+        self.shard_size = shard_size
+        self.directory.mkdir(parents=True, exist_ok=True)
+        manifest_path = self.directory / MANIFEST
+        if manifest_path.exists():
+            if not resume:
+                raise DatasetError(f"{self.directory} already holds a data set; pass resume=True to continue it")
+            self.manifest = read_manifest(self.directory)
+            if list(self.manifest["action_names"]) != list(action_names):
+                raise DatasetError(f"{self.directory} has actions {self.manifest['action_names']}, not {action_names}")
+            if list(self.manifest["frame_shape"]) != list(frame_shape):
+                raise DatasetError(f"{self.directory} has frames {self.manifest['frame_shape']}, not {frame_shape}")
+            listed = {s["file"] for s in self.manifest["shards"]}
+            for stray in self.directory.glob("shard-*.npz"):
+                if stray.name not in listed:
+                    stray.unlink()  # written by a killed writer after its last manifest
+        else:
+            self.manifest = {
+                "format": FORMAT,
+                "version": VERSION,
+                "action_names": list(action_names),
+                "frame_shape": list(frame_shape),
+                "samples": 0,
+                "shards": [],
+            }
+        self._pending: dict[str, list[Any]] = {k: [] for k in Samples.__dataclass_fields__}
+
+    @property
+    def episodes(self) -> set[int]:
+        """Episode ids already on disk."""
+        return {e for shard in self.manifest["shards"] for e in shard["episodes"]}
+
+    @property
+    def samples(self) -> int:
+        """Samples on disk."""
+        return int(self.manifest["samples"])
+
+    def add(
+        self, frame: np.ndarray, action: int, *, task: str, source: str, seed: int, episode: int, step: int
+    ) -> None:
+        """Buffer one sample."""
+        if source not in SOURCES:
+            raise ValueError(f"source {source!r} is not one of {SOURCES}")
+        if tuple(frame.shape) != tuple(self.manifest["frame_shape"]) or frame.dtype != np.uint8:
+            raise ValueError(
+                f"frame has shape {frame.shape} {frame.dtype}, expected {self.manifest['frame_shape']} uint8"
+            )
+        if not 0 <= action < len(self.manifest["action_names"]):
+            raise ValueError(f"action {action} is not an index into {self.manifest['action_names']}")
+        for key, value in (("frames", frame), ("actions", action), ("task", task), ("source", source),
+                           ("seed", seed), ("episode", episode), ("step", step)):  # fmt: skip
+            self._pending[key].append(value)
+
+    def flush(self) -> None:
+        """Write what is buffered as one shard, then the manifest."""
+        if not self._pending["actions"]:
+            return
+        p = self._pending
+        arrays = {
+            "frames": np.stack(p["frames"]).astype(np.uint8),
+            "actions": np.asarray(p["actions"], dtype=np.uint8),
+            "task": np.asarray(p["task"], dtype=np.str_),
+            "source": np.asarray(p["source"], dtype=np.str_),
+            "seed": np.asarray(p["seed"], dtype=np.int64),
+            "episode": np.asarray(p["episode"], dtype=np.int64),
+            "step": np.asarray(p["step"], dtype=np.int32),
+        }
+        index = len(self.manifest["shards"])
+        name = f"shard-{index:06d}.npz"
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **arrays)
+        data = buffer.getvalue()
+        _atomic_write(self.directory / name, data)
+        self.manifest["shards"].append(
+            {
+                "file": name,
+                "samples": len(arrays["actions"]),
+                "sha256": hashlib.sha256(data).hexdigest(),
+                "episodes": sorted({int(e) for e in arrays["episode"]}),
+            }
+        )
+        self.manifest["samples"] += len(arrays["actions"])
+        _atomic_write(self.directory / MANIFEST, json.dumps(self.manifest, indent=1).encode())
+        self._pending = {k: [] for k in Samples.__dataclass_fields__}
+
+    def maybe_flush(self) -> None:
+        """Flush if a shard's worth is buffered (call at episode ends)."""
+        if len(self._pending["actions"]) >= self.shard_size:
+            self.flush()
+
+    def close(self) -> None:
+        """Flush the rest."""
+        self.flush()
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
+    """The manifest of a data set, checked for format and version."""
+    path = Path(directory) / MANIFEST
+    if not path.exists():
+        raise DatasetError(f"{directory} is not a data set: it has no {MANIFEST}")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path} is not valid JSON: {exc}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise DatasetError(f"{path} is not an ActiveNav data set manifest")
+    if manifest.get("version") != VERSION:
+        raise DatasetError(f"{path} has format version {manifest.get('version')}, this reader knows {VERSION}")
+    return manifest
+
+
+def iter_shards(directory: str | os.PathLike[str]) -> Iterator[Samples]:
+    """Each shard of a data set, verified against the manifest."""
+    manifest = read_manifest(directory)
+    shape = tuple(manifest["frame_shape"])
+    for entry in manifest["shards"]:
+        path = Path(directory) / entry["file"]
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise DatasetError(f"shard {path} cannot be read: {exc.strerror}") from None
+        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise DatasetError(f"shard {path} is corrupt: its SHA-256 does not match the manifest")
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+                samples = Samples(**{k: npz[k] for k in Samples.__dataclass_fields__})
+        except (KeyError, ValueError, OSError) as exc:
+            raise DatasetError(f"shard {path} is not a valid shard: {exc}") from None
+        if len(samples) != entry["samples"] or samples.frames.shape[1:] != shape:
+            raise DatasetError(
+                f"shard {path} holds {samples.frames.shape}, the manifest says {entry['samples']} x {shape}"
+            )
+        yield samples
+
+
+def load_dataset(directory: str | os.PathLike[str]) -> tuple[Samples, dict[str, Any]]:
+    """All samples of a data set, and its manifest."""
+    manifest = read_manifest(directory)
+    parts = list(iter_shards(directory))
+    if not parts:
+        raise DatasetError(f"data set {directory} is empty")
+    return Samples.concatenate(parts), manifest

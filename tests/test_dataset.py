@@ -1,0 +1,81 @@
+"""The on-disk data set format: round trip, atomic shards, resume, corruption named."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol.dataset import DatasetError, DatasetWriter, iter_shards, load_dataset, read_manifest
+
+ACTIONS = ("forward", "backward", "turn_left", "turn_right")
+
+
+def write(directory: Path, episodes: range, steps: int = 7, resume: bool = False, shard_size: int = 10) -> None:
+    with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(4, 5, 3), shard_size=shard_size,
+                       resume=resume) as writer:  # fmt: skip
+        for episode in episodes:
+            for step in range(steps):
+                frame = np.full((4, 5, 3), episode * 10 + step, dtype=np.uint8)
+                writer.add(frame, step % 4, task="reach_flag", source="demo", seed=100 + episode, episode=episode,
+                           step=step)  # fmt: skip
+            writer.maybe_flush()
+
+
+def test_round_trip(tmp_path: Path) -> None:
+    write(tmp_path, range(5))
+    samples, manifest = load_dataset(tmp_path)
+    assert len(samples) == 35 == manifest["samples"]
+    assert samples.frames.shape == (35, 4, 5, 3) and samples.frames.dtype == np.uint8
+    assert list(samples.episode[:7]) == [0] * 7 and list(samples.step[:7]) == list(range(7))
+    assert samples.task[0] == "reach_flag" and samples.source[0] == "demo" and samples.seed[8] == 101
+    assert int(samples.frames[9, 0, 0, 0]) == 12
+    # shards hold whole episodes
+    assert all(len(set(s.episode)) == len(s.episode) // 7 for s in iter_shards(tmp_path))
+
+
+def test_resume_continues_and_ignores_unlisted_shards(tmp_path: Path) -> None:
+    write(tmp_path, range(3))
+    stray = tmp_path / "shard-000099.npz"
+    stray.write_bytes(b"half a shard from a killed writer")
+    with pytest.raises(DatasetError, match="resume"):
+        write(tmp_path, range(3, 4))
+    write(tmp_path, range(3, 6), resume=True)
+    assert not stray.exists()
+    samples, _ = load_dataset(tmp_path)
+    assert sorted(set(samples.episode.tolist())) == list(range(6))
+    writer = DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True)
+    assert writer.episodes == set(range(6)) and writer.samples == 42
+
+
+def test_corrupt_or_missing_shards_are_named(tmp_path: Path) -> None:
+    write(tmp_path, range(4))
+    shard = tmp_path / read_manifest(tmp_path)["shards"][1]["file"]
+    data = bytearray(shard.read_bytes())
+    data[100] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=shard.name):
+        load_dataset(tmp_path)
+    shard.unlink()
+    with pytest.raises(DatasetError, match=shard.name):
+        load_dataset(tmp_path)
+
+
+def test_not_a_data_set(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match=r"no manifest\.json"):
+        load_dataset(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps({"format": "something else"}))
+    with pytest.raises(DatasetError, match="not an ActiveNav data set"):
+        load_dataset(tmp_path)
+
+
+def test_bad_samples_are_refused(tmp_path: Path) -> None:
+    writer = DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3))
+    with pytest.raises(ValueError, match="expected"):
+        writer.add(np.zeros((4, 5, 4), np.uint8), 0, task="t", source="demo", seed=0, episode=0, step=0)
+    with pytest.raises(ValueError, match="not an index"):
+        writer.add(np.zeros((4, 5, 3), np.uint8), 9, task="t", source="demo", seed=0, episode=0, step=0)
+    with pytest.raises(ValueError, match="source"):
+        writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="dream", seed=0, episode=0, step=0)

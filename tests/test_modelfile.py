@@ -1,0 +1,73 @@
+"""Model files: round trip, content versions, and clear errors for every bad file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from prediction_server.inference import Model, entropy
+from prediction_server.modelfile import ModelFileError, ModelSpec, load_model, save_model
+from prediction_server.networks import NETWORKS, build_network
+
+
+@pytest.mark.parametrize("network", sorted(NETWORKS))
+def test_round_trip_and_version(tmp_path: Path, network: str) -> None:
+    torch.manual_seed(0)
+    spec = ModelSpec(network, training={"note": "test"})
+    module = spec.build()
+    version = save_model(tmp_path / "m.safetensors", module, spec)
+    loaded, loaded_spec, loaded_version = load_model(tmp_path / "m.safetensors")
+    assert loaded_version == version and len(version) == 12
+    assert loaded_spec.network == network and loaded_spec.training == {"note": "test"}
+    for key, value in module.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[key], value)
+    # a different model has a different version, the same bytes the same
+    torch.manual_seed(1)
+    assert save_model(tmp_path / "n.safetensors", spec.build(), spec) != version
+    assert save_model(tmp_path / "o.safetensors", module, spec) == version
+
+
+def test_half_precision_weights_load_and_predict_alike(tmp_path: Path) -> None:
+    spec = ModelSpec("small_cnn")
+    module = spec.build()
+    save_model(tmp_path / "full.safetensors", module, spec)
+    save_model(tmp_path / "half.safetensors", module, spec, dtype="float16")
+    assert (tmp_path / "half.safetensors").stat().st_size < 0.6 * (tmp_path / "full.safetensors").stat().st_size
+    frames = np.random.default_rng(0).integers(0, 256, (8, 90, 120, 3), dtype=np.uint8)
+    full = Model.from_file(tmp_path / "full.safetensors", "fp32").predict(frames).probs
+    half = Model.from_file(tmp_path / "half.safetensors", "fp32").predict(frames).probs
+    np.testing.assert_allclose(full, half, atol=2e-3)
+
+
+def test_bad_files_are_clear_errors(tmp_path: Path) -> None:
+    spec = ModelSpec("paper_cnn")
+    good = tmp_path / "good.safetensors"
+    save_model(good, spec.build(), spec)
+    with pytest.raises(ModelFileError, match="does not exist"):
+        load_model(tmp_path / "absent.safetensors")
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(ModelFileError, match="truncated"):
+        load_model(truncated)
+    foreign = tmp_path / "foreign.safetensors"
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(2)}, str(foreign))
+    with pytest.raises(ModelFileError, match="not an ActiveNav model"):
+        load_model(foreign)
+    (tmp_path / "junk.safetensors").write_bytes(b"\x00" * 3)
+    with pytest.raises(ModelFileError, match="truncated"):
+        load_model(tmp_path / "junk.safetensors")
+    # weights of one network under another's name
+    mismatched = tmp_path / "mismatched.safetensors"
+    save_model(mismatched, build_network("small_cnn"), spec)  # spec says paper_cnn
+    with pytest.raises(ModelFileError, match="does not fit network 'paper_cnn'"):
+        load_model(mismatched)
+
+
+def test_entropy_is_natural_log() -> None:
+    assert entropy(np.array([[1 / 3, 1 / 3, 1 / 3]]))[0] == pytest.approx(np.log(3))
+    assert entropy(np.array([[1.0, 0.0, 0.0]]))[0] == pytest.approx(0.0, abs=1e-9)
