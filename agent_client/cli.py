@@ -1,23 +1,222 @@
-"""`agent-client`: the command group (its subcommands arrive with the agent client issue)."""
+"""`agent-client`: collect, evaluate, active learning, the local launcher and the demo.
+
+Every command that needs a server and is not given its address starts one locally (and stops it).
+Failures (a wrong address, a server that is not ours, a protocol mismatch, a predictor that died) are one
+clear line on stderr and a non-zero exit code.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import signal
+import sys
+import threading
+from contextlib import ExitStack
+
+from agent_client.launcher import LaunchError, Stack
+from protocol import ProtocolError
+from protocol.dataset import DatasetError
+
+TASKS = ("reach_flag", "follow_line", "reach_correct_object", "eat_disks")
+
+
+def _sims(value: str | None) -> list[str] | None:
+    return [a.strip() for a in value.split(",") if a.strip()] if value else None
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used by tests that check docker-compose.yml against it)."""
-    parser = argparse.ArgumentParser(
-        prog="agent-client", description="Collect demonstrations, evaluate, and run active learning."
-    )
-    parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser = argparse.ArgumentParser(prog="agent-client", description="Collect demonstrations, evaluate, and "
+                                     "run active learning against ActiveNav servers.")  # fmt: skip
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    def servers(p: argparse.ArgumentParser, predictor: bool) -> None:
+        p.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
+        if predictor:
+            p.add_argument("--predictor", help="prediction server host:port (default: start one with --model)")
+            p.add_argument("--model", help="model file for a locally started predictor (default: the shipped one)")
+
+    c = sub.add_parser("collect", help="the teacher drives; store frames and actions as a data set")
+    c.add_argument("--task", choices=TASKS, required=True)
+    c.add_argument("--frames", type=int, required=True, help="at least this many frames (whole episodes)")
+    c.add_argument("--seed", type=int, default=0, help="episode i plays the round with seed SEED + i")
+    c.add_argument("--out", required=True, help="data set directory")
+    c.add_argument("--teacher", choices=["memory", "visual"], default="memory")
+    c.add_argument("--agents", type=int, default=2, help="parallel simulator sessions")
+    c.add_argument("--resume", action="store_true", help="continue an existing data set")
+    servers(c, predictor=False)
+
+    e = sub.add_parser("evaluate", help="the network drives; success rate against the teacher on the same seeds")
+    e.add_argument("--task", choices=TASKS, required=True)
+    e.add_argument("--rounds", type=int, default=100)
+    e.add_argument("--seed", type=int, default=1_000_000, help="round r plays seed SEED + r")
+    e.add_argument("--agents", type=int, default=4, help="agents sharing the predictor")
+    e.add_argument("--time-limit", type=float, default=1.0, help="fraction of the task's time limit")
+    e.add_argument("--sweep", help="comma-separated fractions: write the success-vs-time-limit curve")
+    e.add_argument("--teacher", choices=["memory", "visual"], default="memory")
+    e.add_argument("--out", default=None, help="per-round JSON lines (default runs/eval-TASK.jsonl)")
+    e.add_argument("--resume", action="store_true", help="continue the rounds in --out")
+    servers(e, predictor=True)
+
+    a = sub.add_parser("active", help="active learning (the paper's Algorithm 1) with fine-tuning and hot swap")
+    a.add_argument("--task", choices=TASKS, required=True)
+    a.add_argument("--model", required=True, help="the starting model")
+    a.add_argument("--data", required=True, help="the original demonstration data set")
+    a.add_argument("--beta", type=float, default=0.9, help="entropy threshold (natural log; max ln 3)")
+    a.add_argument("--iterations", type=int, default=5)
+    a.add_argument("--frames-per-iteration", type=int, default=2000)
+    a.add_argument("--strategy", choices=["entropy", "random", "dagger"], default="entropy")
+    a.add_argument("--teacher", choices=["memory", "visual"], default="memory")
+    a.add_argument("--eval-rounds", type=int, default=100)
+    a.add_argument("--epochs", type=int, default=3, help="fine-tuning epochs per iteration")
+    a.add_argument("--test", help="held-out data set for the test error")
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--out", default=None, help="run directory (default runs/active-TASK-STRATEGY); reruns resume")
+    a.add_argument("--sim", help="simulator address (default: start one locally)")
+
+    u = sub.add_parser("up", help="start the simulator and prediction servers locally until Ctrl-C")
+    u.add_argument("--workers", type=int, default=1, help="simulator processes")
+    u.add_argument("--model", help="model for the predictor (default: the shipped one; 'none' for no predictor)")
+
+    d = sub.add_parser("demo", help="the whole system locally on the shipped model (the README's main job)")
+    d.add_argument("--model", help="model file (default: the shipped models/reach_flag.safetensors)")
+    d.add_argument("--rounds", type=int, default=50)
+    d.add_argument("--agents", type=int, default=4)
+    d.add_argument("--seed", type=int, default=2_000_000)
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--from-scratch", action="store_true", help="collect, train and then evaluate")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: prints help until subcommands exist."""
+    """Entry point; errors become one line on stderr and exit code 1."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
+        return 0
+    try:
+        return COMMANDS[args.command](args)
+    except (ConnectionError, ProtocolError, LaunchError, DatasetError, RuntimeError, TimeoutError) as exc:
+        print(f"agent-client {args.command}: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"agent-client {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from agent_client.collect import collect
+
+    with ExitStack() as stack:
+        sims = _sims(args.sim) or [stack.enter_context(Stack(None, workers=min(args.agents, 2))).simulator]
+        result = collect(sims, task=args.task, frames=args.frames, seed=args.seed, out=args.out,
+                         teacher=args.teacher, agents=args.agents, resume=args.resume)  # fmt: skip
+    print(f"{result['samples']} frames in {args.out} ({result['new_episodes']} new episodes)")
+    print(json.dumps(result))
     return 0
+
+
+def _model_or_shipped(model: str | None) -> str:
+    from agent_client.demo import shipped_model
+
+    return model or shipped_model()
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from agent_client.evaluate import evaluate, load_records, success_curve
+    from agent_client.plots import plot_lines, write_csv
+
+    out = args.out or os.path.join("runs", f"eval-{args.task}.jsonl")
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    with ExitStack() as stack:
+        sims = _sims(args.sim)
+        predictor = args.predictor
+        if not sims or not predictor:
+            local = stack.enter_context(Stack(None if predictor else _model_or_shipped(args.model)))
+            sims = sims or [local.simulator]
+            predictor = predictor or local.predictor
+        fraction = 1.0 if args.sweep else args.time_limit
+        summary = evaluate(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed, agents=args.agents,
+                           time_limit_fraction=fraction, teacher=args.teacher, out=out, resume=args.resume)  # fmt: skip
+    _print_summary(summary)
+    if args.sweep:
+        fractions = [float(f) for f in args.sweep.split(",")]
+        rows = success_curve(load_records(out), summary["time_limit"], fractions)
+        base = os.path.splitext(out)[0]
+        write_csv(base + "-sweep.csv", rows)
+        plot_lines(base + "-sweep.png", [r["fraction"] for r in rows],
+                   {"network": [r["success_rate"] for r in rows], "teacher": [r["teacher_success_rate"] for r in rows]},
+                   "fraction of the time limit", "success rate", f"{args.task}: success vs time limit")  # fmt: skip
+        summary["sweep"] = rows
+        print(f"curve: {base}-sweep.csv, {base}-sweep.png")
+    print(json.dumps(summary))
+    return 0
+
+
+def _print_summary(s: dict) -> None:
+    if "success_rate" in s:
+        low, high = s["success_ci95"]
+        mean = s["mean_frames_to_success"]
+        mean = "-" if mean is None else f"{mean:.1f}"
+        print(f"{s['task']}: success {s['success_rate'] * 100:.1f}% (95% CI {low * 100:.1f}-{high * 100:.1f}%) "
+              f"over {s['rounds']} rounds; teacher {s['teacher_success_rate'] * 100:.1f}%; "
+              f"mean frames to success {mean}; collisions/round {s['collisions_per_round']:.2f}")  # fmt: skip
+    else:
+        print(f"{s['task']}: {s['disks_eaten']} disks in {s['rounds']} rounds ({s['disks_per_round']:.2f}/round); "
+              f"teacher {s['teacher_disks_eaten']}")  # fmt: skip
+
+
+def _active(args: argparse.Namespace) -> int:
+    from agent_client.active import ActiveConfig, run_active
+
+    run_dir = args.out or os.path.join("runs", f"active-{args.task}-{args.strategy}")
+    cfg = ActiveConfig(task=args.task, data=args.data, run_dir=run_dir, beta=args.beta, iterations=args.iterations,
+                       frames_per_iteration=args.frames_per_iteration, strategy=args.strategy, teacher=args.teacher,
+                       seed=args.seed, eval_rounds=args.eval_rounds, epochs=args.epochs, test=args.test)  # fmt: skip
+    os.makedirs(run_dir, exist_ok=True)
+    with ExitStack() as stack:
+        # the predictor reads new models from the run directory (its --models-dir)
+        local = stack.enter_context(Stack(args.model, predictor_args=["--models-dir", run_dir]))
+        sim = args.sim or local.simulator
+        curve = run_active(cfg, sim, local.predictor, args.model)
+    for row in curve:
+        print(f"iteration {row['iteration']}: labels {row['labels']}, queried {row['queried']}, "
+              f"success {row['success_rate']}, test error {row['test_error']}")  # fmt: skip
+    print(f"curve: {run_dir}/curve.csv, {run_dir}/curve.png")
+    print(json.dumps(curve))
+    return 0
+
+
+def _up(args: argparse.Namespace) -> int:
+    model = None if args.model == "none" else _model_or_shipped(args.model)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with Stack(model, workers=args.workers) as stack:
+        print(f"simulator {stack.simulator}", flush=True)
+        if model:
+            print(f"predictor {stack.predictor}", flush=True)
+        print("ready; Ctrl-C stops both", flush=True)
+        while not stop.wait(0.5):
+            for child in stack.children:
+                if child.process.poll() is not None:
+                    raise LaunchError(f"{child.name} exited with {child.process.returncode}")
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from agent_client.demo import demo
+
+    demo(model=args.model, out=args.out, rounds=args.rounds, agents=args.agents, seed=args.seed,
+         from_scratch=args.from_scratch)  # fmt: skip
+    return 0
+
+
+COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -5,6 +5,10 @@ if fewer clients are in the batch than have been active recently, it waits up to
 others — waiting only when it can help. Inference runs in a worker thread, so the event loop keeps
 reading and answering connections meanwhile. The model is read once per batch, so `swap()` takes effect
 between batches and never inside one.
+
+All torch work of the server (loading, warm-up, inference) runs on that one thread: with OpenMP, every
+native thread that calls torch gets its own team of spinning workers, and two teams on two cores made
+each forward pass ~1.8x slower (measured: 2.8 ms instead of 1.55 ms at batch 1).
 """
 
 from __future__ import annotations
@@ -13,13 +17,16 @@ import asyncio
 import collections
 import contextlib
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import numpy as np
 
 from prediction_server.inference import Model, Prediction
 
+T = TypeVar("T")
 ACTIVE_WINDOW_S = 1.0  # a client that sent a request this recently counts as active
 
 
@@ -47,6 +54,14 @@ class Batcher:
         self.batches = 0
         self._wake: asyncio.Event | None = None
         self._task: asyncio.Task[None] | None = None
+
+    def call(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run `fn(*args)` on the inference thread and wait for it (start-up, before the loop runs)."""
+        return self.executor.submit(fn, *args).result()
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run `fn(*args)` on the inference thread, between batches."""
+        return await asyncio.get_running_loop().run_in_executor(self.executor, fn, *args)
 
     def start(self) -> None:
         """Start the batch loop on the running event loop."""

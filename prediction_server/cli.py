@@ -87,25 +87,18 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    import torch
-
-    from prediction_server.inference import Model
     from prediction_server.modelfile import ModelFileError
     from prediction_server.server import PredictionServer
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    models_dir = args.models_dir or os.path.dirname(os.path.abspath(args.model))
     try:
-        model = Model.from_file(args.model, args.precision)
+        server = PredictionServer(
+            args.model, models_dir=models_dir, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
+            precision=args.precision, threads=args.threads, idle_timeout=args.idle_timeout,
+        )  # fmt: skip
     except ModelFileError as exc:
         print(f"prediction-server: {exc}", file=sys.stderr)
         return 2
-    model.warm_up()
-    models_dir = args.models_dir or os.path.dirname(os.path.abspath(args.model))
-    server = PredictionServer(
-        model, models_dir=models_dir, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
-        idle_timeout=args.idle_timeout,
-    )  # fmt: skip
     server.run(args.host, args.port)
     return 0
 

@@ -8,15 +8,22 @@ import torch
 LUMINANCE = torch.tensor([0.2126, 0.7152, 0.0722], dtype=torch.float32) / 255.0
 
 
+def _tensor(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
+    # Frames decoded from a message are read-only views of its bytes; torch wants writable memory.
+    if isinstance(frames, np.ndarray) and not frames.flags.writeable:
+        frames = frames.copy()
+    return torch.as_tensor(frames)
+
+
 def luminance(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
     """(N, H, W, 3) uint8 → (N, 1, H, W) float32 in [0, 1]: 0.2126 R + 0.7152 G + 0.0722 B."""
-    x = torch.as_tensor(frames)
+    x = _tensor(frames)
     return (x.to(torch.float32) @ LUMINANCE).unsqueeze(1)
 
 
 def rgb(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
     """(N, H, W, 3) uint8 → (N, 3, H, W) float32 in [0, 1]."""
-    x = torch.as_tensor(frames)
+    x = _tensor(frames)
     return x.permute(0, 3, 1, 2).to(torch.float32) / 255.0
 
 

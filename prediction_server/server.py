@@ -10,6 +10,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from prediction_server.batcher import Batcher
 from prediction_server.inference import Model, Prediction
 from prediction_server.modelfile import ModelFileError
@@ -25,16 +27,23 @@ class PredictionServer(Server):
 
     def __init__(
         self,
-        model: Model,
+        model: Model | str | os.PathLike[str],
         *,
         models_dir: str | os.PathLike[str],
         max_batch: int = 64,
         max_wait_ms: float = 2.0,
+        precision: str = "bf16",
+        threads: int | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
         self.models_dir = Path(models_dir).resolve()
-        self.batcher = Batcher(model, max_batch=max_batch, max_wait_ms=max_wait_ms)
+        self.batcher = Batcher(None, max_batch=max_batch, max_wait_ms=max_wait_ms)  # type: ignore[arg-type]
+        if threads:
+            self.batcher.call(torch.set_num_threads, threads)
+        if not isinstance(model, Model):
+            model = self.batcher.call(_load_and_warm, Path(model), precision)  # ModelFileError if bad
+        self.batcher.swap(model)
         self._swap_lock: asyncio.Lock | None = None
         for op in ("predict", "predict_batch", "model_info", "load_model", "stats"):
             self.register(op, getattr(self, f"op_{op}"))
@@ -88,12 +97,11 @@ class PredictionServer(Server):
     async def op_load_model(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
         """Load, validate and warm up a model from the models directory, then swap it in between batches."""
         path = self._confined(field(request, "path", str))
-        loop = asyncio.get_running_loop()
         assert self._swap_lock is not None
         async with self._swap_lock:
             previous = self.model
             try:
-                model = await loop.run_in_executor(None, _load_and_warm, path, previous.precision)
+                model = await self.batcher.run(_load_and_warm, path, previous.precision)
             except ModelFileError as exc:
                 message = f"{exc}; still serving {previous.name} {previous.version}"
                 raise ProtocolError(ErrorCode.MODEL_ERROR, message) from None

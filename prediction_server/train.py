@@ -161,8 +161,6 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             "samples_per_s": round(seen / train_time, 1),
         }
         history.append(row)
-        if not cfg.quiet:
-            print(json.dumps(row), flush=True)
         score = val_error if not np.isnan(val_error) else total / max(seen, 1)
         if score <= best:
             best, best_epoch = score, epoch
@@ -183,5 +181,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             }
             spec.training = summary
             summary["version"] = save_model(cfg.out, module, spec, cfg.weights_dtype)
+        row["saved"] = best_epoch == epoch
+        if not cfg.quiet:
+            print(json.dumps(row), flush=True)  # after the save: a printed epoch is on disk if it was best
     summary["history"] = history
     return summary

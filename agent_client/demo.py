@@ -1,0 +1,122 @@
+"""`agent-client demo`: everything at once, locally, on the shipped model.
+
+Starts the simulator and prediction servers, evaluates the model on `reach_flag` with several agents
+sharing one predictor, prints the success rate and frames/s, and writes a video (first person beside the
+top-down view) and a sheet of trajectories. `--from-scratch` first collects teacher demonstrations and
+trains a network on them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent_client.collect import collect
+from agent_client.evaluate import evaluate, play_policy_round
+from agent_client.launcher import LaunchError, Stack
+from agent_client.links import PredictorLink, SimLink
+from agent_client.plots import save_png, side_by_side, tile, write_video
+
+SHIPPED = "models/reach_flag.safetensors"
+
+
+def shipped_model() -> str:
+    """The shipped model: `models/` in the working directory, else beside the installed package."""
+    if os.path.exists(SHIPPED):
+        return SHIPPED
+    beside = Path(__file__).resolve().parent.parent / SHIPPED
+    if beside.exists():
+        return str(beside)
+    raise LaunchError(f"no shipped model found at {SHIPPED}; pass --model FILE or use --from-scratch")
+
+
+def record_video(sim: str, predictor: str, task: str, seed: int, path: str) -> dict[str, Any]:
+    """Play one round and write it as MP4: first person beside the top-down view with the trajectory."""
+    link, pred = SimLink(sim, name="video"), PredictorLink(predictor, name="video")
+    frames: list[np.ndarray] = []
+    try:
+
+        def keep(frame: np.ndarray, _: object) -> None:
+            frames.append(side_by_side(frame, link.render_top(240)))
+
+        info = play_policy_round(link, pred, task, seed, link.time_limits[task], on_frame=keep)
+    finally:
+        link.close()
+        pred.close()
+    write_video(path, frames, fps=20)
+    return info
+
+
+def trajectories(sim: str, predictor: str, task: str, seeds: list[int], path: str) -> None:
+    """Top-down views of several rounds, each at its end, on one sheet."""
+    link, pred = SimLink(sim, name="sheet"), PredictorLink(predictor, name="sheet")
+    images = []
+    try:
+        for seed in seeds:
+            play_policy_round(link, pred, task, seed, link.time_limits[task])
+            images.append(link.render_top(200))
+    finally:
+        link.close()
+        pred.close()
+    save_png(path, tile(images, columns=4))
+
+
+def train_from_scratch(sim: str, out_dir: str, frames: int, epochs: int, progress: bool) -> str:
+    """Collect teacher frames and train a paper_cnn on them (a separate training process)."""
+    data = os.path.join(out_dir, "demo-data")
+    collect([sim], task="reach_flag", frames=frames, seed=0, out=data, agents=2, resume=True, progress=progress)
+    model = os.path.join(out_dir, "from_scratch.safetensors")
+    argv = [sys.executable, "-m", "prediction_server.cli", "train", "--data", data, "--network", "paper_cnn",
+            "--out", model, "--epochs", str(epochs)]  # fmt: skip
+    subprocess.run(argv, check=True, stdout=None if progress else subprocess.DEVNULL)
+    return model
+
+
+def demo(
+    *,
+    model: str | None,
+    out: str,
+    rounds: int,
+    agents: int,
+    seed: int,
+    from_scratch: bool,
+    scratch_frames: int = 6000,
+    scratch_epochs: int = 4,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the demo; returns its figures."""
+    os.makedirs(out, exist_ok=True)
+    started = time.perf_counter()
+    if from_scratch:
+        with Stack(None) as stack:
+            model = train_from_scratch(stack.simulator, out, scratch_frames, scratch_epochs, progress)
+    model = model or shipped_model()
+    with Stack(model) as stack:
+        print(f"simulator at {stack.simulator}, predictor at {stack.predictor} serving {model}", flush=True)
+        rounds_file = os.path.join(out, "rounds.jsonl")
+        if os.path.exists(rounds_file):
+            os.remove(rounds_file)  # a demo is a fresh run
+        summary = evaluate([stack.simulator], stack.predictor, task="reach_flag", rounds=rounds, seed=seed,
+                           agents=agents, out=rounds_file, progress=progress)  # fmt: skip
+        video = os.path.join(out, "demo.mp4")
+        record_video(stack.simulator, stack.predictor, "reach_flag", seed, video)
+        sheet = os.path.join(out, "trajectories.png")
+        trajectories(stack.simulator, stack.predictor, "reach_flag", [seed + i for i in range(8)], sheet)
+    low, high = summary["success_ci95"]
+    print(
+        f"reach_flag: success {summary['success_rate'] * 100:.1f}% (95% CI {low * 100:.1f}-{high * 100:.1f}%) over "
+        f"{summary['rounds']} rounds, teacher {summary['teacher_success_rate'] * 100:.1f}%; "
+        f"{summary['frames_per_s']:.0f} agent frames/s with {agents} agents sharing one predictor",
+        flush=True,
+    )
+    print(f"video: {video}\ntrajectories: {sheet}\ntook {time.perf_counter() - started:.0f} s", flush=True)
+    result = {**summary, "model": model, "video": video, "trajectories": sheet}
+    print(json.dumps(result))
+    return result

@@ -1,0 +1,212 @@
+"""Evaluation: the network drives, and the teacher plays the same seeds for comparison.
+
+Round r of an evaluation with seed S is the round with seed S + r. K agents share one predictor (so its
+dynamic batching is used), each with its own simulator session. Every finished round is appended to a
+JSON-lines file at once, so a killed evaluation keeps its rounds and `--resume` plays only the rest.
+Success at a shorter time limit is read off the same rounds (the policy is deterministic, and a limit
+only cuts a round short), which gives the success-versus-time-limit curve of the paper's Figure 9.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from tqdm import tqdm
+
+from agent_client.links import PredictorLink, SimLink
+from agent_client.stats import wilson_interval
+
+
+class PredictorLost(RuntimeError):
+    """The prediction server went away during the evaluation."""
+
+
+@dataclass
+class RoundRecord:
+    """One round, played by the network and by the teacher on the same seed."""
+
+    round: int
+    seed: int
+    success: bool
+    frames: int
+    score: int
+    collisions: int
+    teacher_success: bool
+    teacher_frames: int
+    teacher_score: int
+
+
+def play_policy_round(
+    sim: SimLink, predictor: PredictorLink, task: str, seed: int, time_limit: int, on_frame: Any = None
+) -> dict[str, Any]:
+    """The network plays one round; `on_frame(frame, info)` sees every frame (for videos)."""
+    frame, info = sim.reset(task, seed, time_limit=time_limit)
+    steps = 0
+    while True:
+        if on_frame is not None:
+            on_frame(frame, info)
+        try:
+            action = predictor.predict(frame)["action"]
+        except ConnectionError as exc:
+            raise PredictorLost(str(exc)) from None
+        frame, _, terminated, truncated, info = sim.step(action)
+        steps += 1
+        if terminated or truncated:
+            if on_frame is not None:
+                on_frame(frame, info)
+            return info
+
+
+def play_teacher(sim: SimLink, task: str, seed: int, time_limit: int, teacher: str = "memory") -> dict[str, Any]:
+    """The teacher plays one round."""
+    _, info = sim.reset(task, seed, teacher=teacher, label=True, time_limit=time_limit)
+    while True:
+        _, _, terminated, truncated, info = sim.step(info["teacher_action"])
+        if terminated or truncated:
+            return info
+
+
+def _play(
+    sim: SimLink, predictor: PredictorLink, task: str, r: int, seed: int, limit: int, teacher: str
+) -> RoundRecord:
+    net = play_policy_round(sim, predictor, task, seed, limit)
+    ref = play_teacher(sim, task, seed, limit, teacher)
+    return RoundRecord(r, seed, bool(net["success"]), net["frames"], net["score"], net["collisions"],
+                       bool(ref["success"]), ref["frames"], ref["score"])  # fmt: skip
+
+
+def evaluate(
+    sims: list[str],
+    predictor: str,
+    *,
+    task: str,
+    rounds: int,
+    seed: int,
+    agents: int = 4,
+    time_limit_fraction: float = 1.0,
+    teacher: str = "memory",
+    out: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Play `rounds` rounds; returns the summary (and writes per-round JSON lines to `out`)."""
+    links = [SimLink(sims[i % len(sims)], name=f"evaluator{i}") for i in range(agents)]
+    predictors = [PredictorLink(predictor, name=f"evaluator{i}") for i in range(agents)]
+    full_limit = links[0].time_limits[task]
+    limit = max(1, int(round(full_limit * time_limit_fraction)))
+    records: dict[int, RoundRecord] = {}
+    if out and os.path.exists(out):
+        if not resume:
+            raise SystemExit(f"{out} exists; pass --resume to continue it or choose another --out")
+        with open(out) as fh:
+            for line in fh:
+                if line.strip():
+                    rec = RoundRecord(**json.loads(line))
+                    records[rec.round] = rec
+    todo = [r for r in range(rounds) if r not in records]
+    lock = threading.Lock()
+    failure: list[BaseException] = []
+    sink = open(out, "a") if out else None  # noqa: SIM115 - closed in the finally below
+    bar = tqdm(total=rounds, initial=rounds - len(todo), desc=f"evaluate {task}", unit="round", disable=not progress)
+    steps = [0]
+    started = time.perf_counter()
+
+    def agent(i: int) -> None:
+        sim, pred = links[i], predictors[i]
+        while True:
+            with lock:
+                if failure or not todo:
+                    return
+                r = todo.pop(0)
+            try:
+                try:
+                    record = _play(sim, pred, task, r, seed + r, limit, teacher)
+                except PredictorLost:
+                    raise
+                except ConnectionError:
+                    sim.reconnect()  # a dropped simulator session: retry the round once
+                    record = _play(sim, pred, task, r, seed + r, limit, teacher)
+            except BaseException as exc:
+                with lock:
+                    failure.append(exc)
+                return
+            with lock:
+                records[r] = record
+                steps[0] += record.frames
+                if sink:
+                    sink.write(json.dumps(asdict(record)) + "\n")
+                    sink.flush()
+                bar.update(1)
+
+    threads = [threading.Thread(target=agent, args=(i,), daemon=True) for i in range(agents)]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        bar.close()
+        if sink:
+            sink.close()
+        for link in (*links, *predictors):
+            link.close()
+    elapsed = time.perf_counter() - started
+    if failure:
+        exc = failure[0]
+        where = f"; {len(records)} finished rounds are in {out}, rerun with --resume" if out else ""
+        if isinstance(exc, PredictorLost):
+            raise PredictorLost(f"the predictor at {predictor} went away: {exc}{where}") from None
+        raise RuntimeError(f"evaluation stopped: {exc}{where}") from exc
+    summary = summarise(list(records.values()), task, links[0].has_success[task], limit)
+    summary["frames_per_s"] = steps[0] / elapsed if elapsed > 0 and steps[0] else None
+    return summary
+
+
+def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: int) -> dict[str, Any]:
+    """Success rate with a 95 % Wilson interval (or disks eaten), frames, collisions, the teacher's score."""
+    n = len(records)
+    wins = [r for r in records if r.success]
+    teacher_wins = sum(r.teacher_success for r in records)
+    low, high = wilson_interval(len(wins), n)
+    summary: dict[str, Any] = {
+        "task": task,
+        "rounds": n,
+        "time_limit": limit,
+        "collisions_per_round": sum(r.collisions for r in records) / max(n, 1),
+    }
+    if has_success:
+        summary.update(
+            success_rate=len(wins) / max(n, 1),
+            success_ci95=[low, high],
+            mean_frames_to_success=sum(r.frames for r in wins) / len(wins) if wins else None,
+            teacher_success_rate=teacher_wins / max(n, 1),
+        )
+    else:
+        summary.update(
+            disks_eaten=sum(r.score for r in records),
+            disks_per_round=sum(r.score for r in records) / max(n, 1),
+            teacher_disks_eaten=sum(r.teacher_score for r in records),
+        )
+    return summary
+
+
+def success_curve(records: list[RoundRecord], limit: int, fractions: list[float]) -> list[dict[str, float]]:
+    """Success rate at each fraction of the time limit, read off full-length rounds."""
+    rows = []
+    for f in fractions:
+        cut = f * limit
+        net = sum(r.success and r.frames <= cut for r in records) / max(len(records), 1)
+        ref = sum(r.teacher_success and r.teacher_frames <= cut for r in records) / max(len(records), 1)
+        rows.append({"fraction": f, "frames": cut, "success_rate": net, "teacher_success_rate": ref})
+    return rows
+
+
+def load_records(path: str) -> list[RoundRecord]:
+    """The rounds of a JSON-lines file written by `evaluate`."""
+    with open(path) as fh:
+        return [RoundRecord(**json.loads(line)) for line in fh if line.strip()]

@@ -1,0 +1,143 @@
+"""Start the simulator and prediction servers as child processes, and stop them — no orphans, ever.
+
+Each child is started with `python -m <server>.cli serve --port 0`; its first stdout line
+`listening on HOST:PORT` gives the address, and a `hello` proves it answers. Children get
+PR_SET_PDEATHSIG, so they die with the launcher even if it is killed with SIGKILL.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from protocol import Client
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    with contextlib.suppress(OSError):  # not Linux: the launcher's own clean-up still runs
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class Child:
+    """A server process and its address."""
+
+    name: str
+    process: subprocess.Popen[str]
+    address: str
+    log: list[str] = field(default_factory=list)
+
+
+class LaunchError(RuntimeError):
+    """A server did not start; the message carries what it printed."""
+
+
+def start_server(name: str, argv: list[str], kind: str, timeout: float = 60.0) -> Child:
+    """Start `python -m ... serve ...`, wait for its `listening on` line and a `hello`."""
+    process = subprocess.Popen(
+        [sys.executable, *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=_die_with_parent,  # only a prctl call: safe between fork and exec
+    )
+    assert process.stdout is not None
+    lines: list[str] = []
+    found: list[str] = []
+    ready = threading.Event()
+
+    def pump() -> None:
+        assert process.stdout is not None
+        for line in process.stdout:
+            lines.append(line.rstrip())
+            if not found and line.startswith("listening on "):
+                found.append(line.split("listening on ", 1)[1].strip())
+                ready.set()
+            del lines[:-200]
+        ready.set()
+
+    threading.Thread(target=pump, name=f"{name}-output", daemon=True).start()
+    if not ready.wait(timeout) or not found:
+        stop_process(process)
+        raise LaunchError(f"{name} did not start: {' | '.join(lines[-10:]) or 'no output'}")
+    address = found[0]
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with Client.connect(address, name="launcher", expect=kind):
+                break
+        except ConnectionError:
+            if time.monotonic() > deadline or process.poll() is not None:
+                stop_process(process)
+                raise LaunchError(f"{name} at {address} does not answer hello: {' | '.join(lines[-10:])}") from None
+            time.sleep(0.05)
+    return Child(name, process, address, lines)
+
+
+def stop_process(process: subprocess.Popen[str], grace: float = 10.0) -> None:
+    """SIGTERM, wait up to `grace` seconds, then SIGKILL."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=5)
+
+
+class Stack:
+    """The two servers, started together and stopped together (a context manager)."""
+
+    def __init__(self, model: str | None, *, workers: int = 1, predictor_args: list[str] | None = None) -> None:
+        self.model = model
+        self.workers = workers
+        self.predictor_args = predictor_args or []
+        self.children: list[Child] = []
+
+    def start(self) -> Stack:
+        """Start the simulator and (with a model) the predictor."""
+        try:
+            sim_argv = ["-m", "simulator_server.cli", "serve", "--port", "0", "--workers", str(self.workers)]
+            self.children.append(start_server("simulator", sim_argv, "simulator"))
+            if self.model:
+                if not os.path.exists(self.model):
+                    raise LaunchError(f"model file {self.model} does not exist")
+                pred_argv = ["-m", "prediction_server.cli", "serve", "--model", self.model, "--port", "0"]
+                self.children.append(start_server("predictor", [*pred_argv, *self.predictor_args], "predictor"))
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    @property
+    def simulator(self) -> str:
+        """The simulator's address."""
+        return self.children[0].address
+
+    @property
+    def predictor(self) -> str:
+        """The predictor's address."""
+        if len(self.children) < 2:
+            raise LaunchError("no predictor was started (no model given)")
+        return self.children[1].address
+
+    def stop(self) -> None:
+        """Stop every child."""
+        for child in reversed(self.children):
+            stop_process(child.process)
+        self.children.clear()
+
+    def __enter__(self) -> Stack:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,83 @@
+"""The agent's two connections: a simulator session and a predictor, as small typed wrappers.
+
+Both talk through `protocol.Client` only; neither server package (nor torch) is imported here.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from protocol import Client, decode_image, encode_image
+
+
+class SimLink:
+    """One simulator session. `reconnect()` opens a fresh session after the server dropped this one."""
+
+    def __init__(self, address: str, name: str = "agent", timeout: float = 60.0) -> None:
+        self.address = address
+        self.name = name
+        self.timeout = timeout
+        self.client = Client.connect(address, name=name, expect="simulator", timeout=timeout)
+        listing = self.client.request("list_tasks")
+        self.actions: list[str] = listing["actions"]
+        self.time_limits = {t["name"]: t["time_limit"] for t in listing["tasks"]}
+        self.has_success = {t["name"]: t["has_success"] for t in listing["tasks"]}
+        self.frame_shape = tuple(listing["frame"]["shape"])
+
+    def reconnect(self) -> None:
+        """A new connection (a new session) to the same server."""
+        self.client.close()
+        self.client = Client.connect(self.address, name=self.name, expect="simulator", timeout=self.timeout)
+
+    def reset(
+        self, task: str, seed: int, *, teacher: str = "memory", label: bool = False, time_limit: int | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start a round; the first frame and info."""
+        fields: dict[str, Any] = {"task": task, "seed": seed, "teacher": teacher, "label": label}
+        if time_limit is not None:
+            fields["time_limit"] = time_limit
+        reply = self.client.request("reset", **fields)
+        return decode_image(reply["frame"], shape=self.frame_shape), reply["info"]
+
+    def step(self, action: str) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One action by name."""
+        r = self.client.request("step", action=action)
+        return decode_image(r["frame"], shape=self.frame_shape), r["reward"], r["terminated"], r["truncated"], r["info"]
+
+    def teacher(self) -> str:
+        """The teacher's action for the current state."""
+        return self.client.request("teacher")["action"]
+
+    def render_top(self, size: int = 256) -> np.ndarray:
+        """The top-down view."""
+        return decode_image(self.client.request("render_top", size=size)["image"], shape=(None, None, 3))
+
+    def close(self) -> None:
+        """Close the connection."""
+        self.client.close()
+
+
+class PredictorLink:
+    """A connection to a prediction server."""
+
+    def __init__(self, address: str, name: str = "agent", timeout: float = 60.0) -> None:
+        self.address = address
+        self.client = Client.connect(address, name=name, expect="predictor", timeout=timeout)
+
+    def predict(self, frame: np.ndarray) -> dict[str, Any]:
+        """`action`, `probs`, `entropy`, `model` for one RGB frame."""
+        return self.client.request("predict", image=encode_image(frame))
+
+    def load_model(self, path: str) -> dict[str, Any]:
+        """Hot-swap the served model (path relative to the predictor's models directory)."""
+        return self.client.request("load_model", path=path)
+
+    def model_info(self) -> dict[str, Any]:
+        """The serving model's metadata."""
+        return self.client.request("model_info")
+
+    def close(self) -> None:
+        """Close the connection."""
+        self.client.close()

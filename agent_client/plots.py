@@ -1,0 +1,88 @@
+"""CSV and PNG outputs: curves (Figures 8 and 9 of the paper) and trajectory sheets."""
+
+from __future__ import annotations
+
+import csv
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+
+def write_csv(path: str, rows: Sequence[dict[str, Any]]) -> None:
+    """Rows of dicts to CSV (columns from the first row)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def plot_lines(path: str, x: Sequence[float], series: dict[str, Sequence[float]], xlabel: str, ylabel: str,
+               title: str) -> None:  # fmt: skip
+    """A PNG line plot of one or more series."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    for label, ys in series.items():
+        ax.plot(x, ys, marker="o", label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def tile(images: Sequence[np.ndarray], columns: int = 4, pad: int = 4) -> np.ndarray:
+    """Images (any sizes) in a grid on a dark background."""
+    h = max(i.shape[0] for i in images)
+    w = max(i.shape[1] for i in images)
+    rows = (len(images) + columns - 1) // columns
+    sheet = np.full((rows * (h + pad) + pad, columns * (w + pad) + pad, 3), 20, dtype=np.uint8)
+    for k, image in enumerate(images):
+        r, c = divmod(k, columns)
+        y, x = pad + r * (h + pad), pad + c * (w + pad)
+        sheet[y : y + image.shape[0], x : x + image.shape[1]] = image
+    return sheet
+
+
+def save_png(path: str, rgb: np.ndarray) -> None:
+    """Write an RGB image as PNG."""
+    import cv2
+
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    cv2.imwrite(path, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+
+
+def write_video(path: str, frames: Sequence[np.ndarray], fps: int = 20) -> None:
+    """RGB frames (all the same size) to an MP4 file."""
+    import cv2
+
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    if not writer.isOpened():
+        raise RuntimeError(f"cannot write video {path}")
+    for frame in frames:
+        writer.write(cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR))
+    writer.release()
+
+
+def side_by_side(first_person: np.ndarray, top: np.ndarray, height: int = 240) -> np.ndarray:
+    """The first-person frame and the top-down view, scaled to one height, side by side."""
+    import cv2
+
+    def fit(image: np.ndarray) -> np.ndarray:
+        scale = height / image.shape[0]
+        size = (int(round(image.shape[1] * scale)), height)
+        return cv2.resize(image, size, interpolation=cv2.INTER_NEAREST)
+
+    gap = np.full((height, 6, 3), 20, dtype=np.uint8)
+    out = np.concatenate([fit(first_person), gap, fit(top)], axis=1)
+    return out[:, : out.shape[1] - out.shape[1] % 2]  # even width for video codecs

@@ -1,0 +1,31 @@
+# The three services of ActiveNav. `docker compose up --scale agent=4` runs four evaluating agents
+# against one simulator service (two worker processes) and one prediction server (dynamic batching).
+services:
+  simulator:
+    build: .
+    command: ["simulator-server", "serve", "--host", "0.0.0.0", "--port", "5555", "--workers", "2"]
+    healthcheck:
+      test: ["CMD", "python", "-m", "protocol.health", "127.0.0.1:5555", "--expect", "simulator"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+
+  predictor:
+    build: .
+    command: ["prediction-server", "serve", "--model", "models/reach_flag.safetensors", "--host", "0.0.0.0",
+              "--port", "6000", "--max-batch", "64", "--max-wait-ms", "2"]
+    healthcheck:
+      test: ["CMD", "python", "-m", "protocol.health", "127.0.0.1:6000", "--expect", "predictor"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+
+  agent:
+    build: .
+    command: ["agent-client", "evaluate", "--task", "reach_flag", "--rounds", "100", "--agents", "2",
+              "--sim", "simulator:5555", "--predictor", "predictor:6000", "--out", "/tmp/eval.jsonl"]
+    depends_on:
+      simulator:
+        condition: service_healthy
+      predictor:
+        condition: service_healthy

@@ -1,0 +1,159 @@
+"""`prediction-server bench`: model throughput in-process, served throughput and latency, training speed.
+
+All in one run on this machine: an untrained model of `--network` is written to a temporary directory,
+measured in-process at batch 1, 8, 16 and 32 in fp32 and bf16, then served by a `prediction-server serve`
+subprocess and driven by 1, 4, 16 and 64 concurrent asyncio clients (one process, one connection each,
+one frame per request). Training speed is measured on random frames for fp32 and bf16 (batch 64).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from prediction_server.inference import Model
+from prediction_server.modelfile import ModelSpec, save_model
+from prediction_server.preprocess import PREPROCESSING
+from protocol import AsyncClient, encode_image
+
+
+def in_process(model: Model, batch: int, seconds: float) -> dict[str, float]:
+    """Frames/s and ms per call at one batch size."""
+    frames = np.random.default_rng(0).integers(0, 256, (batch, *model.frame_shape), dtype=np.uint8)
+    for _ in range(3):
+        model.predict(frames)
+    times = []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        t0 = time.perf_counter()
+        model.predict(frames)
+        times.append(time.perf_counter() - t0)
+    median = statistics.median(times)
+    return {"frames_per_s": batch / median, "ms_per_call": median * 1000}
+
+
+async def _drive(port: int, clients: int, seconds: float) -> dict[str, float]:
+    conns = [await AsyncClient.connect("127.0.0.1", port, name=f"bench{i}") for i in range(clients)]
+    frames = np.random.default_rng(1).integers(0, 256, (clients, 90, 120, 3), dtype=np.uint8)
+    latencies: list[float] = []
+    done = 0
+    stop_at = time.perf_counter() + seconds
+
+    async def agent(i: int) -> None:
+        nonlocal done
+        image = encode_image(frames[i])
+        while time.perf_counter() < stop_at:
+            t0 = time.perf_counter()
+            await conns[i].request("predict", image=image)
+            latencies.append(time.perf_counter() - t0)
+            done += 1
+
+    await asyncio.gather(*(agent(i) for i in range(min(clients, 4))))  # warm up a little
+    latencies.clear()
+    done = 0
+    stop_at = time.perf_counter() + seconds
+    started = time.perf_counter()
+    await asyncio.gather(*(agent(i) for i in range(clients)))
+    elapsed = time.perf_counter() - started
+    for conn in conns:
+        await conn.close()
+    lat = np.asarray(latencies) * 1000
+    return {
+        "frames_per_s": done / elapsed,
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+    }
+
+
+def served(path: Path, clients: list[int], seconds: float) -> dict[int, dict[str, float]]:
+    """Throughput and latency through a real server for each client count."""
+    proc = subprocess.Popen([sys.executable, "-m", "prediction_server.cli", "serve", "--model", str(path)],
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        port = int(proc.stdout.readline().rsplit(":", 1)[1])
+        return {n: asyncio.run(_drive(port, n, seconds)) for n in clients}
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def training_speed(spec: ModelSpec, precision: str, seconds: float, batch: int = 64) -> float:
+    """Training samples/s on random frames."""
+    torch.manual_seed(0)
+    module = spec.build().to(memory_format=torch.channels_last).train()
+    optimizer = torch.optim.Adam(module.parameters(), lr=1e-3)
+    preprocess = PREPROCESSING[spec.preprocessing]
+    frames = torch.randint(0, 256, (batch, 90, 120, 3), dtype=torch.uint8)
+    labels = torch.randint(0, 3, (batch,))
+    loss_fn = torch.nn.CrossEntropyLoss()
+
+    def step() -> None:
+        x = preprocess(frames).contiguous(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            logits = module(x)
+        loss = loss_fn(logits.float(), labels)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    for _ in range(2):
+        step()
+    times = []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    return batch / statistics.median(times)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run everything and print a report (and JSON)."""
+    results: dict[str, Any] = {"network": args.network}
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = ModelSpec(args.network)
+        path = Path(tmp) / "bench.safetensors"
+        torch.manual_seed(0)
+        save_model(path, spec.build(), spec)
+        results["in_process"] = {}
+        for precision in ("fp32", "bf16"):
+            model = Model.from_file(path, precision)
+            for batch in (1, 8, 16, 32):
+                r = in_process(model, batch, args.seconds / 2)
+                results["in_process"][f"{precision}_b{batch}"] = r
+                print(f"in-process {precision} batch {batch:2d}: {r['frames_per_s']:7.0f} frames/s "
+                      f"{r['ms_per_call']:7.2f} ms/call", flush=True)  # fmt: skip
+        counts = [int(c) for c in args.clients.split(",")]
+        results["served"] = served(path, counts, args.seconds)
+        for n, r in results["served"].items():
+            print(f"served, {n:2d} clients: {r['frames_per_s']:7.0f} frames/s  p50 {r['p50_ms']:6.2f} ms  "
+                  f"p99 {r['p99_ms']:6.2f} ms", flush=True)  # fmt: skip
+        results["training"] = {p: training_speed(spec, p, args.seconds) for p in ("fp32", "bf16")}
+        print(f"training samples/s (batch 64): fp32 {results['training']['fp32']:.0f}, "
+              f"bf16 {results['training']['bf16']:.0f}", flush=True)  # fmt: skip
+    ip = results["in_process"]
+    if 16 in results["served"]:
+        ratio = results["served"][16]["frames_per_s"] / ip["bf16_b16"]["frames_per_s"]
+        results["served16_vs_in_process_b16"] = ratio
+        print(f"served at 16 clients / in-process batch 16 (bf16) = {ratio:.2f} (goal >= 0.90)")
+    if 1 in results["served"]:
+        extra = results["served"][1]["p50_ms"] - ip["bf16_b1"]["ms_per_call"]
+        results["served1_p50_minus_in_process_b1_ms"] = extra
+        print(f"served p50 at 1 client - in-process batch-1 latency = {extra:.2f} ms (goal <= 0.5 ms)")
+    print(f"training bf16 / fp32 = {results['training']['bf16'] / results['training']['fp32']:.2f} (goal >= 2)")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+    return 0

@@ -1,0 +1,167 @@
+"""End to end with real processes: up, collect, train, hot swap, evaluate, faults, no process left behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from agent_client.cli import main as agent_main
+from agent_client.collect import collect
+from agent_client.evaluate import PredictorLost, evaluate, load_records
+from agent_client.launcher import Stack
+from agent_client.links import PredictorLink
+
+
+def init_model(path: Path, network: str = "small_cnn", seed: int = 0) -> Path:
+    subprocess.run([sys.executable, "-m", "prediction_server.cli", "init", "--network", network, "--out", str(path),
+                    "--seed", str(seed)], check=True, capture_output=True)  # fmt: skip
+    return path
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie is dead too
+    with open(f"/proc/{pid}/stat") as fh:
+        return fh.read().split()[2] != "Z"
+
+
+def children_of(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split()]
+
+
+def start_up(model: Path) -> tuple[subprocess.Popen[str], str, str]:
+    proc = subprocess.Popen([sys.executable, "-m", "agent_client.cli", "up", "--model", str(model)],
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    assert proc.stdout is not None
+    sim = proc.stdout.readline().split()[1]
+    predictor = proc.stdout.readline().split()[1]
+    assert proc.stdout.readline().startswith("ready")
+    return proc, sim, predictor
+
+
+def test_tiny_pipeline_with_real_processes(tmp_path: Path) -> None:
+    models = tmp_path / "models"
+    first = init_model(models / "first.safetensors")
+    proc, sim, predictor = start_up(first)
+    servers = children_of(proc.pid)
+    assert len(servers) == 2
+    try:
+        data = tmp_path / "data"
+        result = collect([sim], task="reach_flag", frames=300, seed=0, out=str(data), agents=2, progress=False)
+        assert result["samples"] >= 300
+        subprocess.run([sys.executable, "-m", "prediction_server.cli", "train", "--data", str(data), "--init",
+                        str(first), "--out", str(models / "second.safetensors"), "--epochs", "1", "--quiet"],
+                       check=True, capture_output=True)  # fmt: skip
+        link = PredictorLink(predictor)
+        before = link.model_info()["version"]
+        swapped = link.load_model("second.safetensors")
+        assert swapped["model"]["version"] != before and swapped["previous"]["version"] == before
+        link.close()
+        summary = evaluate([sim], predictor, task="reach_flag", rounds=3, seed=5, agents=2,
+                           time_limit_fraction=0.1, out=str(tmp_path / "eval.jsonl"), progress=False)  # fmt: skip
+        assert summary["rounds"] == 3 and 0 <= summary["success_rate"] <= 1
+        assert len(load_records(str(tmp_path / "eval.jsonl"))) == 3
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    deadline = time.monotonic() + 10
+    while any(alive(p) for p in servers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(alive(p) for p in servers), "a server outlived agent-client up"
+
+
+def test_servers_die_with_a_killed_launcher(tmp_path: Path) -> None:
+    proc, _, _ = start_up(init_model(tmp_path / "m.safetensors"))
+    servers = children_of(proc.pid)
+    proc.kill()  # SIGKILL: no clean-up code runs in the launcher
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 15
+    while any(alive(p) for p in servers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(alive(p) for p in servers), "orphaned servers after SIGKILL of the launcher"
+
+
+def test_predictor_killed_mid_evaluation_keeps_rounds_and_resume_continues(tmp_path: Path) -> None:
+    model = init_model(tmp_path / "m.safetensors")
+    out = tmp_path / "rounds.jsonl"
+    with Stack(str(model)) as stack:
+        predictor = stack.children[1].process
+
+        def kill_after_two_rounds() -> None:
+            while not out.exists() or len(out.read_text().splitlines()) < 2:
+                time.sleep(0.005)
+            predictor.kill()
+
+        killer = threading.Thread(target=kill_after_two_rounds, daemon=True)
+        killer.start()
+        with pytest.raises(PredictorLost, match="--resume"):
+            evaluate([stack.simulator], stack.predictor, task="reach_flag", rounds=40, seed=0, agents=1,
+                     time_limit_fraction=0.1, out=str(out), progress=False)  # fmt: skip
+        killer.join(timeout=10)
+    kept = load_records(str(out))
+    assert 2 <= len(kept) < 40
+    with Stack(str(model)) as stack:
+        done = evaluate([stack.simulator], stack.predictor, task="reach_flag", rounds=40, seed=0, agents=2,
+                        time_limit_fraction=0.1, out=str(out), resume=True, progress=False)  # fmt: skip
+    assert done["rounds"] == 40 and sorted(r.round for r in load_records(str(out))) == list(range(40))
+
+
+def test_wrong_addresses_are_one_clear_line(capsys: pytest.CaptureFixture[str]) -> None:
+    code = agent_main(["evaluate", "--task", "reach_flag", "--sim", "127.0.0.1:1", "--predictor", "127.0.0.1:1",
+                       "--rounds", "1"])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and err.count("\n") == 0 and "cannot connect to 127.0.0.1:1" in err
+
+
+def test_a_server_of_the_wrong_kind_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with Stack(str(init_model(tmp_path / "m.safetensors"))) as stack:
+        code = agent_main(["collect", "--task", "reach_flag", "--frames", "10", "--out", str(tmp_path / "d"),
+                           "--sim", stack.predictor])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 1 and "is a 'predictor' server, expected 'simulator'" in err
+
+
+def test_collect_is_resumable_and_reproducible(tmp_path: Path) -> None:
+    with Stack(None) as stack:
+        collect([stack.simulator], task="follow_line", frames=200, seed=3, out=str(tmp_path / "a"), agents=3,
+                progress=False)  # fmt: skip
+        collect([stack.simulator], task="follow_line", frames=100, seed=3, out=str(tmp_path / "b"), agents=1,
+                progress=False)  # fmt: skip
+        more = collect([stack.simulator], task="follow_line", frames=200, seed=3, out=str(tmp_path / "b"), agents=2,
+                       resume=True, progress=False)  # fmt: skip
+    assert more["new_episodes"] >= 1
+    from protocol.dataset import load_dataset
+
+    a, _ = load_dataset(tmp_path / "a")
+    b, _ = load_dataset(tmp_path / "b")
+    assert len(a) == len(b) and (a.frames == b.frames).all() and (a.actions == b.actions).all()
+
+
+def test_active_learning_runs_and_writes_its_curve(tmp_path: Path) -> None:
+    model = init_model(tmp_path / "start.safetensors")
+    with Stack(None) as stack:
+        collect([stack.simulator], task="follow_line", frames=150, seed=0, out=str(tmp_path / "demo"),
+                progress=False)  # fmt: skip
+    run = tmp_path / "run"
+    code = agent_main(["active", "--task", "follow_line", "--model", str(model), "--data", str(tmp_path / "demo"),
+                       "--iterations", "2", "--frames-per-iteration", "60", "--eval-rounds", "2", "--epochs", "1",
+                       "--beta", "0.5", "--out", str(run)])  # fmt: skip
+    assert code == 0
+    state = json.loads((run / "state.json").read_text())
+    assert [row["iteration"] for row in state["curve"]] == [0, 1, 2]
+    assert state["curve"][2]["labels"] >= state["curve"][0]["labels"]
+    assert (run / "curve.csv").exists() and (run / "curve.png").stat().st_size > 1000
+    versions = {row["model_version"] for row in state["curve"]}
+    assert len(versions) == 3  # each iteration hot-swapped a new model in

@@ -1,0 +1,60 @@
+"""docker-compose.yml, checked against the real command-line parsers (no Docker engine runs here)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+import yaml
+
+from agent_client.cli import build_parser as agent_parser
+from prediction_server.cli import build_parser as predictor_parser
+from protocol.health import build_parser as health_parser
+from simulator_server.cli import build_parser as simulator_parser
+
+ROOT = Path(__file__).resolve().parent.parent
+COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+PARSERS = {"simulator-server": simulator_parser, "prediction-server": predictor_parser, "agent-client": agent_parser}
+
+
+def parse(command: list[str]) -> argparse.Namespace:
+    """Parse a service's command with the program's own parser (a bad command exits: the test fails)."""
+    program, *args = command
+    return PARSERS[program]().parse_args(args)
+
+
+def test_the_three_services_exist_and_build_from_one_dockerfile() -> None:
+    services = COMPOSE["services"]
+    assert set(services) == {"simulator", "predictor", "agent"}
+    assert all(s["build"] == "." for s in services.values())
+    assert (ROOT / "Dockerfile").exists()
+
+
+def test_server_commands_parse_and_listen_on_all_interfaces() -> None:
+    services = COMPOSE["services"]
+    sim = parse(services["simulator"]["command"])
+    pred = parse(services["predictor"]["command"])
+    assert sim.command == "serve" and sim.host == "0.0.0.0" and sim.workers >= 1
+    assert pred.command == "serve" and pred.host == "0.0.0.0"
+    assert (ROOT / pred.model).exists(), "the predictor serves the shipped model"
+
+
+def test_agent_command_parses_and_points_at_the_services() -> None:
+    services = COMPOSE["services"]
+    agent = parse(services["agent"]["command"])
+    sim, pred = parse(services["simulator"]["command"]), parse(services["predictor"]["command"])
+    assert agent.command == "evaluate"
+    assert agent.sim == f"simulator:{sim.port}" and agent.predictor == f"predictor:{pred.port}"
+    assert "container_name" not in services["agent"] and "ports" not in services["agent"], "must scale"
+    assert services["agent"]["depends_on"]["simulator"]["condition"] == "service_healthy"
+
+
+@pytest.mark.parametrize(("service", "kind"), [("simulator", "simulator"), ("predictor", "predictor")])
+def test_health_checks_use_hello_on_the_served_port(service: str, kind: str) -> None:
+    entry = COMPOSE["services"][service]
+    test = entry["healthcheck"]["test"]
+    assert test[:4] == ["CMD", "python", "-m", "protocol.health"]
+    health = health_parser().parse_args(test[4:])
+    assert health.expect == kind
+    assert health.address.endswith(f":{parse(entry['command']).port}")

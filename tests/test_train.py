@@ -1,0 +1,94 @@
+"""Training on small generated data sets: it learns, fine-tunes from --init, and never half-writes a model."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from prediction_server.modelfile import load_model
+from prediction_server.train import TrainConfig, train
+from protocol.dataset import DatasetWriter
+
+ACTIONS = ("forward", "backward", "turn_left", "turn_right")
+
+
+def toy_dataset(directory: Path, episodes: int, seed: int) -> None:
+    """Separable frames: the bright region says the action (left half, right half, or a centre stripe)."""
+    rng = np.random.default_rng(seed)
+    with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64) as writer:
+        for episode in range(episodes):
+            for step in range(12):
+                action = int(rng.choice([0, 2, 3]))
+                frame = rng.integers(0, 60, (90, 120, 3), dtype=np.uint8)
+                region = {2: np.s_[:, :50], 3: np.s_[:, 70:], 0: np.s_[:, 50:70]}[action]
+                frame[region] += 150
+                writer.add(frame, action, task="toy", source="demo", seed=seed, episode=episode, step=step)
+            writer.maybe_flush()
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("toy")
+    toy_dataset(root / "train", 30, seed=1)
+    toy_dataset(root / "test", 8, seed=2)
+    return root / "train", root / "test"
+
+
+def test_training_learns_a_separable_toy_problem(toy: tuple[Path, Path], tmp_path: Path) -> None:
+    out = tmp_path / "toy.safetensors"
+    cfg = TrainConfig(data=[str(toy[0])], test=[str(toy[1])], network="small_cnn", out=str(out), epochs=4,
+                      batch_size=32, seed=3, quiet=True)  # fmt: skip
+    summary = train(cfg)
+    history = summary["history"]
+    assert history[-1]["train_loss"] < history[0]["train_loss"]
+    assert summary["test_error"] is not None and summary["test_error"] <= 0.05
+    _, spec, version = load_model(out)
+    assert spec.training["best_epoch"] == summary["best_epoch"] and version == summary["version"]
+    assert spec.training["test_error"] == summary["test_error"]
+
+
+def test_same_seed_same_weights(toy: tuple[Path, Path], tmp_path: Path) -> None:
+    weights = []
+    for name in ("a", "b"):
+        cfg = TrainConfig(data=[str(toy[0])], network="small_cnn", out=str(tmp_path / f"{name}.safetensors"),
+                          epochs=1, batch_size=32, seed=7, quiet=True, val_split=0.0)  # fmt: skip
+        train(cfg)
+        weights.append(load_model(tmp_path / f"{name}.safetensors")[0].state_dict())
+    for key in weights[0]:
+        torch.testing.assert_close(weights[0][key], weights[1][key], rtol=0, atol=0)
+
+
+def test_init_starts_from_the_given_weights(toy: tuple[Path, Path], tmp_path: Path) -> None:
+    first = tmp_path / "first.safetensors"
+    train(TrainConfig(data=[str(toy[0])], network="small_cnn", out=str(first), epochs=1, quiet=True))
+    second = tmp_path / "second.safetensors"
+    summary = train(TrainConfig(data=[str(toy[0])], out=str(second), init=str(first), epochs=1, lr=0.0,
+                                optimizer="sgd", quiet=True))  # fmt: skip
+    a, _, version = load_model(first)
+    b, spec, _ = load_model(second)
+    for key, value in a.state_dict().items():
+        torch.testing.assert_close(b.state_dict()[key], value)  # lr 0: nothing moved from the init
+    assert spec.network == "small_cnn" and summary["init"]["version"] == version
+
+
+def test_a_killed_training_leaves_no_half_written_model(toy: tuple[Path, Path], tmp_path: Path) -> None:
+    out = tmp_path / "killed.safetensors"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "prediction_server.cli", "train", "--data", str(toy[0]), "--network", "small_cnn",
+         "--out", str(out), "--epochs", "200", "--batch-size", "16"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    first = json.loads(proc.stdout.readline())
+    assert first["epoch"] == 1
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    _, spec, _ = load_model(out)  # whatever epoch it reached, the file is whole
+    assert spec.training["epochs"] >= 1
