@@ -1,1 +1,13 @@
-"""ActiveNav agent client (see README.md)."""
+"""ActiveNav agent client: collection, evaluation, active learning, the launcher and the demo.
+
+It talks to the servers only over TCP (it imports neither server package, nor torch). Importing it
+registers `ActiveNav/Remote-v0`, a simulator session over TCP as a Gymnasium environment:
+`gymnasium.make("agent_client:ActiveNav/Remote-v0", address="127.0.0.1:5555", task="reach_flag")`.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+if "ActiveNav/Remote-v0" not in gym.registry:
+    gym.register(id="ActiveNav/Remote-v0", entry_point="agent_client.remote_env:RemoteEnv")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 
+import gymnasium as gym
 import numpy as np
 from gymnasium.utils.env_checker import check_env
 
@@ -15,10 +16,13 @@ from simulator_server.server import SimulatorServer
 
 def test_check_env_passes_and_frames_match_in_process() -> None:
     with ServerThread(SimulatorServer()) as (host, port):
-        env = RemoteEnv(f"{host}:{port}", "reach_correct_object", render_mode="rgb_array")
+        made = gym.make("agent_client:ActiveNav/Remote-v0", address=f"{host}:{port}", task="reach_correct_object",
+                        render_mode="rgb_array")  # fmt: skip
         with warnings.catch_warnings():
             warnings.simplefilter("error")
-            check_env(env, skip_render_check=False)
+            check_env(made.unwrapped, skip_render_check=False)
+        made.close()
+        env = RemoteEnv(f"{host}:{port}", "reach_correct_object")
         local = NavigationEnv("reach_correct_object")
         remote_frame, _ = env.reset(seed=4)
         local_frame, _ = local.reset(seed=4)
