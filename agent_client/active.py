@@ -30,6 +30,7 @@ from tqdm import tqdm
 from agent_client.evaluate import evaluate
 from agent_client.links import PredictorLink, SimLink
 from agent_client.plots import plot_lines, write_csv
+from protocol.atomicfile import atomic_write
 from protocol.dataset import DatasetWriter, read_manifest
 
 STRATEGIES = ("entropy", "random", "dagger")
@@ -180,10 +181,7 @@ def _point(cfg: ActiveConfig, sim: str, predictor: str, pred_link: PredictorLink
 
 
 def _save(path: str, state: dict, cfg: ActiveConfig) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(state, fh, indent=1)
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(state, indent=1).encode())
     curve = state["curve"]
     write_csv(os.path.join(cfg.run_dir, "curve.csv"), curve)
     series = {"success": [row["success_rate"] for row in curve]}

@@ -13,7 +13,6 @@ import hashlib
 import json
 import os
 import struct
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from safetensors.torch import save as save_tensors
 from torch import nn
 
 from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS, build_network
+from protocol.atomicfile import atomic_write
 
 FORMAT = "activenav-model-1"
 
@@ -70,19 +70,7 @@ def save_model(path: str | os.PathLike[str], module: nn.Module, spec: ModelSpec,
         "training": spec.training,
     }
     data = save_tensors(tensors, metadata={"activenav": json.dumps(meta)})
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, data)
     return version_of(data)
 
 

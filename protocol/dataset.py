@@ -20,13 +20,14 @@ import hashlib
 import io
 import json
 import os
-import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from protocol.atomicfile import atomic_write
 
 FORMAT = "activenav-dataset"
 VERSION = 1
@@ -57,20 +58,6 @@ class Samples:
     def concatenate(parts: Sequence[Samples]) -> Samples:
         """One Samples from many."""
         return Samples(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in Samples.__dataclass_fields__})
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 class DatasetWriter:
@@ -161,7 +148,7 @@ class DatasetWriter:
         buffer = io.BytesIO()
         np.savez_compressed(buffer, **arrays)
         data = buffer.getvalue()
-        _atomic_write(self.directory / name, data)
+        atomic_write(self.directory / name, data)
         self.manifest["shards"].append(
             {
                 "file": name,
@@ -171,7 +158,7 @@ class DatasetWriter:
             }
         )
         self.manifest["samples"] += len(arrays["actions"])
-        _atomic_write(self.directory / MANIFEST, json.dumps(self.manifest, indent=1).encode())
+        atomic_write(self.directory / MANIFEST, json.dumps(self.manifest, indent=1).encode())
         self._pending = {k: [] for k in Samples.__dataclass_fields__}
 
     def maybe_flush(self) -> None:
