@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--teacher", choices=["memory", "visual"], default="memory")
     c.add_argument("--agents", type=int, default=2, help="parallel simulator sessions")
     c.add_argument("--resume", action="store_true", help="continue an existing data set")
+    c.add_argument("--noise", type=float, default=0.0,
+                   help="probability of performing a random action instead of the teacher's (labels stay the "
+                   "teacher's): covers states off the teacher's path")  # fmt: skip
     servers(c, predictor=False)
 
     e = sub.add_parser("evaluate", help="the network drives; success rate against the teacher on the same seeds")
@@ -113,7 +116,7 @@ def _collect(args: argparse.Namespace) -> int:
     with ExitStack() as stack:
         sims = _sims(args.sim) or [stack.enter_context(Stack(None, workers=min(args.agents, 2))).simulator]
         result = collect(sims, task=args.task, frames=args.frames, seed=args.seed, out=args.out,
-                         teacher=args.teacher, agents=args.agents, resume=args.resume)  # fmt: skip
+                         teacher=args.teacher, agents=args.agents, resume=args.resume, noise=args.noise)  # fmt: skip
     print(f"{result['samples']} frames in {args.out} ({result['new_episodes']} new episodes)")
     print(json.dumps(result))
     return 0

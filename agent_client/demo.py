@@ -113,7 +113,7 @@ def demo(
     print(
         f"reach_flag: success {summary['success_rate'] * 100:.1f}% (95% CI {low * 100:.1f}-{high * 100:.1f}%) over "
         f"{summary['rounds']} rounds, teacher {summary['teacher_success_rate'] * 100:.1f}%; "
-        f"{summary['frames_per_s']:.0f} agent frames/s with {agents} agents sharing one predictor",
+        f"{summary['frames_per_s']:.0f} simulator frames/s with {agents} agents sharing one predictor",
         flush=True,
     )
     print(f"video: {video}\ntrajectories: {sheet}\ntook {time.perf_counter() - started:.0f} s", flush=True)

@@ -137,7 +137,7 @@ def evaluate(
                 return
             with lock:
                 records[r] = record
-                steps[0] += record.frames
+                steps[0] += record.frames + record.teacher_frames  # every simulator frame played
                 if sink:
                     sink.write(json.dumps(asdict(record)) + "\n")
                     sink.flush()
@@ -163,6 +163,7 @@ def evaluate(
             raise PredictorLost(f"the predictor at {predictor} went away: {exc}{where}") from None
         raise RuntimeError(f"evaluation stopped: {exc}{where}") from exc
     summary = summarise(list(records.values()), task, links[0].has_success[task], limit)
+    # simulator frames (the network's rounds and the teacher's) per second of this run
     summary["frames_per_s"] = steps[0] / elapsed if elapsed > 0 and steps[0] else None
     return summary
 

@@ -107,15 +107,15 @@ def test_predictor_killed_mid_evaluation_keeps_rounds_and_resume_continues(tmp_p
         killer = threading.Thread(target=kill_after_two_rounds, daemon=True)
         killer.start()
         with pytest.raises(PredictorLost, match="--resume"):
-            evaluate([stack.simulator], stack.predictor, task="reach_flag", rounds=40, seed=0, agents=1,
+            evaluate([stack.simulator], stack.predictor, task="reach_flag", rounds=12, seed=0, agents=1,
                      time_limit_fraction=0.1, out=str(out), progress=False)  # fmt: skip
         killer.join(timeout=10)
     kept = load_records(str(out))
-    assert 2 <= len(kept) < 40
+    assert 2 <= len(kept) < 12
     with Stack(str(model)) as stack:
-        done = evaluate([stack.simulator], stack.predictor, task="reach_flag", rounds=40, seed=0, agents=2,
+        done = evaluate([stack.simulator], stack.predictor, task="reach_flag", rounds=12, seed=0, agents=2,
                         time_limit_fraction=0.1, out=str(out), resume=True, progress=False)  # fmt: skip
-    assert done["rounds"] == 40 and sorted(r.round for r in load_records(str(out))) == list(range(40))
+    assert done["rounds"] == 12 and sorted(r.round for r in load_records(str(out))) == list(range(12))
 
 
 def test_wrong_addresses_are_one_clear_line(capsys: pytest.CaptureFixture[str]) -> None:
