@@ -49,6 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--noise", type=float, default=0.0,
                    help="probability of performing a random action instead of the teacher's (labels stay the "
                    "teacher's): covers states off the teacher's path")  # fmt: skip
+    c.add_argument(
+        "--keep",
+        type=float,
+        default=1.0,
+        help="store each frame with this probability: the frames come from more, different rounds",
+    )
     servers(c, predictor=False)
 
     e = sub.add_parser("evaluate", help="the network drives; success rate against the teacher on the same seeds")
@@ -116,7 +122,8 @@ def _collect(args: argparse.Namespace) -> int:
     with ExitStack() as stack:
         sims = _sims(args.sim) or [stack.enter_context(Stack(None, workers=min(args.agents, 2))).simulator]
         result = collect(sims, task=args.task, frames=args.frames, seed=args.seed, out=args.out,
-                         teacher=args.teacher, agents=args.agents, resume=args.resume, noise=args.noise)  # fmt: skip
+                         teacher=args.teacher, agents=args.agents, resume=args.resume, noise=args.noise,
+                         keep=args.keep)  # fmt: skip
     print(f"{result['samples']} frames in {args.out} ({result['new_episodes']} new episodes)")
     print(json.dumps(result))
     return 0

@@ -32,20 +32,25 @@ class Episode:
 NOISE_ACTIONS = ("turn_left", "turn_right", "forward")
 
 
-def play_teacher_round(sim: SimLink, task: str, seed: int, teacher: str, index: int, noise: float = 0.0) -> Episode:
+def play_teacher_round(
+    sim: SimLink, task: str, seed: int, teacher: str, index: int, noise: float = 0.0, keep: float = 1.0
+) -> Episode:
     """Play one round with the teacher's actions (which come with each step, no extra round trip).
 
     With `noise` > 0, each step performs a random action with that probability instead of the teacher's
     (the recorded label is still the teacher's): the data then covers states just off the teacher's
     path, where a learned policy ends up when it errs (the DART remedy for covariate shift).
+    With `keep` < 1 each frame is stored with that probability: the same number of frames then comes
+    from more rounds (more rooms, palettes and lighting) and neighbouring frames are less alike.
     """
     rng = np.random.default_rng([seed, 7919])
     frame, info = sim.reset(task, seed, teacher=teacher, label=True)
     frames, actions = [], []
     while True:
         action = info["teacher_action"]
-        frames.append(frame.copy())
-        actions.append(action)
+        if keep >= 1 or rng.random() < keep:
+            frames.append(frame.copy())
+            actions.append(action)
         if noise > 0 and rng.random() < noise:
             action = NOISE_ACTIONS[int(rng.integers(len(NOISE_ACTIONS)))]
         frame, _, terminated, truncated, info = sim.step(action)
@@ -64,6 +69,7 @@ def collect(
     agents: int = 1,
     resume: bool = False,
     noise: float = 0.0,
+    keep: float = 1.0,
     progress: bool = True,
 ) -> dict:
     """Collect at least `frames` teacher frames of `task` into the data set `out`."""
@@ -91,10 +97,10 @@ def collect(
         try:
             while (i := take()) is not None:
                 try:
-                    episode = play_teacher_round(link, task, seed + i, teacher, i, noise)
+                    episode = play_teacher_round(link, task, seed + i, teacher, i, noise, keep)
                 except ConnectionError:
                     link.reconnect()  # the simulator dropped the session: retry the round once
-                    episode = play_teacher_round(link, task, seed + i, teacher, i, noise)
+                    episode = play_teacher_round(link, task, seed + i, teacher, i, noise, keep)
                 with lock:
                     finished[i] = episode
                     lock.notify_all()

@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--lr", type=float, default=1e-3)
     train.add_argument("--optimizer", choices=["adam", "sgd"], default="adam")
     train.add_argument("--momentum", type=float, default=0.0, help="SGD momentum (the paper: 0)")
+    train.add_argument("--schedule", choices=["cosine", "constant"], default="cosine", help="learning-rate schedule")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--val-split", type=float, default=0.1, help="fraction of episodes held out")
     train.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")

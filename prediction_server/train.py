@@ -41,6 +41,7 @@ class TrainConfig:
     batch_size: int = 64
     lr: float = 1e-3
     optimizer: str = "adam"
+    schedule: str = "cosine"  # learning rate: "cosine" (decays to 0 over the epochs) or "constant"
     momentum: float = 0.0
     seed: int = 0
     val_split: float = 0.1
@@ -124,6 +125,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         optimizer = torch.optim.Adam(module.parameters(), lr=cfg.lr)
     else:
         raise SystemExit(f"optimizer {cfg.optimizer!r} is not sgd or adam")
+    steps_per_epoch = max(1, -(-len(train_idx) // cfg.batch_size))
+    if cfg.schedule == "cosine":
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=cfg.epochs * steps_per_epoch)
+    elif cfg.schedule == "constant":
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
+    else:
+        raise SystemExit(f"schedule {cfg.schedule!r} is not cosine or constant")
     loss_fn = nn.CrossEntropyLoss()
     frames_t = torch.from_numpy(samples.frames)
     labels_t = torch.from_numpy(labels.astype(np.int64))
@@ -145,6 +153,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            scheduler.step()
             total += float(loss) * len(idx)
             seen += len(idx)
             bar.set_postfix(loss=f"{total / seen:.4f}")

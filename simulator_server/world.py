@@ -220,7 +220,7 @@ class World:
         cv2.polylines(image, [np.round(to_px(self.room.polygon)).astype(np.int32)], True, (230, 230, 230), 2)
         for entity in self.entities:
             centre = tuple(int(v) for v in np.round(to_px(entity.position)[0]))
-            cv2.circle(image, centre, max(2, int(entity.radius * scale)), entity.colour, -1, cv2.LINE_AA)
+            cv2.circle(image, centre, max(4, int(entity.radius * scale)), entity.colour, -1, cv2.LINE_AA)
         if trajectory and len(self.trajectory) > 1:
             path = np.round(to_px(np.array(self.trajectory))).astype(np.int32)
             cv2.polylines(image, [path], False, (0, 200, 255), 1, cv2.LINE_AA)
