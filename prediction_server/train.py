@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shlex
 import sys
 import time
@@ -82,6 +83,14 @@ def error_rate(
             x = preprocess(frames[i : i + batch]).contiguous(memory_format=torch.channels_last)
             wrong += int((module(x).float().argmax(1).numpy() != labels[i : i + batch]).sum())
     return wrong / len(labels)
+
+
+def _command_line() -> str:
+    """The command that is running, as a person would type it."""
+    argv = sys.argv
+    if os.path.basename(argv[0]) in ("prediction-server", "cli.py"):
+        argv = ["prediction-server", *argv[1:]]
+    return " ".join(shlex.quote(a) for a in argv)
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
@@ -174,7 +183,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if score <= best:
             best, best_epoch = score, epoch
             summary = {
-                "command": " ".join(shlex.quote(a) for a in sys.argv),
+                "command": _command_line(),
                 "config": asdict(cfg),
                 "data": cfg.data,
                 "test_data": cfg.test,

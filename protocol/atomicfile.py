@@ -17,6 +17,7 @@ def atomic_write(path: str | os.PathLike[str], data: bytes) -> None:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes files private; these are meant to be read by others
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
