@@ -103,6 +103,7 @@ class Batcher:
             if not self.queue:
                 self._wake.clear()
                 await self._wake.wait()
+                continue  # re-check: the wake-up may have come with nothing queued
             if self.max_wait > 0 and self._pending_frames() < self.max_batch:
                 deadline = loop.time() + self.max_wait
                 while (
