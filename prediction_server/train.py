@@ -163,7 +163,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             loss.backward()
             optimizer.step()
             scheduler.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
             seen += len(idx)
             bar.set_postfix(loss=f"{total / seen:.4f}")
         train_time = time.perf_counter() - started
