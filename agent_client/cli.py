@@ -81,6 +81,13 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--eval-rounds", type=int, default=100)
     a.add_argument("--epochs", type=int, default=3, help="fine-tuning epochs per iteration")
     a.add_argument("--test", help="held-out data set for the test error")
+    a.add_argument(
+        "--train-arg",
+        action="append",
+        default=[],
+        metavar="FLAG",
+        help="extra flag for the fine-tuning `prediction-server train`, e.g. --train-arg=--lr=3e-4",
+    )
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--out", default=None, help="run directory (default runs/active-TASK-STRATEGY); reruns resume")
     a.add_argument("--sim", help="simulator address (default: start one locally)")
@@ -185,7 +192,8 @@ def _active(args: argparse.Namespace) -> int:
     run_dir = args.out or os.path.join("runs", f"active-{args.task}-{args.strategy}")
     cfg = ActiveConfig(task=args.task, data=args.data, run_dir=run_dir, beta=args.beta, iterations=args.iterations,
                        frames_per_iteration=args.frames_per_iteration, strategy=args.strategy, teacher=args.teacher,
-                       seed=args.seed, eval_rounds=args.eval_rounds, epochs=args.epochs, test=args.test)  # fmt: skip
+                       seed=args.seed, eval_rounds=args.eval_rounds, epochs=args.epochs, test=args.test,
+                       train_args=tuple(args.train_arg))  # fmt: skip
     os.makedirs(run_dir, exist_ok=True)
     with ExitStack() as stack:
         # the predictor reads new models from the run directory (its --models-dir)
