@@ -34,10 +34,15 @@ def too_large(length: int, limit: int) -> ProtocolError:
     )
 
 
-def frame(message: dict[str, Any]) -> tuple[bytes, bytes]:
-    """Header and body of one message, to be written back to back."""
+SMALL_MESSAGE = 65536  # below this, header and body go out as one buffer (one system call)
+
+
+def frame(message: dict[str, Any]) -> list[bytes]:
+    """One message as the buffers to write in order: header and body joined when small, else apart
+    (joining would copy a large body only to save a system call)."""
     body = pack(message)
-    return HEADER.pack(len(body)), body
+    header = HEADER.pack(len(body))
+    return [header + body] if len(body) < SMALL_MESSAGE else [header, body]
 
 
 # --- blocking sockets -------------------------------------------------------------------------------
@@ -45,12 +50,8 @@ def frame(message: dict[str, Any]) -> tuple[bytes, bytes]:
 
 def send_message(sock: socket.socket, message: dict[str, Any]) -> None:
     """Write one message; handles partial writes."""
-    header, body = frame(message)
-    if len(body) < 65536:
-        sock.sendall(header + body)  # one syscall beats a scatter write for small messages
-    else:
-        sock.sendall(header)
-        sock.sendall(body)
+    for chunk in frame(message):
+        sock.sendall(chunk)
 
 
 def _recv_exact(sock: socket.socket, n: int, started: bool) -> bytearray:
@@ -130,6 +131,4 @@ async def read_message(reader: asyncio.StreamReader, max_size: int = DEFAULT_MAX
 
 def write_message(writer: asyncio.StreamWriter, message: dict[str, Any]) -> None:
     """Queue one message on a stream; the caller awaits `writer.drain()` for back-pressure."""
-    header, body = frame(message)
-    writer.write(header)
-    writer.write(body)
+    writer.writelines(frame(message))

@@ -24,10 +24,10 @@ from collections import Counter
 from collections.abc import Awaitable, Callable
 from typing import Any
 
-from protocol.codec import pack, unpack
+from protocol.codec import unpack
 from protocol.envelope import PROTOCOL_VERSION, error_reply, field, ok_reply, parse_request
 from protocol.errors import ErrorCode, ProtocolError
-from protocol.framing import DEFAULT_MAX_MESSAGE, HEADER, too_large
+from protocol.framing import DEFAULT_MAX_MESSAGE, HEADER, frame, too_large
 
 Reply = dict[str, Any] | None
 Handler = Callable[[Any, dict[str, Any]], Reply | Awaitable[Reply]]
@@ -320,10 +320,7 @@ class _Connection(asyncio.Protocol):
     def _send(self, message: dict[str, Any]) -> None:
         if self.transport is None or self.transport.is_closing():
             return
-        body = pack(message)
-        self.transport.write(HEADER.pack(len(body)) + body if len(body) < 65536 else HEADER.pack(len(body)))
-        if len(body) >= 65536:
-            self.transport.write(body)
+        self.transport.writelines(frame(message))
 
     # closing
 

@@ -5,11 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
-    """Angle in (-pi, pi]."""
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
 def point_segment_distance(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """Distances (N, S) from N points (N, 2) to S segments (S, 4)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)

@@ -66,10 +66,9 @@ class Renderer:
         self.abs_rows = np.abs(rows)[:, None]
         self.horizon = self.height // 2
         lower = rows[self.horizon :]
-        upper = -rows[: self.horizon]
-        # Floor and ceiling distance depend on the row only (the eye is halfway up, so both are symmetric).
+        # The floor distance depends on the row only; the ceiling row mirrored about the horizon sees the
+        # same distance (the eye is halfway up), so both halves share these.
         self.floor_distance = (self.eye * self.focal / lower).astype(np.float32)[:, None]
-        self.ceiling_distance = (self.eye * self.focal / upper).astype(np.float32)[:, None]
         self.columns = np.arange(self.width)
         self.centres_x = self.columns.astype(np.float32) + np.float32(0.5)
         self.centres_y = np.arange(self.height, dtype=np.float32) + np.float32(0.5)
