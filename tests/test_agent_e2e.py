@@ -165,3 +165,32 @@ def test_active_learning_runs_and_writes_its_curve(tmp_path: Path) -> None:
     assert (run / "curve.csv").exists() and (run / "curve.png").stat().st_size > 1000
     versions = {row["model_version"] for row in state["curve"]}
     assert len(versions) == 3  # each iteration hot-swapped a new model in
+
+
+def test_a_dropped_simulator_session_is_reconnected_and_the_round_retried(tmp_path: Path) -> None:
+    from protocol.thread import ServerThread
+    from simulator_server.server import SimulatorServer
+
+    sim_server = SimulatorServer()
+    sim_thread = ServerThread(sim_server)
+    host, port = sim_thread.start()
+    dropped = threading.Event()
+
+    def drop_one_session() -> None:
+        while sim_server.counters["requests"] < 40:
+            time.sleep(0.002)
+        for conn in list(sim_server._connections):
+            if conn.session is not None and (conn.session.client or "").startswith("evaluator"):
+                sim_thread._loop.call_soon_threadsafe(conn.abort)  # the server drops the session mid-round
+                dropped.set()
+                return
+
+    try:
+        with Stack(str(init_model(tmp_path / "m.safetensors"))) as stack:
+            threading.Thread(target=drop_one_session, daemon=True).start()
+            summary = evaluate([f"{host}:{port}"], stack.predictor, task="reach_flag", rounds=4, seed=0, agents=1,
+                               time_limit_fraction=0.1, out=str(tmp_path / "r.jsonl"), progress=False)  # fmt: skip
+    finally:
+        sim_thread.stop()
+    assert dropped.is_set() and summary["rounds"] == 4
+    assert sorted(r.round for r in load_records(str(tmp_path / "r.jsonl"))) == [0, 1, 2, 3]
