@@ -205,7 +205,8 @@ class _Connection(asyncio.Protocol):
         self.transport: asyncio.Transport | None = None
         self.session: Session | None = None
         self.buffer = bytearray()
-        self.queue: collections.deque[dict[str, Any]] = collections.deque()
+        # requests in order; a body that could not be read is queued as its error, to be answered in turn
+        self.queue: collections.deque[dict[str, Any] | ProtocolError] = collections.deque()
         self.busy = False  # an async handler is running
         self.write_paused = False
         self.read_paused = False
@@ -251,7 +252,7 @@ class _Connection(asyncio.Protocol):
                     self.queue.append(unpack(body, limit))
                 except ProtocolError as exc:
                     self.server.counters[f"error.{exc.code}"] += 1
-                    self.queue.append({"_unreadable": exc})
+                    self.queue.append(exc)
                 finally:
                     body.release()
             start = end
@@ -292,9 +293,8 @@ class _Connection(asyncio.Protocol):
     def _process(self) -> None:
         while self.queue and not self.busy and not self.write_paused and not self.closing:
             message = self.queue.popleft()
-            unreadable = message.get("_unreadable") if len(message) == 1 else None
-            if isinstance(unreadable, ProtocolError):
-                self._send(error_reply(None, unreadable))
+            if isinstance(message, ProtocolError):
+                self._send(error_reply(None, message))
                 continue
             assert self.session is not None
             reply = self.server.handle(self.session, message)
