@@ -37,7 +37,7 @@ class Scene:
     """What the renderer needs of a round; built by the world at reset."""
 
     walls: np.ndarray  # (S, 4) float32
-    wall_offsets: np.ndarray  # (S,) int64: store offset of each wall's texture
+    wall_offsets: np.ndarray  # (S,) int32: store offset of each wall's texture (the store fits int32)
     wall_brightness: np.ndarray  # (S,) float32: directional shade of each wall
     wall_texture_size: int  # all wall textures are square, this many texels a side
     floor: Texture
@@ -81,11 +81,10 @@ class Renderer:
         store = scene.store
         fd = self.floor_distance[:, 0]
         floor_level = store.level(scene.floor_brightness / (1 + scene.attenuation * fd))
-        self.floor_row_base = (scene.floor.offset + floor_level.astype(np.int64) * scene.floor.size)[:, None]
+        self.floor_row_base = (scene.floor.offset + floor_level * scene.floor.size)[:, None]
         # The ceiling row mirrored onto the floor row at the same distance (floor order: near to far).
         ceiling_level = store.level(scene.ceiling_brightness / (1 + scene.attenuation * fd))
-        self.ceiling_row_base = (scene.ceiling.offset + ceiling_level.astype(np.int32) * scene.ceiling.size)[:, None]
-        self.floor_row_base = self.floor_row_base.astype(np.int32)
+        self.ceiling_row_base = (scene.ceiling.offset + ceiling_level * scene.ceiling.size)[:, None]
         self.floor_scale = np.float32(1.0 / scene.floor_texel)
         self.floor_distance_texels = self.floor_distance * self.floor_scale
         size = scene.wall_texture_size
@@ -95,7 +94,6 @@ class Renderer:
         self.wall_e = walls[:, 2:] - walls[:, :2]
         self.wall_length = np.linalg.norm(self.wall_e, axis=1).astype(np.float32)
         self.wall_texels_per_m = np.float32(scene.wall_texture_size / float(self.wall_height))
-        self.wall_offsets32 = scene.wall_offsets.astype(np.int32)
 
     def cast(self, x: float, y: float, heading: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Ray directions (W, 2) and, per column, the depth, wall index and distance along that wall."""
@@ -136,7 +134,7 @@ class Renderer:
         size = scene.wall_texture_size
         level = scene.store.level(scene.wall_brightness[seg] / (1 + np.float32(scene.attenuation) * depth))
         col_base = (
-            self.wall_offsets32[seg]
+            scene.wall_offsets[seg]
             + level * (size * size)
             + ((along * self.wall_texels_per_m).astype(np.int32) & (size - 1))
         )

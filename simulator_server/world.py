@@ -80,7 +80,7 @@ class World:
         self.attenuation = float(rng.uniform(light.attenuation_min, light.attenuation_max))
         self.scene = Scene(
             walls=room.walls.astype(np.float32),
-            wall_offsets=np.array([wall_textures[i % 2].offset for i in range(len(room.walls))], dtype=np.int64),
+            wall_offsets=np.array([wall_textures[i % 2].offset for i in range(len(room.walls))], dtype=np.int32),
             wall_brightness=wall_brightness,
             wall_texture_size=wall_textures[0].width,
             floor=self.floor_texture,
@@ -100,8 +100,8 @@ class World:
         # the objects stand on pedestals (textures.on_pedestal): 0.6 m wide, 1.3 m tall
         width = 0.5 if name == "flag" else 0.6
         height = 1.6 if name == "flag" else 1.3
-        sprite = Sprite(float(position[0]), float(position[1]), width / 2, 0.0, height, texture)
-        sprite.brightness = self.ambient + (1 - self.ambient) * 0.75
+        brightness = self.ambient + (1 - self.ambient) * 0.75
+        sprite = Sprite(float(position[0]), float(position[1]), width / 2, 0.0, height, texture, brightness)
         entity = Entity(name, np.asarray(position, dtype=np.float64), radius, colour, sprite)
         self.entities.append(entity)
         self.sprites.append(sprite)
