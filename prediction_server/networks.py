@@ -21,12 +21,26 @@ from torch import nn
 DEFAULT_ACTIONS = ("turn_left", "turn_right", "forward")
 
 
-class PaperCNN(nn.Module):
+class ConvNet(nn.Module):
+    """Convolutional `features`, then fully connected `hidden` + ReLU, then `outputs` logits."""
+
+    def __init__(self, features: nn.Sequential, channels: int, height: int, width: int, outputs: int, hidden: int):
+        super().__init__()
+        self.features = features
+        with torch.no_grad():
+            flat = self.features(torch.zeros(1, channels, height, width)).numel()
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(flat, hidden), nn.ReLU(), nn.Linear(hidden, outputs))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Logits (N, outputs)."""
+        return self.head(self.features(x))
+
+
+class PaperCNN(ConvNet):
     """Table 1 of the paper; `channels` 1 (luminance) or 3 (RGB)."""
 
     def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 500):
-        super().__init__()
-        self.features = nn.Sequential(
+        features = nn.Sequential(
             nn.Conv2d(channels, 20, kernel_size=(7, 9)),
             nn.MaxPool2d(2),
             nn.Tanh(),
@@ -37,21 +51,14 @@ class PaperCNN(nn.Module):
             nn.MaxPool2d(2),
             nn.Tanh(),
         )
-        with torch.no_grad():
-            flat = self.features(torch.zeros(1, channels, height, width)).numel()
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(flat, hidden), nn.ReLU(), nn.Linear(hidden, outputs))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Logits (N, outputs)."""
-        return self.head(self.features(x))
+        super().__init__(features, channels, height, width, outputs, hidden)
 
 
-class SmallCNN(nn.Module):
+class SmallCNN(ConvNet):
     """A smaller, faster network with strided convolutions."""
 
     def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 128):
-        super().__init__()
-        self.features = nn.Sequential(
+        features = nn.Sequential(
             nn.Conv2d(channels, 16, 5, stride=2),
             nn.ReLU(),
             nn.Conv2d(16, 32, 3, stride=2),
@@ -59,13 +66,7 @@ class SmallCNN(nn.Module):
             nn.Conv2d(32, 32, 3, stride=2),
             nn.ReLU(),
         )
-        with torch.no_grad():
-            flat = self.features(torch.zeros(1, channels, height, width)).numel()
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(flat, hidden), nn.ReLU(), nn.Linear(hidden, outputs))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Logits (N, outputs)."""
-        return self.head(self.features(x))
+        super().__init__(features, channels, height, width, outputs, hidden)
 
 
 @dataclass(frozen=True)
