@@ -46,7 +46,6 @@ def play_policy_round(
 ) -> dict[str, Any]:
     """The network plays one round; `on_frame(frame, info)` sees every frame (for videos)."""
     frame, info = sim.reset(task, seed, time_limit=time_limit)
-    steps = 0
     while True:
         if on_frame is not None:
             on_frame(frame, info)
@@ -55,7 +54,6 @@ def play_policy_round(
         except ConnectionError as exc:
             raise PredictorLost(str(exc)) from None
         frame, _, terminated, truncated, info = sim.step(action)
-        steps += 1
         if terminated or truncated:
             if on_frame is not None:
                 on_frame(frame, info)
@@ -126,9 +124,7 @@ def evaluate(
             try:
                 try:
                     record = _play(sim, pred, task, r, seed + r, limit, teacher)
-                except PredictorLost:
-                    raise
-                except ConnectionError:
+                except ConnectionError:  # PredictorLost is not one: a dead predictor is not retried
                     sim.reconnect()  # a dropped simulator session: retry the round once
                     record = _play(sim, pred, task, r, seed + r, limit, teacher)
             except BaseException as exc:
