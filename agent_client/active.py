@@ -28,7 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agent_client.evaluate import evaluate
-from agent_client.links import PredictorLink, SimLink
+from agent_client.links import PredictorLink, SimLink, require_same_world
 from agent_client.plots import plot_lines, write_csv
 from protocol.atomicfile import atomic_write
 from protocol.dataset import DatasetWriter, read_manifest
@@ -139,6 +139,7 @@ def run_active(cfg: ActiveConfig, sim: str, predictor: str, initial_model: str, 
     sim_link, pred_link = SimLink(sim, name="active"), PredictorLink(predictor, name="active")
     try:
         pred_link.load_model(state["model"])  # resume from the last finished iteration's model
+        require_same_world(sim_link, pred_link.model_info())
         if not state["curve"]:
             state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, progress))
             _save(state_path, state, cfg)
@@ -146,7 +147,9 @@ def run_active(cfg: ActiveConfig, sim: str, predictor: str, initial_model: str, 
             active_dir = os.path.join(cfg.run_dir, f"active-{iteration:02d}")
             if os.path.exists(active_dir):
                 shutil.rmtree(active_dir)  # a half-finished iteration starts over
-            writer = DatasetWriter(active_dir, action_names=sim_link.actions, frame_shape=sim_link.frame_shape)
+            writer = DatasetWriter(
+                active_dir, action_names=sim_link.actions, frame_shape=sim_link.frame_shape, world=sim_link.world
+            )
             acted = act_and_query(sim_link, pred_link, writer, cfg, iteration, progress)
             data_dirs = [cfg.data] + [os.path.join(cfg.run_dir, f"active-{i:02d}") for i in range(1, iteration + 1)]
             data_dirs = [d for d in data_dirs if read_manifest(d)["samples"] > 0]

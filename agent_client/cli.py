@@ -19,8 +19,6 @@ from agent_client.launcher import LaunchError, Stack
 from protocol import ProtocolError
 from protocol.dataset import DatasetError
 
-TASKS = ("reach_flag", "follow_line", "reach_correct_object", "eat_disks")
-
 
 def _sims(value: str | None) -> list[str] | None:
     return [a.strip() for a in value.split(",") if a.strip()] if value else None
@@ -39,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--model", help="model file for a locally started predictor (default: the shipped one)")
 
     c = sub.add_parser("collect", help="the teacher drives; store frames and actions as a data set")
-    c.add_argument("--task", choices=TASKS, required=True)
+    c.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
     c.add_argument("--frames", type=int, required=True, help="at least this many frames (whole episodes)")
     c.add_argument("--seed", type=int, default=0, help="episode i plays the round with seed SEED + i")
     c.add_argument("--out", required=True, help="data set directory")
@@ -58,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     servers(c, predictor=False)
 
     e = sub.add_parser("evaluate", help="the network drives; success rate against the teacher on the same seeds")
-    e.add_argument("--task", choices=TASKS, required=True)
+    e.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
     e.add_argument("--rounds", type=int, default=100)
     e.add_argument("--seed", type=int, default=1_000_000, help="round r plays seed SEED + r")
     e.add_argument("--agents", type=int, default=4, help="agents sharing the predictor")
@@ -70,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     servers(e, predictor=True)
 
     a = sub.add_parser("active", help="active learning (the paper's Algorithm 1) with fine-tuning and hot swap")
-    a.add_argument("--task", choices=TASKS, required=True)
+    a.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
     a.add_argument("--model", required=True, help="the starting model")
     a.add_argument("--data", required=True, help="the original demonstration data set")
     a.add_argument("--beta", type=float, default=0.9, help="entropy threshold (natural log; max ln 3)")
@@ -115,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return COMMANDS[args.command](args)
-    except (ConnectionError, ProtocolError, LaunchError, DatasetError, RuntimeError, TimeoutError) as exc:
+    except (ConnectionError, ProtocolError, LaunchError, DatasetError, RuntimeError, TimeoutError, ValueError) as exc:
         print(f"agent-client {args.command}: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -75,7 +75,9 @@ def collect(
     """Collect at least `frames` teacher frames of `task` into the data set `out`."""
     links = [SimLink(sims[i % len(sims)], name=f"collector{i}") for i in range(agents)]
     actions = links[0].actions
-    writer = DatasetWriter(out, action_names=actions, frame_shape=links[0].frame_shape, resume=resume)
+    writer = DatasetWriter(
+        out, action_names=actions, frame_shape=links[0].frame_shape, resume=resume, world=links[0].world
+    )
     done = writer.episodes
     finished: dict[int, Episode] = {}
     failures: list[BaseException] = []

@@ -46,7 +46,7 @@ def record_video(sim: str, predictor: str, task: str, seed: int, path: str) -> d
         def keep(frame: np.ndarray, _: object) -> None:
             frames.append(side_by_side(frame, link.render_top(240)))
 
-        info = play_policy_round(link, pred, task, seed, link.time_limits[task], on_frame=keep)
+        info = play_policy_round(link, pred, task, seed, link.time_limit(task), on_frame=keep)
     finally:
         link.close()
         pred.close()
@@ -60,7 +60,7 @@ def trajectories(sim: str, predictor: str, task: str, seeds: list[int], path: st
     images = []
     try:
         for seed in seeds:
-            play_policy_round(link, pred, task, seed, link.time_limits[task])
+            play_policy_round(link, pred, task, seed, link.time_limit(task))
             images.append(link.render_top(200))
     finally:
         link.close()

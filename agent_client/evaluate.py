@@ -18,7 +18,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from agent_client.links import PredictorLink, SimLink
+from agent_client.links import PredictorLink, SimLink, require_same_world
 from agent_client.stats import wilson_interval
 
 
@@ -95,7 +95,8 @@ def evaluate(
     """Play `rounds` rounds; returns the summary (and writes per-round JSON lines to `out`)."""
     links = [SimLink(sims[i % len(sims)], name=f"evaluator{i}") for i in range(agents)]
     predictors = [PredictorLink(predictor, name=f"evaluator{i}") for i in range(agents)]
-    full_limit = links[0].time_limits[task]
+    require_same_world(links[0], predictors[0].model_info())
+    full_limit = links[0].time_limit(task)
     limit = max(1, int(round(full_limit * time_limit_fraction)))
     records: dict[int, RoundRecord] = {}
     if out and os.path.exists(out):

@@ -12,6 +12,16 @@ import numpy as np
 from protocol import Client, decode_image, encode_image
 
 
+def require_same_world(sim: SimLink, model: dict[str, Any]) -> None:
+    """Refuse to run a model (its `model_info`) in a simulator world it was not trained on."""
+    trained = model.get("world", {"version": 1})
+    if trained is not None and trained != sim.world:
+        raise ValueError(
+            f"model {model.get('name')} ({model.get('version')}) was trained on world {trained}; the simulator at "
+            f"{sim.address} is world {sim.world}: retrain it on this world (RESULTS.md has the commands)"
+        )
+
+
 class SimLink:
     """One simulator session. `reconnect()` opens a fresh session after the server dropped this one."""
 
@@ -25,6 +35,15 @@ class SimLink:
         self.time_limits = {t["name"]: t["time_limit"] for t in listing["tasks"]}
         self.has_success = {t["name"]: t["has_success"] for t in listing["tasks"]}
         self.frame_shape = tuple(listing["frame"]["shape"])
+        self.world: dict[str, Any] = listing.get("world", {"version": 1})
+
+    def time_limit(self, task: str) -> int:
+        """The simulator's time limit for `task`; a clear error if it serves no such task."""
+        if task not in self.time_limits:
+            raise ValueError(
+                f"unknown task {task!r}; the simulator at {self.address} serves {sorted(self.time_limits)}"
+            )
+        return self.time_limits[task]
 
     def reconnect(self) -> None:
         """A new connection (a new session) to the same server."""

@@ -63,10 +63,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "serve":
         return _serve(args)
     if args.command == "train":
+        from prediction_server.modelfile import ModelFileError
         from prediction_server.train import TrainConfig, train
+        from protocol.dataset import DatasetError
 
         fields = {k: v for k, v in vars(args).items() if k != "command"}
-        summary = train(TrainConfig(**fields))
+        try:
+            summary = train(TrainConfig(**fields))
+        except (DatasetError, ModelFileError) as exc:
+            print(f"prediction-server train: {exc}", file=sys.stderr)
+            return 1
         print(json.dumps({k: summary.get(k) for k in ("version", "best_epoch", "val_error", "test_error")}))
         return 0
     if args.command == "init":
@@ -76,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         from prediction_server.networks import DEFAULT_ACTIONS
 
         torch.manual_seed(args.seed)
-        spec = ModelSpec(args.network, {}, (90, 120), DEFAULT_ACTIONS, {"untrained": True, "seed": args.seed})
+        spec = ModelSpec(args.network, {}, (90, 120), DEFAULT_ACTIONS, {"untrained": True, "seed": args.seed},
+                         world=None)  # fmt: skip
         print(save_model(args.out, spec.build(), spec))
         return 0
     if args.command == "bench":

@@ -62,6 +62,7 @@ class Model:
             "preprocessing": self.spec.preprocessing,
             "precision": self.precision,
             "training": self.spec.training,
+            "world": self.spec.world,
         }
 
     def logits(self, frames: np.ndarray) -> torch.Tensor:

@@ -2,8 +2,10 @@
 
 The safetensors metadata holds one key, `activenav`, a JSON object:
 `format`, `network` (a name in `networks.NETWORKS`), `hyperparameters`, `input_shape` [H, W],
-`preprocessing`, `action_names` (the outputs, in order), `weights_dtype`, and `training` (data set,
-epochs, errors, the command that made it). Loading never unpickles anything. A model's `version` is the
+`preprocessing`, `action_names` (the outputs, in order), `weights_dtype`, `training` (data set,
+epochs, errors, the command that made it), and `world` (the simulator world its training frames came from:
+version and camera; `null` for an untrained network; `{"version": 1}` read from files written before it
+was recorded). Loading never unpickles anything. A model's `version` is the
 first 12 hex digits of the SHA-256 of the file, so equal files have equal versions and any change shows.
 """
 
@@ -41,6 +43,8 @@ class ModelSpec:
     input_shape: tuple[int, int] = (90, 120)
     action_names: tuple[str, ...] = DEFAULT_ACTIONS
     training: dict[str, Any] = field(default_factory=dict)
+    # the world of its training frames; None for an untrained network, which fits any world
+    world: dict[str, Any] | None = field(default_factory=lambda: {"version": 1})
 
     @property
     def preprocessing(self) -> str:
@@ -68,6 +72,7 @@ def save_model(path: str | os.PathLike[str], module: nn.Module, spec: ModelSpec,
         "action_names": list(spec.action_names),
         "weights_dtype": dtype,
         "training": spec.training,
+        "world": spec.world,
     }
     data = save_tensors(tensors, metadata={"activenav": json.dumps(meta)})
     atomic_write(path, data)
@@ -113,6 +118,7 @@ def load_model(path: str | os.PathLike[str]) -> tuple[nn.Module, ModelSpec, str]
         input_shape=tuple(meta["input_shape"]),
         action_names=tuple(meta["action_names"]),
         training=dict(meta.get("training", {})),
+        world=meta.get("world", {"version": 1}),
     )
     try:
         tensors = load_tensors(data)

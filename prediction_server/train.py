@@ -26,7 +26,7 @@ from tqdm import tqdm
 from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS
 from prediction_server.preprocess import PREPROCESSING
-from protocol.dataset import Samples, load_dataset
+from protocol.dataset import DatasetError, Samples, load_dataset, read_manifest, same_world
 
 
 @dataclass
@@ -103,6 +103,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         module, spec, init_version = load_model(cfg.init)
         if cfg.network and cfg.network != spec.network:
             raise SystemExit(f"--init {cfg.init} is a {spec.network}, not the --network {cfg.network} asked for")
+        init_world = spec.world
         spec = ModelSpec(spec.network, spec.hyperparameters, spec.input_shape, spec.action_names)
     else:
         name = cfg.network or "paper_cnn"
@@ -114,6 +115,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     module = module.to(memory_format=torch.channels_last)
     preprocess = PREPROCESSING[spec.preprocessing]
 
+    world = same_world([(d, read_manifest(d)) for d in [*cfg.data, *(cfg.test or [])]])
+    if cfg.init and init_world is not None and init_world != world:
+        raise DatasetError(f"--init {cfg.init} was trained on world {init_world}; the data is world {world}")
+    spec.world = world
     samples, labels, dropped, _ = labelled(cfg.data, spec.action_names)
     if tuple(samples.frames.shape[1:3]) != tuple(spec.input_shape):
         raise SystemExit(f"data frames are {samples.frames.shape[1:3]}, the network takes {spec.input_shape}")

@@ -75,6 +75,7 @@ class DatasetWriter:
         frame_shape: Sequence[int],
         shard_size: int = 1000,
         resume: bool = False,
+        world: dict[str, Any] | None = None,
     ) -> None:
         self.directory = Path(directory)
         self.shard_size = shard_size
@@ -88,6 +89,11 @@ class DatasetWriter:
                 raise DatasetError(f"{self.directory} has actions {self.manifest['action_names']}, not {action_names}")
             if list(self.manifest["frame_shape"]) != list(frame_shape):
                 raise DatasetError(f"{self.directory} has frames {self.manifest['frame_shape']}, not {frame_shape}")
+            if world is not None and world_of(self.manifest) != world:
+                raise DatasetError(
+                    f"{self.directory} holds frames of world {world_of(self.manifest)}, the simulator is {world}: "
+                    "collect into a new directory"
+                )
             listed = {s["file"] for s in self.manifest["shards"]}
             for stray in self.directory.glob("shard-*.npz"):
                 if stray.name not in listed:
@@ -98,6 +104,7 @@ class DatasetWriter:
                 "version": VERSION,
                 "action_names": list(action_names),
                 "frame_shape": list(frame_shape),
+                "world": world or {"version": 1},
                 "samples": 0,
                 "shards": [],
             }
@@ -175,6 +182,23 @@ class DatasetWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def world_of(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The world a data set's frames came from (`{"version": 1}` for sets written before worlds were recorded)."""
+    return manifest.get("world") or {"version": 1}
+
+
+def same_world(manifests: Sequence[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
+    """The one world of several data sets `(name, manifest)`; a clear `DatasetError` if they differ."""
+    worlds = [(name, world_of(m)) for name, m in manifests]
+    first_name, first = worlds[0]
+    for name, world in worlds[1:]:
+        if world != first:
+            raise DatasetError(
+                f"data sets of different worlds cannot be mixed: {first_name} is world {first}, {name} is {world}"
+            )
+    return first
 
 
 def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:

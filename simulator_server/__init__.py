@@ -1,20 +1,18 @@
 """ActiveNav simulator: a deterministic first-person world, four tasks and their teachers.
 
-Importing it registers the Gymnasium environments `ActiveNav/ReachFlag-v0`, `ActiveNav/FollowLine-v0`,
-`ActiveNav/ReachCorrectObject-v0` and `ActiveNav/EatDisks-v0`.
+Importing it registers the Gymnasium environments of the built-in tasks: `ActiveNav/ReachFlag-v1`,
+`ActiveNav/FollowLine-v1`, `ActiveNav/ReachCorrectObject-v1` and `ActiveNav/EatDisks-v1` (`ENV_IDS`).
+A task of your own: subclass `simulator_server.tasks.Task` and call `register_task(YourTask)`.
 """
 
 from __future__ import annotations
 
-import gymnasium as gym
+from simulator_server.config import WORLD_VERSION
+from simulator_server.tasks import TASKS, EatDisks, FollowLine, ReachCorrectObject, ReachFlag, register_task
 
-ENV_IDS = {
-    "ActiveNav/ReachFlag-v0": "reach_flag",
-    "ActiveNav/FollowLine-v0": "follow_line",
-    "ActiveNav/ReachCorrectObject-v0": "reach_correct_object",
-    "ActiveNav/EatDisks-v0": "eat_disks",
+ENV_IDS: dict[str, str] = {
+    register_task(cls): cls.name for cls in (ReachFlag, FollowLine, ReachCorrectObject, EatDisks)
 }
+"""The built-in tasks' Gymnasium ids → task names."""
 
-for _env_id, _task in ENV_IDS.items():
-    if _env_id not in gym.registry:
-        gym.register(id=_env_id, entry_point="simulator_server.env:NavigationEnv", kwargs={"task": _task})
+__all__ = ["ENV_IDS", "TASKS", "WORLD_VERSION", "register_task"]

@@ -6,25 +6,29 @@
 | actions | `Discrete(4)`: 0 `forward` (0.10 m), 1 `backward`, 2 `turn_left` (+3°), 3 `turn_right` (−3°) |
 | reward | the task's (+1 success, −1 failure, +1 per disk) plus `collision` (−0.05) per blocked move |
 | terminated | success or failure |
-| truncated | the task's time limit in frames (`options={"time_limit": n}` overrides it) |
+| truncated | the task's time limit in frames (`options={"time_limit": n}` overrides it for a round) |
 | info | `task`, `success`, `score`, `collisions`, `frames`, `pose` {x, y, heading_deg}, `events`; |
-| | `teacher_action` (the teacher's action for the new state) when `options={"label": True}` |
-| make | `gymnasium.make("simulator_server:ActiveNav/ReachFlag-v0")`, `FollowLine`, `ReachCorrectObject`, `EatDisks` |
-| render modes | `rgb_array` (the first-person frame), `top` (top-down view with the trajectory) |
+| | `teacher_action` (the teacher's action id for the new state) with `label=True`; |
+| | `is_success` in the final step's info of tasks that have success (Stable-Baselines3 reads it) |
+| make | `gymnasium.make("simulator_server:ActiveNav/ReachFlag-v1", label=True, teacher="visual")`; `FollowLine`, |
+| | `ReachCorrectObject`, `EatDisks`; each task's rules are the docstring of its env class |
+| render modes | `rgb_array` (the first-person frame), `top` (a fixed-size top-down view with the trajectory) |
 
-`reset(seed=s)` decides everything about the round: same seed and actions, same pixels.
-`options={"teacher": "memory" | "visual"}` chooses the teacher's mode for the round.
+`reset(seed=s)` decides everything about the round: same seed and actions, same pixels. The constructor's
+`label` and `teacher` hold for every reset, auto-resets of vector envs included; `options={"label": …,
+"teacher": …}` overrides them for one round.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from simulator_server.config import ACTIONS, WorldConfig
+from simulator_server.config import ACTIONS, WORLD_VERSION, WorldConfig
 from simulator_server.tasks import TASKS, Task
 from simulator_server.teacher import TEACHER_MODES, Teacher
 from simulator_server.world import World
@@ -37,6 +41,9 @@ class EpisodeOver(RuntimeError):
 class NavigationEnv(gym.Env[np.ndarray, np.int64]):
     """A first-person navigation task (see the module docstring for the spec)."""
 
+    task_name_default = ""
+    world_version = WORLD_VERSION
+
     metadata = {"render_modes": ["rgb_array", "top"], "render_fps": 30}  # noqa: RUF012 - gymnasium's API
 
     def __init__(
@@ -45,6 +52,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         *,
         render_mode: str | None = None,
         teacher: str = "memory",
+        label: bool = False,
         config: WorldConfig | None = None,
         render: bool = True,
     ) -> None:
@@ -57,6 +65,8 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         self.config = config or WorldConfig()
         self.task_name = task
         self.teacher_mode = teacher
+        self.label_default = bool(label)
+        self.task_class = TASKS[task]
         self.render_mode = render_mode
         self.draw_frames = render  # False skips rendering: for teacher-only runs (time limits)
         cam = self.config.camera
@@ -71,7 +81,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
     @property
     def time_limit_default(self) -> int:
         """The task's default time limit in frames."""
-        return self.config.task.time_limits[self.task_name]
+        return self.task_class.limit(self.config)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         """Start a round; `seed` decides it entirely."""
@@ -83,11 +93,11 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         self.time_limit = int(options.pop("time_limit", self.time_limit_default))
         if self.time_limit < 1:
             raise ValueError("time_limit must be at least 1 frame")
-        self.label = bool(options.pop("label", False))
+        self.label = bool(options.pop("label", self.label_default))
         if options:
             raise ValueError(f"unknown reset options {sorted(options)}; known: teacher, time_limit, label")
         rng = self.np_random
-        self.task = TASKS[self.task_name](self.world)
+        self.task = self.task_class(self.world)
         self.task.generate(rng)
         self.teacher = Teacher(self.task, mode, np.random.default_rng(rng.integers(2**63)))
         self.frames = 0
@@ -157,6 +167,46 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
             "pose": {"x": float(x), "y": float(y), "heading_deg": math.degrees(self.world.heading)},
             "events": events,
         }
+        if self.over and self.task_class.has_success:
+            info["is_success"] = self.success
         if self.label and not self.over:
             info["teacher_action"] = self.teacher_action()
         return info
+
+
+def register_env(task: type[Task]) -> str:
+    """Register `task` with Gymnasium as `ActiveNav/{gym_name}-v{version}` (an env class of its own whose
+    docstring is the task's rules, so `help(env.unwrapped)` shows them); returns the id."""
+    env_id = f"ActiveNav/{task.gym_name}-v{task.version}"
+    name = f"{task.gym_name}Env"
+    module = sys.modules[__name__]
+    cls = getattr(module, name, None)
+    if cls is None or cls.task_name_default != task.name:
+        cls = _env_class(task, name)
+        setattr(module, name, cls)  # importable by name, so vector envs in other processes can unpickle it
+    if env_id in gym.registry:
+        del gym.registry[env_id]
+    gym.register(id=env_id, entry_point=cls)
+    return env_id
+
+
+def _env_class(task: type[Task], name: str) -> type[NavigationEnv]:
+    class TaskEnv(NavigationEnv):
+        task_name_default = task.name
+
+        def __init__(
+            self,
+            *,
+            render_mode: str | None = None,
+            teacher: str = "memory",
+            label: bool = False,
+            config: WorldConfig | None = None,
+            render: bool = True,
+        ) -> None:
+            super().__init__(
+                task.name, render_mode=render_mode, teacher=teacher, label=label, config=config, render=render
+            )
+
+    TaskEnv.__name__ = TaskEnv.__qualname__ = name
+    TaskEnv.__doc__ = f"{(task.__doc__ or task.name).strip()}\n\nAs a Gymnasium environment:\n{__doc__}"
+    return TaskEnv

@@ -34,7 +34,13 @@ class Sprite:
 
 @dataclass
 class Scene:
-    """What the renderer needs of a round; built by the world at reset."""
+    """What the renderer needs of a round; built by the world at reset.
+
+    The floor is a periodic tile (`floor`, TILE x TILE texels of `floor_texel` metres) with paint over it:
+    `paint` holds, per floor texel of the room's bounding box from `floor_origin`, 0 for bare floor or the
+    id of a paint tile; `paint_offsets[id]` is that tile's store offset (`paint_offsets[0]` the floor's).
+    `paint` is None in rounds without floor marks, which then skip its lookup.
+    """
 
     walls: np.ndarray  # (S, 4) float32
     wall_offsets: np.ndarray  # (S,) int32: store offset of each wall's texture (the store fits int32)
@@ -48,47 +54,66 @@ class Scene:
     ceiling_brightness: float
     attenuation: float  # brightness = base / (1 + attenuation * distance)
     store: TextureStore
+    paint: np.ndarray | None = None  # (rows, cols) uint8
+    paint_offsets: np.ndarray | None = None  # (256,) int32
 
 
 class Renderer:
-    """Renders (H, W, 3) uint8 frames of a `Scene` from a pose."""
+    """Renders (H, W, 3) uint8 frames of a `Scene` from a pose, with the camera of `CameraConfig`.
+
+    Row i's centre lies r_i = i + 0.5 - horizon rows below the horizon (negative above it). A floor pixel
+    sees the floor at perpendicular distance eye * f / r_i, a ceiling pixel the ceiling at
+    (wall_height - eye) * f / -r_i, a wall at depth d covers the rows with -(wall_height - eye) * f / d <=
+    r_i < eye * f / d. Rows, not pixels, carry every distance, so a frame needs no per-pixel division.
+    """
 
     def __init__(self, camera: CameraConfig, wall_height: float) -> None:
+        if not 0 < camera.eye_height < wall_height:
+            raise ValueError(f"eye_height must be in (0, {wall_height}) m (the wall height), got {camera.eye_height}")
         self.camera = camera
         self.width, self.height = camera.width, camera.height
         self.focal = np.float32(camera.focal)
-        self.eye = np.float32(wall_height / 2)
+        self.eye = np.float32(camera.eye_height)
         self.wall_height = np.float32(wall_height)
         half_tan = (camera.width / 2) / camera.focal
         self.column_offsets = (((2 * np.arange(self.width) + 1) / self.width - 1) * half_tan).astype(np.float32)
-        rows = np.arange(self.height, dtype=np.float32) + 0.5 - self.height / 2
+        self.horizon = float(camera.horizon)
+        rows = (np.arange(self.height, dtype=np.float64) + 0.5 - self.horizon).astype(np.float32)
         self.rows = rows
-        self.abs_rows = np.abs(rows)[:, None]
-        self.horizon = self.height // 2
-        lower = rows[self.horizon :]
-        # The floor distance depends on the row only; the ceiling row mirrored about the horizon sees the
-        # same distance (the eye is halfway up), so both halves share these.
-        self.floor_distance = (self.eye * self.focal / lower).astype(np.float32)[:, None]
+        # Rows [0, split) look above the horizon (ceiling), rows [split, H) below it (floor).
+        self.split = int(np.clip(np.searchsorted(rows, 0.0, side="right"), 0, self.height))
+        f = float(self.focal)
+        below = np.maximum(rows[self.split :].astype(np.float64), 1e-3)
+        above = np.maximum(-rows[: self.split].astype(np.float64), 1e-3)
+        self.floor_distance = np.minimum(float(self.eye) * f / below, 1e4).astype(np.float32)[:, None]
+        self.ceiling_distance = np.minimum((wall_height - float(self.eye)) * f / above, 1e4).astype(np.float32)[:, None]
         self.columns = np.arange(self.width)
         self.centres_x = self.columns.astype(np.float32) + np.float32(0.5)
         self.centres_y = np.arange(self.height, dtype=np.float32) + np.float32(0.5)
-        self.eye_focal = np.float32(self.eye * self.focal)
         self.scene: Scene | None = None
 
     def set_scene(self, scene: Scene) -> None:
         """Use `scene` for the following frames; precomputes the per-row light levels."""
         self.scene = scene
         store = scene.store
-        fd = self.floor_distance[:, 0]
+        fd, cd = self.floor_distance[:, 0], self.ceiling_distance[:, 0]
         floor_level = store.level(scene.floor_brightness / (1 + scene.attenuation * fd))
-        self.floor_row_base = (scene.floor.offset + floor_level * scene.floor.size)[:, None]
-        # The ceiling row mirrored onto the floor row at the same distance (floor order: near to far).
-        ceiling_level = store.level(scene.ceiling_brightness / (1 + scene.attenuation * fd))
-        self.ceiling_row_base = (scene.ceiling.offset + ceiling_level * scene.ceiling.size)[:, None]
-        self.floor_scale = np.float32(1.0 / scene.floor_texel)
-        self.floor_distance_texels = self.floor_distance * self.floor_scale
+        tile = scene.floor.width
+        self.floor_mask = np.int32(tile - 1)
+        self.floor_shift = np.int32(tile.bit_length() - 1)
+        # With paint, the tile's offset comes per pixel from `paint_offsets`; without, it is part of the row base.
+        base = 0 if scene.paint is not None else scene.floor.offset
+        self.floor_row_base = (base + floor_level * scene.floor.size).astype(np.int32)[:, None]
+        ceiling_level = store.level(scene.ceiling_brightness / (1 + scene.attenuation * cd))
+        self.ceiling_row_base = (scene.ceiling.offset + ceiling_level * scene.ceiling.size).astype(np.int32)[:, None]
+        scale = np.float32(1.0 / scene.floor_texel)
+        self.floor_scale = scale
+        self.floor_distance_texels = self.floor_distance * scale
+        # the ceiling tile has texels twice the floor's
+        self.ceiling_distance_texels = self.ceiling_distance * (scale / np.float32(2))
         size = scene.wall_texture_size
         self.rows_by_size = self.rows[:, None] * np.float32(size / (float(self.focal) * float(self.wall_height)))
+        self.wall_row_offset = np.float32((float(self.wall_height) - float(self.eye)) * size / float(self.wall_height))
         walls = scene.walls.astype(np.float32)
         self.wall_a = walls[:, :2]
         self.wall_e = walls[:, 2:] - walls[:, :2]
@@ -128,7 +153,7 @@ class Renderer:
         assert scene is not None, "set_scene first"
         dirs, depth, seg, along = self.cast(x, y, heading)
         np.minimum(depth, np.float32(1e4), out=depth)
-        h2 = self.horizon
+        split = self.split
 
         # walls: light level and texel column per column, texel row per pixel
         size = scene.wall_texture_size
@@ -138,31 +163,39 @@ class Renderer:
             + level * (size * size)
             + ((along * self.wall_texels_per_m).astype(np.int32) & (size - 1))
         )
-        # Rows inside a wall's span map into [0, size) by construction; the mask keeps the rest from showing.
-        index = (self.rows_by_size * depth[None, :] + np.float32(size / 2)).astype(np.int32)
+        # The texel row as a float: rows with 0 <= t < size are the wall, the rest floor or ceiling.
+        t = self.rows_by_size * depth[None, :]
+        t += self.wall_row_offset
+        is_wall = (t >= 0) & (t < np.float32(size))
+        index = t.astype(np.int32)
         index *= size
         index += col_base[None, :]
-        is_wall = self.abs_rows < (self.eye_focal / depth)[None, :]
 
-        # floor (lower half): the world point of each pixel, as a texel of the room's floor texture
         fo_x, fo_y = scene.floor_origin
-        fx = (self.floor_distance_texels * dirs[:, 0][None, :] + np.float32((x - fo_x) * self.floor_scale)).astype(
-            np.int32
-        )
-        fy = (self.floor_distance_texels * dirs[:, 1][None, :] + np.float32((y - fo_y) * self.floor_scale)).astype(
-            np.int32
-        )
-        floor_index = fy * np.int32(scene.floor.width)
-        floor_index += fx
+        px, py = np.float32((x - fo_x) * self.floor_scale), np.float32((y - fo_y) * self.floor_scale)
+        # floor (rows below the horizon): the world point of each pixel, as a texel of the floor tile and paint
+        fx = (self.floor_distance_texels * dirs[:, 0][None, :] + px).astype(np.int32)
+        fy = (self.floor_distance_texels * dirs[:, 1][None, :] + py).astype(np.int32)
+        mask, shift = self.floor_mask, self.floor_shift
+        floor_index = fy & mask
+        floor_index <<= shift
+        floor_index += fx & mask
         floor_index += self.floor_row_base
-        # ceiling (upper half): the mirror row sees the same (x, y), on a tile of twice the texel, repeated
-        cw = scene.ceiling.width
-        ceiling_index = ((fy >> 1) & (cw - 1)) * cw
-        ceiling_index += (fx >> 1) & (cw - 1)
-        ceiling_index += self.ceiling_row_base
-
-        np.copyto(index[h2:], floor_index, where=~is_wall[h2:])
-        np.copyto(index[:h2], ceiling_index[::-1], where=~is_wall[:h2])
+        if scene.paint is not None:
+            paint = scene.paint
+            cell = fy * np.int32(paint.shape[1])
+            cell += fx
+            floor_index += scene.paint_offsets.take(paint.take(cell, mode="clip"))
+        np.copyto(index[split:], floor_index, where=~is_wall[split:])
+        # ceiling (rows above): a tile of twice the texel, repeated
+        if split:
+            cx = (self.ceiling_distance_texels * dirs[:, 0][None, :] + px / np.float32(2)).astype(np.int32)
+            cy = (self.ceiling_distance_texels * dirs[:, 1][None, :] + py / np.float32(2)).astype(np.int32)
+            cw = scene.ceiling.width
+            ceiling_index = (cy & (cw - 1)) * cw
+            ceiling_index += cx & (cw - 1)
+            ceiling_index += self.ceiling_row_base
+            np.copyto(index[:split], ceiling_index, where=~is_wall[:split])
         if sprites:
             self._draw_sprites(index, depth, x, y, heading, sprites)
         return index, depth
@@ -189,13 +222,14 @@ class Renderer:
             placed.append((z, centre, half, sp))
         placed.sort(key=lambda item: -item[0])  # far to near
         eye = float(self.eye)
+        horizon = self.horizon
         store = scene.store
         for z, centre, half, sp in placed:
             tex = sp.texture
             left = centre - half
             c0, c1 = max(0, int(np.ceil(left - 0.5))), min(w, int(np.ceil(centre + half - 0.5)))
-            top = h / 2 - f * (sp.z1 - eye) / z
-            bottom = h / 2 - f * (sp.z0 - eye) / z
+            top = horizon - f * (sp.z1 - eye) / z
+            bottom = horizon - f * (sp.z0 - eye) / z
             r0, r1 = max(0, int(np.ceil(top - 0.5))), min(h, int(np.ceil(bottom - 0.5)))
             if c0 >= c1 or r0 >= r1:
                 continue

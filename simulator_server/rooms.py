@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -32,9 +33,23 @@ class Room:
         n = np.stack([-d[:, 1], d[:, 0]], axis=1)
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
+    @cached_property
+    def convex(self) -> bool:
+        """Whether the room has no reflex corner (rectangles)."""
+        return len(self.reflex) == 0
+
+    @cached_property
+    def _wall_lines(self) -> tuple[np.ndarray, np.ndarray]:
+        normals = self.inward_normals
+        return normals, (normals * self.walls[:, :2]).sum(axis=1)
+
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Distance from each point to the nearest wall, negative outside the room."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if self.convex:
+            # inside a convex room the nearest wall point is on the nearest wall line: no segment clipping
+            normals, offsets = self._wall_lines
+            return (points @ normals.T - offsets).min(axis=1)
         d = point_segment_distance(points, self.walls).min(axis=1)
         return np.where(point_in_polygon(points, self.polygon), d, -d)
 

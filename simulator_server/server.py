@@ -12,7 +12,7 @@ import numpy as np
 from protocol import ErrorCode, ProtocolError, Server, Session, encode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
-from simulator_server.config import ACTIONS, WorldConfig
+from simulator_server.config import ACTIONS, WORLD_VERSION, WorldConfig, world_description
 from simulator_server.env import EpisodeOver, NavigationEnv
 from simulator_server.tasks import TASKS
 from simulator_server.teacher import TEACHER_MODES
@@ -52,7 +52,7 @@ class SimulatorServer(Server):
     def limits(self) -> dict[str, Any]:
         """Adds the frame shape to the base limits."""
         cam = self.config.camera
-        return {**super().limits(), "frame_shape": [cam.height, cam.width, 3]}
+        return {**super().limits(), "frame_shape": [cam.height, cam.width, 3], "world_version": WORLD_VERSION}
 
     # --- ops --------------------------------------------------------------------------------------------
 
@@ -62,13 +62,15 @@ class SimulatorServer(Server):
         tasks = [
             {
                 "name": name,
-                "time_limit": self.config.task.time_limits[name],
+                "time_limit": cls.limit(self.config),
+                "gym_id": f"ActiveNav/{cls.gym_name}-v{cls.version}",
                 "has_success": cls.has_success,
                 "description": (cls.__doc__ or "").strip(),
             }
             for name, cls in TASKS.items()
         ]
         return {
+            "world": world_description(self.config),
             "tasks": tasks,
             "actions": list(ACTIONS),
             "frame": {"shape": [cam.height, cam.width, 3], "dtype": "uint8"},

@@ -44,7 +44,8 @@ class Teacher:
         self.observe()
 
     def observe(self) -> None:
-        """Update what the teacher remembers from the current frame (memory mode); cheap once all is known."""
+        """Update what the teacher knows from the current frame: targets seen (memory mode), how long it has
+        searched, where it explores. Call once per frame; `action()` only reads this state."""
         if self.task.follows_path:
             return
         current = self.task.targets()
@@ -55,34 +56,39 @@ class Teacher:
                 for target in current:
                     if target.key not in self.known and self._visible(target):
                         self.known[target.key] = target.position
-        if self.mode == "memory" and not self.known:
-            self.search_frames += 1
-        elif self.mode == "memory":
+        if self._pool():
             self.search_frames = 0
             self.explore_point = None
+            return
+        self.search_frames += 1
+        p = self.world.position
+        if self.explore_point is not None and np.linalg.norm(self.explore_point - p) < 0.4:
+            self.explore_point = None
+            self.search_frames = 0  # arrived: look around again
+        if self.explore_point is None and self.search_frames >= self.config.explore_after_turns:
+            self.explore_point = self._pick_explore_point(p)
 
     def _visible(self, target: Target) -> bool:
         return self.world.visible(target.position, target.half_width, target.on_floor)
 
+    def _pool(self) -> list[np.ndarray]:
+        if self.mode == "memory":
+            return list(self.known.values())
+        return [t.position for t in self.task.targets() if self._visible(t)]
+
     def action(self) -> int:
-        """The teacher's action for the current state (an id into `ACTIONS`)."""
+        """The teacher's action for the current state (an id into `ACTIONS`). A pure query: any number of
+        calls between two `observe()`s give the same action."""
         p = self.world.position
         if self.task.follows_path:
             return self.steer(self.task.path_waypoint())
-        if self.mode == "memory":
-            pool = list(self.known.values())
-        else:
-            pool = [t.position for t in self.task.targets() if self._visible(t)]
-            if pool:
-                self.search_frames = 0
-                self.explore_point = None
-            else:
-                self.search_frames += 1
+        pool = self._pool()
         if pool:
             routes = [self.planner.route(p, goal) for goal in pool]
             return self.steer(min(routes, key=lambda r: r[1])[0])
-        waypoint = self._explore(p)
-        return TURN_LEFT if waypoint is None else self.steer(waypoint)
+        if self.explore_point is None:
+            return TURN_LEFT
+        return self.steer(self.planner.route(p, self.explore_point)[0])
 
     def steer(self, waypoint: np.ndarray) -> int:
         """The original steering rule towards `waypoint`."""
@@ -91,16 +97,6 @@ class Teacher:
         if abs(angle) >= self.tolerance:
             return TURN_LEFT if angle > 0 else TURN_RIGHT
         return FORWARD
-
-    def _explore(self, p: np.ndarray) -> np.ndarray | None:
-        if self.explore_point is not None and np.linalg.norm(self.explore_point - p) < 0.4:
-            self.explore_point = None
-            self.search_frames = 0  # arrived: look around again
-        if self.explore_point is None and self.search_frames >= self.config.explore_after_turns:
-            self.explore_point = self._pick_explore_point(p)
-        if self.explore_point is None:
-            return None
-        return self.planner.route(p, self.explore_point)[0]
 
     def _pick_explore_point(self, p: np.ndarray) -> np.ndarray:
         room = self.world.room

@@ -3,10 +3,19 @@
 Every pixel of a frame is one index into the store, so a frame is one `np.take`. Each texture is kept at
 `levels` light levels (level k is the texture times (k+1)/levels), so lighting costs an index offset
 instead of a multiply per pixel.
+
+Textures are a function of a small key (palette entry, style, variant), never of the round's generator,
+so each is generated and shaded once per process and shared by every round and environment that uses
+it (`shaded()`): building a round's store is a few array copies. The first version rebuilt and re-shaded
+every texture, the floor at the room's full size, in every reset (15-45 ms); this is what brought resets
+to about a millisecond.
 """
 
 from __future__ import annotations
 
+import zlib
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,9 +33,8 @@ FLOOR_COLOURS = np.array(
 CEILING_COLOURS = np.array([[200, 200, 195], [185, 190, 200], [205, 195, 180]], dtype=np.float32)
 GOLD = np.array([222, 180, 60], dtype=np.float32)
 FLAG_RED = np.array([205, 25, 25], dtype=np.float32)
-LINE_COLOUR = np.array([235, 225, 120], dtype=np.float32)
-ARROW_COLOUR = np.array([40, 90, 200], dtype=np.float32)
-DISK_COLOUR = np.array([12, 12, 12], dtype=np.float32)
+TILE = 64  # floors, paints and ceilings are periodic tiles of TILE x TILE texels (a power of two)
+VARIANTS = 2  # noise variants of each palette entry and style
 
 
 def pack_rgb(rgb: np.ndarray) -> np.ndarray:
@@ -55,39 +63,79 @@ class Texture:
         return self.width * self.height
 
 
+@dataclass(frozen=True)
+class Shaded:
+    """One texture, generated and shaded once: its RGB (for the top-down view) and `levels` packed copies."""
+
+    rgb: np.ndarray  # (h, w, 3) uint8, read-only
+    alpha: np.ndarray | None  # (h, w) bool, read-only
+    levels: np.ndarray  # (levels * h * w,) uint32, read-only
+
+
+_CACHE: OrderedDict[tuple[int, Hashable], Shaded] = OrderedDict()
+CACHE_SIZE = 128  # entries; at most ~200 KB each (a 64 x 64 tile at 12 levels): ~25 MB per process at worst
+
+
+def key_rng(key: Hashable) -> np.random.Generator:
+    """A generator seeded by `key` alone (stable across processes, unlike `hash`)."""
+    return np.random.default_rng(zlib.crc32(repr(key).encode()))
+
+
+def shaded(levels: int, key: Hashable, make: Callable[[], np.ndarray]) -> Shaded:
+    """The texture `key` shaded at `levels` levels; `make()` builds its (h, w, 3|4) uint8 image on a miss."""
+    entry = _CACHE.get((levels, key))
+    if entry is not None:
+        _CACHE.move_to_end((levels, key))
+        return entry
+    image = make()
+    rgb = np.ascontiguousarray(image[..., :3])
+    alpha = image[..., 3] > 127 if image.shape[2] == 4 else None
+    factors = (np.arange(levels, dtype=np.float32) + 1) / levels
+    lit = np.clip(rgb.astype(np.float32)[None] * factors[:, None, None, None] + 0.5, 0, 255).astype(np.uint8)
+    packed = pack_rgb(lit).reshape(-1)
+    for array in (rgb, packed) if alpha is None else (rgb, alpha, packed):
+        array.flags.writeable = False
+    entry = Shaded(rgb, alpha, packed)
+    _CACHE[(levels, key)] = entry
+    while len(_CACHE) > CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return entry
+
+
 class TextureStore:
-    """All textures of one round, pre-shaded, in one flat uint32 array."""
+    """All textures of one round, pre-shaded, in one flat uint32 array (`data`, valid after `build()`)."""
 
     def __init__(self, levels: int) -> None:
         self.levels = levels
-        self.factors = (np.arange(levels, dtype=np.float32) + 1) / levels
-        self._pending: list[tuple[Texture, np.ndarray]] = []
+        self.entries: dict[Hashable, tuple[Texture, Shaded]] = {}
         self._next = 0
+        self._built = 0  # texels of `data` that are filled
         self.data = np.zeros(0, dtype=np.uint32)
 
-    def add(self, image: np.ndarray) -> Texture:
-        """Queue an (h, w, 3) RGB or (h, w, 4) RGBA uint8 image; call `build()` when all are added."""
-        h, w = image.shape[:2]
-        alpha = image[..., 3] > 127 if image.shape[2] == 4 else None
-        texture = Texture(self._next, w, h, alpha)
-        self._pending.append((texture, np.ascontiguousarray(image[..., :3])))
+    def add(self, key: Hashable, make: Callable[[], np.ndarray]) -> Texture:
+        """The texture `key` (built by `make()` if no round used it yet); adding a key twice returns the first."""
+        if key in self.entries:
+            return self.entries[key][0]
+        entry = shaded(self.levels, key, make)
+        h, w = entry.rgb.shape[:2]
+        texture = Texture(self._next, w, h, entry.alpha)
+        self.entries[key] = (texture, entry)
         self._next += self.levels * w * h
         return texture
 
-    def build(self) -> None:
-        """Allocate the store and shade every queued texture into it."""
-        self.data = np.zeros(self._next, dtype=np.uint32)
-        for texture, rgb in self._pending:
-            self.update(texture, rgb)
-        self._pending.clear()
+    def rgb(self, key: Hashable) -> np.ndarray:
+        """The unshaded RGB of texture `key`."""
+        return self.entries[key][1].rgb
 
-    def update(self, texture: Texture, rgb: np.ndarray, rows: slice = slice(None), cols: slice = slice(None)) -> None:
-        """Re-shade a texture, or the window `rows` × `cols` of it, from new RGB texels."""
-        full = self.data[texture.offset : texture.offset + self.levels * texture.size]
-        levels = full.reshape(self.levels, texture.height, texture.width)
-        patch = rgb[rows, cols].astype(np.float32)
-        for k, factor in enumerate(self.factors):
-            levels[k, rows, cols] = pack_rgb(np.clip(patch * factor + 0.5, 0, 255).astype(np.uint8))
+    @property
+    def stale(self) -> bool:
+        """Whether textures were added since the last `build()`."""
+        return self._built != self._next
+
+    def build(self) -> None:
+        """Copy every added texture into `data`."""
+        self.data = np.concatenate([entry.levels for _, entry in self.entries.values()] or [np.zeros(0, np.uint32)])
+        self._built = self._next
 
     def level(self, brightness: np.ndarray | float) -> np.ndarray:
         """Light level index for a brightness in [0, 1] (clipped)."""
@@ -101,9 +149,11 @@ def _noise(rng: np.random.Generator, shape: tuple[int, ...], amount: float) -> n
     return 1.0 + rng.uniform(-amount, amount, size=shape).astype(np.float32)
 
 
-def wall_texture(rng: np.random.Generator, colour: np.ndarray, size: int = 64) -> np.ndarray:
-    """A square wall texture covering the wall's height: bricks, panels or plaster."""
-    style = rng.integers(3)
+WALL_STYLES, FLOOR_STYLES = 3, 2
+
+
+def wall_texture(rng: np.random.Generator, colour: np.ndarray, style: int, size: int = 64) -> np.ndarray:
+    """A square wall texture covering the wall's height: bricks (style 0), panels (1) or plaster (2)."""
     y, x = np.mgrid[0:size, 0:size]
     shade = np.ones((size, size), dtype=np.float32)
     if style == 0:  # bricks: 8 courses, staggered
@@ -119,20 +169,28 @@ def wall_texture(rng: np.random.Generator, colour: np.ndarray, size: int = 64) -
     return np.clip(colour[None, None] * shade[..., None], 0, 255).astype(np.uint8)
 
 
-def floor_texture(rng: np.random.Generator, colour: np.ndarray, shape: tuple[int, int], tile: int) -> np.ndarray:
-    """The base floor (before tasks paint on it): tiles or planks of `tile` texels, with grain."""
+def floor_texture(
+    rng: np.random.Generator, colour: np.ndarray, style: int, shape: tuple[int, int], tile: int
+) -> np.ndarray:
+    """A periodic floor tile of `shape` texels: squares (style 0) or planks (1) of `tile` texels, with grain.
+    `shape` must be a multiple of 4 * tile so the pattern repeats seamlessly."""
     h, w = shape
     y, x = np.mgrid[0:h, 0:w]
-    if rng.integers(2) == 0:
+    if style == 0:
         checker = ((x // tile + y // tile) % 2).astype(np.float32)
         shade = 0.9 + 0.14 * checker
     else:
-        plank = (x // (tile // 2 or 1)).astype(np.int64)
+        plank = (x // tile).astype(np.int64)  # planks 1 tile wide, 4 long; narrower ones alias into streaks
         offsets = rng.integers(0, 4 * tile, size=plank.max() + 1)
-        seam = ((y + offsets[plank]) % (4 * tile) == 0) | (x % (tile // 2 or 1) == 0)
+        seam = ((y + offsets[plank]) % (4 * tile) == 0) | (x % tile == 0)
         shade = np.where(seam, 0.75, _noise(rng, (int(plank.max()) + 1,), 0.08)[plank])
     shade = shade * _noise(rng, (h, w), 0.05)
     return np.clip(colour[None, None] * shade[..., None], 0, 255).astype(np.uint8)
+
+
+def paint_texture(rng: np.random.Generator, colour: np.ndarray, size: int = TILE) -> np.ndarray:
+    """A periodic tile of paint (a task's floor marks): `colour` with a faint grain."""
+    return np.clip(colour[None, None] * _noise(rng, (size, size), 0.04)[..., None], 0, 255).astype(np.uint8)
 
 
 def ceiling_texture(rng: np.random.Generator, colour: np.ndarray, size: int = 64) -> np.ndarray:
@@ -172,7 +230,7 @@ def flag_sprite() -> np.ndarray:
     return _rgba(pole | cloth, rgb)
 
 
-def pedestal_sprite() -> np.ndarray:
+def _pedestal_sprite() -> np.ndarray:
     """A stone pedestal, shaded like a cylinder: 24 × 32 texels for 0.6 m × 0.8 m."""
     h, w = 32, 24
     y, x = np.mgrid[0:h, 0:w]
@@ -224,7 +282,7 @@ def on_pedestal(kind: str) -> np.ndarray:
     24 × 52 texels for 0.6 m × 1.3 m (pedestal 0.8 m, object 0.5 m)."""
     import cv2
 
-    pedestal = pedestal_sprite()  # 24 x 32, 0.025 m a texel
+    pedestal = _pedestal_sprite()  # 24 x 32, 0.025 m a texel
     thing = cv2.resize(object_sprite(kind), (20, 20), interpolation=cv2.INTER_NEAREST)
     out = np.zeros((52, 24, 4), dtype=np.uint8)
     out[20:] = pedestal

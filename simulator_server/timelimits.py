@@ -31,7 +31,7 @@ class RoundResult:
 def play_round(task: str, mode: str, seed: int, limit: int) -> RoundResult:
     """The teacher plays one round (no rendering: the teacher needs no pixels)."""
     # Tasks without success (eat_disks) keep their own limit: there is no "longest round" to measure.
-    limits = {name: (limit if cls.has_success else WorldConfig().task.time_limits[name]) for name, cls in TASKS.items()}
+    limits = {name: limit for name, cls in TASKS.items() if cls.has_success}
     config = replace_nested(WorldConfig(), task={"time_limits": limits})
     env = NavigationEnv(task, teacher=mode, config=config, render=False)
     env.reset(seed=seed)

@@ -20,7 +20,7 @@ from simulator_server.physics import Physics
 from simulator_server.raycast import Renderer, Scene, Sprite
 from simulator_server.rooms import Room
 
-Painter = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+Mask = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass(eq=False)
@@ -54,36 +54,41 @@ class World:
         self.sprites = []
         x0, y0, x1, y1 = room.bounds
         texel = cfg.room.texel
-        shape = (math.ceil((y1 - y0) / texel) + 1, math.ceil((x1 - x0) / texel) + 1)
+        self.floor_shape = (math.ceil((y1 - y0) / texel) + 1, math.ceil((x1 - x0) / texel) + 1)
         self.floor_origin = (x0, y0)
-        self.floor_base = tx.floor_texture(rng, tx.FLOOR_COLOURS[rng.integers(len(tx.FLOOR_COLOURS))], shape, 10)
-        self.floor_rgb = self.floor_base.copy()
         store = tx.TextureStore(cfg.camera.shade_levels)
-        wall_colour = tx.WALL_COLOURS[rng.integers(len(tx.WALL_COLOURS))]
-        wall_textures = [store.add(tx.wall_texture(rng, wall_colour * k)) for k in (1.0, 0.92)]
-        ceiling = store.add(tx.ceiling_texture(rng, tx.CEILING_COLOURS[rng.integers(len(tx.CEILING_COLOURS))]))
-        self.sprite_textures = {
-            "flag": store.add(tx.flag_sprite()),
-            "pedestal": store.add(tx.pedestal_sprite()),
-            **{kind: store.add(tx.on_pedestal(kind)) for kind in ("trophy", *tx.WRONG_OBJECTS)},
-        }
-        self.floor_texture = store.add(self.floor_rgb)
-        store.build()
         self.store = store
+        # Each texture is a function of its key alone (cached across rounds); the round draws the keys.
+        colour, style, variant = (int(rng.integers(n)) for n in (len(tx.FLOOR_COLOURS), tx.FLOOR_STYLES, tx.VARIANTS))
+        self.floor_key = ("floor", colour, style, variant)
+        floor = store.add(
+            self.floor_key,
+            lambda k=self.floor_key: tx.floor_texture(
+                tx.key_rng(k), tx.FLOOR_COLOURS[colour], style, (tx.TILE, tx.TILE), tile=8
+            ),
+        )
+        colour, style, variant = (int(rng.integers(n)) for n in (len(tx.WALL_COLOURS), tx.WALL_STYLES, tx.VARIANTS))
+        key = ("wall", colour, style, variant)
+        wall = store.add(key, lambda: tx.wall_texture(tx.key_rng(key), tx.WALL_COLOURS[colour], style))
+        colour, variant = int(rng.integers(len(tx.CEILING_COLOURS))), int(rng.integers(tx.VARIANTS))
+        ckey = ("ceiling", colour, variant)
+        ceiling = store.add(ckey, lambda: tx.ceiling_texture(tx.key_rng(ckey), tx.CEILING_COLOURS[colour]))
+        self.paint_colours: dict[tuple[int, int, int], int] = {}  # paint colour -> id in `paint`
 
         light = cfg.lighting
         self.ambient = float(rng.uniform(light.ambient_min, light.ambient_max))
         sun = rng.uniform(0, 2 * math.pi)
         towards = np.array([math.cos(sun), math.sin(sun)])
         facing = np.clip(room.inward_normals @ towards, 0.0, 1.0)
-        wall_brightness = (self.ambient + (1 - self.ambient) * facing).astype(np.float32)
+        wall_brightness = self.ambient + (1 - self.ambient) * facing
+        wall_brightness[1::2] *= 0.92  # neighbouring walls of the same light differ a little, as corners do
         self.attenuation = float(rng.uniform(light.attenuation_min, light.attenuation_max))
         self.scene = Scene(
             walls=room.walls.astype(np.float32),
-            wall_offsets=np.array([wall_textures[i % 2].offset for i in range(len(room.walls))], dtype=np.int32),
-            wall_brightness=wall_brightness,
-            wall_texture_size=wall_textures[0].width,
-            floor=self.floor_texture,
+            wall_offsets=np.full(len(room.walls), wall.offset, dtype=np.int32),
+            wall_brightness=wall_brightness.astype(np.float32),
+            wall_texture_size=wall.width,
+            floor=floor,
             floor_origin=self.floor_origin,
             floor_texel=texel,
             floor_brightness=self.ambient + (1 - self.ambient) * 0.55,
@@ -92,11 +97,19 @@ class World:
             attenuation=self.attenuation,
             store=store,
         )
-        self.renderer.set_scene(self.scene)
+        self._scene_ready = False
+
+    def sprite_texture(self, name: str) -> tx.Texture:
+        """The texture of sprite `name`: `flag`, or `trophy`/`ball`/`bottle`/`lamp`/`weight` on its pedestal."""
+        if name == "flag":
+            return self.store.add(("sprite", name), tx.flag_sprite)
+        if name in ("trophy", *tx.WRONG_OBJECTS):
+            return self.store.add(("sprite", name), lambda: tx.on_pedestal(name))
+        raise ValueError(f"unknown object {name!r}; objects are flag, trophy, {', '.join(tx.WRONG_OBJECTS)}")
 
     def add_object(self, name: str, position: np.ndarray, radius: float, colour: tuple[int, int, int]) -> Entity:
         """Add a sprite entity: `flag`, or `trophy`/`ball`/`bottle`/`lamp`/`weight` on its pedestal."""
-        texture = self.sprite_textures[name]
+        texture = self.sprite_texture(name)
         # the objects stand on pedestals (textures.on_pedestal): 0.6 m wide, 1.3 m tall
         width = 0.5 if name == "flag" else 0.6
         height = 1.6 if name == "flag" else 1.3
@@ -126,27 +139,54 @@ class World:
     def _texel_window(self, region: tuple[float, float, float, float]) -> tuple[slice, slice]:
         x0, y0 = self.floor_origin
         t = self.config.room.texel
-        h, w = self.floor_rgb.shape[:2]
+        h, w = self.floor_shape
         c0, c1 = max(0, int((region[0] - x0) / t)), min(w, (math.ceil((region[2] - x0) / t)) + 1)
         r0, r1 = max(0, int((region[1] - y0) / t)), min(h, (math.ceil((region[3] - y0) / t)) + 1)
         return slice(r0, r1), slice(c0, c1)
 
-    def paint_floor(self, region: tuple[float, float, float, float], painter: Painter) -> None:
-        """Paint within `region` (x0, y0, x1, y1 in metres): `painter(xs, ys) -> (mask, rgb)` per texel centre."""
+    def paint_floor(
+        self, region: tuple[float, float, float, float], mask: Mask, colour: tuple[int, int, int] | None
+    ) -> None:
+        """Paint `colour` within `region` (x0, y0, x1, y1 in metres) where `mask(xs, ys)` is true of a floor
+        texel's centre; `colour=None` erases paint there instead."""
+        scene = self.scene
+        if scene.paint is None:
+            scene.paint = np.zeros(self.floor_shape, dtype=np.uint8)
+            scene.paint_offsets = np.full(256, scene.floor.offset, dtype=np.int32)
+            self._scene_ready = False
+        value = 0
+        if colour is not None:
+            colour = tuple(int(c) for c in colour)
+            value = self.paint_colours.get(colour, 0)
+            if not value:
+                if len(self.paint_colours) == 255:
+                    raise ValueError("a round can use at most 255 paint colours")
+                key = ("paint", colour)
+                texture = self.store.add(key, lambda: tx.paint_texture(tx.key_rng(key), np.array(colour, np.float32)))
+                value = self.paint_colours[colour] = len(self.paint_colours) + 1
+                scene.paint_offsets[value] = texture.offset
         rows, cols = self._texel_window(region)
         x0, y0 = self.floor_origin
         t = self.config.room.texel
         ys, xs = np.mgrid[rows, cols].astype(np.float64)
-        mask, rgb = painter(x0 + (xs + 0.5) * t, y0 + (ys + 0.5) * t)
-        window = self.floor_rgb[rows, cols]
-        window[mask] = np.broadcast_to(np.asarray(rgb, dtype=np.float32), (*mask.shape, 3))[mask].astype(np.uint8)
-        self.store.update(self.floor_texture, self.floor_rgb, rows, cols)
+        selected = mask(x0 + (xs + 0.5) * t, y0 + (ys + 0.5) * t)
+        scene.paint[rows, cols][selected] = value
 
-    def restore_floor(self, region: tuple[float, float, float, float]) -> None:
-        """Undo painting within `region`."""
-        rows, cols = self._texel_window(region)
-        self.floor_rgb[rows, cols] = self.floor_base[rows, cols]
-        self.store.update(self.floor_texture, self.floor_rgb, rows, cols)
+    def floor_rgb(self) -> np.ndarray:
+        """The floor of the room's bounding box as an (rows, cols, 3) RGB image, one pixel a texel (row 0 at y0)."""
+        h, w = self.floor_shape
+        tile = self.store.rgb(self.floor_key)
+        m = tile.shape[0] - 1
+        ys, xs = np.ogrid[0:h, 0:w]
+        ys, xs = ys & m, xs & m
+        image = tile[ys, xs]
+        paint = self.scene.paint
+        if paint is not None:
+            for colour, value in self.paint_colours.items():
+                where = paint == value
+                image[where] = self.store.rgb(("paint", colour))[np.broadcast_to(ys, (h, w))[where],
+                                                                 np.broadcast_to(xs, (h, w))[where]]  # fmt: skip
+        return image
 
     # --- acting and seeing ----------------------------------------------------------------------------
 
@@ -175,13 +215,19 @@ class World:
 
     def render(self) -> np.ndarray:
         """The agent's first-person frame, (H, W, 3) uint8."""
+        if not self._scene_ready or self.store.stale:
+            self.store.build()
+            self.renderer.set_scene(self.scene)
+            self._scene_ready = True
         x, y = self.position
         return self.renderer.render(float(x), float(y), self.heading, self.sprites)
 
     def visible(self, point: np.ndarray, half_width: float, on_floor: bool = False) -> bool:
         """Whether something of this half width at `point` shows in the current frame (walls occlude it).
 
-        Floor marks must also span at least one pixel row, which limits how far away a disk can be seen.
+        Floor marks must also span at least one pixel row of the frame: that limits how far away a disk can
+        be seen, and a mark wholly nearer than the camera's nearest visible floor (under the frame's bottom
+        edge) is not seen at all.
         """
         p = self.position
         v = np.asarray(point, dtype=np.float64) - p
@@ -192,32 +238,42 @@ class World:
         lateral = v[0] * s - v[1] * c
         if abs(lateral) - half_width > z * self.tan_half_fov:
             return False
-        if on_floor and z > half_width:
-            eye_f = self.renderer.eye * self.renderer.focal
-            if eye_f * (1 / (z - half_width) - 1 / (z + half_width)) < 1.0:
+        if on_floor:
+            renderer = self.renderer
+            eye_f = float(renderer.eye * renderer.focal)
+            bottom = renderer.height - renderer.horizon  # rows from the horizon to the frame's bottom edge
+            far_row = eye_f / (z + half_width)
+            near_row = bottom if z <= half_width else min(bottom, eye_f / (z - half_width))
+            if near_row - far_row < 1.0:
                 return False
         return not bool(segments_cross(p, point, self.room.walls).any())
 
     # --- top-down view --------------------------------------------------------------------------------
 
     def render_top(self, size: int = 256, trajectory: bool = True) -> np.ndarray:
-        """A top-down (size-ish × size-ish × 3) image: floor, walls, objects, the agent, its view and path."""
+        """A top-down (size, size, 3) image: floor, walls, objects, the agent, its view and path.
+
+        The room is scaled to fit and centred; the margin is padded (never cropped), so every round of every
+        task gives the same shape for a given `size` (video recorders and frame stacks rely on it).
+        """
         x0, y0, x1, y1 = self.room.bounds
         scale = (size - 8) / max(x1 - x0, y1 - y0)
-        w, h = (round((x1 - x0) * scale)) + 8, (round((y1 - y0) * scale)) + 8
+        fw, fh = max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale))
+        left, top = (size - fw) // 2, (size - fh) // 2
 
         def to_px(points: np.ndarray) -> np.ndarray:
             points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-            return np.stack([(points[:, 0] - x0) * scale + 4, h - 4 - (points[:, 1] - y0) * scale], axis=1)
+            return np.stack([(points[:, 0] - x0) * scale + left, top + fh - (points[:, 1] - y0) * scale], axis=1)
 
-        image = np.full((h, w, 3), 30, dtype=np.uint8)
-        floor = cv2.resize(self.floor_rgb, (w - 8, h - 8), interpolation=cv2.INTER_AREA)[::-1]
-        inside = np.zeros((h, w), dtype=np.uint8)
-        cv2.fillPoly(inside, [np.round(to_px(self.room.polygon)).astype(np.int32)], 1)
+        image = np.full((size, size, 3), 30, dtype=np.uint8)
+        floor = cv2.resize(self.floor_rgb(), (fw, fh), interpolation=cv2.INTER_AREA)[::-1]
+        inside = np.zeros((size, size), dtype=np.uint8)
+        polygon = np.round(to_px(self.room.polygon)).astype(np.int32)
+        cv2.fillPoly(inside, [polygon], 1)
         padded = np.zeros_like(image)
-        padded[4 : h - 4, 4 : w - 4] = floor
+        padded[top : top + fh, left : left + fw] = floor
         image[inside.astype(bool)] = padded[inside.astype(bool)]
-        cv2.polylines(image, [np.round(to_px(self.room.polygon)).astype(np.int32)], True, (230, 230, 230), 2)
+        cv2.polylines(image, [polygon], True, (230, 230, 230), 2)
         for entity in self.entities:
             centre = tuple(int(v) for v in np.round(to_px(entity.position)[0]))
             cv2.circle(image, centre, max(4, int(entity.radius * scale)), entity.colour, -1, cv2.LINE_AA)

@@ -29,7 +29,7 @@ def test_check_env_passes(env_id: str) -> None:
 
 
 def test_top_render_mode() -> None:
-    env = gym.make("simulator_server:ActiveNav/ReachFlag-v0", render_mode="top")
+    env = gym.make("simulator_server:ActiveNav/ReachFlag-v1", render_mode="top")
     env.reset(seed=0)
     top = env.render()
     assert top.ndim == 3 and top.shape[2] == 3 and max(top.shape[:2]) <= 256

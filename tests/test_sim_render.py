@@ -42,7 +42,7 @@ def test_a_wall_hides_what_is_behind_it() -> None:
     p = world.position
     direction = np.array([np.cos(world.heading), np.sin(world.heading)])
     behind = p + direction * (max(x1 - x0, y1 - y0) * 2)
-    texture = world.sprite_textures["flag"]
+    texture = world.sprite_texture("flag")
     hidden = Sprite(float(behind[0]), float(behind[1]), 5.0, 0.0, 2.5, texture)
     index, _ = world.renderer.index_image(float(p[0]), float(p[1]), world.heading, [hidden])
     levels = world.store.levels

@@ -1,4 +1,4 @@
-"""The four tasks, by name."""
+"""The tasks, by name. `register_task` adds one (the four built-in ones, or a user's own)."""
 
 from __future__ import annotations
 
@@ -8,6 +8,34 @@ from simulator_server.tasks.follow_line import FollowLine
 from simulator_server.tasks.reach_correct_object import ReachCorrectObject
 from simulator_server.tasks.reach_flag import ReachFlag
 
-TASKS: dict[str, type[Task]] = {t.name: t for t in (ReachFlag, FollowLine, ReachCorrectObject, EatDisks)}
+TASKS: dict[str, type[Task]] = {}
+"""Every registered task by its wire name; the server lists and serves exactly these."""
 
-__all__ = ["TASKS", "EatDisks", "FollowLine", "Outcome", "ReachCorrectObject", "ReachFlag", "Target", "Task"]
+
+def register_task(cls: type[Task]) -> str:
+    """List `cls` in `TASKS` and register its Gymnasium id `ActiveNav/{gym_name}-v{version}`; returns the id.
+
+    Registering the same class again is a no-op; another class under a taken name is an error.
+    """
+    if not cls.name or not cls.gym_name:
+        raise ValueError(f"{cls.__name__} needs the class attributes `name` and `gym_name`")
+    known = TASKS.get(cls.name)
+    if known is not None and known is not cls:
+        raise ValueError(f"task name {cls.name!r} is taken by {known.__module__}.{known.__qualname__}")
+    TASKS[cls.name] = cls
+    from simulator_server.env import register_env  # env imports this module: register lazily
+
+    return register_env(cls)
+
+
+__all__ = [
+    "TASKS",
+    "EatDisks",
+    "FollowLine",
+    "Outcome",
+    "ReachCorrectObject",
+    "ReachFlag",
+    "Target",
+    "Task",
+    "register_task",
+]

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -31,16 +32,43 @@ class Outcome:
 
 
 class Task:
-    """Base of the four tasks. Subclasses implement `generate`, `targets` and `evaluate`."""
+    """Base of every task. A subclass sets the class attributes below and implements `generate`, `targets` and
+    `evaluate`; `register_task` (in `simulator_server.tasks`) lists it and gives it a Gymnasium id.
 
-    name: ClassVar[str] = ""
+    Its own numbers go in a nested frozen dataclass `Params` (read as `self.params`; `WorldConfig.task.params`
+    overrides fields by task name), its time limit in `time_limit` (`WorldConfig.task.time_limits` overrides).
+    """
+
+    name: ClassVar[str] = ""  # the wire name, e.g. "reach_flag"
+    gym_name: ClassVar[str] = ""  # the Gymnasium id is ActiveNav/{gym_name}-v{version}, e.g. ReachFlag
+    version: ClassVar[int] = 1  # bumped whenever the task's frames or rules change (Gymnasium's convention)
+    time_limit: ClassVar[int] = 500  # frames; measured with `simulator-server time-limits`
     has_success: ClassVar[bool] = True  # False where the round is scored, not won (eat_disks)
     follows_path: ClassVar[bool] = False  # True where the teacher follows `path_waypoint()` (follow_line)
+
+    @dataclass(frozen=True)
+    class Params:
+        """The task's own numbers (none by default)."""
 
     def __init__(self, world: World) -> None:
         self.world = world
         self.config = world.config
+        self.params = self.resolve_params(world.config.task.params.get(self.name, {}))
         self.score = 0
+
+    @classmethod
+    def resolve_params(cls, overrides: dict[str, Any]) -> Any:
+        """`Params()` with `overrides` applied; an unknown name is a clear error."""
+        known = {f.name for f in dataclasses.fields(cls.Params)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ValueError(f"unknown {cls.name} parameters {unknown}; known: {sorted(known)}")
+        return dataclasses.replace(cls.Params(), **overrides)
+
+    @classmethod
+    def limit(cls, config: Any) -> int:
+        """The time limit in frames under `config` (a `WorldConfig`): its override, else the task's own."""
+        return int(config.task.time_limits.get(cls.name, cls.time_limit))
 
     def generate(self, rng: np.random.Generator) -> None:
         """Build the round: room, objects, floor paint, the agent's start."""

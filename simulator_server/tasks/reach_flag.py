@@ -1,16 +1,8 @@
-"""reach_flag: walk to the red flag.
-
-| | |
-|---|---|
-| room | rectangle or L, sides 6–20 m |
-| objects | one red flag on a pole, at least 1 m from the walls |
-| start | random free spot and heading, at least 2 m from the flag |
-| success | the agent's body within `reach` (0.25 m) of the flag: reward +1, terminated |
-| failure | none but the time limit (truncated) |
-| teacher target | the flag |
-"""
+"""reach_flag: walk to the red flag."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -19,15 +11,37 @@ from simulator_server.tasks.base import Outcome, Target, Task
 
 
 class ReachFlag(Task):
-    """Reach the red flag."""
+    """Reach the red flag.
+
+    | | |
+    |---|---|
+    | room | rectangle or L, sides 6–20 m |
+    | objects | one red flag on a pole (0.5 m × 1.6 m), at least 1 m from the walls |
+    | start | random free spot and heading, at least 2 m from the flag |
+    | success | the agent's body within `reach` (0.25 m) of the flag: reward +1, terminated |
+    | failure | none but the time limit (truncated) |
+    | teacher | heads for the flag once seen (memory) or while seen (visual); turns left to search |
+    | time limit | 450 frames (the teacher's longest of 1,000 rounds, rounded up) |
+
+    Version history: v1, the world's second version (camera at 0.4 m looking 6° down, cached textures);
+    v0, the first (camera at 1.25 m).
+    """
 
     name = "reach_flag"
+    gym_name = "ReachFlag"
+    time_limit = 450
+
+    @dataclass(frozen=True)
+    class Params:
+        """Placement."""
+
+        flag_margin: float = 1.0  # from the walls
 
     def generate(self, rng: np.random.Generator) -> None:
         """A room, a flag, the agent somewhere else."""
         room = make_room(rng, self.config.room)
         self.world.build(rng, room)
-        flag = room.sample_point(rng, margin=1.0)
+        flag = room.sample_point(rng, margin=self.params.flag_margin)
         start = room.sample_point(
             rng, margin=self.config.agent.radius + 0.3, avoid=[(flag, self.config.task.min_target_distance)]
         )
