@@ -36,6 +36,7 @@ class SimLink:
         self.has_success = {t["name"]: t["has_success"] for t in listing["tasks"]}
         self.frame_shape = tuple(listing["frame"]["shape"])
         self.world: dict[str, Any] = listing.get("world", {"version": 1})
+        self.teacher_modes: list[str] = listing["teacher_modes"]
 
     def time_limit(self, task: str) -> int:
         """The simulator's time limit for `task`; a clear error if it serves no such task."""

@@ -1,8 +1,12 @@
 """`RemoteEnv`: a simulator session over TCP as a Gymnasium environment, for any Gymnasium tool.
 
-Same spaces as the in-process environment: `Box(0, 255, (90, 120, 3), uint8)` and `Discrete(4)` over
-the server's action names. `reset(seed=s)` sends seed s; without a seed, one is drawn from the
-environment's own seeded generator, so a seeded first reset makes the whole run reproducible.
+It behaves exactly like the in-process `NavigationEnv` of the simulator (a test runs one seeded script
+against both and compares every return value): the same spaces (`Box(0, 255, (90, 120, 3), uint8)`,
+`Discrete(4)` over the server's action names), integer `teacher_action` in info and a `teacher_action()`
+method, `is_success` in the final info, the same constructor arguments (`teacher`, `label`) and reset
+options (`teacher`, `label`, `time_limit`), and the same exceptions (`ValueError`, `EpisodeOver`).
+`reset(seed=s)` sends seed s; without a seed, one is drawn from the environment's own seeded generator,
+so a seeded first reset makes the whole run reproducible.
 """
 
 from __future__ import annotations
@@ -13,6 +17,10 @@ import gymnasium as gym
 import numpy as np
 
 from agent_client.links import SimLink
+from protocol import ErrorCode, ProtocolError
+from protocol.errors import EpisodeOver
+
+RESET_OPTIONS = ("teacher", "time_limit", "label")
 
 
 class RemoteEnv(gym.Env[np.ndarray, np.int64]):
@@ -20,31 +28,76 @@ class RemoteEnv(gym.Env[np.ndarray, np.int64]):
 
     metadata = {"render_modes": ["rgb_array", "top"], "render_fps": 30}  # noqa: RUF012 - gymnasium's API
 
-    def __init__(self, address: str, task: str = "reach_flag", *, teacher: str = "memory",
+    def __init__(self, address: str, task: str = "reach_flag", *, teacher: str = "memory", label: bool = False,
                  render_mode: str | None = None) -> None:  # fmt: skip
         self.link = SimLink(address, name="remote-env")
         if task not in self.link.time_limits:
-            raise ValueError(f"unknown task {task!r}; the server has {sorted(self.link.time_limits)}")
+            raise ValueError(f"unknown task {task!r}; tasks are {sorted(self.link.time_limits)}")
+        self._check_teacher(teacher)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']}")
         self.task = task
         self.teacher_mode = teacher
+        self.label_default = bool(label)
         self.render_mode = render_mode
         self.observation_space = gym.spaces.Box(0, 255, self.link.frame_shape, np.uint8)
         self.action_space = gym.spaces.Discrete(len(self.link.actions))
         self.frame = np.zeros(self.link.frame_shape, dtype=np.uint8)
+        self.over = True
+
+    def _check_teacher(self, mode: str) -> None:
+        if mode not in self.link.teacher_modes:
+            raise ValueError(f"teacher mode {mode!r} is not one of {tuple(self.link.teacher_modes)}")
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         """Start a round on the server."""
         super().reset(seed=seed)
+        options = dict(options or {})
+        teacher = options.pop("teacher", self.teacher_mode)
+        self._check_teacher(teacher)
+        time_limit = options.pop("time_limit", None)
+        if time_limit is not None and int(time_limit) < 1:
+            raise ValueError("time_limit must be at least 1 frame")
+        label = bool(options.pop("label", self.label_default))
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; known: {', '.join(RESET_OPTIONS)}")
         round_seed = seed if seed is not None else int(self.np_random.integers(2**63 - 1))
-        frame, info = self.link.reset(self.task, round_seed, teacher=self.teacher_mode, **(options or {}))
+        frame, info = self.link.reset(self.task, round_seed, teacher=teacher, label=label,
+                                      time_limit=None if time_limit is None else int(time_limit))  # fmt: skip
         self.frame = frame.copy()
-        return self.frame, info
+        self.over = False
+        return self.frame, self._info(info)
 
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict]:
         """One action."""
-        frame, reward, terminated, truncated, info = self.link.step(self.link.actions[int(action)])
+        action = int(action)
+        if not 0 <= action < len(self.link.actions):
+            raise ValueError(
+                f"action {action} is not in 0..{len(self.link.actions) - 1} ({', '.join(self.link.actions)})"
+            )
+        try:
+            frame, reward, terminated, truncated, info = self.link.step(self.link.actions[action])
+        except ProtocolError as exc:
+            raise _local(exc) from None
         self.frame = frame.copy()
-        return self.frame, float(reward), terminated, truncated, info
+        self.over = bool(terminated or truncated)
+        return self.frame, float(reward), terminated, truncated, self._info(info)
+
+    def teacher_action(self) -> int:
+        """The teacher's action id for the current state (one round trip)."""
+        try:
+            return self.link.actions.index(self.link.teacher())
+        except ProtocolError as exc:
+            raise _local(exc) from None
+
+    def expert_action(self) -> int:
+        """`teacher_action()`, or 0 once the round is over (see the in-process environment's)."""
+        return 0 if self.over else self.teacher_action()
+
+    def _info(self, info: dict[str, Any]) -> dict[str, Any]:
+        if "teacher_action" in info:
+            info["teacher_action"] = self.link.actions.index(info["teacher_action"])
+        return info
 
     def render(self) -> np.ndarray | None:
         """The frame, or the top-down view."""
@@ -57,3 +110,10 @@ class RemoteEnv(gym.Env[np.ndarray, np.int64]):
     def close(self) -> None:
         """Close the session."""
         self.link.close()
+
+
+def _local(exc: ProtocolError) -> Exception:
+    """The exception the in-process environment raises for the same mistake."""
+    if exc.code in (ErrorCode.EPISODE_OVER, ErrorCode.NOT_READY):
+        return EpisodeOver("the round is over (or was never started); call reset()")
+    return exc

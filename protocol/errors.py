@@ -60,3 +60,10 @@ class ProtocolError(Exception):
 def bad_argument(message: str) -> ProtocolError:
     """Shorthand for the most common handler error."""
     return ProtocolError(ErrorCode.BAD_ARGUMENT, message)
+
+
+class EpisodeOver(RuntimeError):
+    """A round that is over (or was never started) was asked to step or for its teacher's action; reset.
+
+    Raised alike by the in-process environment and by `RemoteEnv` (from the wire code `episode_over`).
+    """

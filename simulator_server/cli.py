@@ -53,6 +53,14 @@ def build_parser() -> argparse.ArgumentParser:
     limits.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     limits.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
 
+    vis = sub.add_parser("visibility", help="fraction of teacher frames in which the task's floor marks show")
+    vis.add_argument("--rounds", type=int, default=1000)
+    vis.add_argument("--first-seed", type=int, default=0)
+    vis.add_argument("--tasks", default="follow_line,eat_disks", help="tasks with floor marks")
+    vis.add_argument("--modes", default="memory")
+    vis.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    vis.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+
     frames = sub.add_parser("frames", help="save example first-person and top-down frames of every task as PNG")
     frames.add_argument("--out", default="docs", help="directory (default docs/)")
     frames.add_argument("--seed", type=int, default=7)
@@ -154,6 +162,25 @@ def _time_limits(args: argparse.Namespace) -> int:
     return 0
 
 
+def _visibility(args: argparse.Namespace) -> int:
+    from simulator_server.timelimits import measure_visibility
+
+    results = []
+    for task in args.tasks.split(","):
+        if task not in TASKS:
+            raise SystemExit(f"unknown task {task!r}; tasks are {sorted(TASKS)}")
+        for mode in args.modes.split(","):
+            r = measure_visibility(task, mode, args.rounds, args.first_seed, args.workers)
+            results.append(r)
+            print(f"{task:22s} {mode:7s} marks in view in {r['fraction'] * 100:6.2f}% of {r['frames']} teacher frames"
+                  f"  (worst round: seed {r['worst_round']['seed']}, {r['worst_round']['fraction'] * 100:.1f}%)",
+                  flush=True)  # fmt: skip
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     parser = build_parser()
@@ -166,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
         return bench_main(args)
     if args.command == "time-limits":
         return _time_limits(args)
+    if args.command == "visibility":
+        return _visibility(args)
     if args.command == "frames":
         return _frames(args)
     parser.print_help()

@@ -28,14 +28,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from protocol.errors import EpisodeOver
 from simulator_server.config import ACTIONS, WORLD_VERSION, WorldConfig
 from simulator_server.tasks import TASKS, Task
 from simulator_server.teacher import TEACHER_MODES, Teacher
 from simulator_server.world import World
 
 
-class EpisodeOver(RuntimeError):
-    """`step` was called after the round ended; call `reset`."""
 
 
 class NavigationEnv(gym.Env[np.ndarray, np.int64]):
@@ -136,10 +135,15 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         return self.frame, reward, terminated, truncated, self._info(events)
 
     def teacher_action(self) -> int:
-        """The teacher's action for the current state."""
-        if self.teacher is None:
-            raise EpisodeOver("no round; call reset()")
+        """The teacher's action for the current state; raises `EpisodeOver` once the round is over."""
+        if self.teacher is None or self.over:
+            raise EpisodeOver("the round is over (or was never started); call reset()")
         return self.teacher.action()
+
+    def expert_action(self) -> int:
+        """`teacher_action()`, or 0 once the round is over: what a policy of an auto-resetting vector env
+        answers for a sub-environment whose next step is a reset (that step ignores the action)."""
+        return 0 if self.over else self.teacher_action()
 
     def render(self) -> np.ndarray | None:
         """The frame (`rgb_array`) or the top-down view (`top`)."""

@@ -213,12 +213,17 @@ class World:
             raise ValueError(f"unknown action id {action}")
         return collided
 
-    def render(self) -> np.ndarray:
-        """The agent's first-person frame, (H, W, 3) uint8."""
+    def prepare(self) -> None:
+        """Build the round's texture store and hand the scene to the renderer, if textures or paint were added
+        since. `render()` calls it; call it before using `renderer` directly."""
         if not self._scene_ready or self.store.stale:
             self.store.build()
             self.renderer.set_scene(self.scene)
             self._scene_ready = True
+
+    def render(self) -> np.ndarray:
+        """The agent's first-person frame, (H, W, 3) uint8."""
+        self.prepare()
         x, y = self.position
         return self.renderer.render(float(x), float(y), self.heading, self.sprites)
 

@@ -6,9 +6,11 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 from agent_client.remote_env import RemoteEnv
+from protocol.errors import EpisodeOver
 from protocol.thread import ServerThread
 from simulator_server.env import NavigationEnv
 from simulator_server.server import SimulatorServer
@@ -30,3 +32,52 @@ def test_check_env_passes_and_frames_match_in_process() -> None:
         for a in [0, 2, 2, 0, 3, 1]:
             np.testing.assert_array_equal(env.step(a)[0], local.step(a)[0])
         env.close()
+
+
+def run_script(env: gym.Env) -> list:
+    """A seeded script of everything a user does with an env; every return value, in order."""
+    out: list = []
+    out.append(env.reset(seed=8, options={"teacher": "visual", "label": True}))
+    rng = np.random.default_rng(8)
+    for i in range(60):
+        action = env.unwrapped.teacher_action() if i % 3 else int(rng.integers(4))
+        out.append(env.step(action))
+    out.append(env.reset(seed=9, options={"time_limit": 3}))
+    for _ in range(3):
+        out.append(env.step(2))
+    with pytest.raises(EpisodeOver):
+        env.step(0)
+    with pytest.raises(EpisodeOver):
+        env.unwrapped.teacher_action()
+    for options in ({"colour": "blue"}, {"teacher": "psychic"}, {"time_limit": 0}):
+        with pytest.raises(ValueError) as caught:
+            env.reset(seed=1, options=options)
+        out.append(str(caught.value))
+    return out
+
+
+def assert_same(a: object, b: object) -> None:
+    if isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b)
+    elif isinstance(a, (tuple, list)):
+        assert type(a) is type(b) and len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            assert_same(x, y)
+    elif isinstance(a, dict):
+        assert sorted(a) == sorted(b)
+        for k in a:
+            assert_same(a[k], b[k])
+    else:
+        assert type(a) is type(b) and a == b, (a, b)
+
+
+def test_remote_env_returns_exactly_what_the_local_env_returns() -> None:
+    with ServerThread(SimulatorServer()) as (host, port):
+        remote = RemoteEnv(f"{host}:{port}", "reach_flag", label=True)
+        local = NavigationEnv("reach_flag", label=True)
+        try:
+            assert_same(run_script(remote), run_script(local))
+            assert remote.observation_space == local.observation_space
+            assert remote.action_space == local.action_space
+        finally:
+            remote.close()

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -159,3 +161,132 @@ def test_bad_reset_options_and_actions_are_clear_errors() -> None:
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"not in 0\.\.3"):
         env.step(7)
+
+
+# --- an environment libraries can use unchanged ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("task", ["reach_flag", "eat_disks", "reach_correct_object"])
+def test_the_teacher_is_a_pure_query(task: str) -> None:
+    def labels(calls: int) -> list[int]:
+        env = NavigationEnv(task, teacher="visual")
+        env.reset(seed=6)
+        out = []
+        for _ in range(150):
+            answers = {env.teacher_action() for _ in range(calls)}
+            assert len(answers) == 1
+            out.append(answers.pop())
+            _, _, terminated, truncated, _ = env.step(out[-1])
+            if terminated or truncated:
+                break
+        return out
+
+    assert labels(1) == labels(4)
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_every_observation_of_a_vector_env_comes_with_its_label(mode: str) -> None:
+    envs = gym.make_vec("simulator_server:ActiveNav/FollowLine-v1", num_envs=2, vectorization_mode=mode,
+                        label=True, teacher="visual")  # fmt: skip
+    try:
+        _, infos = envs.reset(seed=[3, 4])
+        assert infos["_teacher_action"].all()
+        rng = np.random.default_rng(0)
+        ended = 0
+        for _ in range(200):  # forward and left turns leave the band quickly: many auto-resets
+            _, _, terminated, truncated, infos = envs.step(rng.choice(4, 2, p=[0.6, 0.0, 0.4, 0.0]))
+            done = terminated | truncated
+            ended += int(done.sum())
+            labelled = infos.get("_teacher_action", np.zeros(2, dtype=bool))
+            np.testing.assert_array_equal(labelled, ~done)  # a terminal observation needs none
+        assert ended >= 2
+    finally:
+        envs.close()
+
+
+def test_the_final_step_says_is_success_where_the_task_has_success() -> None:
+    env = gym.make("simulator_server:ActiveNav/ReachFlag-v1", label=True)
+    _, info = env.reset(seed=2)
+    assert "is_success" not in info
+    while True:
+        _, _, terminated, truncated, info = env.step(info["teacher_action"])
+        if terminated or truncated:
+            break
+        assert "is_success" not in info
+    assert info["is_success"] is True and terminated
+    env.reset(seed=2, options={"time_limit": 2})
+    env.step(TURN_LEFT)
+    *_, truncated, info = env.step(TURN_LEFT)
+    assert truncated and info["is_success"] is False
+    disks = NavigationEnv("eat_disks")
+    disks.reset(seed=0, options={"time_limit": 1})
+    *_, info = disks.step(TURN_LEFT)
+    assert "is_success" not in info
+
+
+def test_the_task_rules_are_the_env_docstring() -> None:
+    env = gym.make("simulator_server:ActiveNav/ReachCorrectObject-v1")
+    doc = type(env.unwrapped).__doc__
+    assert "Reach the trophy" in doc and "Version history" in doc and "Discrete(4)" in doc
+
+
+def test_the_top_down_view_has_one_shape_for_every_round() -> None:
+    shapes = set()
+    for task in TASKS:
+        env = NavigationEnv(task, render_mode="top")
+        for seed in range(4):
+            env.reset(seed=seed)
+            shapes.add(env.render().shape)
+            shapes.add(env.render_top(200).shape[:2] + (0,))
+    assert shapes == {(256, 256, 3), (200, 200, 0)}
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    return rgb.astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+
+
+def test_black_disks_stand_out_from_every_floor_palette() -> None:
+    from simulator_server import textures as tx
+    from simulator_server.tasks import EatDisks
+
+    disk = luminance(np.array(EatDisks.Params().disk_colour))
+    darkest = []
+    for colour in tx.FLOOR_COLOURS:
+        for style in range(tx.FLOOR_STYLES):
+            for variant in range(tx.VARIANTS):
+                tile = tx.floor_texture(tx.key_rng(("floor", 0, style, variant)), colour, style, (64, 64), 8)
+                darkest.append(luminance(tile).min())
+    # the darkest floor texel is several times the disk's luminance, on every palette and style
+    assert min(darkest) / disk > 5.0
+
+
+GOLDEN = json.loads((Path(__file__).parent / "golden_frames.json").read_text())
+
+
+def golden_hashes(task: str, seed: int) -> list[str]:
+    """SHA-256 of the first frame and of the frame after 40 teacher steps (at most)."""
+    env = NavigationEnv(task)
+    frame, _ = env.reset(seed=seed)
+    out = [hashlib.sha256(frame.tobytes()).hexdigest()[:16]]
+    for _ in range(40):
+        frame, _, terminated, truncated, _ = env.step(env.teacher_action())
+        if terminated or truncated:
+            break
+    out.append(hashlib.sha256(frame.tobytes()).hexdigest()[:16])
+    return out
+
+
+@pytest.mark.parametrize("key", sorted(GOLDEN["frames"]))
+def test_frames_match_the_committed_golden_hashes(key: str) -> None:
+    """Any change to any pixel of the world shows here: then bump WORLD_VERSION and task versions, and
+    regenerate with `python -m tests.test_sim_env` (and retrain what was trained on the old frames)."""
+    task, seed = key.rsplit(":", 1)
+    assert GOLDEN["world_version"] == simulator_server.WORLD_VERSION
+    assert golden_hashes(task, int(seed)) == GOLDEN["frames"][key]
+
+
+if __name__ == "__main__":
+    frames = {f"{task}:{seed}": golden_hashes(task, seed) for task in sorted(TASKS) for seed in (0, 1, 2)}
+    path = Path(__file__).parent / "golden_frames.json"
+    path.write_text(json.dumps({"world_version": simulator_server.WORLD_VERSION, "frames": frames}, indent=1) + "\n")
+    print(f"wrote {len(frames)} golden entries to {path}")
