@@ -35,8 +35,6 @@ from simulator_server.teacher import TEACHER_MODES, Teacher
 from simulator_server.world import World
 
 
-
-
 class NavigationEnv(gym.Env[np.ndarray, np.int64]):
     """A first-person navigation task (see the module docstring for the spec)."""
 

@@ -24,9 +24,7 @@ class TeacherPolicy:
             raise TypeError(f"{type(venv).__name__} is neither a Stable-Baselines3 VecEnv nor a Gymnasium VectorEnv")
         self.venv = venv
 
-    def __call__(
-        self, observations: Any, states: Any = None, episode_starts: Any = None
-    ) -> tuple[np.ndarray, None]:
+    def __call__(self, observations: Any, states: Any = None, episode_starts: Any = None) -> tuple[np.ndarray, None]:
         """The teacher's action ids for the current state of each sub-environment (observations unused)."""
         if hasattr(self.venv, "env_method"):
             actions = self.venv.env_method("expert_action")

@@ -194,3 +194,15 @@ def test_a_dropped_simulator_session_is_reconnected_and_the_round_retried(tmp_pa
         sim_thread.stop()
     assert dropped.is_set() and summary["rounds"] == 4
     assert sorted(r.round for r in load_records(str(tmp_path / "r.jsonl"))) == [0, 1, 2, 3]
+
+
+def test_a_model_of_another_world_is_refused_with_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from prediction_server.modelfile import ModelSpec, save_model
+
+    spec = ModelSpec("small_cnn", world={"version": 1})  # as every model trained before worlds were recorded
+    path = tmp_path / "old.safetensors"
+    save_model(path, spec.build(), spec)
+    code = agent_main(["evaluate", "--task", "reach_flag", "--rounds", "2", "--model", str(path)])
+    err = capsys.readouterr().err
+    assert code == 1 and "trained on world {'version': 1}" in err and "retrain" in err
+    assert len(err.strip().splitlines()) == 1

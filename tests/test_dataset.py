@@ -79,3 +79,13 @@ def test_bad_samples_are_refused(tmp_path: Path) -> None:
         writer.add(np.zeros((4, 5, 3), np.uint8), 9, task="t", source="demo", seed=0, episode=0, step=0)
     with pytest.raises(ValueError, match="source"):
         writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="dream", seed=0, episode=0, step=0)
+
+
+def test_a_data_set_records_its_world_and_refuses_another_on_resume(tmp_path: Path) -> None:
+    world = {"version": 2, "camera": {"eye_height": 0.4}}
+    with DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), world=world) as writer:
+        writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="demo", seed=0, episode=0, step=0)
+    assert read_manifest(tmp_path)["world"] == world
+    DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True, world=world).close()
+    with pytest.raises(DatasetError, match="holds frames of world"):
+        DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True, world={"version": 3})

@@ -41,7 +41,9 @@ class ReachCentre(Task):
         self.world.build(rng, room)
         x0, y0, x1, y1 = room.bounds
         w = self.params.where
-        self.flag = self.world.add_object("flag", np.array([x0 + w * (x1 - x0), y0 + w * (y1 - y0)]), 0.05, (220, 30, 30))
+        self.flag = self.world.add_object(
+            "flag", np.array([x0 + w * (x1 - x0), y0 + w * (y1 - y0)]), 0.05, (220, 30, 30)
+        )
         start = room.sample_point(rng, margin=0.6, avoid=[(self.flag.position, 2.0)])
         self.world.place_agent(start, rng.uniform(0, 2 * np.pi))
 
@@ -84,9 +86,11 @@ def test_task_params_are_overridable_and_unknown_ones_are_an_error(registered: s
     from simulator_server.config import WorldConfig, replace_nested
     from simulator_server.env import NavigationEnv
 
-    env = NavigationEnv("reach_centre", config=replace_nested(WorldConfig(), task={"params": {"reach_centre": {"where": 0.25}}}))
+    env = NavigationEnv(
+        "reach_centre", config=replace_nested(WorldConfig(), task={"params": {"reach_centre": {"where": 0.25}}})
+    )
     env.reset(seed=0)
-    x0, y0, x1, y1 = env.world.room.bounds
+    x0, _, x1, _ = env.world.room.bounds
     assert env.task.flag.position[0] == pytest.approx(x0 + 0.25 * (x1 - x0))
     bad = replace_nested(WorldConfig(), task={"params": {"reach_centre": {"colour": 1}}})
     with pytest.raises(ValueError, match=r"unknown reach_centre parameters \['colour'\]"):

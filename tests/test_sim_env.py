@@ -237,7 +237,7 @@ def test_the_top_down_view_has_one_shape_for_every_round() -> None:
         for seed in range(4):
             env.reset(seed=seed)
             shapes.add(env.render().shape)
-            shapes.add(env.render_top(200).shape[:2] + (0,))
+            shapes.add((*env.render_top(200).shape[:2], 0))
     assert shapes == {(256, 256, 3), (200, 200, 0)}
 
 
@@ -290,3 +290,23 @@ if __name__ == "__main__":
     path = Path(__file__).parent / "golden_frames.json"
     path.write_text(json.dumps({"world_version": simulator_server.WORLD_VERSION, "frames": frames}, indent=1) + "\n")
     print(f"wrote {len(frames)} golden entries to {path}")
+
+
+def test_the_teacher_policy_answers_for_every_sub_environment() -> None:
+    from simulator_server.expert import TeacherPolicy
+
+    envs = gym.make_vec("simulator_server:ActiveNav/ReachFlag-v1", num_envs=3, vectorization_mode="sync", label=True)
+    policy = TeacherPolicy(envs)
+    obs, infos = envs.reset(seed=[0, 1, 2])
+    for _ in range(200):
+        actions, state = policy(obs)
+        assert state is None
+        np.testing.assert_array_equal(
+            actions[infos["_teacher_action"]], infos["teacher_action"][infos["_teacher_action"]]
+        )
+        obs, _, terminated, truncated, infos = envs.step(actions)
+        if (terminated | truncated).any():
+            policy(obs)  # a sub-environment whose next step is an auto-reset answers too
+    envs.close()
+    with pytest.raises(TypeError, match="neither"):
+        TeacherPolicy(object())

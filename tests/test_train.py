@@ -14,15 +14,16 @@ import torch
 
 from prediction_server.modelfile import load_model
 from prediction_server.train import TrainConfig, train
-from protocol.dataset import DatasetWriter
+from protocol.dataset import DatasetError, DatasetWriter
 
 ACTIONS = ("forward", "backward", "turn_left", "turn_right")
 
 
-def toy_dataset(directory: Path, episodes: int, seed: int) -> None:
+def toy_dataset(directory: Path, episodes: int, seed: int, world: dict | None = None) -> None:
     """Separable frames: the bright region says the action (left half, right half, or a centre stripe)."""
     rng = np.random.default_rng(seed)
-    with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64) as writer:
+    with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64,
+                       world=world) as writer:  # fmt: skip
         for episode in range(episodes):
             for step in range(12):
                 action = int(rng.choice([0, 2, 3]))
@@ -92,3 +93,24 @@ def test_a_killed_training_leaves_no_half_written_model(toy: tuple[Path, Path], 
     proc.wait(timeout=10)
     _, spec, _ = load_model(out)  # whatever epoch it reached, the file is whole
     assert spec.training["epochs"] >= 1
+
+
+WORLD_2 = {"version": 2, "camera": {"eye_height": 0.4}}
+
+
+def test_training_refuses_to_mix_worlds_and_records_the_world(toy: tuple[Path, Path], tmp_path: Path) -> None:
+    toy_dataset(tmp_path / "v2", 4, seed=5, world=WORLD_2)
+    mixed = TrainConfig(data=[str(toy[0]), str(tmp_path / "v2")], network="small_cnn", out=str(tmp_path / "m"),
+                        epochs=1, quiet=True)  # fmt: skip
+    with pytest.raises(DatasetError, match="different worlds"):
+        train(mixed)
+    with pytest.raises(DatasetError, match="different worlds"):  # the test set too
+        train(TrainConfig(data=[str(tmp_path / "v2")], test=[str(toy[1])], network="small_cnn",
+                          out=str(tmp_path / "m"), epochs=1, quiet=True))  # fmt: skip
+    out = tmp_path / "v2.safetensors"
+    train(TrainConfig(data=[str(tmp_path / "v2")], network="small_cnn", out=str(out), epochs=1, quiet=True))
+    assert load_model(out)[1].world == WORLD_2
+    # fine-tuning a model of one world on data of another is refused
+    with pytest.raises(DatasetError, match="was trained on world"):
+        train(TrainConfig(data=[str(toy[0])], init=str(out), out=str(tmp_path / "x"), epochs=1, quiet=True))
+    assert not (tmp_path / "m").exists() and not (tmp_path / "x").exists()
