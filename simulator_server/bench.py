@@ -1,7 +1,9 @@
 """`simulator-server bench`: env steps per second in-process and over TCP, and render time alone.
 
-In-process: a seeded random policy steps the environment (physics + render + task logic + the frame);
-the time spent in resets is taken out. Over TCP: the same random policy through `simulator-server serve`, with 1 and 4
+In-process: a seeded random policy steps the environment (physics + render + task logic + the frame),
+measured twice: with the time spent in resets taken out, and with resets counted (what an RL user who
+resets at every episode end sees: the headline). Reset time is the median over 100 seeds after 20 warm-up
+resets (textures are cached per process, so a long run's resets look like these). Over TCP: the same random policy through `simulator-server serve`, with 1 and 4
 client processes, and with `--workers 2`. Figures are medians of 0.25 s windows.
 """
 
@@ -24,10 +26,11 @@ from simulator_server.env import NavigationEnv
 POLICY = np.array([0.55, 0.05, 0.2, 0.2])  # mostly forward, so the agent travels and meets walls
 
 
-def _windows(step: Any, seconds: float, window: float = 0.25) -> tuple[float, int]:
+def _windows(step: Any, seconds: float, window: float = 0.25, count_resets: bool = False) -> tuple[float, int]:
     """Median steps/s over windows of `window` seconds, and the total steps.
 
-    `step()` returns `(steps, seconds spent on resets)`; reset time is taken out of each window.
+    `step()` returns `(steps, seconds spent on resets)`; reset time is taken out of each window unless
+    `count_resets`.
     """
     rates, total = [], 0
     end = time.perf_counter() + seconds
@@ -37,7 +40,7 @@ def _windows(step: Any, seconds: float, window: float = 0.25) -> tuple[float, in
             k, r = step()
             n += k
             excluded += r
-        rates.append(n / (time.perf_counter() - t0 - excluded))
+        rates.append(n / (time.perf_counter() - t0 - (0.0 if count_resets else excluded)))
         total += n
     return statistics.median(rates), total
 
@@ -63,11 +66,16 @@ def in_process(task: str, seconds: float, config: WorldConfig) -> dict[str, floa
                 break
         return done, reset_time
 
-    t0 = time.perf_counter()
     for s in range(20):
         env.reset(seed=1000 + s)
-    reset_s = (time.perf_counter() - t0) / 20
+    resets = []
+    for s in range(100):
+        t0 = time.perf_counter()
+        env.reset(seed=2000 + s)
+        resets.append(time.perf_counter() - t0)
+    env.reset(seed=0)
     rate, _ = _windows(step, seconds)
+    rate_with_resets, _ = _windows(step, seconds, count_resets=True)
     env.reset(seed=0)
     world = env.world
     samples = []
@@ -76,7 +84,12 @@ def in_process(task: str, seconds: float, config: WorldConfig) -> dict[str, floa
         for _ in range(200):
             world.render()
         samples.append((time.perf_counter() - t0) / 200)
-    return {"steps_per_s": rate, "render_us": statistics.median(samples) * 1e6, "reset_ms": reset_s * 1e3}
+    return {
+        "steps_per_s": rate,
+        "steps_per_s_with_resets": rate_with_resets,
+        "render_us": statistics.median(samples) * 1e6,
+        "reset_ms": statistics.median(resets) * 1e3,
+    }
 
 
 def _tcp_client(args: tuple[int, str, float, int]) -> float:
@@ -125,19 +138,25 @@ def main(args: argparse.Namespace) -> int:
     big = replace_nested(base, camera={"width": 160, "height": 120})
     for task in args.tasks.split(","):
         row = in_process(task, args.seconds, base)
-        row["steps_per_s_160x120"] = in_process(task, args.seconds, big)["steps_per_s"]
-        row["tcp_1_client"] = over_tcp(task, args.seconds, 1, 1)
-        row["tcp_4_clients"] = over_tcp(task, args.seconds, 4, 1)
-        row["tcp_4_clients_2_workers"] = over_tcp(task, args.seconds, 4, 2)
-        row["tcp_1_vs_in_process"] = row["tcp_1_client"] / row["steps_per_s"]
-        results["tasks"][task] = row
-        print(
-            f"{task:22s} in-process {row['steps_per_s']:7.0f} steps/s (160x120: {row['steps_per_s_160x120']:6.0f})"
-            f"  render {row['render_us']:5.0f} us  reset {row['reset_ms']:5.1f} ms"
-            f" | TCP 1 client {row['tcp_1_client']:6.0f} ({row['tcp_1_vs_in_process'] * 100:3.0f}%)"
-            f"  4 clients {row['tcp_4_clients']:6.0f}  4 clients/2 workers {row['tcp_4_clients_2_workers']:6.0f}",
-            flush=True,
+        large = in_process(task, args.seconds, big)
+        row["steps_per_s_160x120"] = large["steps_per_s"]
+        row["steps_per_s_with_resets_160x120"] = large["steps_per_s_with_resets"]
+        line = (
+            f"{task:22s} 120x90: {row['steps_per_s_with_resets']:6.0f} steps/s with resets,"
+            f" {row['steps_per_s']:6.0f} without | 160x120: {row['steps_per_s_with_resets_160x120']:6.0f},"
+            f" {row['steps_per_s_160x120']:6.0f} | render {row['render_us']:4.0f} us  reset {row['reset_ms']:5.2f} ms"
         )
+        if not args.no_tcp:
+            row["tcp_1_client"] = over_tcp(task, args.seconds, 1, 1)
+            row["tcp_4_clients"] = over_tcp(task, args.seconds, 4, 1)
+            row["tcp_4_clients_2_workers"] = over_tcp(task, args.seconds, 4, 2)
+            row["tcp_1_vs_in_process"] = row["tcp_1_client"] / row["steps_per_s"]
+            line += (
+                f" | TCP 1 client {row['tcp_1_client']:6.0f} ({row['tcp_1_vs_in_process'] * 100:3.0f}%)"
+                f"  4 clients {row['tcp_4_clients']:6.0f}  4 clients/2 workers {row['tcp_4_clients_2_workers']:6.0f}"
+            )
+        results["tasks"][task] = row
+        print(line, flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=1)

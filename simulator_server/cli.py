@@ -43,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
     bench.add_argument("--tasks", default=",".join(TASKS), help="comma-separated tasks")
     bench.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    bench.add_argument("--no-tcp", action="store_true", help="in-process figures only")
 
     limits = sub.add_parser("time-limits", help="run the teacher on seeded rounds; print success and longest round")
     limits.add_argument("--rounds", type=int, default=1000)

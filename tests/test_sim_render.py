@@ -157,3 +157,21 @@ def test_a_floor_mark_under_the_frame_is_not_seen() -> None:
     assert not world.visible(world.position + np.array([near - 0.3, 0.0]), 0.2, on_floor=True)
     assert world.visible(world.position + np.array([near + 0.3, 0.0]), 0.2, on_floor=True)
     assert world.visible(ahead, 0.3, on_floor=False)  # an upright object at the same spot is seen
+
+
+@pytest.mark.parametrize("camera", [{}, {"eye_height": 1.25, "pitch_deg": 0.0}])
+def test_a_sprite_spans_the_rows_its_heights_and_depth_give(camera: dict) -> None:
+    world = empty_world(camera)
+    cam = world.config.camera
+    texture = world.sprite_texture("trophy")  # on its pedestal: opaque down to its foot
+    world.prepare()
+    sprite = Sprite(6.0, 10.0, 0.3, 0.0, 1.3, texture)
+    index, _ = world.renderer.index_image(1.0, 10.0, 0.0, [sprite])
+    levels = world.store.levels
+    shown = (index >= texture.offset) & (index < texture.offset + levels * texture.size)
+    rows = np.nonzero(shown.any(axis=1))[0]
+    depth = 5.0
+    top = cam.horizon - cam.focal * (1.3 - cam.eye_height) / depth
+    bottom = cam.horizon + cam.focal * cam.eye_height / depth
+    assert rows.max() + 1 == pytest.approx(bottom, abs=1.0)  # the pedestal stands on the floor
+    assert rows.min() >= top - 1.0  # the object's top (its texture has transparent margins)
