@@ -3,8 +3,9 @@
 In-process: a seeded random policy steps the environment (physics + render + task logic + the frame),
 measured twice: with the time spent in resets taken out, and with resets counted (what an RL user who
 resets at every episode end sees: the headline). Reset time is the median over 100 seeds after 20 warm-up
-resets (textures are cached per process, so a long run's resets look like these). Over TCP: the same random policy through `simulator-server serve`, with 1 and 4
-client processes, and with `--workers 2`. Figures are medians of 0.25 s windows.
+resets (textures are cached per process, so a long run's resets look like these). Over TCP: the same
+random policy through `simulator-server serve`, with 1 and 4 client processes, and with `--workers 2`
+(reset time taken out). Figures are medians of 0.25 s windows.
 """
 
 from __future__ import annotations
