@@ -41,6 +41,9 @@ class Teacher:
         self.known: dict[int, np.ndarray] = {}  # memory mode: every target seen so far
         self.search_frames = 0
         self.explore_point: np.ndarray | None = None
+        self.still_frames = 0  # frames since the agent last moved
+        self.unstick = False  # visual mode: walking away from a spot where it turned a full turn
+        self._last = self.world.position.copy()
         self.observe()
 
     def observe(self) -> None:
@@ -56,12 +59,23 @@ class Teacher:
                 for target in current:
                     if target.key not in self.known and self._visible(target):
                         self.known[target.key] = target.position
+        p = self.world.position
+        moved = bool(np.any(p != self._last))
+        self._last = p.copy()
+        self.still_frames = 0 if moved else self.still_frames + 1
+        if self.unstick:
+            if np.linalg.norm(self.explore_point - p) < 0.4 or self.still_frames >= self.config.explore_after_turns:
+                self.unstick, self.explore_point, self.still_frames = False, None, 0
+            return
         if self._pool():
             self.search_frames = 0
             self.explore_point = None
+            # A visual teacher whose way round an obstacle leads out of view of its target loses it, turns a
+            # full turn, sees it again, and would do so for ever: after a full turn in place, walk elsewhere.
+            if self.mode == "visual" and self.still_frames >= self.config.explore_after_turns:
+                self.explore_point, self.unstick, self.still_frames = self._pick_explore_point(p), True, 0
             return
         self.search_frames += 1
-        p = self.world.position
         if self.explore_point is not None and np.linalg.norm(self.explore_point - p) < 0.4:
             self.explore_point = None
             self.search_frames = 0  # arrived: look around again
@@ -82,6 +96,8 @@ class Teacher:
         p = self.world.position
         if self.task.follows_path:
             return self.steer(self.task.path_waypoint())
+        if self.unstick:
+            return self.steer(self.planner.route(p, self.explore_point)[0])
         pool = self._pool()
         if pool:
             routes = [self.planner.route(p, goal) for goal in pool]

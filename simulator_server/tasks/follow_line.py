@@ -27,7 +27,7 @@ class FollowLine(Task):
     | teacher | pure pursuit of the band's centre line (3° dead band): it steers for the point 0.9 m along the |
     | | line ahead of its projection, pushed on until it is at least 0.8 m from the agent, beyond the nearest |
     | | floor the camera shows (0.75 m): the point it steers by is on the floor, not under the frame |
-    | time limit | 250 frames |
+    | time limit | 250 frames (the teacher's longest of 1,000 rounds, 224, rounded up) |
 
     The original simulator's teacher drove to the band's corner spots in turn and turned on the spot; at a
     corner the next segment is then beside the agent, out of the frame, so its turn could not be learnt from

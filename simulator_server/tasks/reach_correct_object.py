@@ -23,7 +23,7 @@ class ReachCorrectObject(Task):
     | success | the body within `reach` of the trophy's pedestal: reward +1, terminated |
     | failure | the body within `reach` of the wrong object's pedestal: reward −1, terminated; or the time limit |
     | teacher | heads for the trophy; its path keeps out of the wrong object's reach |
-    | time limit | 450 frames |
+    | time limit | 500 frames (the memory teacher's longest of 1,000 rounds, 468, rounded up) |
 
     Version history: v1, the world's second version (camera at 0.4 m looking 6° down, cached textures);
     v0, the first (camera at 1.25 m).
@@ -31,7 +31,7 @@ class ReachCorrectObject(Task):
 
     name = "reach_correct_object"
     gym_name = "ReachCorrectObject"
-    time_limit = 450
+    time_limit = 500
 
     @dataclass(frozen=True)
     class Params:

@@ -21,7 +21,7 @@ class ReachFlag(Task):
     | success | the agent's body within `reach` (0.25 m) of the flag: reward +1, terminated |
     | failure | none but the time limit (truncated) |
     | teacher | heads for the flag once seen (memory) or while seen (visual); turns left to search |
-    | time limit | 450 frames (the teacher's longest of 1,000 rounds, rounded up) |
+    | time limit | 450 frames (the teacher's longest of 1,000 rounds, 417, rounded up) |
 
     Version history: v1, the world's second version (camera at 0.4 m looking 6° down, cached textures);
     v0, the first (camera at 1.25 m).
