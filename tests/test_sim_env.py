@@ -315,7 +315,5 @@ def test_the_teacher_policy_answers_for_every_sub_environment() -> None:
 def test_a_visual_teacher_that_loses_its_target_round_an_obstacle_walks_elsewhere() -> None:
     # seed 89: the way round the wrong object leads out of view of the trophy; without the rule it turned
     # in place for ever (lost, full turn, seen again, lost...)
-    env = NavigationEnv("reach_correct_object", teacher="visual", render=False)
-    env.reset(seed=89, options={"time_limit": 1000})
-    info = play_teacher(env, 89, "visual")
+    info = play_teacher(NavigationEnv("reach_correct_object", render=False), 89, "visual")
     assert info["success"] and info["frames"] < 500
