@@ -196,18 +196,9 @@ def _env_class(task: type[Task], name: str) -> type[NavigationEnv]:
     class TaskEnv(NavigationEnv):
         task_name_default = task.name
 
-        def __init__(
-            self,
-            *,
-            render_mode: str | None = None,
-            teacher: str = "memory",
-            label: bool = False,
-            config: WorldConfig | None = None,
-            render: bool = True,
-        ) -> None:
-            super().__init__(
-                task.name, render_mode=render_mode, teacher=teacher, label=label, config=config, render=render
-            )
+        def __init__(self, **kwargs: Any) -> None:
+            """`NavigationEnv(task, **kwargs)`: render_mode, teacher, label, config, render."""
+            super().__init__(task.name, **kwargs)
 
     TaskEnv.__name__ = TaskEnv.__qualname__ = name
     TaskEnv.__doc__ = f"{(task.__doc__ or task.name).strip()}\n\nAs a Gymnasium environment:\n{__doc__}"
