@@ -79,6 +79,39 @@ class SimLink:
         self.client.close()
 
 
+class SimVecLink(SimLink):
+    """A simulator session holding a vector of K environments, reset and stepped with one message each."""
+
+    def reset_many(
+        self,
+        task: str,
+        seeds: list[int],
+        *,
+        indices: list[int] | None = None,
+        teacher: str = "memory",
+        label: bool = False,
+        time_limit: int | None = None,
+    ) -> tuple[np.ndarray, list[dict[str, Any]]]:
+        """Start rounds: without `indices` the vector becomes `len(seeds)` environments; with them, only those
+        restart. The new frames (len(seeds), H, W, 3) and their infos."""
+        fields: dict[str, Any] = {"task": task, "seeds": list(seeds), "teacher": teacher, "label": label}
+        if indices is not None:
+            fields["indices"] = list(indices)
+        if time_limit is not None:
+            fields["time_limit"] = time_limit
+        reply = self.client.request("reset_many", **fields)
+        return decode_image(reply["frames"], shape=(len(seeds), *self.frame_shape)), reply["infos"]
+
+    def step_many(
+        self, actions: list[str | None]
+    ) -> tuple[np.ndarray, list[Any], list[Any], list[Any], list[dict[str, Any] | None]]:
+        """One action name per environment (None: leave it). Every frame, and rewards, terminated, truncated,
+        infos (None where no action was given)."""
+        r = self.client.request("step_many", actions=list(actions))
+        frames = decode_image(r["frames"], shape=(len(actions), *self.frame_shape))
+        return frames, r["rewards"], r["terminated"], r["truncated"], r["infos"]
+
+
 class PredictorLink:
     """A connection to a prediction server."""
 
@@ -89,6 +122,20 @@ class PredictorLink:
     def predict(self, frame: np.ndarray) -> dict[str, Any]:
         """`action`, `probs`, `entropy`, `model` for one RGB frame."""
         return self.client.request("predict", image=encode_image(frame))
+
+    def predict_batch(self, frames: np.ndarray, max_batch: int | None = None) -> list[dict[str, Any]]:
+        """`action`, `probs`, `entropy` for each frame of (N, H, W, 3), in order (in chunks of the server's
+        `max_batch`)."""
+        step = max_batch or self.max_batch
+        results: list[dict[str, Any]] = []
+        for i in range(0, len(frames), step):
+            results += self.client.request("predict_batch", images=encode_image(frames[i : i + step]))["results"]
+        return results
+
+    @property
+    def max_batch(self) -> int:
+        """The server's largest batch (from its `hello` limits)."""
+        return int(self.client.server_info.get("limits", {}).get("max_batch", 16))
 
     def load_model(self, path: str) -> dict[str, Any]:
         """Hot-swap the served model (path relative to the predictor's models directory)."""

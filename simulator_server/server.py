@@ -1,6 +1,7 @@
 """The simulator over TCP: one session (one environment) per connection.
 
-Ops (see PROTOCOL.md): `hello`, `list_tasks`, `reset`, `step`, `teacher`, `render_top`, `close`.
+Ops (see PROTOCOL.md): `hello`, `list_tasks`, `reset`, `step`, `teacher`, `render_top`, `close`, and for a
+vector of K environments in one session, `reset_many` and `step_many` (one message for all K).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from simulator_server.tasks import TASKS
 from simulator_server.teacher import TEACHER_MODES
 
 MAX_SEED = 2**63 - 1
+MAX_VECTOR = 64  # environments in one session's vector (K frames of 32 KB per reply)
 
 
 class SimSession(Session):
@@ -27,11 +29,13 @@ class SimSession(Session):
         super().__init__(peer)
         self.envs: dict[str, NavigationEnv] = {}
         self.env: NavigationEnv | None = None
+        self.vector: list[NavigationEnv] = []  # reset_many / step_many
 
     def close(self) -> None:
         """Drop the environments."""
         self.envs.clear()
         self.env = None
+        self.vector = []
 
 
 class SimulatorServer(Server):
@@ -42,7 +46,7 @@ class SimulatorServer(Server):
     def __init__(self, config: WorldConfig | None = None, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.config = config or WorldConfig()
-        for op in ("list_tasks", "reset", "step", "teacher", "render_top", "close"):
+        for op in ("list_tasks", "reset", "step", "teacher", "render_top", "close", "reset_many", "step_many"):
             self.register(op, getattr(self, f"op_{op}"))
 
     def new_session(self, peer: str) -> SimSession:
@@ -79,27 +83,73 @@ class SimulatorServer(Server):
 
     def op_reset(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
         """Start a round: `task`, `seed`, optional `teacher` mode, `label`, `time_limit`."""
-        task = field(request, "task", str)
-        if task not in TASKS:
-            raise ProtocolError(ErrorCode.NOT_FOUND, f"unknown task {task!r}; tasks are {sorted(TASKS)}")
-        seed = field(request, "seed", int)
-        if not 0 <= seed <= MAX_SEED:
-            raise bad_argument(f"seed must be in 0..{MAX_SEED}, got {seed}")
-        options: dict[str, Any] = {"teacher": field(request, "teacher", str, "memory")}
-        if options["teacher"] not in TEACHER_MODES:
-            raise bad_argument(f"teacher mode {options['teacher']!r} is not one of {list(TEACHER_MODES)}")
-        options["label"] = field(request, "label", bool, False)
-        time_limit = field(request, "time_limit", int, None)
-        if time_limit is not None:
-            if time_limit < 1:
-                raise bad_argument(f"time_limit must be at least 1 frame, got {time_limit}")
-            options["time_limit"] = time_limit
+        task = _task(request)
+        seed = _seed(field(request, "seed", int))
+        options = _reset_options(request)
         env = session.envs.get(task)
         if env is None:
             env = session.envs[task] = NavigationEnv(task, config=self.config)
         session.env = env
         frame, info = env.reset(seed=seed, options=options)
         return {"frame": encode_image(frame), "info": _wire_info(info), "time_limit": env.time_limit}
+
+    def op_reset_many(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
+        """Start rounds in the session's vector: `task`, `seeds` (one per environment), optional `indices`
+        (which environments; default all, and the vector becomes `len(seeds)` environments), and the options
+        of `reset`. Replies with the new frames stacked (len(seeds), H, W, 3) and one info each."""
+        task = _task(request)
+        seeds = [_seed(s) for s in _int_list(request, "seeds", 1, MAX_VECTOR)]
+        options = _reset_options(request)
+        indices = request.get("indices")
+        if indices is None:
+            kept = [env for env in session.vector if env.task_name == task][: len(seeds)]
+            session.vector = kept + [NavigationEnv(task, config=self.config) for _ in range(len(seeds) - len(kept))]
+            indices = list(range(len(seeds)))
+        else:
+            indices = _int_list(request, "indices", 1, MAX_VECTOR)
+            if len(indices) != len(seeds):
+                raise bad_argument(f"indices has {len(indices)} entries, seeds {len(seeds)}: one seed per index")
+            for i in indices:
+                if not 0 <= i < len(session.vector):
+                    raise bad_argument(f"index {i} is not in the vector of {len(session.vector)} environments")
+                if session.vector[i].task_name != task:
+                    raise bad_argument(f"environment {i} plays {session.vector[i].task_name}, not {task}")
+        frames, infos = [], []
+        for i, seed in zip(indices, seeds, strict=True):
+            frame, info = session.vector[i].reset(seed=seed, options=dict(options))
+            frames.append(frame)
+            infos.append(_wire_info(info))
+        return {"frames": encode_image(np.stack(frames)), "infos": infos,
+                "time_limit": session.vector[indices[0]].time_limit}  # fmt: skip
+
+    def op_step_many(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
+        """One action per environment of the vector (by name; null leaves that environment as it is, as
+        for one whose round is over). Replies with every environment's frame (K, H, W, 3) and per-environment
+        lists: rewards, terminated, truncated, infos (null where no action was given). Nothing is stepped if
+        any action is unknown or names an environment whose round is over."""
+        vector = session.vector
+        if not vector:
+            raise ProtocolError(ErrorCode.NOT_READY, "no vector in this session; send 'reset_many' first")
+        actions = request.get("actions")
+        if not isinstance(actions, list) or len(actions) != len(vector):
+            raise bad_argument(f"actions must be a list of {len(vector)} action names or nulls, one per environment")
+        ids: list[int | None] = []
+        for i, name in enumerate(actions):
+            if name is None:
+                ids.append(None)
+            elif not isinstance(name, str) or name not in ACTIONS:
+                raise bad_argument(f"actions[{i}] is {name!r}; actions are {list(ACTIONS)} or null")
+            elif vector[i].over:
+                raise ProtocolError(ErrorCode.EPISODE_OVER, f"environment {i}'s round is over; reset it first")
+            else:
+                ids.append(ACTIONS.index(name))
+        results = [None if a is None else env.step(a)[1:] for env, a in zip(vector, ids, strict=True)]
+        rewards = [None if r is None else r[0] for r in results]
+        terminated = [None if r is None else r[1] for r in results]
+        truncated = [None if r is None else r[2] for r in results]
+        infos = [None if r is None else _wire_info(r[3]) for r in results]
+        return {"frames": encode_image(np.stack([env.frame for env in vector])), "rewards": rewards,
+                "terminated": terminated, "truncated": truncated, "infos": infos}  # fmt: skip
 
     def op_step(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
         """One action by name → frame, reward, terminated, truncated, info."""
@@ -138,6 +188,41 @@ class SimulatorServer(Server):
         """Drop the session's environments; the connection stays open."""
         session.close()
         return {"closed": True}
+
+
+def _task(request: dict[str, Any]) -> str:
+    task = field(request, "task", str)
+    if task not in TASKS:
+        raise ProtocolError(ErrorCode.NOT_FOUND, f"unknown task {task!r}; tasks are {sorted(TASKS)}")
+    return task
+
+
+def _seed(seed: object) -> int:
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
+        raise bad_argument(f"seed must be an int in 0..{MAX_SEED}, got {seed!r}")
+    return seed
+
+
+def _int_list(request: dict[str, Any], name: str, least: int, most: int) -> list[int]:
+    values = field(request, name, list)
+    if not least <= len(values) <= most:
+        raise bad_argument(f"{name} must have {least}..{most} entries, got {len(values)}")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        raise bad_argument(f"{name} must be a list of ints")
+    return values
+
+
+def _reset_options(request: dict[str, Any]) -> dict[str, Any]:
+    options: dict[str, Any] = {"teacher": field(request, "teacher", str, "memory")}
+    if options["teacher"] not in TEACHER_MODES:
+        raise bad_argument(f"teacher mode {options['teacher']!r} is not one of {list(TEACHER_MODES)}")
+    options["label"] = field(request, "label", bool, False)
+    time_limit = field(request, "time_limit", int, None)
+    if time_limit is not None:
+        if time_limit < 1:
+            raise bad_argument(f"time_limit must be at least 1 frame, got {time_limit}")
+        options["time_limit"] = time_limit
+    return options
 
 
 def _env(session: SimSession) -> NavigationEnv:

@@ -125,3 +125,63 @@ def test_serve_with_two_workers_on_one_port() -> None:
         assert proc.wait(timeout=15) == 0
     finally:
         proc.kill()
+
+
+def test_a_vector_session_equals_independent_environments(sim: tuple[str, int]) -> None:
+    seeds = [5, 6, 7]
+    local = [NavigationEnv("follow_line", label=True) for _ in seeds]
+    expected = [env.reset(seed=s)[0] for env, s in zip(local, seeds, strict=True)]
+    with Client(*sim) as client:
+        reply = client.request("reset_many", task="follow_line", seeds=seeds, label=True)
+        frames = decode_image(reply["frames"], shape=(3, 90, 120, 3))
+        np.testing.assert_array_equal(frames, np.stack(expected))
+        labels = [info["teacher_action"] for info in reply["infos"]]
+        done = [False] * 3
+        for _ in range(300):
+            actions = [None if d else label for d, label in zip(done, labels, strict=True)]
+            reply = client.request("step_many", actions=actions)
+            frames = decode_image(reply["frames"], shape=(3, 90, 120, 3))
+            for i, env in enumerate(local):
+                if actions[i] is None:
+                    assert reply["infos"][i] is None and reply["rewards"][i] is None
+                    continue
+                frame, reward, terminated, truncated, info = env.step(ACTIONS.index(actions[i]))
+                np.testing.assert_array_equal(frames[i], frame)
+                assert reply["rewards"][i] == reward and reply["terminated"][i] == terminated
+                assert reply["infos"][i]["frames"] == info["frames"]
+                done[i] = terminated or truncated
+                labels[i] = reply["infos"][i].get("teacher_action")
+            if all(done):
+                break
+        assert all(done)
+        # restart one environment only; stepping a finished one is refused and steps nothing
+        reply = client.request("reset_many", task="follow_line", seeds=[9], indices=[1], label=True)
+        with pytest.raises(ProtocolError) as caught:
+            client.request("step_many", actions=["forward", "forward", "forward"])
+        assert caught.value.code == ErrorCode.EPISODE_OVER
+        reply = client.request("step_many", actions=[None, "forward", None])
+        assert reply["infos"][1]["frames"] == 1  # the refused message did not step it
+
+
+@pytest.mark.parametrize(
+    ("op", "fields", "code"),
+    [
+        ("step_many", {"actions": ["forward"]}, ErrorCode.NOT_READY),
+        ("reset_many", {"task": "fly", "seeds": [1]}, ErrorCode.NOT_FOUND),
+        ("reset_many", {"task": "reach_flag", "seeds": []}, ErrorCode.BAD_ARGUMENT),
+        ("reset_many", {"task": "reach_flag", "seeds": list(range(65))}, ErrorCode.BAD_ARGUMENT),
+        ("reset_many", {"task": "reach_flag", "seeds": [1, -2]}, ErrorCode.BAD_ARGUMENT),
+        ("reset_many", {"task": "reach_flag", "seeds": [1], "indices": [3]}, ErrorCode.BAD_ARGUMENT),
+    ],
+)
+def test_bad_vector_requests_are_clear_errors(sim: tuple[str, int], op: str, fields: dict, code: ErrorCode) -> None:
+    with Client(*sim) as client:
+        with pytest.raises(ProtocolError) as caught:
+            client.request(op, **fields)
+        assert caught.value.code == code
+        client.request("reset_many", task="reach_flag", seeds=[1, 2])
+        for actions in (["forward"], ["fly", "forward"], "forward"):
+            with pytest.raises(ProtocolError) as caught:
+                client.request("step_many", actions=actions)
+            assert caught.value.code == ErrorCode.BAD_ARGUMENT
+        assert len(client.request("step_many", actions=["forward", "turn_left"])["infos"]) == 2  # still serving
