@@ -1,7 +1,8 @@
 """Evaluation: the network drives, and the teacher plays the same seeds for comparison.
 
-Round r of an evaluation with seed S is the round with seed S + r. K agents share one predictor (so its
-dynamic batching is used), each with its own simulator session. Every finished round is appended to a
+Round r of an evaluation with seed S is the round with seed S + r. K agents play in lock-step as one vector
+per simulator (`lockstep.play_rounds`: one `step_many` and one `predict_batch` per tick), all sharing one
+predictor. Every finished round is appended to a
 JSON-lines file at once, so a killed evaluation keeps its rounds and `--resume` plays only the rest.
 Success at a shorter time limit is read off the same rounds (the policy is deterministic, and a limit
 only cuts a round short), which gives the success-versus-time-limit curve of the paper's Figure 9.
@@ -18,12 +19,9 @@ from typing import Any
 
 from tqdm import tqdm
 
-from agent_client.links import PredictorLink, SimLink, require_same_world
+from agent_client.links import PredictorLink, SimLink, SimVecLink, require_same_world
+from agent_client.lockstep import PredictorLost, play_rounds
 from agent_client.stats import wilson_interval
-
-
-class PredictorLost(RuntimeError):
-    """The prediction server went away during the evaluation."""
 
 
 @dataclass
@@ -60,24 +58,6 @@ def play_policy_round(
             return info
 
 
-def play_teacher(sim: SimLink, task: str, seed: int, time_limit: int, teacher: str = "memory") -> dict[str, Any]:
-    """The teacher plays one round."""
-    _, info = sim.reset(task, seed, teacher=teacher, label=True, time_limit=time_limit)
-    while True:
-        _, _, terminated, truncated, info = sim.step(info["teacher_action"])
-        if terminated or truncated:
-            return info
-
-
-def _play(
-    sim: SimLink, predictor: PredictorLink, task: str, r: int, seed: int, limit: int, teacher: str
-) -> RoundRecord:
-    net = play_policy_round(sim, predictor, task, seed, limit)
-    ref = play_teacher(sim, task, seed, limit, teacher)
-    return RoundRecord(r, seed, bool(net["success"]), net["frames"], net["score"], net["collisions"],
-                       bool(ref["success"]), ref["frames"], ref["score"])  # fmt: skip
-
-
 def evaluate(
     sims: list[str],
     predictor: str,
@@ -93,9 +73,11 @@ def evaluate(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Play `rounds` rounds; returns the summary (and writes per-round JSON lines to `out`)."""
-    links = [SimLink(sims[i % len(sims)], name=f"evaluator{i}") for i in range(agents)]
-    predictors = [PredictorLink(predictor, name=f"evaluator{i}") for i in range(agents)]
-    require_same_world(links[0], predictors[0].model_info())
+    # one lock-step vector per simulator, the agents spread over them
+    links = [SimVecLink(address, name="evaluator") for address in sims[:agents]]
+    slots = [agents // len(links) + (i < agents % len(links)) for i in range(len(links))]
+    pred_link = PredictorLink(predictor, name="evaluator")
+    require_same_world(links[0], pred_link.model_info())
     full_limit = links[0].time_limit(task)
     limit = max(1, int(round(full_limit * time_limit_fraction)))
     records: dict[int, RoundRecord] = {}
@@ -115,32 +97,39 @@ def evaluate(
     steps = [0]
     started = time.perf_counter()
 
-    def agent(i: int) -> None:
-        sim, pred = links[i], predictors[i]
-        while True:
-            with lock:
-                if failure or not todo:
-                    return
-                r = todo.pop(0)
-            try:
-                try:
-                    record = _play(sim, pred, task, r, seed + r, limit, teacher)
-                except ConnectionError:  # PredictorLost is not one: a dead predictor is not retried
-                    sim.reconnect()  # a dropped simulator session: retry the round once
-                    record = _play(sim, pred, task, r, seed + r, limit, teacher)
-            except BaseException as exc:
-                with lock:
-                    failure.append(exc)
-                return
-            with lock:
-                records[r] = record
-                steps[0] += record.frames + record.teacher_frames  # every simulator frame played
-                if sink:
-                    sink.write(json.dumps(asdict(record)) + "\n")
-                    sink.flush()
-                bar.update(1)
+    def take() -> tuple[int, int] | None:
+        with lock:
+            if failure or not todo:
+                return None
+            r = todo.pop(0)
+            return r, seed + r
 
-    threads = [threading.Thread(target=agent, args=(i,), daemon=True) for i in range(agents)]
+    def done(r: int, round_seed: int, net: dict[str, Any], ref: dict[str, Any] | None) -> None:
+        assert ref is not None
+        record = RoundRecord(r, round_seed, bool(net["success"]), net["frames"], net["score"], net["collisions"],
+                             bool(ref["success"]), ref["frames"], ref["score"])  # fmt: skip
+        with lock:
+            records[r] = record
+            if sink:
+                sink.write(json.dumps(asdict(record)) + "\n")
+                sink.flush()
+            bar.update(1)
+
+    def run(i: int) -> None:
+        # its own predictor connection per simulator: predict_batch calls of two vectors interleave freely
+        pred = pred_link if i == 0 else PredictorLink(predictor, name=f"evaluator{i}")
+        try:
+            played = play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher)
+            with lock:
+                steps[0] += played
+        except BaseException as exc:
+            with lock:
+                failure.append(exc)
+        finally:
+            if i:
+                pred.close()
+
+    threads = [threading.Thread(target=run, args=(i,), daemon=True) for i in range(len(links))]
     try:
         for t in threads:
             t.start()
@@ -150,7 +139,7 @@ def evaluate(
         bar.close()
         if sink:
             sink.close()
-        for link in (*links, *predictors):
+        for link in (*links, pred_link):
             link.close()
     elapsed = time.perf_counter() - started
     if failure:

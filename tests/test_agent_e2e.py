@@ -206,3 +206,28 @@ def test_a_model_of_another_world_is_refused_with_a_clear_error(tmp_path: Path, 
     err = capsys.readouterr().err
     assert code == 1 and "trained on world {'version': 1}" in err and "retrain" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path: Path) -> None:
+    from agent_client.evaluate import play_policy_round
+    from agent_client.links import SimLink
+
+    model = init_model(tmp_path / "m.safetensors", seed=3)
+    with Stack(str(model)) as stack:
+        lock_step = evaluate([stack.simulator], stack.predictor, task="follow_line", rounds=6, seed=40, agents=3,
+                             out=str(tmp_path / "r.jsonl"), progress=False)  # fmt: skip
+        records = {r.round: r for r in load_records(str(tmp_path / "r.jsonl"))}
+        sim, pred = SimLink(stack.simulator), PredictorLink(stack.predictor)
+        for r in range(6):
+            net = play_policy_round(sim, pred, "follow_line", 40 + r, sim.time_limit("follow_line"))
+            _, info = sim.reset("follow_line", 40 + r, label=True)
+            while True:
+                _, _, terminated, truncated, info = sim.step(info["teacher_action"])
+                if terminated or truncated:
+                    break
+            got = records[r]
+            assert (got.success, got.frames, got.collisions) == (net["success"], net["frames"], net["collisions"])
+            assert (got.teacher_success, got.teacher_frames) == (info["success"], info["frames"])
+        sim.close()
+        pred.close()
+    assert lock_step["rounds"] == 6 and lock_step["teacher_success_rate"] == 1.0

@@ -1,0 +1,141 @@
+"""Lock-step rounds: K rounds of one client played as one vector, one simulator message and one batched
+prediction per tick, instead of K threads each doing its own ping-pong.
+
+A slot plays a job (a round index and its seed): first the network's round, then the teacher's round on the
+same seed (for evaluation), and takes the next job when both are done. Every tick, the frames of the slots
+in a network round go to the predictor as one `predict_batch`, every slot's action goes to the simulator as
+one `step_many`, and finished rounds restart with one `reset_many` per kind of round. The outcome of each
+round is the one the threaded path gives (the same seed, the same deterministic argmax policy).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agent_client.links import PredictorLink, SimVecLink
+
+
+class PredictorLost(RuntimeError):
+    """The prediction server went away during the run."""
+
+
+@dataclass
+class _Slot:
+    job: tuple[int, int]  # (round index, seed)
+    phase: str = "net"  # "net", then "teacher" (if asked for), then the slot takes the next job
+    label: str | None = None  # the teacher's action for the current frame (teacher rounds)
+    net_info: dict[str, Any] = field(default_factory=dict)
+
+
+def play_rounds(
+    sim: SimVecLink,
+    predictor: PredictorLink | None,
+    task: str,
+    take: Callable[[], tuple[int, int] | None],
+    done: Callable[[int, int, dict[str, Any], dict[str, Any] | None], None],
+    *,
+    slots: int,
+    time_limit: int,
+    teacher: str = "memory",
+    with_teacher: bool = True,
+) -> int:
+    """Play jobs from `take()` (None: no more) in `slots` lock-step rounds until none is left.
+
+    For each job, `done(round, seed, net_info, teacher_info)` gets the final infos of the network's round
+    and of the teacher's round on the same seed (None without `with_teacher`; with `predictor=None` only the
+    teacher plays and `net_info` is its info). Returns the simulator frames played. A dropped simulator
+    session is reconnected once per tick and the rounds in flight start over; a lost predictor raises
+    `PredictorLost`.
+    """
+    active: dict[int, _Slot] = {}
+    for i in range(slots):
+        job = take()
+        if job is None:
+            break
+        active[i] = _Slot(job, phase="net" if predictor is not None else "teacher")
+    if not active:
+        return 0
+    n = len(active)
+    frames_played = 0
+    frames = _reset_vector(sim, task, active, n, time_limit, teacher)
+    while active:
+        nets = [i for i, s in active.items() if s.phase == "net"]
+        actions: list[str | None] = [None] * n
+        if nets:
+            try:
+                results = predictor.predict_batch(frames[nets])  # type: ignore[union-attr]
+            except ConnectionError as exc:
+                raise PredictorLost(str(exc)) from None
+            for i, result in zip(nets, results, strict=True):
+                actions[i] = result["action"]
+        for i, slot in active.items():
+            if slot.phase == "teacher":
+                actions[i] = slot.label
+        try:
+            frames, _, terminated, truncated, infos = sim.step_many(actions)
+        except ConnectionError:
+            sim.reconnect()  # a dropped simulator session: the rounds in flight start over, once
+            for slot in active.values():
+                slot.phase = "net" if predictor is not None else "teacher"
+            frames = _reset_vector(sim, task, active, n, time_limit, teacher)
+            continue
+        frames_played += len(active)
+        restart: dict[int, _Slot] = {}
+        for i, slot in list(active.items()):
+            info = infos[i]
+            assert info is not None
+            if not (terminated[i] or truncated[i]):
+                slot.label = info.get("teacher_action")
+                continue
+            if slot.phase == "net" and with_teacher:
+                slot.net_info, slot.phase = info, "teacher"
+                restart[i] = slot
+                continue
+            r, seed = slot.job
+            if slot.phase == "net":
+                done(r, seed, info, None)
+            else:
+                done(r, seed, slot.net_info or info, info if predictor is not None else None)
+            job = take()
+            if job is None:
+                del active[i]
+            else:
+                active[i] = restart[i] = _Slot(job, phase="net" if predictor is not None else "teacher")
+        if restart:
+            frames = frames.copy()
+            for i, frame in _restart(sim, task, restart, time_limit, teacher).items():
+                frames[i] = frame
+    return frames_played
+
+
+def _reset_vector(
+    sim: SimVecLink, task: str, active: dict[int, _Slot], n: int, time_limit: int, teacher: str
+) -> np.ndarray:
+    """Make the session's vector of `n` environments, every active slot's round starting (all slots are in
+    their first phase here); a retired slot's environment is a placeholder that is never stepped."""
+    seeds = [active[i].job[1] if i in active else 0 for i in range(n)]
+    labelled = any(s.phase == "teacher" for s in active.values())
+    frames, infos = sim.reset_many(task, seeds, teacher=teacher, label=labelled, time_limit=time_limit)
+    for i, slot in active.items():
+        slot.label = infos[i].get("teacher_action")
+    return frames.copy()  # decoded frames are read-only views of the reply
+
+
+def _restart(sim: SimVecLink, task: str, slots: dict[int, _Slot], time_limit: int, teacher: str) -> dict[int, Any]:
+    """Start the rounds of `slots` (network rounds unlabelled, teacher rounds labelled), one `reset_many` per
+    kind; the new frame of each slot."""
+    out: dict[int, Any] = {}
+    for phase in ("net", "teacher"):
+        group = sorted(i for i, s in slots.items() if s.phase == phase)
+        if not group:
+            continue
+        frames, infos = sim.reset_many(task, [slots[i].job[1] for i in group], indices=group, teacher=teacher,
+                                       label=phase == "teacher", time_limit=time_limit)  # fmt: skip
+        for j, i in enumerate(group):
+            slots[i].label = infos[j].get("teacher_action")
+            out[i] = frames[j]
+    return out
