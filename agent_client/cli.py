@@ -59,7 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
     e.add_argument("--rounds", type=int, default=100)
     e.add_argument("--seed", type=int, default=1_000_000, help="round r plays seed SEED + r")
-    e.add_argument("--agents", type=int, default=4, help="agents sharing the predictor")
+    e.add_argument(
+        "--agents",
+        type=int,
+        default=16,
+        help="rounds played at once, in lock-step as one vector per simulator (one batched prediction a tick)",
+    )
     e.add_argument("--time-limit", type=float, default=1.0, help="fraction of the task's time limit")
     e.add_argument("--sweep", help="comma-separated fractions: write the success-vs-time-limit curve")
     e.add_argument("--teacher", choices=["memory", "visual"], default="memory")

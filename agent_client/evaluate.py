@@ -65,7 +65,7 @@ def evaluate(
     task: str,
     rounds: int,
     seed: int,
-    agents: int = 4,
+    agents: int = 16,
     time_limit_fraction: float = 1.0,
     teacher: str = "memory",
     out: str | None = None,
