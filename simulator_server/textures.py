@@ -217,12 +217,19 @@ def _gold(mask: np.ndarray) -> np.ndarray:
     return GOLD[None, None] * np.repeat(shine, h, axis=0)[..., None]
 
 
+FLAG_SIZE = (0.5, 1.0)  # metres wide and tall; the cloth hangs from 0.55 m to 0.97 m
+
+
 def flag_sprite() -> np.ndarray:
-    """A red flag on a grey pole: 32 × 64 texels for 0.5 m × 1.6 m."""
+    """A red flag on a grey pole: 32 × 64 texels for 0.5 m × 1.0 m, the cloth in the top 26 texels.
+
+    Low, for the 0.4 m eye: the cloth (0.15-0.57 m above the eye) is wholly in the frame from 1.7 m and its
+    lower edge until the agent reaches the flag. The first world's 1.6 m flag had its cloth above the frame
+    from 1.8 m in, so a learner saw a bare pole for the last metres (70.7 % success against 95 % before)."""
     h, w = 64, 32
     y, x = np.mgrid[0:h, 0:w]
     pole = (x >= 3) & (x <= 5)
-    cloth = (x > 5) & (y >= 2) & (y < 24 - (x - 5) // 4)
+    cloth = (x > 5) & (y >= 2) & (y < 28 - (x - 5) // 4)
     rgb = np.zeros((h, w, 3), dtype=np.float32)
     rgb[pole] = (90, 90, 95)
     wave = 0.8 + 0.2 * np.sin(x / 3.0)
@@ -277,14 +284,21 @@ def object_sprite(kind: str) -> np.ndarray:
 WRONG_OBJECTS = ("ball", "bottle", "lamp", "weight")
 
 
+PEDESTAL_SIZE = (0.6, 0.9)  # metres wide and tall, the object included: pedestal 0.4 m, object 0.5 m
+
+
 def on_pedestal(kind: str) -> np.ndarray:
     """A gold object standing on a pedestal, as one sprite (one sprite draws faster than two):
-    24 × 52 texels for 0.6 m × 1.3 m (pedestal 0.8 m, object 0.5 m)."""
+    24 × 36 texels for 0.6 m × 0.9 m (pedestal 0.4 m, object 0.5 m; 0.025 m a texel).
+
+    Low, for the 0.4 m eye: the object spans 0-0.5 m above the eye, wholly in the frame from 1.5 m and in
+    part until it is reached, so trophy and wrong object stay apart to the end (on the first world's 0.8 m
+    pedestal only the bare pedestals were in view for the last metre)."""
     import cv2
 
-    pedestal = _pedestal_sprite()  # 24 x 32, 0.025 m a texel
+    pedestal = cv2.resize(_pedestal_sprite(), (24, 16), interpolation=cv2.INTER_AREA)
     thing = cv2.resize(object_sprite(kind), (20, 20), interpolation=cv2.INTER_NEAREST)
-    out = np.zeros((52, 24, 4), dtype=np.uint8)
+    out = np.zeros((36, 24, 4), dtype=np.uint8)
     out[20:] = pedestal
     out[:20, 2:22] = thing
     return out

@@ -110,9 +110,7 @@ class World:
     def add_object(self, name: str, position: np.ndarray, radius: float, colour: tuple[int, int, int]) -> Entity:
         """Add a sprite entity: `flag`, or `trophy`/`ball`/`bottle`/`lamp`/`weight` on its pedestal."""
         texture = self.sprite_texture(name)
-        # the objects stand on pedestals (textures.on_pedestal): 0.6 m wide, 1.3 m tall
-        width = 0.5 if name == "flag" else 0.6
-        height = 1.6 if name == "flag" else 1.3
+        width, height = tx.FLAG_SIZE if name == "flag" else tx.PEDESTAL_SIZE
         brightness = self.ambient + (1 - self.ambient) * 0.75
         sprite = Sprite(float(position[0]), float(position[1]), width / 2, 0.0, height, texture, brightness)
         entity = Entity(name, np.asarray(position, dtype=np.float64), radius, colour, sprite)

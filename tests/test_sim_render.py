@@ -146,8 +146,8 @@ def test_a_flag_across_a_large_room_is_in_view() -> None:
     world.add_object("flag", np.array([19.0, 19.0]), 0.05, (220, 30, 30))
     world.place_agent(np.array([0.6, 0.6]), math.atan2(18.4, 18.4))  # the diagonal: 26 m
     frame = world.render().astype(int)
-    red = (frame[..., 0] > 100) & (frame[..., 1] < 50) & (frame[..., 2] < 50)
-    assert red.sum() >= 2
+    red = frame[..., 0] > frame[..., 1] + 30  # lit dimly from 26 m away, but red
+    assert red.sum() >= 2 and abs(np.nonzero(red)[0].mean() - world.config.camera.horizon) < 4
 
 
 def test_a_floor_mark_under_the_frame_is_not_seen() -> None:

@@ -17,7 +17,7 @@ class ReachCorrectObject(Task):
     | | |
     |---|---|
     | room | rectangle or L, sides 6–20 m |
-    | objects | two solid stone pedestals (0.3 m radius, 0.8 m tall) carrying a gold trophy and a gold ball, |
+    | objects | two solid stone pedestals (0.3 m radius, 0.4 m tall) carrying a gold trophy and a gold ball, |
     | | bottle, lamp or weight (0.5 m) |
     | start | random free spot and heading, at least 2 m from both |
     | success | the body within `reach` of the trophy's pedestal: reward +1, terminated |
