@@ -42,7 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0, help="episode i plays the round with seed SEED + i")
     c.add_argument("--out", required=True, help="data set directory")
     c.add_argument("--teacher", choices=["memory", "visual"], default="memory")
-    c.add_argument("--agents", type=int, default=2, help="parallel simulator sessions")
+    c.add_argument("--agents", type=int, default=16,
+                   help="episodes played at once, in lock-step (two vectors per simulator)")  # fmt: skip
     c.add_argument("--resume", action="store_true", help="continue an existing data set")
     c.add_argument("--noise", type=float, default=0.0,
                    help="probability of performing a random action instead of the teacher's (labels stay the "

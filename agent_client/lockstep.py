@@ -48,8 +48,8 @@ def play_rounds(
     For each job, `done(round, seed, net_info, teacher_info)` gets the final infos of the network's round
     and of the teacher's round on the same seed (None without `with_teacher`; with `predictor=None` only the
     teacher plays and `net_info` is its info). Returns the simulator frames played. A dropped simulator
-    session is reconnected once per tick and the rounds in flight start over; a lost predictor raises
-    `PredictorLost`.
+    session is reconnected and the rounds in flight start over (a second drop before the next successful step
+    is raised); a lost predictor raises `PredictorLost`.
     """
     active: dict[int, _Slot] = {}
     for i in range(slots):
@@ -62,6 +62,7 @@ def play_rounds(
     n = len(active)
     frames_played = 0
     frames = _reset_vector(sim, task, active, n, time_limit, teacher)
+    retried = False
     while active:
         nets = [i for i, s in active.items() if s.phase == "net"]
         actions: list[str | None] = [None] * n
@@ -77,7 +78,11 @@ def play_rounds(
                 actions[i] = slot.label
         try:
             frames, _, terminated, truncated, infos = sim.step_many(actions)
+            retried = False
         except ConnectionError:
+            if retried:
+                raise  # dropped again right after reconnecting: give up
+            retried = True
             sim.reconnect()  # a dropped simulator session: the rounds in flight start over, once
             for slot in active.values():
                 slot.phase = "net" if predictor is not None else "teacher"

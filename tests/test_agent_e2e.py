@@ -11,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from agent_client.cli import main as agent_main
@@ -231,3 +232,21 @@ def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path
         sim.close()
         pred.close()
     assert lock_step["rounds"] == 6 and lock_step["teacher_success_rate"] == 1.0
+
+
+def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:
+    from agent_client.collect import play_teacher_round
+    from agent_client.links import SimLink
+    from protocol.dataset import load_dataset
+
+    with Stack(None) as stack:
+        collect([stack.simulator], task="reach_flag", frames=250, seed=11, out=str(tmp_path / "v"), agents=5,
+                noise=0.3, keep=0.5, progress=False)  # fmt: skip
+        data, _ = load_dataset(tmp_path / "v")
+        sim = SimLink(stack.simulator)
+        for index in sorted(set(data.episode.tolist())):
+            episode = play_teacher_round(sim, "reach_flag", 11 + index, "memory", index, noise=0.3, keep=0.5)
+            mine = data.episode == index
+            assert (data.frames[mine] == np.stack(episode.frames)).all()
+            assert [sim.actions[a] for a in data.actions[mine]] == episode.actions
+        sim.close()
