@@ -2,7 +2,10 @@
 
 It talks to the servers only over TCP (it imports neither server package, nor torch). Importing it
 registers `ActiveNav/Remote-v0`, a simulator session over TCP as a Gymnasium environment:
-`gymnasium.make("agent_client:ActiveNav/Remote-v0", address="127.0.0.1:5555", task="reach_flag")`.
+`gymnasium.make("agent_client:ActiveNav/Remote-v0", address="127.0.0.1:5555", task="reach_flag")`, and as a
+vector of K environments in one session (one message a step):
+`gymnasium.make_vec("agent_client:ActiveNav/Remote-v0", num_envs=16, vectorization_mode="vector_entry_point",
+address="127.0.0.1:5555", task="reach_flag")`.
 """
 
 from __future__ import annotations
@@ -10,4 +13,5 @@ from __future__ import annotations
 import gymnasium as gym
 
 if "ActiveNav/Remote-v0" not in gym.registry:
-    gym.register(id="ActiveNav/Remote-v0", entry_point="agent_client.remote_env:RemoteEnv")
+    gym.register(id="ActiveNav/Remote-v0", entry_point="agent_client.remote_env:RemoteEnv",
+                 vector_entry_point="agent_client.remote_vec_env:RemoteVecEnv")  # fmt: skip

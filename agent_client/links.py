@@ -85,7 +85,7 @@ class SimVecLink(SimLink):
     def reset_many(
         self,
         task: str,
-        seeds: list[int],
+        seeds: list[int | None],
         *,
         indices: list[int] | None = None,
         teacher: str = "memory",

@@ -96,9 +96,9 @@ class SimulatorServer(Server):
     def op_reset_many(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
         """Start rounds in the session's vector: `task`, `seeds` (one per environment), optional `indices`
         (which environments; default all, and the vector becomes `len(seeds)` environments), and the options
-        of `reset`. Replies with the new frames stacked (len(seeds), H, W, 3) and one info each."""
+        of `reset`. A null seed continues that environment's own generator (Gymnasium's `reset(seed=None)`). Replies with the new frames stacked (len(seeds), H, W, 3) and one info each."""
         task = _task(request)
-        seeds = [_seed(s) for s in _int_list(request, "seeds", 1, MAX_VECTOR)]
+        seeds = [None if s is None else _seed(s) for s in _list(request, "seeds", 1, MAX_VECTOR)]
         options = _reset_options(request)
         indices = request.get("indices")
         if indices is None:
@@ -106,7 +106,9 @@ class SimulatorServer(Server):
             session.vector = kept + [NavigationEnv(task, config=self.config) for _ in range(len(seeds) - len(kept))]
             indices = list(range(len(seeds)))
         else:
-            indices = _int_list(request, "indices", 1, MAX_VECTOR)
+            indices = _list(request, "indices", 1, MAX_VECTOR)
+            if not all(isinstance(v, int) and not isinstance(v, bool) for v in indices):
+                raise bad_argument("indices must be a list of ints")
             if len(indices) != len(seeds):
                 raise bad_argument(f"indices has {len(indices)} entries, seeds {len(seeds)}: one seed per index")
             for i in indices:
@@ -203,12 +205,10 @@ def _seed(seed: object) -> int:
     return seed
 
 
-def _int_list(request: dict[str, Any], name: str, least: int, most: int) -> list[int]:
+def _list(request: dict[str, Any], name: str, least: int, most: int) -> list[Any]:
     values = field(request, name, list)
     if not least <= len(values) <= most:
         raise bad_argument(f"{name} must have {least}..{most} entries, got {len(values)}")
-    if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
-        raise bad_argument(f"{name} must be a list of ints")
     return values
 
 

@@ -81,3 +81,26 @@ def test_remote_env_returns_exactly_what_the_local_env_returns() -> None:
             assert remote.action_space == local.action_space
         finally:
             remote.close()
+
+
+def test_remote_vector_env_returns_what_the_local_sync_vector_env_returns() -> None:
+    from agent_client.remote_vec_env import RemoteVecEnv
+
+    with ServerThread(SimulatorServer()) as (host, port):
+        remote = RemoteVecEnv(f"{host}:{port}", "follow_line", num_envs=3, label=True)
+        local = gym.make_vec("simulator_server:ActiveNav/FollowLine-v1", num_envs=3, vectorization_mode="sync",
+                             label=True)  # fmt: skip
+        try:
+            assert remote.observation_space == local.observation_space and remote.action_space == local.action_space
+            assert_same(remote.reset(seed=[4, 5, 6]), local.reset(seed=[4, 5, 6]))
+            rng = np.random.default_rng(0)
+            resets = 0
+            for _ in range(150):  # forward and left turns leave the band: auto-resets on the generators' seeds
+                actions = rng.choice(4, 3, p=[0.6, 0.0, 0.4, 0.0])
+                got, want = remote.step(actions), local.step(actions)
+                assert_same(got, want)
+                resets += int((got[2] | got[3]).sum())
+            assert resets >= 3
+        finally:
+            remote.close()
+            local.close()
