@@ -96,7 +96,8 @@ class SimulatorServer(Server):
     def op_reset_many(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
         """Start rounds in the session's vector: `task`, `seeds` (one per environment), optional `indices`
         (which environments; default all, and the vector becomes `len(seeds)` environments), and the options
-        of `reset`. A null seed continues that environment's own generator (Gymnasium's `reset(seed=None)`). Replies with the new frames stacked (len(seeds), H, W, 3) and one info each."""
+        of `reset`. A null seed continues that environment's own generator (Gymnasium's `reset(seed=None)`).
+        Replies with the new frames stacked (len(seeds), H, W, 3) and one info each."""
         task = _task(request)
         seeds = [None if s is None else _seed(s) for s in _list(request, "seeds", 1, MAX_VECTOR)]
         options = _reset_options(request)
