@@ -178,7 +178,8 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
 
 def register_env(task: type[Task]) -> str:
     """Register `task` with Gymnasium as `ActiveNav/{gym_name}-v{version}` (an env class of its own whose
-    docstring is the task's rules, so `help(env.unwrapped)` shows them); returns the id."""
+    docstring is the task's rules, so `help(env.unwrapped)` shows them; `make_vec(...,
+    vectorization_mode="vector_entry_point")` gives a `NavigationVectorEnv`); returns the id."""
     env_id = f"ActiveNav/{task.gym_name}-v{task.version}"
     name = f"{task.gym_name}Env"
     module = sys.modules[__name__]
@@ -188,7 +189,13 @@ def register_env(task: type[Task]) -> str:
         setattr(module, name, cls)  # importable by name, so vector envs in other processes can unpickle it
     if env_id in gym.registry:
         del gym.registry[env_id]
-    gym.register(id=env_id, entry_point=cls)
+
+    def make_vector(num_envs: int = 16, **kwargs: Any) -> Any:
+        from simulator_server.vector_env import NavigationVectorEnv  # it imports this module
+
+        return NavigationVectorEnv(task.name, num_envs, **kwargs)
+
+    gym.register(id=env_id, entry_point=cls, vector_entry_point=make_vector)
     return env_id
 
 

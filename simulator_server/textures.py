@@ -5,16 +5,15 @@ Every pixel of a frame is one index into the store, so a frame is one `np.take`.
 instead of a multiply per pixel.
 
 Textures are a function of a small key (palette entry, style, variant), never of the round's generator,
-so each is generated and shaded once per process and shared by every round and environment that uses
-it (`shaded()`): building a round's store is a few array copies. The first version rebuilt and re-shaded
-every texture, the floor at the room's full size, in every reset (15-45 ms); this is what brought resets
-to about a millisecond.
+so each is generated and shaded once per process, into one store shared by every round and environment
+(`shared_store()`): a reset builds no texture. The first version rebuilt and re-shaded every texture, the
+floor at the room's full size, in every reset (15-45 ms); this is what brought resets to about a
+millisecond.
 """
 
 from __future__ import annotations
 
 import zlib
-from collections import OrderedDict
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 
@@ -72,22 +71,13 @@ class Shaded:
     levels: np.ndarray  # (levels * h * w,) uint32, read-only
 
 
-_CACHE: OrderedDict[tuple[int, Hashable], Shaded] = OrderedDict()
-CACHE_SIZE = 128  # entries; at most ~200 KB each (a 64 x 64 tile at 12 levels): ~25 MB per process at worst
-
-
 def key_rng(key: Hashable) -> np.random.Generator:
     """A generator seeded by `key` alone (stable across processes, unlike `hash`)."""
     return np.random.default_rng(zlib.crc32(repr(key).encode()))
 
 
-def shaded(levels: int, key: Hashable, make: Callable[[], np.ndarray]) -> Shaded:
-    """The texture `key` shaded at `levels` levels; `make()` builds its (h, w, 3|4) uint8 image on a miss."""
-    entry = _CACHE.get((levels, key))
-    if entry is not None:
-        _CACHE.move_to_end((levels, key))
-        return entry
-    image = make()
+def shade(levels: int, image: np.ndarray) -> Shaded:
+    """An (h, w, 3|4) uint8 image at `levels` light levels (level k is the image times (k+1)/levels)."""
     rgb = np.ascontiguousarray(image[..., :3])
     alpha = image[..., 3] > 127 if image.shape[2] == 4 else None
     factors = (np.arange(levels, dtype=np.float32) + 1) / levels
@@ -95,51 +85,61 @@ def shaded(levels: int, key: Hashable, make: Callable[[], np.ndarray]) -> Shaded
     packed = pack_rgb(lit).reshape(-1)
     for array in (rgb, packed) if alpha is None else (rgb, alpha, packed):
         array.flags.writeable = False
-    entry = Shaded(rgb, alpha, packed)
-    _CACHE[(levels, key)] = entry
-    while len(_CACHE) > CACHE_SIZE:
-        _CACHE.popitem(last=False)
-    return entry
+    return Shaded(rgb, alpha, packed)
 
 
 class TextureStore:
-    """All textures of one round, pre-shaded, in one flat uint32 array (`data`, valid after `build()`)."""
+    """Every texture of this process at one number of light levels, pre-shaded, in one flat uint32 array.
+
+    Shared by all rounds and environments (`shared_store(levels)`): a texture is generated and shaded the
+    first time a round asks for its key and keeps its offset for good, so a reset builds nothing and frames
+    of several environments can be gathered from one array at once. Keys are few and bounded (palette
+    entries × styles × variants, the sprites, the tasks' paints: about 90 textures, under 20 MB at 12
+    levels). `data` grows (by doubling) when a new texture is added; read it afresh for each frame.
+    """
 
     def __init__(self, levels: int) -> None:
         self.levels = levels
         self.entries: dict[Hashable, tuple[Texture, Shaded]] = {}
-        self._next = 0
-        self._built = 0  # texels of `data` that are filled
-        self.data = np.zeros(0, dtype=np.uint32)
+        self._used = 0
+        self.data = np.zeros(1 << 16, dtype=np.uint32)
 
     def add(self, key: Hashable, make: Callable[[], np.ndarray]) -> Texture:
-        """The texture `key` (built by `make()` if no round used it yet); adding a key twice returns the first."""
-        if key in self.entries:
-            return self.entries[key][0]
-        entry = shaded(self.levels, key, make)
+        """The texture `key` (built by `make()` the first time); adding a key again returns the same texture."""
+        known = self.entries.get(key)
+        if known is not None:
+            return known[0]
+        entry = shade(self.levels, make())
         h, w = entry.rgb.shape[:2]
-        texture = Texture(self._next, w, h, entry.alpha)
+        texture = Texture(self._used, w, h, entry.alpha)
+        end = self._used + entry.levels.size
+        if end > self.data.size:
+            grown = np.zeros(max(end, 2 * self.data.size), dtype=np.uint32)
+            grown[: self._used] = self.data[: self._used]
+            self.data = grown  # a new array: frames being drawn from the old one stay valid
+        self.data[self._used : end] = entry.levels
+        self._used = end
         self.entries[key] = (texture, entry)
-        self._next += self.levels * w * h
         return texture
 
     def rgb(self, key: Hashable) -> np.ndarray:
         """The unshaded RGB of texture `key`."""
         return self.entries[key][1].rgb
 
-    @property
-    def stale(self) -> bool:
-        """Whether textures were added since the last `build()`."""
-        return self._built != self._next
-
-    def build(self) -> None:
-        """Copy every added texture into `data`."""
-        self.data = np.concatenate([entry.levels for _, entry in self.entries.values()] or [np.zeros(0, np.uint32)])
-        self._built = self._next
-
     def level(self, brightness: np.ndarray | float) -> np.ndarray:
         """Light level index for a brightness in [0, 1] (clipped)."""
         return np.clip(np.rint(np.asarray(brightness) * self.levels) - 1, 0, self.levels - 1).astype(np.int32)
+
+
+_STORES: dict[int, TextureStore] = {}
+
+
+def shared_store(levels: int) -> TextureStore:
+    """This process's store of textures at `levels` light levels."""
+    store = _STORES.get(levels)
+    if store is None:
+        store = _STORES[levels] = TextureStore(levels)
+    return store
 
 
 # --- textures -----------------------------------------------------------------------------------------

@@ -56,7 +56,7 @@ class World:
         texel = cfg.room.texel
         self.floor_shape = (math.ceil((y1 - y0) / texel) + 1, math.ceil((x1 - x0) / texel) + 1)
         self.floor_origin = (x0, y0)
-        store = tx.TextureStore(cfg.camera.shade_levels)
+        store = tx.shared_store(cfg.camera.shade_levels)
         self.store = store
         # Each texture is a function of its key alone (cached across rounds); the round draws the keys.
         colour, style, variant = (int(rng.integers(n)) for n in (len(tx.FLOOR_COLOURS), tx.FLOOR_STYLES, tx.VARIANTS))
@@ -212,10 +212,9 @@ class World:
         return collided
 
     def prepare(self) -> None:
-        """Build the round's texture store and hand the scene to the renderer, if textures or paint were added
-        since. `render()` calls it; call it before using `renderer` directly."""
-        if not self._scene_ready or self.store.stale:
-            self.store.build()
+        """Hand the scene to the renderer if it is new or its floor was first painted since. `render()` calls
+        it; call it before using `renderer` directly."""
+        if not self._scene_ready:
             self.renderer.set_scene(self.scene)
             self._scene_ready = True
 

@@ -317,3 +317,33 @@ def test_a_visual_teacher_that_loses_its_target_round_an_obstacle_walks_elsewher
     # in place for ever (lost, full turn, seen again, lost...)
     info = play_teacher(NavigationEnv("reach_correct_object", render=False), 89, "visual")
     assert info["success"] and info["frames"] < 500
+
+
+@pytest.mark.parametrize("task", ["follow_line", "eat_disks"])
+def test_the_native_vector_env_returns_what_separate_envs_return(task: str) -> None:
+    from simulator_server.vector_env import NavigationVectorEnv
+
+    env_id = f"simulator_server:ActiveNav/{TASKS[task].gym_name}-v1"
+    native = gym.make_vec(env_id, num_envs=4, vectorization_mode="vector_entry_point", label=True)
+    separate = gym.make_vec(env_id, num_envs=4, vectorization_mode="sync", label=True)
+    assert isinstance(native, NavigationVectorEnv)
+    try:
+        assert native.observation_space == separate.observation_space
+        got, want = native.reset(seed=[1, 2, 3, 4]), separate.reset(seed=[1, 2, 3, 4])
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1]["teacher_action"], want[1]["teacher_action"])
+        rng = np.random.default_rng(1)
+        ended = 0
+        for _ in range(120):
+            actions = rng.choice(4, 4, p=[0.6, 0.0, 0.4, 0.0])
+            got, want = native.step(actions), separate.step(actions)
+            for a, b in zip(got[:4], want[:4], strict=True):
+                np.testing.assert_array_equal(a, b)
+            for key in ("teacher_action", "_teacher_action", "frames", "score", "_is_success"):
+                if key in want[4] or key in got[4]:
+                    np.testing.assert_array_equal(got[4][key], want[4][key])
+            ended += int((got[2] | got[3]).sum())
+        assert task == "eat_disks" or ended >= 2
+    finally:
+        native.close()
+        separate.close()
