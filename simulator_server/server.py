@@ -13,6 +13,7 @@ import numpy as np
 from protocol import ErrorCode, ProtocolError, Server, Session, encode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
+from simulator_server.batch import render_batch
 from simulator_server.config import ACTIONS, WORLD_VERSION, WorldConfig, world_description
 from simulator_server.env import EpisodeOver, NavigationEnv
 from simulator_server.tasks import TASKS
@@ -104,7 +105,9 @@ class SimulatorServer(Server):
         indices = request.get("indices")
         if indices is None:
             kept = [env for env in session.vector if env.task_name == task][: len(seeds)]
-            session.vector = kept + [NavigationEnv(task, config=self.config) for _ in range(len(seeds) - len(kept))]
+            # a vector's environments skip their own rendering: the frames of a message are one batch
+            session.vector = kept + [NavigationEnv(task, config=self.config, render=False)
+                                     for _ in range(len(seeds) - len(kept))]  # fmt: skip
             indices = list(range(len(seeds)))
         else:
             indices = _list(request, "indices", 1, MAX_VECTOR)
@@ -117,12 +120,10 @@ class SimulatorServer(Server):
                     raise bad_argument(f"index {i} is not in the vector of {len(session.vector)} environments")
                 if session.vector[i].task_name != task:
                     raise bad_argument(f"environment {i} plays {session.vector[i].task_name}, not {task}")
-        frames, infos = [], []
-        for i, seed in zip(indices, seeds, strict=True):
-            frame, info = session.vector[i].reset(seed=seed, options=dict(options))
-            frames.append(frame)
-            infos.append(_wire_info(info))
-        return {"frames": encode_image(np.stack(frames)), "infos": infos,
+        infos = [_wire_info(session.vector[i].reset(seed=seed, options=dict(options))[1])
+                 for i, seed in zip(indices, seeds, strict=True)]  # fmt: skip
+        frames = _render([session.vector[i] for i in indices])
+        return {"frames": encode_image(frames), "infos": infos,
                 "time_limit": session.vector[indices[0]].time_limit}  # fmt: skip
 
     def op_step_many(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
@@ -147,6 +148,7 @@ class SimulatorServer(Server):
             else:
                 ids.append(ACTIONS.index(name))
         results = [None if a is None else env.step(a)[1:] for env, a in zip(vector, ids, strict=True)]
+        _render([env for env, a in zip(vector, ids, strict=True) if a is not None])
         rewards = [None if r is None else r[0] for r in results]
         terminated = [None if r is None else r[1] for r in results]
         truncated = [None if r is None else r[2] for r in results]
@@ -191,6 +193,14 @@ class SimulatorServer(Server):
         """Drop the session's environments; the connection stays open."""
         session.close()
         return {"closed": True}
+
+
+def _render(envs: list[NavigationEnv]) -> np.ndarray:
+    """Render `envs` as one batch and give each its frame; the frames (len(envs), H, W, 3)."""
+    frames = render_batch([env.world for env in envs])
+    for env, frame in zip(envs, frames, strict=True):
+        env.frame = frame
+    return frames
 
 
 def _task(request: dict[str, Any]) -> str:
