@@ -117,15 +117,52 @@ def _tcp_client(args: tuple[int, str, float, int]) -> float:
     return rate
 
 
-def over_tcp(task: str, seconds: float, clients: int, workers: int) -> float:
-    """Total steps/s over TCP with `clients` client processes against a server with `workers` processes."""
+def vector(task: str, seconds: float, config: WorldConfig, num_envs: int = 16) -> float:
+    """Steps/s (environment steps, auto-resets counted) of the native vector env of `num_envs` in this process."""
+    from simulator_server.vector_env import NavigationVectorEnv
+
+    envs = NavigationVectorEnv(task, num_envs, config=config)
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+
+    def step() -> tuple[int, float]:
+        envs.step(rng.choice(4, num_envs, p=POLICY))
+        return num_envs, 0.0
+
+    rate, _ = _windows(step, seconds, count_resets=True)
+    return rate
+
+
+def _remote_vector_client(args: tuple[int, str, float, int]) -> float:
+    port, task, seconds, num_envs = args
+    from agent_client.remote_vec_env import RemoteVecEnv
+
+    envs = RemoteVecEnv(f"127.0.0.1:{port}", task, num_envs)
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+
+    def step() -> tuple[int, float]:
+        envs.step(rng.choice(4, num_envs, p=POLICY))
+        return num_envs, 0.0
+
+    rate, _ = _windows(step, seconds, count_resets=True)
+    envs.close()
+    return rate
+
+
+def over_tcp(task: str, seconds: float, clients: int, workers: int, vector_envs: int = 0) -> float:
+    """Total steps/s over TCP with `clients` client processes against a server with `workers` processes;
+    each client a `RemoteVecEnv` of `vector_envs` environments (auto-resets counted) if given."""
     cmd = [sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0", "--workers", str(workers)]
     server = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     try:
         assert server.stdout is not None
         port = int(server.stdout.readline().rsplit(":", 1)[1])
         with mp.get_context("spawn").Pool(clients) as pool:
-            rates = pool.map(_tcp_client, [(port, task, seconds, 17 + i) for i in range(clients)])
+            if vector_envs:
+                rates = pool.map(_remote_vector_client, [(port, task, seconds, vector_envs)] * clients)
+            else:
+                rates = pool.map(_tcp_client, [(port, task, seconds, 17 + i) for i in range(clients)])
         return float(sum(rates))
     finally:
         server.terminate()
@@ -142,19 +179,26 @@ def main(args: argparse.Namespace) -> int:
         large = in_process(task, args.seconds, big)
         row["steps_per_s_160x120"] = large["steps_per_s"]
         row["steps_per_s_with_resets_160x120"] = large["steps_per_s_with_resets"]
+        row["vector16_steps_per_s"] = vector(task, args.seconds, base)
+        row["vector16_vs_single"] = row["vector16_steps_per_s"] / row["steps_per_s_with_resets"]
         line = (
             f"{task:22s} 120x90: {row['steps_per_s_with_resets']:6.0f} steps/s with resets,"
             f" {row['steps_per_s']:6.0f} without | 160x120: {row['steps_per_s_with_resets_160x120']:6.0f},"
             f" {row['steps_per_s_160x120']:6.0f} | render {row['render_us']:4.0f} us  reset {row['reset_ms']:5.2f} ms"
+            f" | vector of 16: {row['vector16_steps_per_s']:6.0f} ({row['vector16_vs_single']:.2f}x)"
         )
         if not args.no_tcp:
             row["tcp_1_client"] = over_tcp(task, args.seconds, 1, 1)
             row["tcp_4_clients"] = over_tcp(task, args.seconds, 4, 1)
             row["tcp_4_clients_2_workers"] = over_tcp(task, args.seconds, 4, 2)
             row["tcp_1_vs_in_process"] = row["tcp_1_client"] / row["steps_per_s"]
+            row["tcp_vector16"] = over_tcp(task, args.seconds, 1, 1, vector_envs=16)
+            row["tcp_vector16_vs_in_process"] = row["tcp_vector16"] / row["vector16_steps_per_s"]
             line += (
                 f" | TCP 1 client {row['tcp_1_client']:6.0f} ({row['tcp_1_vs_in_process'] * 100:3.0f}%)"
                 f"  4 clients {row['tcp_4_clients']:6.0f}  4 clients/2 workers {row['tcp_4_clients_2_workers']:6.0f}"
+                f"  RemoteVecEnv of 16: {row['tcp_vector16']:6.0f} ({row['tcp_vector16_vs_in_process'] * 100:3.0f}%"
+                " of in-process)"
             )
         results["tasks"][task] = row
         print(line, flush=True)
