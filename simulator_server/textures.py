@@ -16,6 +16,7 @@ from __future__ import annotations
 import zlib
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -104,12 +105,13 @@ class TextureStore:
         self._used = 0
         self.data = np.zeros(1 << 16, dtype=np.uint32)
 
-    def add(self, key: Hashable, make: Callable[[], np.ndarray]) -> Texture:
-        """The texture `key` (built by `make()` the first time); adding a key again returns the same texture."""
+    def add(self, key: tuple[Any, ...], make: Callable[[], np.ndarray] | None = None) -> Texture:
+        """The texture `key` (built the first time by `make()`, by default `texture_for(key)`); adding a key
+        again returns the same texture."""
         known = self.entries.get(key)
         if known is not None:
             return known[0]
-        entry = shade(self.levels, make())
+        entry = shade(self.levels, make() if make is not None else texture_for(key))
         h, w = entry.rgb.shape[:2]
         texture = Texture(self._used, w, h, entry.alpha)
         end = self._used + entry.levels.size
@@ -129,6 +131,23 @@ class TextureStore:
     def level(self, brightness: np.ndarray | float) -> np.ndarray:
         """Light level index for a brightness in [0, 1] (clipped)."""
         return np.clip(np.rint(np.asarray(brightness) * self.levels) - 1, 0, self.levels - 1).astype(np.int32)
+
+
+def texture_for(key: tuple[Any, ...]) -> np.ndarray:
+    """The image of texture `key`: ("floor", colour, style, variant), ("wall", colour, style, variant),
+    ("ceiling", colour, variant) with colours as palette indices, ("paint", (r, g, b)), or ("sprite", name)."""
+    kind = key[0]
+    if kind == "floor":
+        return floor_texture(key_rng(key), FLOOR_COLOURS[key[1]], key[2], (TILE, TILE), tile=8)
+    if kind == "wall":
+        return wall_texture(key_rng(key), WALL_COLOURS[key[1]], key[2])
+    if kind == "ceiling":
+        return ceiling_texture(key_rng(key), CEILING_COLOURS[key[1]])
+    if kind == "paint":
+        return paint_texture(key_rng(key), np.array(key[1], dtype=np.float32))
+    if kind == "sprite":
+        return flag_sprite() if key[1] == "flag" else on_pedestal(key[1])
+    raise ValueError(f"unknown texture key {key!r}")
 
 
 _STORES: dict[int, TextureStore] = {}

@@ -58,21 +58,14 @@ class World:
         self.floor_origin = (x0, y0)
         store = tx.shared_store(cfg.camera.shade_levels)
         self.store = store
-        # Each texture is a function of its key alone (cached across rounds); the round draws the keys.
-        colour, style, variant = (int(rng.integers(n)) for n in (len(tx.FLOOR_COLOURS), tx.FLOOR_STYLES, tx.VARIANTS))
-        self.floor_key = ("floor", colour, style, variant)
-        floor = store.add(
-            self.floor_key,
-            lambda k=self.floor_key: tx.floor_texture(
-                tx.key_rng(k), tx.FLOOR_COLOURS[colour], style, (tx.TILE, tx.TILE), tile=8
-            ),
-        )
-        colour, style, variant = (int(rng.integers(n)) for n in (len(tx.WALL_COLOURS), tx.WALL_STYLES, tx.VARIANTS))
-        key = ("wall", colour, style, variant)
-        wall = store.add(key, lambda: tx.wall_texture(tx.key_rng(key), tx.WALL_COLOURS[colour], style))
-        colour, variant = int(rng.integers(len(tx.CEILING_COLOURS))), int(rng.integers(tx.VARIANTS))
-        ckey = ("ceiling", colour, variant)
-        ceiling = store.add(ckey, lambda: tx.ceiling_texture(tx.key_rng(ckey), tx.CEILING_COLOURS[colour]))
+        # Each texture is a function of its key alone (made once per process); the round draws the keys.
+        draw = [int(rng.integers(n)) for n in (len(tx.FLOOR_COLOURS), tx.FLOOR_STYLES, tx.VARIANTS,
+                                               len(tx.WALL_COLOURS), tx.WALL_STYLES, tx.VARIANTS,
+                                               len(tx.CEILING_COLOURS), tx.VARIANTS)]  # fmt: skip
+        self.floor_key = ("floor", *draw[0:3])
+        floor = store.add(self.floor_key)
+        wall = store.add(("wall", *draw[3:6]))
+        ceiling = store.add(("ceiling", *draw[6:8]))
         self.paint_colours: dict[tuple[int, int, int], int] = {}  # paint colour -> id in `paint`
 
         light = cfg.lighting
@@ -101,10 +94,8 @@ class World:
 
     def sprite_texture(self, name: str) -> tx.Texture:
         """The texture of sprite `name`: `flag`, or `trophy`/`ball`/`bottle`/`lamp`/`weight` on its pedestal."""
-        if name == "flag":
-            return self.store.add(("sprite", name), tx.flag_sprite)
-        if name in ("trophy", *tx.WRONG_OBJECTS):
-            return self.store.add(("sprite", name), lambda: tx.on_pedestal(name))
+        if name in ("flag", "trophy", *tx.WRONG_OBJECTS):
+            return self.store.add(("sprite", name))
         raise ValueError(f"unknown object {name!r}; objects are flag, trophy, {', '.join(tx.WRONG_OBJECTS)}")
 
     def add_object(self, name: str, position: np.ndarray, radius: float, colour: tuple[int, int, int]) -> Entity:
@@ -159,8 +150,7 @@ class World:
             if not value:
                 if len(self.paint_colours) == 255:
                     raise ValueError("a round can use at most 255 paint colours")
-                key = ("paint", colour)
-                texture = self.store.add(key, lambda: tx.paint_texture(tx.key_rng(key), np.array(colour, np.float32)))
+                texture = self.store.add(("paint", colour))
                 value = self.paint_colours[colour] = len(self.paint_colours) + 1
                 scene.paint_offsets[value] = texture.offset
         rows, cols = self._texel_window(region)
