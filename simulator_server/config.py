@@ -35,7 +35,7 @@ class CameraConfig:
       i.e. 0.5 m ahead of the agent's body;
     - farthest visible floor: the horizon, at infinity (in practice the wall across the room);
     - vertical field of view: 18.2° above the horizon, 28.3° below it, 46.4° in all;
-    - a flag 1.0 m tall 28 m away (a 20 m room's diagonal) spans rows 31.9-35.6: in view;
+    - a flag 0.8 m tall 28 m away (a 20 m room's diagonal) spans rows 32.6-35.6: in view;
     - a wall's foot is in view from 0.75 m, its top (2.5 m) from 6.4 m on.
 
     Options measured (nearest floor in the bottom row; where a wall's top enters the frame; follow_line's

@@ -236,16 +236,18 @@ def _gold(mask: np.ndarray) -> np.ndarray:
     return GOLD[None, None] * np.repeat(shine, h, axis=0)[..., None]
 
 
-FLAG_SIZE = (0.5, 1.0)  # metres wide and tall; the cloth hangs from 0.55 m to 0.97 m
+FLAG_SIZE = (0.5, 0.8)  # metres wide and tall; the cloth hangs from 0.78 m down to about 0.38 m
 
 
 def flag_sprite() -> np.ndarray:
-    """A red flag on a grey pole: 32 × 64 texels for 0.5 m × 1.0 m, the cloth in the top 26 texels.
+    """A red flag on a grey pole: 32 × 51 texels for 0.5 m × 0.8 m, the cloth in the top 26 texels.
 
-    Low, for the 0.4 m eye: the cloth (0.15-0.57 m above the eye) is wholly in the frame from 1.7 m and its
-    lower edge until the agent reaches the flag. The first world's 1.6 m flag had its cloth above the frame
-    from 1.8 m in, so a learner saw a bare pole for the last metres (70.7 % success against 95 % before)."""
-    h, w = 64, 32
+    Low, for the 0.4 m eye: the cloth (0.38-0.78 m, about the eye's height to 0.38 m above it) is wholly in
+    the frame from 1.2 m, and more than half of it until the agent reaches the flag (0.55 m). With the first
+    world's 1.6 m flag the cloth was above the frame from 1.8 m in (a learner saw a bare pole for the last
+    metres: 70.7 % success); a 1.0 m flag still lost it in the last 0.3 m (87.0 %, with a learner that
+    stopped at 0.56-0.64 m and turned for ever)."""
+    h, w = 51, 32
     y, x = np.mgrid[0:h, 0:w]
     pole = (x >= 3) & (x <= 5)
     cloth = (x > 5) & (y >= 2) & (y < 28 - (x - 5) // 4)

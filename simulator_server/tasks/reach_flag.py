@@ -16,7 +16,7 @@ class ReachFlag(Task):
     | | |
     |---|---|
     | room | rectangle or L, sides 6–20 m |
-    | objects | one red flag on a pole (0.5 m × 1.0 m, the cloth at 0.55-0.97 m), at least 1 m from the walls |
+    | objects | one red flag on a pole (0.5 m × 0.8 m, the cloth at 0.38-0.78 m), at least 1 m from the walls |
     | start | random free spot and heading, at least 2 m from the flag |
     | success | the agent's body within `reach` (0.25 m) of the flag: reward +1, terminated |
     | failure | none but the time limit (truncated) |
