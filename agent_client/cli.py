@@ -103,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the whole system locally on the shipped model (the README's main job)")
     d.add_argument("--model", help="model file (default: the shipped models/reach_flag.safetensors)")
     d.add_argument("--rounds", type=int, default=50)
-    d.add_argument("--agents", type=int, default=4)
+    d.add_argument("--agents", type=int, default=16, help="rounds played at once, in lock-step")
     d.add_argument("--seed", type=int, default=2_000_000)
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--from-scratch", action="store_true", help="collect, train and then evaluate")

@@ -71,7 +71,7 @@ def trajectories(sim: str, predictor: str, task: str, seeds: list[int], path: st
 def train_from_scratch(sim: str, out_dir: str, frames: int, epochs: int, progress: bool) -> str:
     """Collect teacher frames and train a paper_cnn on them (a separate training process)."""
     data = os.path.join(out_dir, "demo-data")
-    collect([sim], task="reach_flag", frames=frames, seed=0, out=data, agents=2, resume=True, progress=progress)
+    collect([sim], task="reach_flag", frames=frames, seed=0, out=data, agents=16, resume=True, progress=progress)
     model = os.path.join(out_dir, "from_scratch.safetensors")
     argv = [sys.executable, "-m", "prediction_server.cli", "train", "--data", data, "--network", "paper_cnn",
             "--out", model, "--epochs", str(epochs)]  # fmt: skip
@@ -113,7 +113,7 @@ def demo(
     print(
         f"reach_flag: success {summary['success_rate'] * 100:.1f}% (95% CI {low * 100:.1f}-{high * 100:.1f}%) over "
         f"{summary['rounds']} rounds, teacher {summary['teacher_success_rate'] * 100:.1f}%; "
-        f"{summary['frames_per_s']:.0f} simulator frames/s with {agents} agents sharing one predictor",
+        f"{summary['frames_per_s']:.0f} simulator frames/s with {agents} lock-step agents sharing one predictor",
         flush=True,
     )
     print(f"video: {video}\ntrajectories: {sheet}\ntook {time.perf_counter() - started:.0f} s", flush=True)
