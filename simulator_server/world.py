@@ -21,6 +21,7 @@ from simulator_server.raycast import Renderer, Scene, Sprite
 from simulator_server.rooms import Room
 
 Mask = Callable[[np.ndarray, np.ndarray], np.ndarray]
+Layers = Callable[[np.ndarray, np.ndarray], list[tuple[np.ndarray, tuple[int, int, int] | None]]]
 
 
 @dataclass(eq=False)
@@ -137,7 +138,24 @@ class World:
         self, region: tuple[float, float, float, float], mask: Mask, colour: tuple[int, int, int] | None
     ) -> None:
         """Paint `colour` within `region` (x0, y0, x1, y1 in metres) where `mask(xs, ys)` is true of a floor
-        texel's centre; `colour=None` erases paint there instead."""
+        texel's centre (xs a row, ys a column of coordinates: broadcast them); `colour=None` erases paint."""
+        self.paint_layers(region, lambda xs, ys: [(mask(xs, ys), colour)])
+
+    def paint_layers(self, region: tuple[float, float, float, float], layers: Layers) -> None:
+        """Paint within `region` the `(mask, colour)` pairs of `layers(xs, ys)`, in order (later ones over
+        earlier ones); one coordinate grid serves them all."""
+        rows, cols = self._texel_window(region)
+        x0, y0 = self.floor_origin
+        t = self.config.room.texel
+        ys, xs = np.ogrid[rows, cols]
+        window = None
+        for mask, colour in layers(x0 + (xs + 0.5) * t, y0 + (ys + 0.5) * t):
+            value = self._paint_value(colour)
+            window = self.scene.paint[rows, cols] if window is None else window
+            window[np.broadcast_to(mask, window.shape)] = value
+
+    def _paint_value(self, colour: tuple[int, int, int] | None) -> int:
+        """The id of `colour` in the round's paint map (0: bare floor), making the map and its texture."""
         scene = self.scene
         if scene.paint is None:
             scene.paint = np.zeros(self.floor_shape, dtype=np.uint8)
@@ -153,12 +171,7 @@ class World:
                 texture = self.store.add(("paint", colour))
                 value = self.paint_colours[colour] = len(self.paint_colours) + 1
                 scene.paint_offsets[value] = texture.offset
-        rows, cols = self._texel_window(region)
-        x0, y0 = self.floor_origin
-        t = self.config.room.texel
-        ys, xs = np.mgrid[rows, cols].astype(np.float64)
-        selected = mask(x0 + (xs + 0.5) * t, y0 + (ys + 0.5) * t)
-        scene.paint[rows, cols][selected] = value
+        return value
 
     def floor_rgb(self) -> np.ndarray:
         """The floor of the room's bounding box as an (rows, cols, 3) RGB image, one pixel a texel (row 0 at y0)."""

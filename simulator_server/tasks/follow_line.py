@@ -96,27 +96,24 @@ class FollowLine(Task):
         for a, d, length in zip(self.line[:-1], self.seg_dir, self.seg_len, strict=True):
             b = a + d * length
             lo, hi = np.minimum(a, b) - half - 0.1, np.maximum(a, b) + half + 0.1
-            region = (lo[0], lo[1], hi[0], hi[1])
 
-            def band(xs: np.ndarray, ys: np.ndarray, a: np.ndarray = a, d: np.ndarray = d,
-                     length: float = float(length)) -> np.ndarray:  # fmt: skip
-                # within `half` of the segment: a rectangle and two round caps
-                along = np.clip((xs - a[0]) * d[0] + (ys - a[1]) * d[1], 0.0, length)
-                return (xs - a[0] - along * d[0]) ** 2 + (ys - a[1] - along * d[1]) ** 2 <= half * half
-
-            def chevrons(xs: np.ndarray, ys: np.ndarray, a: np.ndarray = a, d: np.ndarray = d,
-                         length: float = float(length)) -> np.ndarray:  # fmt: skip
+            def layers(xs: np.ndarray, ys: np.ndarray, a: np.ndarray = a, d: np.ndarray = d,
+                       length: float = float(length)) -> list:  # fmt: skip
                 along = (xs - a[0]) * d[0] + (ys - a[1]) * d[1]
-                across = np.abs((xs - a[0]) * -d[1] + (ys - a[1]) * d[0])
+                signed = (xs - a[0]) * -d[1] + (ys - a[1]) * d[0]
+                # the band: within `half` of the segment (a rectangle and two round caps)
+                beyond = along - np.clip(along, 0.0, length)
+                band = beyond * beyond + signed * signed <= half * half
                 # a V every `arrow_spacing` metres from 0.7 m on, its tip 0.15 m ahead of its centre
+                across = np.abs(signed)
                 shifted = along - 0.7 - 0.15 + 0.6 * across
                 k = np.rint(shifted / p.arrow_spacing)
-                v = shifted - k * p.arrow_spacing
                 centre = 0.7 + k * p.arrow_spacing
-                return (np.abs(v) < 0.06) & (across < 0.3) & (k >= 0) & (centre < length - 0.5) & (along > centre - 0.5)
+                arrows = (np.abs(shifted - k * p.arrow_spacing) < 0.06) & (across < 0.3) & (k >= 0)
+                arrows &= (centre < length - 0.5) & (along > centre - 0.5)
+                return [(band, p.line_colour), (arrows, p.arrow_colour)]
 
-            self.world.paint_floor(region, band, p.line_colour)
-            self.world.paint_floor(region, chevrons, p.arrow_colour)
+            self.world.paint_layers((lo[0], lo[1], hi[0], hi[1]), layers)
 
     def targets(self) -> list[Target]:
         """The flag at the band's end."""
