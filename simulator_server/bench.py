@@ -206,3 +206,19 @@ def main(args: argparse.Namespace) -> int:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=1)
     return 0
+
+
+if __name__ == "__main__":
+    # `python -m simulator_server.bench SECONDS OUT.json`: the in-process figures alone, every task at both
+    # sizes. It needs only NavigationEnv and the config, so this file copied into an older tree measures that
+    # tree with the same code (how BENCHMARKS.md's before/after table was made).
+    seconds, out = float(sys.argv[1]), sys.argv[2]
+    base = WorldConfig()
+    big = replace_nested(base, camera={"width": 160, "height": 120})
+    figures = {}
+    for name in ("reach_flag", "follow_line", "reach_correct_object", "eat_disks"):
+        small, large = in_process(name, seconds, base), in_process(name, seconds, big)
+        figures[name] = {**small, **{f"{k}_160x120": v for k, v in large.items()}}
+        print(name, {k: round(v, 2) for k, v in figures[name].items()}, flush=True)
+    with open(out, "w") as fh:
+        json.dump(figures, fh, indent=1)
