@@ -17,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agent_client.links import SimLink, SimVecLink
+from agent_client.lockstep import step_or_reconnect
 from protocol.dataset import DatasetWriter
 
 
@@ -113,18 +114,14 @@ def record_rounds(
         actions: list[str | None] = [None] * n
         for i, recorder in active.items():
             actions[i] = recorder.act(frames[i], labels[i])
-        try:
-            frames, _, terminated, truncated, infos = sim.step_many(actions)
-            retried = False
-        except ConnectionError:
-            if retried:
-                raise  # dropped again right after reconnecting: give up
-            retried = True
-            sim.reconnect()  # a dropped simulator session: the episodes in flight start over (same data)
+        result = step_or_reconnect(sim, actions, retried)
+        retried = result is None
+        if result is None:  # the episodes in flight start over (the same data)
             for i, recorder in active.items():
                 active[i] = _Recorder(recorder.index, recorder.seed, noise, keep)
             frames, labels = start_all()
             continue
+        frames, _, terminated, truncated, infos = result
         restart: list[int] = []
         for i in list(active):
             info = infos[i]

@@ -76,18 +76,14 @@ def play_rounds(
         for i, slot in active.items():
             if slot.phase == "teacher":
                 actions[i] = slot.label
-        try:
-            frames, _, terminated, truncated, infos = sim.step_many(actions)
-            retried = False
-        except ConnectionError:
-            if retried:
-                raise  # dropped again right after reconnecting: give up
-            retried = True
-            sim.reconnect()  # a dropped simulator session: the rounds in flight start over, once
+        result = step_or_reconnect(sim, actions, retried)
+        retried = result is None
+        if result is None:  # the rounds in flight start over
             for slot in active.values():
                 slot.phase = "net" if predictor is not None else "teacher"
             frames = _reset_vector(sim, task, active, n, time_limit, teacher)
             continue
+        frames, _, terminated, truncated, infos = result
         frames_played += len(active)
         restart: dict[int, _Slot] = {}
         for i, slot in list(active.items()):
@@ -115,6 +111,18 @@ def play_rounds(
             for i, frame in _restart(sim, task, restart, time_limit, teacher).items():
                 frames[i] = frame
     return frames_played
+
+
+def step_or_reconnect(sim: SimVecLink, actions: list[str | None], retried: bool) -> Any:
+    """`sim.step_many(actions)`, or None after reconnecting a dropped session (the caller then restarts the
+    rounds in flight); a drop right after a reconnect (`retried`) is raised."""
+    try:
+        return sim.step_many(actions)
+    except ConnectionError:
+        if retried:
+            raise  # dropped again right after reconnecting: give up
+        sim.reconnect()
+        return None
 
 
 def _reset_vector(

@@ -121,13 +121,17 @@ def vector(task: str, seconds: float, config: WorldConfig, num_envs: int = 16) -
     """Steps/s (environment steps, auto-resets counted) of the native vector env of `num_envs` in this process."""
     from simulator_server.vector_env import NavigationVectorEnv
 
-    envs = NavigationVectorEnv(task, num_envs, config=config)
+    return _vector_rate(NavigationVectorEnv(task, num_envs, config=config), seconds)
+
+
+def _vector_rate(envs: Any, seconds: float) -> float:
+    """Environment steps/s of a vector env under the random policy, auto-resets counted."""
     envs.reset(seed=0)
     rng = np.random.default_rng(0)
 
     def step() -> tuple[int, float]:
-        envs.step(rng.choice(4, num_envs, p=POLICY))
-        return num_envs, 0.0
+        envs.step(rng.choice(4, envs.num_envs, p=POLICY))
+        return envs.num_envs, 0.0
 
     rate, _ = _windows(step, seconds, count_resets=True)
     return rate
@@ -138,16 +142,10 @@ def _remote_vector_client(args: tuple[int, str, float, int]) -> float:
     from agent_client.remote_vec_env import RemoteVecEnv
 
     envs = RemoteVecEnv(f"127.0.0.1:{port}", task, num_envs)
-    envs.reset(seed=0)
-    rng = np.random.default_rng(0)
-
-    def step() -> tuple[int, float]:
-        envs.step(rng.choice(4, num_envs, p=POLICY))
-        return num_envs, 0.0
-
-    rate, _ = _windows(step, seconds, count_resets=True)
-    envs.close()
-    return rate
+    try:
+        return _vector_rate(envs, seconds)
+    finally:
+        envs.close()
 
 
 def over_tcp(task: str, seconds: float, clients: int, workers: int, vector_envs: int = 0) -> float:
