@@ -9,21 +9,37 @@ import signal
 import subprocess
 import sys
 
-from simulator_server.config import WorldConfig, replace_nested
+from simulator_server.config import CameraConfig, WorldConfig, replace_nested
 from simulator_server.tasks import TASKS
 from simulator_server.teacher import TEACHER_MODES
 
 
 def _add_camera(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--width", type=int, default=120, help="frame width in pixels (default 120)")
-    parser.add_argument("--height", type=int, default=90, help="frame height in pixels (default 90)")
-    parser.add_argument("--fov", type=float, default=60.0, help="horizontal field of view, degrees")
+    cam = CameraConfig()
+    parser.add_argument("--width", type=int, default=cam.width, help=f"frame width in pixels (default {cam.width})")
+    parser.add_argument("--height", type=int, default=cam.height, help=f"frame height in pixels (default {cam.height})")
+    parser.add_argument(
+        "--fov", type=float, default=cam.fov_deg, help=f"horizontal field of view, degrees (default {cam.fov_deg})"
+    )
+    parser.add_argument(
+        "--eye-height",
+        type=float,
+        default=cam.eye_height,
+        help=f"camera height above the floor, metres (default {cam.eye_height})",
+    )
+    parser.add_argument("--pitch", type=float, default=cam.pitch_deg,
+                        help=f"camera pitch down, degrees, as a vertical shear (default {cam.pitch_deg})")  # fmt: skip
 
 
 def _config(args: argparse.Namespace) -> WorldConfig:
     if args.width < 16 or args.height < 16 or args.height % 2:
         raise SystemExit("frame must be at least 16x16 with an even height")
-    return replace_nested(WorldConfig(), camera={"width": args.width, "height": args.height, "fov_deg": args.fov})
+    wall = WorldConfig().room.wall_height
+    if not 0 < args.eye_height < wall or not -30 <= args.pitch <= 30:
+        raise SystemExit(f"--eye-height must be in (0, {wall}) m and --pitch in -30..30 degrees")
+    camera = {"width": args.width, "height": args.height, "fov_deg": args.fov, "eye_height": args.eye_height,
+              "pitch_deg": args.pitch}  # fmt: skip
+    return replace_nested(WorldConfig(), camera=camera)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -90,7 +106,7 @@ def _serve_workers(args: argparse.Namespace) -> int:
     host, port = reserve.getsockname()[:2]
     argv = [sys.executable, "-m", "simulator_server.cli", "serve", "--worker", "--host", host, "--port", str(port),
             "--idle-timeout", str(args.idle_timeout), "--width", str(args.width), "--height", str(args.height),
-            "--fov", str(args.fov)]  # fmt: skip
+            "--fov", str(args.fov), "--eye-height", str(args.eye_height), "--pitch", str(args.pitch)]  # fmt: skip
     children = [subprocess.Popen(argv, stdout=subprocess.PIPE, text=True) for _ in range(args.workers)]
     stopping = False
 
