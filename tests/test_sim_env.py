@@ -347,3 +347,14 @@ def test_the_native_vector_env_returns_what_separate_envs_return(task: str) -> N
     finally:
         native.close()
         separate.close()
+
+
+def test_marks_in_view_are_counted_from_the_renderer() -> None:
+    from simulator_server.timelimits import marks_in_view, measure
+
+    frames, shown = marks_in_view("follow_line", "memory", 3)
+    assert frames > 50 and shown == frames  # the band is in every frame of the teacher's round
+    frames, shown = marks_in_view("reach_flag", "memory", 3)
+    assert frames > 0 and shown == 0  # no floor marks in reach_flag
+    summary = measure("follow_line", "memory", 2, 0, 400, workers=1)
+    assert summary["success_rate"] == 1.0 and 0 < summary["longest_success_frames"] <= 250
