@@ -251,11 +251,10 @@ def test_black_disks_stand_out_from_every_floor_palette() -> None:
 
     disk = luminance(np.array(EatDisks.Params().disk_colour))
     darkest = []
-    for colour in tx.FLOOR_COLOURS:
+    for colour in range(len(tx.FLOOR_COLOURS)):
         for style in range(tx.FLOOR_STYLES):
             for variant in range(tx.VARIANTS):
-                tile = tx.floor_texture(tx.key_rng(("floor", 0, style, variant)), colour, style, (64, 64), 8)
-                darkest.append(luminance(tile).min())
+                darkest.append(luminance(tx.texture_for(("floor", colour, style, variant))).min())
     # the darkest floor texel is several times the disk's luminance, on every palette and style
     assert min(darkest) / disk > 5.0
 

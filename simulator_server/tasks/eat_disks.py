@@ -24,8 +24,9 @@ class EatDisks(Task):
     | teacher | heads for the nearest disk it knows of (memory) or sees (visual) |
     | time limit | 500 frames |
 
-    The disks are near-black (12, 12, 12) on floors whose darkest palette texel is ~7 times brighter in
-    luminance (`tests/test_sim_env.py` measures it on every palette): they stand out in every round.
+    The disks are near-black (12, 12, 12): the darkest texel of any floor (every palette entry, style and
+    variant) has 5.5 times a disk's luminance, the median floor 6.7 times (`tests/test_sim_env.py` measures
+    it), so they stand out in every round.
 
     Version history: v1, the world's second version (camera at 0.4 m looking 6° down: a disk under the
     bottom edge of the frame is not seen); v0, the first (camera at 1.25 m).
