@@ -78,7 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     vis.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     vis.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
 
-    frames = sub.add_parser("frames", help="save example first-person and top-down frames of every task as PNG")
+    frames = sub.add_parser(
+        "frames",
+        help="save example first-person frames (the first, and two on the way to the last target reached) and "
+        "the top-down view of a teacher round of every task as PNG",
+    )
     frames.add_argument("--out", default="docs", help="directory (default docs/)")
     frames.add_argument("--seed", type=int, default=7)
     _add_camera(frames)
@@ -142,16 +146,18 @@ def _frames(args: argparse.Namespace) -> int:
     for task in TASKS:
         env = NavigationEnv(task, config=config)
         frame, _ = env.reset(seed=args.seed)
-        shots = [frame]
-        done, n = False, 0
+        played, scored = [frame], 0
+        done = False
         while not done:
-            frame, _, terminated, truncated, _ = env.step(env.teacher_action())
+            frame, _, terminated, truncated, info = env.step(env.teacher_action())
             done = terminated or truncated
-            n += 1
-            if n % 30 == 0 and len(shots) < 3:
-                shots.append(frame)
-        shots += [shots[-1]] * (3 - len(shots))
-        strip = np.concatenate(shots, axis=1)
+            played.append(frame)
+            if set(info["events"]) - {"collision"}:
+                scored = len(played) - 2  # the frame before the target was reached (or a disk eaten)
+        n = len(played) - 1
+        # the first frame, one two thirds of the way there, and the target close up
+        last = scored or max(n - 1, 0)
+        strip = np.concatenate([played[0], played[2 * last // 3], played[last]], axis=1)
         cv2.imwrite(os.path.join(args.out, f"{task}.png"), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
         cv2.imwrite(os.path.join(args.out, f"{task}_top.png"), cv2.cvtColor(env.render_top(200), cv2.COLOR_RGB2BGR))
         print(f"{task}: {n} frames of teacher play -> {args.out}/{task}.png, {args.out}/{task}_top.png")
