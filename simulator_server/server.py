@@ -123,6 +123,7 @@ class SimulatorServer(Server):
         infos = [_wire_info(session.vector[i].reset(seed=seed, options=dict(options))[1])
                  for i, seed in zip(indices, seeds, strict=True)]  # fmt: skip
         frames = _render([session.vector[i] for i in indices])
+        assert frames is not None  # indices has at least one entry
         return {"frames": encode_image(frames), "infos": infos,
                 "time_limit": session.vector[indices[0]].time_limit}  # fmt: skip
 
@@ -195,8 +196,10 @@ class SimulatorServer(Server):
         return {"closed": True}
 
 
-def _render(envs: list[NavigationEnv]) -> np.ndarray:
-    """Render `envs` as one batch and give each its frame; the frames (len(envs), H, W, 3)."""
+def _render(envs: list[NavigationEnv]) -> np.ndarray | None:
+    """Render `envs` as one batch and give each its frame; the frames (len(envs), H, W, 3), None for none."""
+    if not envs:
+        return None
     frames = render_batch([env.world for env in envs])
     for env, frame in zip(envs, frames, strict=True):
         env.frame = frame

@@ -161,6 +161,8 @@ def test_a_vector_session_equals_independent_environments(sim: tuple[str, int]) 
         assert caught.value.code == ErrorCode.EPISODE_OVER
         reply = client.request("step_many", actions=[None, "forward", None])
         assert reply["infos"][1]["frames"] == 1  # the refused message did not step it
+        reply = client.request("step_many", actions=[None, None, None])  # nothing to step: the frames as they are
+        assert reply["infos"] == [None, None, None] and decode_image(reply["frames"]).shape == (3, 90, 120, 3)
 
 
 @pytest.mark.parametrize(
