@@ -166,6 +166,12 @@ def collect(
     links = [SimVecLink(address, name=f"collector{i}") for i, address in enumerate(addresses)]
     slots = [agents // len(links) + (i < agents % len(links)) for i in range(len(links))]
     actions = links[0].actions
+    try:
+        links[0].time_limit(task)  # an unknown task is a clear error before anything is written
+    except ValueError:
+        for link in links:
+            link.close()
+        raise
     writer = DatasetWriter(out, action_names=actions, frame_shape=links[0].frame_shape, resume=resume,
                            world=links[0].world)  # fmt: skip
     done = writer.episodes
