@@ -104,8 +104,7 @@ def evaluate(
             r = todo.pop(0)
             return r, seed + r
 
-    def done(r: int, round_seed: int, net: dict[str, Any], ref: dict[str, Any] | None) -> None:
-        assert ref is not None
+    def done(r: int, round_seed: int, net: dict[str, Any], ref: dict[str, Any]) -> None:
         record = RoundRecord(r, round_seed, bool(net["success"]), net["frames"], net["score"], net["collisions"],
                              bool(ref["success"]), ref["frames"], ref["score"])  # fmt: skip
         with lock:

@@ -26,28 +26,26 @@ class PredictorLost(RuntimeError):
 @dataclass
 class _Slot:
     job: tuple[int, int]  # (round index, seed)
-    phase: str = "net"  # "net", then "teacher" (if asked for), then the slot takes the next job
+    phase: str = "net"  # "net", then "teacher", then the slot takes the next job
     label: str | None = None  # the teacher's action for the current frame (teacher rounds)
     net_info: dict[str, Any] = field(default_factory=dict)
 
 
 def play_rounds(
     sim: SimVecLink,
-    predictor: PredictorLink | None,
+    predictor: PredictorLink,
     task: str,
     take: Callable[[], tuple[int, int] | None],
-    done: Callable[[int, int, dict[str, Any], dict[str, Any] | None], None],
+    done: Callable[[int, int, dict[str, Any], dict[str, Any]], None],
     *,
     slots: int,
     time_limit: int,
     teacher: str = "memory",
-    with_teacher: bool = True,
 ) -> int:
     """Play jobs from `take()` (None: no more) in `slots` lock-step rounds until none is left.
 
     For each job, `done(round, seed, net_info, teacher_info)` gets the final infos of the network's round
-    and of the teacher's round on the same seed (None without `with_teacher`; with `predictor=None` only the
-    teacher plays and `net_info` is its info). Returns the simulator frames played. A dropped simulator
+    and of the teacher's round on the same seed. Returns the simulator frames played. A dropped simulator
     session is reconnected and the rounds in flight start over (a second drop before the next successful step
     is raised); a lost predictor raises `PredictorLost`.
     """
@@ -56,7 +54,7 @@ def play_rounds(
         job = take()
         if job is None:
             break
-        active[i] = _Slot(job, phase="net" if predictor is not None else "teacher")
+        active[i] = _Slot(job)
     if not active:
         return 0
     n = len(active)
@@ -68,7 +66,7 @@ def play_rounds(
         actions: list[str | None] = [None] * n
         if nets:
             try:
-                results = predictor.predict_batch(frames[nets])  # type: ignore[union-attr]
+                results = predictor.predict_batch(frames[nets])
             except ConnectionError as exc:
                 raise PredictorLost(str(exc)) from None
             for i, result in zip(nets, results, strict=True):
@@ -80,7 +78,7 @@ def play_rounds(
         retried = result is None
         if result is None:  # the rounds in flight start over
             for slot in active.values():
-                slot.phase = "net" if predictor is not None else "teacher"
+                slot.phase = "net"
             frames = _reset_vector(sim, task, active, n, time_limit, teacher)
             continue
         frames, _, terminated, truncated, infos = result
@@ -92,20 +90,16 @@ def play_rounds(
             if not (terminated[i] or truncated[i]):
                 slot.label = info.get("teacher_action")
                 continue
-            if slot.phase == "net" and with_teacher:
+            if slot.phase == "net":
                 slot.net_info, slot.phase = info, "teacher"
                 restart[i] = slot
                 continue
-            r, seed = slot.job
-            if slot.phase == "net":
-                done(r, seed, info, None)
-            else:
-                done(r, seed, slot.net_info or info, info if predictor is not None else None)
+            done(*slot.job, slot.net_info, info)
             job = take()
             if job is None:
                 del active[i]
             else:
-                active[i] = restart[i] = _Slot(job, phase="net" if predictor is not None else "teacher")
+                active[i] = restart[i] = _Slot(job)
         if restart:
             frames = frames.copy()
             for i, frame in _restart(sim, task, restart, time_limit, teacher).items():
@@ -128,13 +122,10 @@ def step_or_reconnect(sim: SimVecLink, actions: list[str | None], retried: bool)
 def _reset_vector(
     sim: SimVecLink, task: str, active: dict[int, _Slot], n: int, time_limit: int, teacher: str
 ) -> np.ndarray:
-    """Make the session's vector of `n` environments, every active slot's round starting (all slots are in
-    their first phase here); a retired slot's environment is a placeholder that is never stepped."""
+    """Make the session's vector of `n` environments, every active slot's network round starting; a retired
+    slot's environment is a placeholder that is never stepped."""
     seeds = [active[i].job[1] if i in active else 0 for i in range(n)]
-    labelled = any(s.phase == "teacher" for s in active.values())
-    frames, infos = sim.reset_many(task, seeds, teacher=teacher, label=labelled, time_limit=time_limit)
-    for i, slot in active.items():
-        slot.label = infos[i].get("teacher_action")
+    frames, _ = sim.reset_many(task, seeds, teacher=teacher, time_limit=time_limit)
     return frames.copy()  # decoded frames are read-only views of the reply
 
 

@@ -29,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 
 from protocol.errors import EpisodeOver
-from simulator_server.config import ACTIONS, WORLD_VERSION, WorldConfig
+from simulator_server.config import ACTIONS, WorldConfig
 from simulator_server.tasks import TASKS, Task
 from simulator_server.teacher import TEACHER_MODES, Teacher
 from simulator_server.world import World
@@ -39,7 +39,6 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
     """A first-person navigation task (see the module docstring for the spec)."""
 
     task_name_default = ""
-    world_version = WORLD_VERSION
 
     metadata = {"render_modes": ["rgb_array", "top"], "render_fps": 30}  # noqa: RUF012 - gymnasium's API
 

@@ -14,7 +14,7 @@ millisecond.
 from __future__ import annotations
 
 import zlib
-from collections.abc import Callable, Hashable
+from collections.abc import Hashable
 from dataclasses import dataclass
 from typing import Any
 
@@ -105,13 +105,13 @@ class TextureStore:
         self._used = 0
         self.data = np.zeros(1 << 16, dtype=np.uint32)
 
-    def add(self, key: tuple[Any, ...], make: Callable[[], np.ndarray] | None = None) -> Texture:
-        """The texture `key` (built the first time by `make()`, by default `texture_for(key)`); adding a key
-        again returns the same texture."""
+    def add(self, key: tuple[Any, ...]) -> Texture:
+        """The texture `key` (made the first time by `texture_for(key)`); adding a key again returns the same
+        texture."""
         known = self.entries.get(key)
         if known is not None:
             return known[0]
-        entry = shade(self.levels, make() if make is not None else texture_for(key))
+        entry = shade(self.levels, texture_for(key))
         h, w = entry.rgb.shape[:2]
         texture = Texture(self._used, w, h, entry.alpha)
         end = self._used + entry.levels.size

@@ -47,7 +47,7 @@ def marks_in_view(task: str, mode: str, seed: int) -> tuple[int, int]:
     A frame shows paint when any of its pixels indexes a paint texture of the round (the band and its
     arrows in follow_line, the disks in eat_disks): the renderer's own answer, not a colour guess.
     """
-    env = NavigationEnv(task, teacher=mode)
+    env = NavigationEnv(task, teacher=mode, render=False)  # the index image below is the one rendering
     env.reset(seed=seed)
     world = env.world
     frames = shown = 0
