@@ -23,6 +23,35 @@ from protocol.errors import EpisodeOver
 RESET_OPTIONS = ("teacher", "time_limit", "label")
 
 
+def check_task_and_teacher(link: SimLink, task: str, teacher: str) -> None:
+    """The in-process environment's errors for an unknown task or teacher mode, from the server's lists."""
+    if task not in link.time_limits:
+        raise ValueError(f"unknown task {task!r}; tasks are {sorted(link.time_limits)}")
+    check_teacher(link, teacher)
+
+
+def check_teacher(link: SimLink, teacher: str) -> None:
+    """The in-process environment's error for an unknown teacher mode."""
+    if teacher not in link.teacher_modes:
+        raise ValueError(f"teacher mode {teacher!r} is not one of {tuple(link.teacher_modes)}")
+
+
+def reset_options(link: SimLink, options: dict[str, Any] | None, teacher: str, label: bool) -> dict[str, Any]:
+    """`teacher`, `label` and `time_limit` of a reset: `options` over the constructor's defaults, checked
+    with the in-process environment's errors."""
+    options = dict(options or {})  # checked in the in-process environment's order
+    chosen = {"teacher": options.pop("teacher", teacher)}
+    check_teacher(link, chosen["teacher"])
+    time_limit = options.pop("time_limit", None)
+    if time_limit is not None and int(time_limit) < 1:
+        raise ValueError("time_limit must be at least 1 frame")
+    chosen["label"] = bool(options.pop("label", label))
+    if options:
+        raise ValueError(f"unknown reset options {sorted(options)}; known: {', '.join(RESET_OPTIONS)}")
+    chosen["time_limit"] = None if time_limit is None else int(time_limit)
+    return chosen
+
+
 class RemoteEnv(gym.Env[np.ndarray, np.int64]):
     """A task played on a remote simulator server."""
 
@@ -31,9 +60,7 @@ class RemoteEnv(gym.Env[np.ndarray, np.int64]):
     def __init__(self, address: str, task: str = "reach_flag", *, teacher: str = "memory", label: bool = False,
                  render_mode: str | None = None) -> None:  # fmt: skip
         self.link = SimLink(address, name="remote-env")
-        if task not in self.link.time_limits:
-            raise ValueError(f"unknown task {task!r}; tasks are {sorted(self.link.time_limits)}")
-        self._check_teacher(teacher)
+        check_task_and_teacher(self.link, task, teacher)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']}")
         self.task = task
@@ -45,25 +72,12 @@ class RemoteEnv(gym.Env[np.ndarray, np.int64]):
         self.frame = np.zeros(self.link.frame_shape, dtype=np.uint8)
         self.over = True
 
-    def _check_teacher(self, mode: str) -> None:
-        if mode not in self.link.teacher_modes:
-            raise ValueError(f"teacher mode {mode!r} is not one of {tuple(self.link.teacher_modes)}")
-
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         """Start a round on the server."""
         super().reset(seed=seed)
-        options = dict(options or {})
-        teacher = options.pop("teacher", self.teacher_mode)
-        self._check_teacher(teacher)
-        time_limit = options.pop("time_limit", None)
-        if time_limit is not None and int(time_limit) < 1:
-            raise ValueError("time_limit must be at least 1 frame")
-        label = bool(options.pop("label", self.label_default))
-        if options:
-            raise ValueError(f"unknown reset options {sorted(options)}; known: {', '.join(RESET_OPTIONS)}")
+        chosen = reset_options(self.link, options, self.teacher_mode, self.label_default)
         round_seed = seed if seed is not None else int(self.np_random.integers(2**63 - 1))
-        frame, info = self.link.reset(self.task, round_seed, teacher=teacher, label=label,
-                                      time_limit=None if time_limit is None else int(time_limit))  # fmt: skip
+        frame, info = self.link.reset(self.task, round_seed, **chosen)
         self.frame = frame.copy()
         self.over = False
         return self.frame, self._info(info)

@@ -18,6 +18,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from agent_client.links import SimVecLink
+from agent_client.remote_env import check_task_and_teacher, reset_options
 
 
 class RemoteVecEnv(VectorEnv):
@@ -28,10 +29,7 @@ class RemoteVecEnv(VectorEnv):
     def __init__(self, address: str, task: str = "reach_flag", num_envs: int = 16, *, teacher: str = "memory",
                  label: bool = False) -> None:  # fmt: skip
         self.link = SimVecLink(address, name="remote-vec-env")
-        if task not in self.link.time_limits:
-            raise ValueError(f"unknown task {task!r}; tasks are {sorted(self.link.time_limits)}")
-        if teacher not in self.link.teacher_modes:
-            raise ValueError(f"teacher mode {teacher!r} is not one of {tuple(self.link.teacher_modes)}")
+        check_task_and_teacher(self.link, task, teacher)
         self.task, self.teacher, self.label = task, teacher, bool(label)
         self.num_envs = num_envs
         self.single_observation_space = gym.spaces.Box(0, 255, self.link.frame_shape, np.uint8)
@@ -54,14 +52,7 @@ class RemoteVecEnv(VectorEnv):
             seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed has {len(seeds)} entries for {self.num_envs} environments")
-        options = dict(options or {})
-        self._options = {
-            "teacher": options.pop("teacher", self.teacher),
-            "label": bool(options.pop("label", self.label)),
-            "time_limit": options.pop("time_limit", None),
-        }
-        if options:
-            raise ValueError(f"unknown reset options {sorted(options)}; known: teacher, time_limit, label")
+        self._options = reset_options(self.link, options, self.teacher, self.label)
         frames, infos = self.link.reset_many(self.task, seeds, **self._options)
         self._frames = frames.copy()
         self._autoreset[:] = False
