@@ -7,9 +7,14 @@
         fine-tune the network from its current weights on the aggregated data (original + all active)
         hot-swap the new model into the running predictor, evaluate, and add a point to the curve
 
-Baselines, chosen with `strategy`: `random` queries with the probability entropy would have queried
-at (its running query rate in this iteration), and `dagger` labels every visited state while the
-agent keeps acting with its own argmax. Training runs as a `prediction-server train --init` process;
+Every strategy gets the same label budget per iteration: the agents act until `labels_per_iteration`
+frames were queried (or `max_frames_per_iteration` frames were visited, for a network that is never unsure).
+Baselines, chosen with `strategy`: `random` queries with the probability entropy would have queried at (the
+running fraction of visited frames above beta in this iteration), and `dagger` labels every visited state
+while the agent keeps acting with its own argmax. K agents act in lock-step (one `step_many` and one
+`predict_batch` per tick); their rounds' seeds come from the active-learning range of `agent_client.seeds`,
+and the curve's evaluation rounds are the evaluation range's first `eval_rounds` seeds, the same for every
+strategy, run seed and iteration (paired). Training runs as a `prediction-server train --init` process;
 every output lives in the run directory, and a rerun continues after the last finished iteration.
 """
 
@@ -18,9 +23,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,8 +31,11 @@ import numpy as np
 from tqdm import tqdm
 
 from agent_client.evaluate import evaluate
-from agent_client.links import PredictorLink, SimLink, require_same_world
+from agent_client.launcher import train_model
+from agent_client.links import PredictorLink, SimVecLink, require_same_world
+from agent_client.lockstep import PredictorLost, step_or_reconnect
 from agent_client.plots import plot_lines, write_csv
+from agent_client.seeds import EVAL, active_seed
 from protocol.atomicfile import atomic_write
 from protocol.dataset import DatasetWriter, read_manifest
 
@@ -38,22 +44,28 @@ STRATEGIES = ("entropy", "random", "dagger")
 
 @dataclass
 class ActiveConfig:
-    """One active-learning run."""
+    """One active-learning run (`seed`: the run seed, 0..99, which picks its acting rounds)."""
 
     task: str
     data: str  # the original demonstration data set
     run_dir: str
     beta: float = 0.9
     iterations: int = 5
-    frames_per_iteration: int = 2000
+    labels_per_iteration: int = 500
+    max_frames_per_iteration: int | None = None  # default: 20 x labels_per_iteration
     strategy: str = "entropy"
     teacher: str = "memory"
     seed: int = 0
     eval_rounds: int = 100
-    eval_agents: int = 4
+    agents: int = 16
     epochs: int = 3
     test: str | None = None
     train_args: tuple[str, ...] = ()
+
+    @property
+    def frame_cap(self) -> int:
+        """Most frames visited in one iteration."""
+        return self.max_frames_per_iteration or 20 * self.labels_per_iteration
 
 
 def should_query(strategy: str, entropy: float, beta: float, rng: np.random.Generator, rate: float) -> bool:
@@ -68,37 +80,71 @@ def should_query(strategy: str, entropy: float, beta: float, rng: np.random.Gene
 
 
 def act_and_query(
-    sim: SimLink, predictor: PredictorLink, writer: DatasetWriter, cfg: ActiveConfig, iteration: int, progress: bool
+    sim: SimVecLink, predictor: PredictorLink, writer: DatasetWriter, cfg: ActiveConfig, iteration: int, progress: bool
 ) -> dict[str, float]:
-    """The agent acts for `frames_per_iteration` frames; queried frames go into `writer`."""
+    """`cfg.agents` agents act in lock-step until the label budget (or the frame cap) is reached; queried
+    frames go into `writer`. Returns frames visited, labels queried and entropy's rate above beta."""
     rng = np.random.default_rng([cfg.seed, iteration])
-    visited = queried = above_beta = episode = 0
-    bar = tqdm(total=cfg.frames_per_iteration, desc=f"iteration {iteration} acting", unit="frame", disable=not progress)
-    while visited < cfg.frames_per_iteration:
-        round_seed = cfg.seed * 1_000_000 + iteration * 10_000 + episode
-        frame, info = sim.reset(cfg.task, round_seed, teacher=cfg.teacher, label=True)
-        step = 0
-        while visited < cfg.frames_per_iteration:
-            prediction = predictor.predict(frame)
-            entropy = prediction["entropy"]
+    n = cfg.agents
+    episodes = iter(range(10**9))
+    seeds = [active_seed(cfg.seed, iteration, next(episodes)) for _ in range(n)]
+    steps = [0] * n
+    visited = queried = above_beta = 0
+    budget, cap = cfg.labels_per_iteration, cfg.frame_cap
+    bar = tqdm(total=budget, desc=f"iteration {iteration} querying", unit="label", disable=not progress)
+
+    def start(indices: list[int] | None) -> tuple[np.ndarray, list[dict[str, Any]]]:
+        chosen = list(range(n)) if indices is None else indices
+        return sim.reset_many(cfg.task, [seeds[i] for i in chosen], indices=indices, teacher=cfg.teacher,
+                              label=True)  # fmt: skip
+
+    frames, infos = start(None)
+    frames = frames.copy()
+    labels = [info["teacher_action"] for info in infos]
+    retried = False
+    while queried < budget and visited < cap:
+        try:
+            predictions = predictor.predict_batch(frames)
+        except ConnectionError as exc:
+            raise PredictorLost(str(exc)) from None
+        actions: list[str | None] = [None] * n
+        for i, prediction in enumerate(predictions):
+            if queried >= budget or visited >= cap:
+                break  # the budget is spent part-way through a tick: the other agents wait
             visited += 1
-            above_beta += entropy > cfg.beta
-            if should_query(cfg.strategy, entropy, cfg.beta, rng, above_beta / visited):
-                label = info["teacher_action"]
-                writer.add(frame, sim.actions.index(label), task=cfg.task, source=_source(cfg.strategy),
-                           seed=round_seed, episode=round_seed, step=step)  # fmt: skip
+            above_beta += prediction["entropy"] > cfg.beta
+            action = prediction["action"]
+            if should_query(cfg.strategy, prediction["entropy"], cfg.beta, rng, above_beta / visited):
+                writer.add(frames[i], sim.actions.index(labels[i]), task=cfg.task, source=_source(cfg.strategy),
+                           seed=seeds[i], episode=seeds[i], step=steps[i])  # fmt: skip
                 queried += 1
-                # entropy and random perform the teacher's action; DAgger keeps the agent's own
-                action = prediction["action"] if cfg.strategy == "dagger" else label
+                bar.update(1)
+                if cfg.strategy != "dagger":  # entropy and random perform the teacher's action
+                    action = labels[i]
+            actions[i] = action
+        if queried >= budget or visited >= cap:
+            break
+        result = step_or_reconnect(sim, actions, retried)
+        retried = result is None
+        if result is None:  # the rounds in flight start over (what was queried stays)
+            frames, infos = start(None)
+            frames, labels, steps = frames.copy(), [info["teacher_action"] for info in infos], [0] * n
+            continue
+        frames, _, terminated, truncated, infos = result
+        frames = frames.copy()
+        restart = []
+        for i in range(n):
+            steps[i] += 1
+            if terminated[i] or truncated[i]:
+                seeds[i], steps[i] = active_seed(cfg.seed, iteration, next(episodes)), 0
+                restart.append(i)
             else:
-                action = prediction["action"]
-            frame, _, terminated, truncated, info = sim.step(action)
-            step += 1
-            bar.update(1)
-            if terminated or truncated:
-                break
+                labels[i] = infos[i]["teacher_action"]
+        if restart:
+            new, new_infos = start(restart)
+            for j, i in enumerate(restart):
+                frames[i], labels[i] = new[j], new_infos[j]["teacher_action"]
         writer.maybe_flush()
-        episode += 1
     bar.close()
     writer.close()
     return {"visited": visited, "queried": queried, "entropy_rate": above_beta / max(visited, 1)}
@@ -110,38 +156,48 @@ def _source(strategy: str) -> str:
 
 def fine_tune(data_dirs: list[str], init: str, out: str, cfg: ActiveConfig) -> dict[str, Any]:
     """`prediction-server train --init` on the aggregated data, as a separate process."""
-    argv = [sys.executable, "-m", "prediction_server.cli", "train", "--init", init, "--out", out,
-            "--epochs", str(cfg.epochs), "--seed", str(cfg.seed), "--quiet", *cfg.train_args]  # fmt: skip
-    for directory in data_dirs:
-        argv += ["--data", directory]
-    if cfg.test:
-        argv += ["--test", cfg.test]
-    result = subprocess.run(argv, capture_output=True, text=True)
-    if result.returncode != 0:
-        raise RuntimeError(f"training failed (exit {result.returncode}): {result.stderr.strip()[-2000:]}")
-    return json.loads(result.stdout.strip().splitlines()[-1])
+    return train_model(data_dirs, out, init=init, epochs=cfg.epochs, seed=cfg.seed,
+                       test=[cfg.test] if cfg.test else [], extra=cfg.train_args)  # fmt: skip
 
 
-def run_active(cfg: ActiveConfig, sim: str, predictor: str, initial_model: str, progress: bool = True) -> list[dict]:
+def run_active(
+    cfg: ActiveConfig,
+    sim: str,
+    predictor: str,
+    initial_model: str,
+    progress: bool = True,
+    models_dir: str | None = None,
+) -> list[dict]:
     """Algorithm 1 for `cfg.iterations` iterations; returns the curve (and writes it as CSV and PNG).
 
-    The predictor must read models from `cfg.run_dir` (its `--models-dir`).
+    The predictor must read models from `models_dir` (its `--models-dir`; default `cfg.run_dir`), which holds
+    the run directory. A rerun continues after the last
+    finished iteration; a rerun whose configuration differs (other than in `iterations`) is a `ValueError`.
     """
     if cfg.strategy not in STRATEGIES:
         raise ValueError(f"strategy {cfg.strategy!r} is not one of {STRATEGIES}")
     os.makedirs(cfg.run_dir, exist_ok=True)
     state_path = os.path.join(cfg.run_dir, "state.json")
     state = json.loads(Path(state_path).read_text()) if os.path.exists(state_path) else {"curve": [], "model": None}
+    settings = _settings(cfg)
+    if state.get("config", settings) != settings:
+        changed = sorted(k for k in settings if state["config"].get(k) != settings[k])
+        raise ValueError(f"{cfg.run_dir} holds a run with other settings ({', '.join(changed)}); use another --out")
+    state["config"] = settings
     if state["model"] is None:
         shutil.copy(initial_model, os.path.join(cfg.run_dir, "model-00.safetensors"))
         state["model"] = "model-00.safetensors"
     base_labels = read_manifest(cfg.data)["samples"]
-    sim_link, pred_link = SimLink(sim, name="active"), PredictorLink(predictor, name="active")
+
+    def ref(name: str) -> str:  # a model of the run, as the predictor names it
+        return os.path.relpath(os.path.join(cfg.run_dir, name), models_dir or cfg.run_dir)
+
+    sim_link, pred_link = SimVecLink(sim, name="active"), PredictorLink(predictor, name="active")
     try:
-        pred_link.load_model(state["model"])  # resume from the last finished iteration's model
+        pred_link.load_model(ref(state["model"]))  # resume from the last finished iteration's model
         require_same_world(sim_link, pred_link.model_info())
         if not state["curve"]:
-            state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, progress))
+            state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, 0, progress))
             _save(state_path, state, cfg)
         for iteration in range(len(state["curve"]), cfg.iterations + 1):
             active_dir = os.path.join(cfg.run_dir, f"active-{iteration:02d}")
@@ -155,10 +211,10 @@ def run_active(cfg: ActiveConfig, sim: str, predictor: str, initial_model: str, 
             data_dirs = [d for d in data_dirs if read_manifest(d)["samples"] > 0]
             model_name = f"model-{iteration:02d}.safetensors"
             fine_tune(data_dirs, os.path.join(cfg.run_dir, state["model"]), os.path.join(cfg.run_dir, model_name), cfg)
-            pred_link.load_model(model_name)  # hot swap: the agents keep their connections
+            pred_link.load_model(ref(model_name))  # hot swap: the agents keep their connections
             labels = base_labels + sum(read_manifest(d)["samples"] for d in data_dirs[1:])
-            state["curve"].append(_point(cfg, sim, predictor, pred_link, iteration, labels, acted["queried"], progress,
-                                         acted["entropy_rate"]))  # fmt: skip
+            state["curve"].append(_point(cfg, sim, predictor, pred_link, iteration, labels, acted["queried"],
+                                         acted["visited"], progress, acted["entropy_rate"]))  # fmt: skip
             state["model"] = model_name
             _save(state_path, state, cfg)
     finally:
@@ -167,17 +223,33 @@ def run_active(cfg: ActiveConfig, sim: str, predictor: str, initial_model: str, 
     return state["curve"]
 
 
+def _settings(cfg: ActiveConfig) -> dict[str, Any]:
+    """What makes two runs the same run (the iteration count may grow on a rerun)."""
+    settings = asdict(cfg)
+    for key in ("iterations", "run_dir", "data", "test"):
+        settings.pop(key)
+    settings["train_args"] = list(cfg.train_args)
+    return settings
+
+
 def _point(cfg: ActiveConfig, sim: str, predictor: str, pred_link: PredictorLink, iteration: int, labels: int,
-           queried: int, progress: bool, entropy_rate: float | None = None) -> dict[str, Any]:  # fmt: skip
-    result = evaluate([sim], predictor, task=cfg.task, rounds=cfg.eval_rounds, seed=10_000_000 + cfg.seed,
-                      agents=cfg.eval_agents, teacher=cfg.teacher, progress=progress)  # fmt: skip
+           queried: int, visited: int, progress: bool,
+           entropy_rate: float | None = None) -> dict[str, Any]:  # fmt: skip
+    # the teacher's rounds on the same seeds are played once, with the starting model's point
+    result = evaluate([sim], predictor, task=cfg.task, rounds=cfg.eval_rounds, seed=EVAL.start, agents=cfg.agents,
+                      teacher=cfg.teacher, teacher_rounds=iteration == 0, progress=progress)  # fmt: skip
     info = pred_link.model_info()
+    score = result.get("success_rate", result.get("disks_per_round"))
+    teacher = result.get("teacher_success_rate", result.get("teacher_disks_eaten"))
     return {
         "iteration": iteration,
         "labels": labels,
         "queried": queried,
+        "visited": visited,
         "query_rate": entropy_rate if entropy_rate is not None else "",
-        "success_rate": result.get("success_rate", result.get("disks_per_round")),
+        "success_rate": score,
+        "success_ci95": result.get("success_ci95", ""),
+        "teacher_success_rate": "" if teacher is None else teacher,
         "test_error": info["training"].get("test_error", ""),
         "model_version": info["version"],
     }

@@ -16,6 +16,8 @@ import threading
 from contextlib import ExitStack
 
 from agent_client.launcher import LaunchError, Stack
+from agent_client.reproduce import EXPERIMENTS, SCALES
+from agent_client.seeds import DEMO, EVAL, TRAIN
 from protocol import ProtocolError
 from protocol.dataset import DatasetError
 
@@ -39,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("collect", help="the teacher drives; store frames and actions as a data set")
     c.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
     c.add_argument("--frames", type=int, required=True, help="at least this many frames (whole episodes)")
-    c.add_argument("--seed", type=int, default=0, help="episode i plays the round with seed SEED + i")
+    c.add_argument("--seed", type=int, default=TRAIN.start,
+                   help="episode i plays the round with seed SEED + i (test sets: from 500000)")  # fmt: skip
     c.add_argument("--out", required=True, help="data set directory")
     c.add_argument("--teacher", choices=["memory", "visual"], default="memory")
     c.add_argument("--agents", type=int, default=16,
@@ -59,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="the network drives; success rate against the teacher on the same seeds")
     e.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
     e.add_argument("--rounds", type=int, default=100)
-    e.add_argument("--seed", type=int, default=1_000_000, help="round r plays seed SEED + r")
+    e.add_argument("--seed", type=int, default=EVAL.start, help="round r plays seed SEED + r")
     e.add_argument(
         "--agents",
         type=int,
@@ -79,7 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--data", required=True, help="the original demonstration data set")
     a.add_argument("--beta", type=float, default=0.9, help="entropy threshold (natural log; max ln 3)")
     a.add_argument("--iterations", type=int, default=5)
-    a.add_argument("--frames-per-iteration", type=int, default=2000)
+    a.add_argument("--labels-per-iteration", type=int, default=500,
+                   help="label budget per iteration, the same for every strategy")  # fmt: skip
+    a.add_argument("--max-frames-per-iteration", type=int, default=None,
+                   help="stop acting after this many frames, budget spent or not (default 20x the budget)")  # fmt: skip
+    a.add_argument("--agents", type=int, default=16, help="agents acting (and evaluating) in lock-step")
     a.add_argument("--strategy", choices=["entropy", "random", "dagger"], default="entropy")
     a.add_argument("--teacher", choices=["memory", "visual"], default="memory")
     a.add_argument("--eval-rounds", type=int, default=100)
@@ -92,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FLAG",
         help="extra flag for the fine-tuning `prediction-server train`, e.g. --train-arg=--lr=3e-4",
     )
-    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--seed", type=int, default=0, help="run seed 0..99: picks the acting rounds and the training seed")
     a.add_argument("--out", default=None, help="run directory (default runs/active-TASK-STRATEGY); reruns resume")
     a.add_argument("--sim", help="simulator address (default: start one locally)")
 
@@ -104,9 +111,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--model", help="model file (default: the shipped models/reach_flag.safetensors)")
     d.add_argument("--rounds", type=int, default=50)
     d.add_argument("--agents", type=int, default=16, help="rounds played at once, in lock-step")
-    d.add_argument("--seed", type=int, default=2_000_000)
+    d.add_argument("--seed", type=int, default=DEMO.start, help="round r plays seed SEED + r")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--from-scratch", action="store_true", help="collect, train and then evaluate")
+
+    r = sub.add_parser("reproduce", help="the paper's tables and figures, one command each (resumable)")
+    r.add_argument("experiment", choices=[*EXPERIMENTS, "all"], help="what to reproduce (all: every one, in order)")
+    r.add_argument("--scale", choices=sorted(SCALES), default="paper",
+                   help="paper: the paper's protocol; quick: every step end to end in small numbers")  # fmt: skip
+    r.add_argument("--out", default=None, help="workspace directory shared by the experiments (default runs/SCALE)")
+    r.add_argument("--resume", action="store_true", help="continue the workspace: only what is missing runs")
     return parser
 
 
@@ -195,8 +209,10 @@ def _active(args: argparse.Namespace) -> int:
 
     run_dir = args.out or os.path.join("runs", f"active-{args.task}-{args.strategy}")
     cfg = ActiveConfig(task=args.task, data=args.data, run_dir=run_dir, beta=args.beta, iterations=args.iterations,
-                       frames_per_iteration=args.frames_per_iteration, strategy=args.strategy, teacher=args.teacher,
-                       seed=args.seed, eval_rounds=args.eval_rounds, epochs=args.epochs, test=args.test,
+                       labels_per_iteration=args.labels_per_iteration,
+                       max_frames_per_iteration=args.max_frames_per_iteration, strategy=args.strategy,
+                       teacher=args.teacher, seed=args.seed, eval_rounds=args.eval_rounds, agents=args.agents,
+                       epochs=args.epochs, test=args.test,
                        train_args=tuple(args.train_arg))  # fmt: skip
     os.makedirs(run_dir, exist_ok=True)
     with ExitStack() as stack:
@@ -237,7 +253,21 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo}
+def _reproduce(args: argparse.Namespace) -> int:
+    from agent_client.reproduce import reproduce
+
+    experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
+    out = args.out or os.path.join("runs", f"reproduce-{args.scale}")
+    results = reproduce(experiments, scale=args.scale, out=out, resume=args.resume)
+    for name, result in results.items():
+        print(f"{name}: {result['outputs']}/{name}.md ({result['wall_s'] / 60:.1f} min of steps; "
+              f"{result['this_run_s']:.0f} s this run)")  # fmt: skip
+    print(json.dumps({name: {k: r[k] for k in ("outputs", "wall_s", "this_run_s")} for name, r in results.items()}))
+    return 0
+
+
+COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo,
+            "reproduce": _reproduce}  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -20,7 +18,7 @@ import numpy as np
 
 from agent_client.collect import collect
 from agent_client.evaluate import evaluate, play_policy_round
-from agent_client.launcher import LaunchError, Stack
+from agent_client.launcher import LaunchError, Stack, train_model
 from agent_client.links import PredictorLink, SimLink
 from agent_client.plots import save_png, side_by_side, tile, write_video
 
@@ -73,9 +71,7 @@ def train_from_scratch(sim: str, out_dir: str, frames: int, epochs: int, progres
     data = os.path.join(out_dir, "demo-data")
     collect([sim], task="reach_flag", frames=frames, seed=0, out=data, agents=16, resume=True, progress=progress)
     model = os.path.join(out_dir, "from_scratch.safetensors")
-    argv = [sys.executable, "-m", "prediction_server.cli", "train", "--data", data, "--network", "paper_cnn",
-            "--out", model, "--epochs", str(epochs)]  # fmt: skip
-    subprocess.run(argv, check=True, stdout=None if progress else subprocess.DEVNULL)
+    train_model([data], model, network="paper_cnn", epochs=epochs, progress=progress)
     return model
 
 

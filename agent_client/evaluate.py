@@ -34,9 +34,9 @@ class RoundRecord:
     frames: int
     score: int
     collisions: int
-    teacher_success: bool
-    teacher_frames: int
-    teacher_score: int
+    teacher_success: bool | None  # None: the teacher did not play (`evaluate(..., teacher_rounds=False)`)
+    teacher_frames: int | None
+    teacher_score: int | None
 
 
 def play_policy_round(
@@ -68,11 +68,16 @@ def evaluate(
     agents: int = 16,
     time_limit_fraction: float = 1.0,
     teacher: str = "memory",
+    teacher_rounds: bool = True,
     out: str | None = None,
     resume: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Play `rounds` rounds; returns the summary (and writes per-round JSON lines to `out`)."""
+    """Play `rounds` rounds; returns the summary (and writes per-round JSON lines to `out`).
+
+    With `teacher_rounds=False` only the network plays (half the frames; the teacher's fields are None).
+    An existing `out` without `resume` is a `ValueError`.
+    """
     # one lock-step vector per simulator, the agents spread over them
     links = [SimVecLink(address, name="evaluator") for address in sims[:agents]]
     slots = [agents // len(links) + (i < agents % len(links)) for i in range(len(links))]
@@ -83,7 +88,7 @@ def evaluate(
     records: dict[int, RoundRecord] = {}
     if out and os.path.exists(out):
         if not resume:
-            raise SystemExit(f"{out} exists; pass --resume to continue it or choose another --out")
+            raise ValueError(f"{out} exists; pass --resume to continue it or choose another --out")
         with open(out) as fh:
             for line in fh:
                 if line.strip():
@@ -104,9 +109,11 @@ def evaluate(
             r = todo.pop(0)
             return r, seed + r
 
-    def done(r: int, round_seed: int, net: dict[str, Any], ref: dict[str, Any]) -> None:
+    def done(r: int, round_seed: int, net: dict[str, Any], ref: dict[str, Any] | None) -> None:
+        played = ref is not None
         record = RoundRecord(r, round_seed, bool(net["success"]), net["frames"], net["score"], net["collisions"],
-                             bool(ref["success"]), ref["frames"], ref["score"])  # fmt: skip
+                             bool(ref["success"]) if played else None, ref["frames"] if played else None,
+                             ref["score"] if played else None)  # fmt: skip
         with lock:
             records[r] = record
             if sink:
@@ -118,7 +125,8 @@ def evaluate(
         # its own predictor connection per simulator: predict_batch calls of two vectors interleave freely
         pred = pred_link if i == 0 else PredictorLink(predictor, name=f"evaluator{i}")
         try:
-            played = play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher)
+            played = play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher,
+                                 teacher_rounds=teacher_rounds)  # fmt: skip
             with lock:
                 steps[0] += played
         except BaseException as exc:
@@ -157,7 +165,8 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
     """Success rate with a 95 % Wilson interval (or disks eaten), frames, collisions, the teacher's score."""
     n = len(records)
     wins = [r for r in records if r.success]
-    teacher_wins = sum(r.teacher_success for r in records)
+    taught = n > 0 and all(r.teacher_success is not None for r in records)
+    teacher_wins = sum(bool(r.teacher_success) for r in records)
     low, high = wilson_interval(len(wins), n)
     summary: dict[str, Any] = {
         "task": task,
@@ -170,13 +179,13 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
             success_rate=len(wins) / max(n, 1),
             success_ci95=[low, high],
             mean_frames_to_success=sum(r.frames for r in wins) / len(wins) if wins else None,
-            teacher_success_rate=teacher_wins / max(n, 1),
+            teacher_success_rate=teacher_wins / n if taught else None,
         )
     else:
         summary.update(
             disks_eaten=sum(r.score for r in records),
             disks_per_round=sum(r.score for r in records) / max(n, 1),
-            teacher_disks_eaten=sum(r.teacher_score for r in records),
+            teacher_disks_eaten=sum(r.teacher_score or 0 for r in records) if taught else None,
         )
     return summary
 
@@ -187,7 +196,7 @@ def success_curve(records: list[RoundRecord], limit: int, fractions: list[float]
     for f in fractions:
         cut = f * limit
         net = sum(r.success and r.frames <= cut for r in records) / max(len(records), 1)
-        ref = sum(r.teacher_success and r.teacher_frames <= cut for r in records) / max(len(records), 1)
+        ref = sum(bool(r.teacher_success) and (r.teacher_frames or 0) <= cut for r in records) / max(len(records), 1)
         rows.append({"fraction": f, "frames": cut, "success_rate": net, "teacher_success_rate": ref})
     return rows
 

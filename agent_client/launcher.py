@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import json
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from protocol import Client
 
@@ -141,3 +144,43 @@ class Stack:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def train_model(
+    data: Sequence[str],
+    out: str,
+    *,
+    init: str | None = None,
+    network: str | None = None,
+    epochs: int = 10,
+    seed: int = 0,
+    test: Sequence[str] = (),
+    extra: Sequence[str] = (),
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Train with `prediction-server train` as a separate process (the agent wing never imports torch).
+
+    Returns the summary of its last stdout line (version, best_epoch, val_error, test_error); a failed run
+    is a `RuntimeError` carrying the end of what it printed. With `progress`, its bar and epoch lines show
+    on stderr.
+    """
+    argv = [sys.executable, "-m", "prediction_server.cli", "train", "--out", out, "--epochs", str(epochs),
+            "--seed", str(seed)]  # fmt: skip
+    for directory in data:
+        argv += ["--data", directory]
+    for directory in test:
+        argv += ["--test", directory]
+    if init:
+        argv += ["--init", init]
+    if network:
+        argv += ["--network", network]
+    argv += [*extra] if progress else [*extra, "--quiet"]
+    result = subprocess.run(argv, stdout=subprocess.PIPE, stderr=None if progress else subprocess.PIPE, text=True)
+    lines = result.stdout.strip().splitlines()
+    if progress:
+        for line in lines[:-1]:
+            print(line, file=sys.stderr, flush=True)
+    if result.returncode != 0 or not lines:
+        said = (result.stderr or "").strip() or "\n".join(lines)
+        raise RuntimeError(f"training {out} failed (exit {result.returncode}): {said[-2000:]}")
+    return json.loads(lines[-1])

@@ -36,16 +36,18 @@ def play_rounds(
     predictor: PredictorLink,
     task: str,
     take: Callable[[], tuple[int, int] | None],
-    done: Callable[[int, int, dict[str, Any], dict[str, Any]], None],
+    done: Callable[[int, int, dict[str, Any], dict[str, Any] | None], None],
     *,
     slots: int,
     time_limit: int,
     teacher: str = "memory",
+    teacher_rounds: bool = True,
 ) -> int:
     """Play jobs from `take()` (None: no more) in `slots` lock-step rounds until none is left.
 
     For each job, `done(round, seed, net_info, teacher_info)` gets the final infos of the network's round
-    and of the teacher's round on the same seed. Returns the simulator frames played. A dropped simulator
+    and of the teacher's round on the same seed (None with `teacher_rounds=False`: only the network plays,
+    for curve points whose teacher figures are known). Returns the simulator frames played. A dropped simulator
     session is reconnected and the rounds in flight start over (a second drop before the next successful step
     is raised); a lost predictor raises `PredictorLost`.
     """
@@ -90,11 +92,14 @@ def play_rounds(
             if not (terminated[i] or truncated[i]):
                 slot.label = info.get("teacher_action")
                 continue
-            if slot.phase == "net":
+            if slot.phase == "net" and teacher_rounds:
                 slot.net_info, slot.phase = info, "teacher"
                 restart[i] = slot
                 continue
-            done(*slot.job, slot.net_info, info)
+            if slot.phase == "net":
+                done(*slot.job, info, None)
+            else:
+                done(*slot.job, slot.net_info, info)
             job = take()
             if job is None:
                 del active[i]

@@ -19,22 +19,77 @@ def write_csv(path: str, rows: Sequence[dict[str, Any]]) -> None:
         writer.writerows(rows)
 
 
-def plot_lines(path: str, x: Sequence[float], series: dict[str, Sequence[float]], xlabel: str, ylabel: str,
-               title: str) -> None:  # fmt: skip
-    """A PNG line plot of one or more series."""
+def _pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    return plt
+
+
+def plot_lines(
+    path: str,
+    x: Sequence[float],
+    series: dict[str, Sequence[float]],
+    xlabel: str,
+    ylabel: str,
+    title: str,
+    *,
+    bands: dict[str, tuple[Sequence[float], Sequence[float]]] | None = None,
+    xs: dict[str, Sequence[float]] | None = None,
+    levels: dict[str, float] | None = None,
+) -> None:
+    """A PNG line plot of one or more series. `bands[name]` shades (low, high) around a series, `xs[name]`
+    gives a series its own x values, `levels[name]` draws a dashed horizontal reference line."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=100)
     for label, ys in series.items():
-        ax.plot(x, ys, marker="o", label=label)
+        sx = list((xs or {}).get(label, x))
+        (line,) = ax.plot(sx, ys, marker="o", label=label)
+        if bands and label in bands:
+            low, high = bands[label]
+            ax.fill_between(sx, low, high, color=line.get_color(), alpha=0.18, linewidth=0)
+    for k, (label, y) in enumerate((levels or {}).items()):
+        ax.axhline(y, linestyle=("--", ":", "-.")[k % 3], color=("0.35", "0.55", "0.2")[k % 3], label=label)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_bars(
+    path: str,
+    groups: Sequence[str],
+    series: dict[str, Sequence[float | None]],
+    ylabel: str,
+    title: str,
+    *,
+    errors: dict[str, tuple[Sequence[float], Sequence[float]]] | None = None,
+) -> None:
+    """Grouped bars (one group per entry of `groups`, one bar per series; None leaves a gap); `errors[name]`
+    gives (low, high) whiskers."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=100)
+    width = 0.8 / max(len(series), 1)
+    for k, (label, values) in enumerate(series.items()):
+        at = [g + (k - (len(series) - 1) / 2) * width for g in range(len(groups))]
+        heights = [float("nan") if v is None else v for v in values]
+        yerr = None
+        if errors and label in errors:
+            low, high = errors[label]
+            yerr = [[h - lo for h, lo in zip(heights, low, strict=True)],
+                    [hi - h for h, hi in zip(heights, high, strict=True)]]  # fmt: skip
+        ax.bar(at, heights, width, label=label, yerr=yerr, capsize=3)
+    ax.set_xticks(range(len(groups)), groups)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

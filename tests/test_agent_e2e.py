@@ -157,12 +157,14 @@ def test_active_learning_runs_and_writes_its_curve(tmp_path: Path) -> None:
                 progress=False)  # fmt: skip
     run = tmp_path / "run"
     code = agent_main(["active", "--task", "follow_line", "--model", str(model), "--data", str(tmp_path / "demo"),
-                       "--iterations", "2", "--frames-per-iteration", "60", "--eval-rounds", "2", "--epochs", "1",
+                       "--iterations", "2", "--labels-per-iteration", "30", "--eval-rounds", "2", "--epochs", "1",
                        "--beta", "0.5", "--out", str(run)])  # fmt: skip
     assert code == 0
     state = json.loads((run / "state.json").read_text())
     assert [row["iteration"] for row in state["curve"]] == [0, 1, 2]
-    assert state["curve"][2]["labels"] >= state["curve"][0]["labels"]
+    base = state["curve"][0]["labels"]
+    assert [row["labels"] for row in state["curve"]] == [base, base + 30, base + 60]  # the budget, exactly
+    assert [row["queried"] for row in state["curve"]] == [0, 30, 30]
     assert (run / "curve.csv").exists() and (run / "curve.png").stat().st_size > 1000
     versions = {row["model_version"] for row in state["curve"]}
     assert len(versions) == 3  # each iteration hot-swapped a new model in

@@ -1,0 +1,772 @@
+"""`agent-client reproduce EXPERIMENT`: the paper's tables and figures, one command each.
+
+Experiments (each writes `EXP.csv`, `EXP.md`, `EXP.png` and `summary.json` under `OUT/EXP/`):
+
+- `table2`: direct imitation on reach_flag, reach_correct_object and follow_line: train, test error on other
+  seeds' frames, success over the evaluation rounds with 95 % intervals, the teacher on the same seeds.
+- `table3`: eat_disks: disks eaten by the network and by the teacher on the same seeds, test error.
+- `fig8`: active learning on follow_line from a model trained on a small set: success and test error against
+  labels queried, for entropy, random (entropy's query rate) and DAgger at equal label budgets, several run
+  seeds, paired evaluation seeds; full-data direct imitation beside it.
+- `fig9`: success against the time limit for reach_flag (read off table2's rounds).
+- `search`: active learning on reach_flag and reach_correct_object, queries answered by the memory teacher
+  and by the visual teacher.
+
+Every step (a data set, a model, an evaluation, an active-learning run) is cached in `OUT/steps.json` with
+its wall time once finished, and is itself resumable (collection and evaluation append, active learning
+continues after its last iteration): a rerun with `--resume` does only what is missing. Experiments share
+steps (fig8 and fig9 use table2's models and rounds). Seeds come from `agent_client.seeds` only.
+`quick` runs everything end to end in small numbers; `paper` is the paper's protocol.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from agent_client.active import STRATEGIES, ActiveConfig, run_active
+from agent_client.collect import collect
+from agent_client.evaluate import evaluate, load_records, success_curve, summarise
+from agent_client.launcher import Stack, start_server, stop_process, train_model
+from agent_client.links import PredictorLink
+from agent_client.plots import plot_bars, plot_lines, write_csv
+from agent_client.seeds import EVAL, TEST, TRAIN
+from agent_client.stats import wilson_interval
+from protocol.atomicfile import atomic_write
+from protocol.dataset import read_manifest
+
+
+@dataclass(frozen=True)
+class Scale:
+    """The sizes of one scale of the experiments."""
+
+    name: str
+    train_frames: int  # direct imitation's training set, per task
+    test_frames: int  # the held-out set for the test error (other seeds, every frame kept)
+    keep: float  # a training frame is stored with this probability: more rounds for the same frames
+    epochs: int  # training from scratch
+    eval_rounds: int  # the tables' rows
+    curve_rounds: int  # every point of a curve
+    agents: int  # rounds in lock-step
+    fig8_base_frames: int  # the small set Figure 8 starts from
+    fig8_budget: int  # labels queried per iteration
+    fig8_iterations: int
+    fig8_seeds: int
+    search_budget: int
+    search_iterations: int
+    fine_tune_epochs: int
+    fine_tune_args: tuple[str, ...]
+    beta: float
+    sweep: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+SCALES = {
+    "paper": Scale(
+        "paper",
+        train_frames=20_000,
+        test_frames=20_000,
+        keep=0.1,
+        epochs=10,
+        eval_rounds=1_000,
+        curve_rounds=200,
+        agents=16,
+        fig8_base_frames=1_000,
+        fig8_budget=500,
+        fig8_iterations=6,
+        fig8_seeds=3,
+        search_budget=1_000,
+        search_iterations=3,
+        fine_tune_epochs=3,
+        fine_tune_args=("--lr", "3e-4"),
+        beta=0.5,
+    ),
+    "quick": Scale(
+        "quick",
+        train_frames=240,
+        test_frames=120,
+        keep=0.5,
+        epochs=1,
+        eval_rounds=4,
+        curve_rounds=4,
+        agents=4,
+        fig8_base_frames=120,
+        fig8_budget=30,
+        fig8_iterations=2,
+        fig8_seeds=1,
+        search_budget=30,
+        search_iterations=1,
+        fine_tune_epochs=1,
+        fine_tune_args=(),
+        beta=0.5,
+    ),
+}
+
+# The paper's figures (its own 3-D simulator), and this project's goals for our world
+PAPER = {
+    "reach_flag": {"success": 0.962, "test_error": 0.0248, "teacher": None, "goal": 0.98},
+    "reach_correct_object": {"success": 0.531, "test_error": 0.0406, "teacher": 0.802, "goal": 0.85},
+    "follow_line": {"success": 0.407, "test_error": 0.0086, "teacher": None, "goal": 0.90},
+    "eat_disks": {"disks": 1051, "teacher_disks": 1073, "ratio": 1051 / 1073, "test_error": 0.0170, "goal": 0.99},
+}
+TABLE2_TASKS = ("reach_flag", "reach_correct_object", "follow_line")
+SEARCH_TASKS = ("reach_flag", "reach_correct_object")
+EXPERIMENTS = ("table2", "table3", "fig8", "fig9", "search")
+
+
+class Workspace:
+    """The output directory of one scale: servers started on demand, and every finished step cached."""
+
+    def __init__(self, root: str, scale: Scale, *, resume: bool = False, progress: bool = True) -> None:
+        self.root = os.path.abspath(root)
+        self.scale = scale
+        self.progress = progress
+        self.state_path = os.path.join(self.root, "steps.json")
+        state: dict[str, Any] = {"scale": asdict(scale), "steps": {}}
+        if os.path.exists(self.state_path):
+            with open(self.state_path) as fh:
+                state = json.load(fh)
+            if not resume:
+                raise ValueError(f"{self.root} holds earlier runs; pass --resume to continue them or choose --out")
+            if state["scale"] != json.loads(json.dumps(asdict(scale))):
+                raise ValueError(f"{self.root} holds runs of another scale ({state['scale']['name']}); choose --out")
+        self.state = state
+        self.used: list[str] = []
+        self._stack = ExitStack()
+        self._sim: str | None = None
+        self._predictor: str | None = None
+        self._serving: str | None = None
+
+    def __enter__(self) -> Workspace:
+        os.makedirs(self.root, exist_ok=True)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
+
+    # -- servers -------------------------------------------------------------------------------------------
+    @property
+    def sim(self) -> str:
+        """The simulator's address (two worker processes, started on first use)."""
+        if self._sim is None:
+            self._sim = self._stack.enter_context(Stack(None, workers=2)).simulator
+        return self._sim
+
+    def predictor(self, model: str | None = None) -> str:
+        """The predictor's address (reading models from the workspace), serving `model` if given."""
+        if self._predictor is None:
+            first = model or self._any_model()
+            child = start_server(
+                "predictor",
+                ["-m", "prediction_server.cli", "serve", "--model", first, "--port", "0", "--models-dir", self.root],
+                "predictor",
+            )
+            self._stack.callback(stop_process, child.process)
+            self._predictor, self._serving = child.address, first
+        if model is not None and model != self._serving:
+            link = PredictorLink(self._predictor, name="reproduce")
+            try:
+                link.load_model(os.path.relpath(model, self.root))
+            finally:
+                link.close()
+            self._serving = model
+        return self._predictor
+
+    def _any_model(self) -> str:
+        for step in self.state["steps"].values():
+            if "model" in step["result"]:
+                return step["result"]["model"]
+        raise ValueError("no model has been trained yet")
+
+    # -- steps ---------------------------------------------------------------------------------------------
+    def step(self, name: str, make: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+        """The cached result of step `name`, or `make()`'s (timed, then cached)."""
+        self.used.append(name)
+        steps = self.state["steps"]
+        if name not in steps:
+            print(f"[{self.scale.name}] {name} ...", flush=True)
+            started = time.perf_counter()
+            result = make()
+            steps[name] = {"wall_s": round(time.perf_counter() - started, 1), "result": result}
+            atomic_write(self.state_path, json.dumps(self.state, indent=1).encode())
+        return steps[name]["result"]
+
+    def wall_s(self, names: list[str]) -> float:
+        """The wall time the named steps took when they were made (each counted once)."""
+        return round(sum(self.state["steps"][n]["wall_s"] for n in dict.fromkeys(names)), 1)
+
+    def path(self, *parts: str) -> str:
+        """A path inside the workspace (its directory made)."""
+        out = os.path.join(self.root, *parts)
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        return out
+
+    def dataset(self, task: str, split: str, frames: int, keep: float = 1.0, teacher: str = "memory") -> str:
+        """A teacher data set: `train` from the training seeds, `test` from the test seeds."""
+        first = {"train": TRAIN.start, "test": TEST.start}[split]
+        name = f"{task}-{teacher}-{split}-{frames}" + (f"-keep{keep:g}" if keep < 1 else "")
+        out = self.path("data", name)
+
+        def make() -> dict[str, Any]:
+            result = collect(
+                [self.sim],
+                task=task,
+                frames=frames,
+                seed=first,
+                out=out,
+                teacher=teacher,
+                agents=self.scale.agents,
+                resume=True,
+                keep=keep,
+                progress=self.progress,
+            )
+            manifest = read_manifest(out)
+            return {
+                "data": out,
+                "samples": manifest["samples"],
+                "rounds": len(_episodes(manifest)),
+                "teacher_successes": result["teacher_successes"],
+            }
+
+        return self.step(f"data:{name}", make)["data"]
+
+    def model(
+        self,
+        name: str,
+        data: list[str],
+        test: list[str],
+        epochs: int,
+        init: str | None = None,
+        extra: tuple[str, ...] = (),
+    ) -> dict[str, Any]:
+        """A model trained with `prediction-server train` (paper_cnn from scratch, or fine-tuned from `init`)."""
+        out = self.path("models", f"{name}.safetensors")
+
+        def make() -> dict[str, Any]:
+            summary = train_model(
+                data,
+                out,
+                init=init,
+                network=None if init else "paper_cnn",
+                epochs=epochs,
+                seed=0,
+                test=test,
+                extra=extra,
+                progress=self.progress,
+            )
+            return {"model": out, **summary}
+
+        return self.step(f"model:{name}", make)
+
+    def evaluation(self, name: str, task: str, model: str, rounds: int, teacher_rounds: bool = True) -> dict[str, Any]:
+        """`rounds` rounds of `model` on the evaluation seeds (the teacher on the same seeds)."""
+        out = self.path("evals", f"{name}.jsonl")
+
+        def make() -> dict[str, Any]:
+            summary = evaluate(
+                [self.sim],
+                self.predictor(model),
+                task=task,
+                rounds=rounds,
+                seed=EVAL.start,
+                agents=self.scale.agents,
+                teacher_rounds=teacher_rounds,
+                out=out,
+                resume=True,
+                progress=self.progress,
+            )
+            return {"rounds_file": out, **summary}
+
+        return self.step(f"eval:{name}", make)
+
+    def active(self, name: str, cfg: ActiveConfig, model: str) -> list[dict[str, Any]]:
+        """An active-learning run (its directory `cfg.run_dir`), resumable by iteration."""
+
+        def make() -> dict[str, Any]:
+            predictor = self.predictor(model)
+            self._serving = None  # the run swaps models in
+            return {"curve": run_active(cfg, self.sim, predictor, model, self.progress, models_dir=self.root)}
+
+        return self.step(f"active:{name}", make)["curve"]
+
+    def direct(self, task: str) -> dict[str, Any]:
+        """Direct imitation of `task` at this scale: its training and test sets and its model."""
+        s = self.scale
+        train = self.dataset(task, "train", s.train_frames, s.keep)
+        test = self.dataset(task, "test", s.test_frames)
+        model = self.model(f"{task}-direct", [train], [test], s.epochs)
+        return {"train": train, "test": test, "samples": read_manifest(train)["samples"], **model}
+
+
+def _episodes(manifest: dict[str, Any]) -> set[int]:
+    return {e for shard in manifest["shards"] for e in shard["episodes"]}
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None or x == "" else f"{100 * x:.1f} %"
+
+
+def markdown_table(rows: list[dict[str, Any]], columns: dict[str, str]) -> str:
+    """A markdown table of `rows`, the keys of `columns` as cells and its values as headers."""
+    lines = ["| " + " | ".join(columns.values()) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(str(row.get(k, "")) for k in columns) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _write(ws: Workspace, exp: str, rows: list[dict[str, Any]], markdown: str, summary: dict[str, Any]) -> str:
+    directory = os.path.join(ws.root, exp)
+    os.makedirs(directory, exist_ok=True)
+    write_csv(os.path.join(directory, f"{exp}.csv"), rows)
+    summary = {"experiment": exp, "scale": ws.scale.name, "wall_s": ws.wall_s(ws.used), **summary}
+    text = f"{markdown}\nWall time of the steps behind it: {summary['wall_s'] / 60:.1f} min ({ws.scale.name} scale).\n"
+    atomic_write(os.path.join(directory, f"{exp}.md"), text.encode())
+    atomic_write(os.path.join(directory, "summary.json"), json.dumps(summary, indent=1).encode())
+    return directory
+
+
+# -- the experiments ---------------------------------------------------------------------------------------
+
+
+def table2(ws: Workspace) -> dict[str, Any]:
+    """Direct imitation on the three success tasks."""
+    rows = []
+    for task in TABLE2_TASKS:
+        d = ws.direct(task)
+        e = ws.evaluation(f"{task}-direct", task, d["model"], ws.scale.eval_rounds)
+        paper = PAPER[task]
+        rows.append(
+            {
+                "task": task,
+                "success": e["success_rate"],
+                "ci_low": e["success_ci95"][0],
+                "ci_high": e["success_ci95"][1],
+                "teacher_success": e["teacher_success_rate"],
+                "test_error": d["test_error"],
+                "rounds": e["rounds"],
+                "train_frames": d["samples"],
+                "mean_frames_to_success": e["mean_frames_to_success"],
+                "collisions_per_round": e["collisions_per_round"],
+                "paper_success": paper["success"],
+                "paper_teacher": paper["teacher"],
+                "paper_test_error": paper["test_error"],
+                "goal": paper["goal"],
+                "model_version": d["version"],
+            }
+        )
+    shown = [
+        {
+            **r,
+            "ours": f"{_pct(r['success'])} ({_pct(r['ci_low'])}–{_pct(r['ci_high'])})",
+            "teacher": _pct(r["teacher_success"]),
+            "paper": _pct(r["paper_success"])
+            + (f" (teacher {_pct(r['paper_teacher'])})" if r["paper_teacher"] else ""),
+            "err": _pct(r["test_error"]),
+            "perr": _pct(r["paper_test_error"]),
+            "g": f"≥ {_pct(r['goal'])}",
+        }
+        for r in rows
+    ]
+    md = "# Table 2: direct imitation\n\n" + markdown_table(
+        shown,
+        {
+            "task": "task",
+            "ours": "success, ours (95 % CI)",
+            "teacher": "teacher, same seeds",
+            "paper": "the paper",
+            "err": "test error, ours",
+            "perr": "the paper's",
+            "g": "goal",
+            "rounds": "rounds",
+            "train_frames": "frames",
+        },
+    )
+    directory = _write(ws, "table2", rows, md, {"rows": rows})
+    plot_bars(
+        os.path.join(directory, "table2.png"),
+        list(TABLE2_TASKS),
+        {
+            "ours": [r["success"] for r in rows],
+            "teacher (same seeds)": [r["teacher_success"] for r in rows],
+            "the paper": [r["paper_success"] for r in rows],
+        },
+        "success rate",
+        f"Table 2: direct imitation ({ws.scale.eval_rounds} rounds)",
+        errors={"ours": ([r["ci_low"] for r in rows], [r["ci_high"] for r in rows])},
+    )
+    return {"rows": rows}
+
+
+def table3(ws: Workspace) -> dict[str, Any]:
+    """Direct imitation on eat_disks, scored against the teacher on the same seeds."""
+    d = ws.direct("eat_disks")
+    e = ws.evaluation("eat_disks-direct", "eat_disks", d["model"], ws.scale.eval_rounds)
+    paper = PAPER["eat_disks"]
+    ratio = e["disks_eaten"] / e["teacher_disks_eaten"] if e["teacher_disks_eaten"] else None
+    row = {
+        "task": "eat_disks",
+        "disks": e["disks_eaten"],
+        "teacher_disks": e["teacher_disks_eaten"],
+        "ratio": ratio,
+        "disks_per_round": e["disks_per_round"],
+        "rounds": e["rounds"],
+        "test_error": d["test_error"],
+        "paper_disks": paper["disks"],
+        "paper_teacher_disks": paper["teacher_disks"],
+        "paper_ratio": paper["ratio"],
+        "paper_test_error": paper["test_error"],
+        "goal": paper["goal"],
+        "model_version": d["version"],
+    }
+    shown = {
+        **row,
+        "r": _pct(ratio),
+        "pr": _pct(paper["ratio"]),
+        "err": _pct(d["test_error"]),
+        "perr": _pct(paper["test_error"]),
+        "g": f"≥ {_pct(paper['goal'])}",
+        "p": f"{paper['disks']} / {paper['teacher_disks']}",
+    }
+    md = "# Table 3: eat_disks\n\n" + markdown_table(
+        [shown],
+        {
+            "disks": "disks, ours",
+            "teacher_disks": "teacher, same seeds",
+            "r": "ours / teacher",
+            "p": "the paper",
+            "pr": "the paper's ratio",
+            "err": "test error",
+            "perr": "the paper's",
+            "g": "goal",
+            "rounds": "rounds",
+        },
+    )
+    directory = _write(ws, "table3", [row], md, {"rows": [row]})
+    plot_bars(
+        os.path.join(directory, "table3.png"),
+        ["ours", "the paper"],
+        {
+            "network": [e["disks_eaten"] / max(e["rounds"], 1), paper["disks"] / 1000],
+            "teacher": [e["teacher_disks_eaten"] / max(e["rounds"], 1), paper["teacher_disks"] / 1000],
+        },
+        "disks per round",
+        "Table 3: eat_disks (network vs teacher, same seeds)",
+    )
+    return {"rows": [row]}
+
+
+def fig9(ws: Workspace) -> dict[str, Any]:
+    """Success against the time limit for reach_flag, from table2's rounds."""
+    d = ws.direct("reach_flag")
+    e = ws.evaluation("reach_flag-direct", "reach_flag", d["model"], ws.scale.eval_rounds)
+    rows = success_curve(load_records(e["rounds_file"]), e["time_limit"], list(ws.scale.sweep))
+    for row in rows:
+        n = e["rounds"]
+        row["ci_low"], row["ci_high"] = wilson_interval(round(row["success_rate"] * n), n)
+    shown = [
+        {
+            "f": f"{r['fraction']:g}",
+            "frames": f"{r['frames']:.0f}",
+            "n": _pct(r["success_rate"]),
+            "ci": f"{_pct(r['ci_low'])}–{_pct(r['ci_high'])}",
+            "t": _pct(r["teacher_success_rate"]),
+        }
+        for r in rows
+    ]
+    md = (
+        "# Figure 9: reach_flag, success against the time limit\n\n"
+        + markdown_table(
+            shown, {"f": "fraction of the limit", "frames": "frames", "n": "network", "ci": "95 % CI", "t": "teacher"}
+        )
+        + "\nThe paper shows this curve as a plot only (no numbers to set beside ours).\n"
+    )
+    directory = _write(ws, "fig9", rows, md, {"rows": rows, "time_limit": e["time_limit"]})
+    x = [r["fraction"] for r in rows]
+    plot_lines(
+        os.path.join(directory, "fig9.png"),
+        x,
+        {"network": [r["success_rate"] for r in rows], "teacher": [r["teacher_success_rate"] for r in rows]},
+        f"fraction of the time limit ({e['time_limit']} frames)",
+        "success rate",
+        f"Figure 9: reach_flag ({e['rounds']} rounds)",
+        bands={"network": ([r["ci_low"] for r in rows], [r["ci_high"] for r in rows])},
+    )
+    return {"rows": rows}
+
+
+def _active_config(
+    ws: Workspace,
+    task: str,
+    data: str,
+    test: str,
+    run: str,
+    *,
+    strategy: str,
+    teacher: str,
+    seed: int,
+    budget: int,
+    iterations: int,
+) -> ActiveConfig:
+    s = ws.scale
+    return ActiveConfig(
+        task=task,
+        data=data,
+        run_dir=os.path.join(ws.root, run),
+        beta=s.beta,
+        iterations=iterations,
+        labels_per_iteration=budget,
+        strategy=strategy,
+        teacher=teacher,
+        seed=seed,
+        eval_rounds=s.curve_rounds,
+        agents=s.agents,
+        epochs=s.fine_tune_epochs,
+        test=test,
+        train_args=s.fine_tune_args,
+    )
+
+
+def pooled(curves: list[list[dict[str, Any]]], rounds: int) -> list[dict[str, Any]]:
+    """Curves of several run seeds, point by point: mean labels and test error, success pooled over every
+    seed's rounds with a Wilson interval, and the seeds' range."""
+    rows = []
+    for points in zip(*curves, strict=False):
+        wins = sum(round(p["success_rate"] * rounds) for p in points)
+        n = rounds * len(points)
+        low, high = wilson_interval(wins, n)
+        errors = [p["test_error"] for p in points if isinstance(p["test_error"], int | float)]
+        rows.append(
+            {
+                "iteration": points[0]["iteration"],
+                "labels": sum(p["labels"] for p in points) / len(points),
+                "labels_queried": sum(p["labels"] - curves[0][0]["labels"] for p in points) / len(points),
+                "success": wins / n,
+                "ci_low": low,
+                "ci_high": high,
+                "success_min": min(p["success_rate"] for p in points),
+                "success_max": max(p["success_rate"] for p in points),
+                "test_error": sum(errors) / len(errors) if errors else "",
+                "seeds": len(points),
+                "query_rate": sum(p["query_rate"] or 0 for p in points) / len(points),
+            }
+        )
+    return rows
+
+
+def fig8(ws: Workspace) -> dict[str, Any]:
+    """Active learning on follow_line: entropy against random and DAgger at equal label budgets."""
+    s, task = ws.scale, "follow_line"
+    base_data = ws.dataset(task, "train", s.fig8_base_frames, s.keep)
+    full = ws.direct(task)
+    base = ws.model(f"{task}-base-{s.fig8_base_frames}", [base_data], [full["test"]], s.epochs)
+    full_eval = ws.evaluation(f"{task}-direct", task, full["model"], s.eval_rounds)
+    # full-data direct imitation on the curve's seeds: the first curve_rounds rounds of table2's evaluation
+    full_curve = summarise(
+        load_records(full_eval["rounds_file"])[: s.curve_rounds], task, True, full_eval["time_limit"]
+    )
+    rows, series, bands, xs, errors = [], {}, {}, {}, {}
+    for strategy in STRATEGIES:
+        curves = []
+        for seed in range(s.fig8_seeds):
+            cfg = _active_config(
+                ws,
+                task,
+                base_data,
+                full["test"],
+                f"fig8/{strategy}-seed{seed}",
+                strategy=strategy,
+                teacher="memory",
+                seed=seed,
+                budget=s.fig8_budget,
+                iterations=s.fig8_iterations,
+            )
+            curves.append(ws.active(f"fig8-{strategy}-seed{seed}", cfg, base["model"]))
+        for row in pooled(curves, s.curve_rounds):
+            rows.append({"strategy": strategy, **row})
+        mine = [r for r in rows if r["strategy"] == strategy]
+        xs[strategy] = [r["labels_queried"] for r in mine]
+        series[strategy] = [r["success"] for r in mine]
+        bands[strategy] = ([r["ci_low"] for r in mine], [r["ci_high"] for r in mine])
+        errors[strategy] = [r["test_error"] for r in mine]
+    teacher = rows[0]
+    levels = {f"direct imitation, {full['samples']} frames": full_curve["success_rate"]}
+    shown = [
+        {
+            **r,
+            "lq": f"{r['labels_queried']:.0f}",
+            "sr": _pct(r["success"]),
+            "ci": f"{_pct(r['ci_low'])}–{_pct(r['ci_high'])}",
+            "rng": f"{_pct(r['success_min'])}–{_pct(r['success_max'])}",
+            "err": _pct(r["test_error"]) if r["test_error"] != "" else "—",
+            "qr": f"{r['query_rate']:.3f}",
+        }
+        for r in rows
+    ]
+    md = (
+        "# Figure 8: active learning on follow_line\n\n"
+        f"Starting model: paper_cnn on {read_manifest(base_data)['samples']} teacher frames; "
+        f"{s.fig8_budget} labels per iteration for every strategy, β = {s.beta}, {s.fig8_seeds} run "
+        f"seeds, {s.curve_rounds} paired evaluation rounds per point. Full-data direct imitation "
+        f"({full['samples']} frames) on the same rounds: {_pct(full_curve['success_rate'])}. The paper: 40.7 % "
+        "before active learning, higher after (a plot only).\n\n"
+        + markdown_table(
+            shown,
+            {
+                "strategy": "strategy",
+                "iteration": "iteration",
+                "lq": "labels queried",
+                "sr": "success (pooled)",
+                "ci": "95 % CI",
+                "rng": "seeds' range",
+                "err": "test error",
+                "qr": "entropy > β rate",
+            },
+        )
+    )
+    summary = {
+        "rows": rows,
+        "full_data_success": full_curve["success_rate"],
+        "base_frames": s.fig8_base_frames,
+        "teacher_success": teacher.get("teacher_success"),
+    }
+    directory = _write(ws, "fig8", rows, md, summary)
+    plot_lines(
+        os.path.join(directory, "fig8.png"),
+        [],
+        series,
+        "labels queried",
+        "success rate",
+        f"Figure 8: follow_line ({s.fig8_seeds} seeds x {s.curve_rounds} rounds per point)",
+        bands=bands,
+        xs=xs,
+        levels=levels,
+    )
+    if all(isinstance(v, int | float) for ys in errors.values() for v in ys):
+        plot_lines(
+            os.path.join(directory, "fig8-test-error.png"),
+            [],
+            errors,
+            "labels queried",
+            "test error",
+            "Figure 8: follow_line, test error",
+            xs=xs,
+        )
+    return summary
+
+
+def search(ws: Workspace) -> dict[str, Any]:
+    """Active learning on the search tasks, queries answered by the memory and by the visual teacher."""
+    s = ws.scale
+    rows = []
+    for task in SEARCH_TASKS:
+        d = ws.direct(task)
+        series, bands, xs = {}, {}, {}
+        for teacher in ("memory", "visual"):
+            cfg = _active_config(
+                ws,
+                task,
+                d["train"],
+                d["test"],
+                f"search/{task}-{teacher}",
+                strategy="entropy",
+                teacher=teacher,
+                seed=0,
+                budget=s.search_budget,
+                iterations=s.search_iterations,
+            )
+            curve = ws.active(f"search-{task}-{teacher}", cfg, d["model"])
+            mine = [{"task": task, "teacher": teacher, **r} for r in pooled([curve], s.curve_rounds)]
+            rows += mine
+            xs[teacher] = [r["labels_queried"] for r in mine]
+            series[teacher] = [r["success"] for r in mine]
+            bands[teacher] = ([r["ci_low"] for r in mine], [r["ci_high"] for r in mine])
+        directory = os.path.join(ws.root, "search")
+        os.makedirs(directory, exist_ok=True)
+        plot_lines(
+            os.path.join(directory, f"search-{task}.png"),
+            [],
+            series,
+            "labels queried",
+            "success rate",
+            f"{task}: active learning, memory vs visual teacher ({s.curve_rounds} rounds per point)",
+            bands=bands,
+            xs=xs,
+        )
+    gains = []
+    for task in SEARCH_TASKS:
+        for teacher in ("memory", "visual"):
+            mine = [r for r in rows if r["task"] == task and r["teacher"] == teacher]
+            gains.append(
+                {
+                    "task": task,
+                    "teacher": teacher,
+                    "start": mine[0]["success"],
+                    "end": mine[-1]["success"],
+                    "gain": mine[-1]["success"] - mine[0]["success"],
+                    "labels_queried": mine[-1]["labels_queried"],
+                    "end_ci": f"{_pct(mine[-1]['ci_low'])}–{_pct(mine[-1]['ci_high'])}",
+                }
+            )
+    shown = [
+        {
+            **g,
+            "s": _pct(g["start"]),
+            "e": _pct(g["end"]),
+            "g": f"{100 * g['gain']:+.1f} points",
+            "lq": f"{g['labels_queried']:.0f}",
+        }
+        for g in gains
+    ]
+    md = (
+        f"# Active learning on the search tasks: memory vs visual teacher\n\nEntropy queries (β = {s.beta}), "
+        f"{s.search_budget} labels per iteration, {s.search_iterations} iterations, from the table2 model; "
+        f"{s.curve_rounds} paired evaluation rounds per point. The paper: active learning failed with the memory "
+        "teacher; it proposed a visual teacher.\n\n"
+        + markdown_table(
+            shown,
+            {
+                "task": "task",
+                "teacher": "teacher answering",
+                "s": "direct imitation",
+                "e": "after",
+                "end_ci": "95 % CI",
+                "g": "gain",
+                "lq": "labels queried",
+            },
+        )
+    )
+    _write(ws, "search", rows, md, {"rows": rows, "gains": gains})
+    return {"rows": rows, "gains": gains}
+
+
+RUNNERS: dict[str, Callable[[Workspace], dict[str, Any]]] = {
+    "table2": table2,
+    "table3": table3,
+    "fig8": fig8,
+    "fig9": fig9,
+    "search": search,
+}
+
+
+def reproduce(experiments: list[str], *, scale: str, out: str, resume: bool, progress: bool = True) -> dict[str, Any]:
+    """Run the named experiments (in the order given) in the workspace `out`; returns their summaries."""
+    unknown = [e for e in experiments if e not in RUNNERS]
+    if unknown or scale not in SCALES:
+        raise ValueError(
+            f"unknown experiment {unknown} or scale {scale!r}: experiments are {list(EXPERIMENTS)} "
+            f"(or all), scales {list(SCALES)}"
+        )
+    results = {}
+    with Workspace(out, SCALES[scale], resume=resume, progress=progress) as ws:
+        for name in experiments:
+            started = time.perf_counter()
+            ws.used = []
+            results[name] = RUNNERS[name](ws)
+            results[name]["outputs"] = os.path.join(ws.root, name)
+            results[name]["wall_s"] = ws.wall_s(ws.used)
+            results[name]["this_run_s"] = round(time.perf_counter() - started, 1)
+            resume = True
+    return results
