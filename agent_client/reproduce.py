@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
@@ -75,9 +76,9 @@ SCALES = {
         eval_rounds=1_000,
         curve_rounds=200,
         agents=16,
-        fig8_base_frames=1_000,
-        fig8_budget=500,
-        fig8_iterations=6,
+        fig8_base_frames=500,
+        fig8_budget=300,
+        fig8_iterations=5,
         fig8_seeds=3,
         search_budget=1_000,
         search_iterations=3,
@@ -119,7 +120,12 @@ EXPERIMENTS = ("table2", "table3", "fig8", "fig9", "search")
 
 
 class Workspace:
-    """The output directory of one scale: servers started on demand, and every finished step cached."""
+    """The output directory of one scale: servers started on demand, and every finished step cached.
+
+    A step's result records its output as `path`, relative to the workspace, so a workspace can be copied
+    without its bulky outputs (data sets, models): `file(result)` re-makes a missing output when something
+    needs it, and refuses to go on if the re-made data set or model is not the one the cached results used.
+    """
 
     def __init__(self, root: str, scale: Scale, *, resume: bool = False, progress: bool = True) -> None:
         self.root = os.path.abspath(root)
@@ -132,10 +138,12 @@ class Workspace:
                 state = json.load(fh)
             if not resume:
                 raise ValueError(f"{self.root} holds earlier runs; pass --resume to continue them or choose --out")
-            if state["scale"] != json.loads(json.dumps(asdict(scale))):
+            if state["scale"]["name"] != scale.name:
                 raise ValueError(f"{self.root} holds runs of another scale ({state['scale']['name']}); choose --out")
+            state["scale"] = asdict(scale)  # each step records the settings it was made with (`step`)
         self.state = state
         self.used: list[str] = []
+        self._makers: dict[str, Callable[[], dict[str, Any]]] = {}
         self._stack = ExitStack()
         self._sim: str | None = None
         self._predictor: str | None = None
@@ -156,18 +164,17 @@ class Workspace:
             self._sim = self._stack.enter_context(Stack(None, workers=2)).simulator
         return self._sim
 
-    def predictor(self, model: str | None = None) -> str:
-        """The predictor's address (reading models from the workspace), serving `model` if given."""
+    def predictor(self, model: str) -> str:
+        """The predictor's address (reading models from the workspace), serving the model file `model`."""
         if self._predictor is None:
-            first = model or self._any_model()
             child = start_server(
                 "predictor",
-                ["-m", "prediction_server.cli", "serve", "--model", first, "--port", "0", "--models-dir", self.root],
+                ["-m", "prediction_server.cli", "serve", "--model", model, "--port", "0", "--models-dir", self.root],
                 "predictor",
             )
             self._stack.callback(stop_process, child.process)
-            self._predictor, self._serving = child.address, first
-        if model is not None and model != self._serving:
+            self._predictor, self._serving = child.address, model
+        if model != self._serving:
             link = PredictorLink(self._predictor, name="reproduce")
             try:
                 link.load_model(os.path.relpath(model, self.root))
@@ -176,24 +183,52 @@ class Workspace:
             self._serving = model
         return self._predictor
 
-    def _any_model(self) -> str:
-        for step in self.state["steps"].values():
-            if "model" in step["result"]:
-                return step["result"]["model"]
-        raise ValueError("no model has been trained yet")
-
     # -- steps ---------------------------------------------------------------------------------------------
-    def step(self, name: str, make: Callable[[], dict[str, Any]]) -> dict[str, Any]:
-        """The cached result of step `name`, or `make()`'s (timed, then cached)."""
+    def step(self, name: str, make: Callable[[], dict[str, Any]], settings: dict[str, Any] | None = None,
+             done: Callable[[dict[str, Any]], bool] | None = None) -> dict[str, Any]:  # fmt: skip
+        """The cached result of step `name`, or `make()`'s (timed, then cached); `step` names it.
+
+        `settings` (what else the step depends on) must match the cached step's, or it is a `ValueError`;
+        `done(result)` false (an active-learning run asked for more iterations) makes it again.
+        """
         self.used.append(name)
-        steps = self.state["steps"]
-        if name not in steps:
-            print(f"[{self.scale.name}] {name} ...", flush=True)
-            started = time.perf_counter()
-            result = make()
-            steps[name] = {"wall_s": round(time.perf_counter() - started, 1), "result": result}
-            atomic_write(self.state_path, json.dumps(self.state, indent=1).encode())
-        return steps[name]["result"]
+        self._makers[name] = make
+        settings = json.loads(json.dumps(settings or {}))
+        cached = self.state["steps"].get(name)
+        if cached is not None and "settings" not in cached:
+            cached["settings"] = settings  # made before steps recorded their settings
+        if cached is not None and cached["settings"] != settings:
+            raise ValueError(f"{name} was made with {cached.get('settings')}, this run asks for {settings}: "
+                             "choose another --out")  # fmt: skip
+        if cached is None or (done is not None and not done(cached["result"])):
+            self._make(name, settings)
+        return {**self.state["steps"][name]["result"], "step": name}
+
+    def _make(self, name: str, settings: dict[str, Any] | None = None) -> None:
+        print(f"[{self.scale.name}] {name} ...", flush=True)
+        started = time.perf_counter()
+        result = self._makers[name]()
+        if "path" in result:
+            result["path"] = os.path.relpath(result["path"], self.root)
+        seconds = round(time.perf_counter() - started, 1)
+        old = self.state["steps"].get(name)
+        if old is None or settings is not None:  # new, or made again (more iterations)
+            wall = seconds + (old["wall_s"] if old else 0)
+            self.state["steps"][name] = {"wall_s": round(wall, 1), "settings": settings or {}, "result": result}
+        else:  # a missing output re-made: it must be the one the cached results were made from
+            for key in ("version", "samples"):
+                if key in old["result"] and old["result"][key] != result.get(key):
+                    raise ValueError(f"{name} re-made has {key} {result.get(key)}, the cached results used "
+                                     f"{old['result'][key]}: start a fresh workspace")  # fmt: skip
+            old["remade_s"] = seconds
+        atomic_write(self.state_path, json.dumps(self.state, indent=1).encode())
+
+    def file(self, result: dict[str, Any]) -> str:
+        """The absolute path of a step's output, re-made first if it is missing."""
+        path = os.path.join(self.root, result["path"])
+        if not os.path.exists(path):
+            self._make(result["step"])
+        return path
 
     def wall_s(self, names: list[str]) -> float:
         """The wall time the named steps took when they were made (each counted once)."""
@@ -205,101 +240,85 @@ class Workspace:
         os.makedirs(os.path.dirname(out), exist_ok=True)
         return out
 
-    def dataset(self, task: str, split: str, frames: int, keep: float = 1.0, teacher: str = "memory") -> str:
+    def dataset(self, task: str, split: str, frames: int, keep: float = 1.0, teacher: str = "memory") -> dict:
         """A teacher data set: `train` from the training seeds, `test` from the test seeds."""
         first = {"train": TRAIN.start, "test": TEST.start}[split]
         name = f"{task}-{teacher}-{split}-{frames}" + (f"-keep{keep:g}" if keep < 1 else "")
         out = self.path("data", name)
 
         def make() -> dict[str, Any]:
-            result = collect(
-                [self.sim],
-                task=task,
-                frames=frames,
-                seed=first,
-                out=out,
-                teacher=teacher,
-                agents=self.scale.agents,
-                resume=True,
-                keep=keep,
-                progress=self.progress,
-            )
+            result = collect([self.sim], task=task, frames=frames, seed=first, out=out, teacher=teacher,
+                             agents=self.scale.agents, resume=True, keep=keep, progress=self.progress)  # fmt: skip
             manifest = read_manifest(out)
-            return {
-                "data": out,
-                "samples": manifest["samples"],
-                "rounds": len(_episodes(manifest)),
-                "teacher_successes": result["teacher_successes"],
-            }
+            return {"path": out, "samples": manifest["samples"], "rounds": len(_episodes(manifest)),
+                    "teacher_successes": result["teacher_successes"]}  # fmt: skip
 
-        return self.step(f"data:{name}", make)["data"]
+        return self.step(f"data:{name}", make)
 
-    def model(
-        self,
-        name: str,
-        data: list[str],
-        test: list[str],
-        epochs: int,
-        init: str | None = None,
-        extra: tuple[str, ...] = (),
-    ) -> dict[str, Any]:
-        """A model trained with `prediction-server train` (paper_cnn from scratch, or fine-tuned from `init`)."""
+    def model(self, name: str, data: list[dict], test: list[dict], epochs: int) -> dict[str, Any]:
+        """paper_cnn trained from scratch with `prediction-server train` on the data-set steps `data`."""
         out = self.path("models", f"{name}.safetensors")
 
         def make() -> dict[str, Any]:
-            summary = train_model(
-                data,
-                out,
-                init=init,
-                network=None if init else "paper_cnn",
-                epochs=epochs,
-                seed=0,
-                test=test,
-                extra=extra,
-                progress=self.progress,
-            )
-            return {"model": out, **summary}
+            summary = train_model([self.file(d) for d in data], out, network="paper_cnn", epochs=epochs, seed=0,
+                                  test=[self.file(t) for t in test], progress=self.progress)  # fmt: skip
+            return {"path": out, "samples": sum(d["samples"] for d in data), **summary}
 
-        return self.step(f"model:{name}", make)
+        return self.step(f"model:{name}", make, {"epochs": epochs, "network": "paper_cnn", "seed": 0})
 
-    def evaluation(self, name: str, task: str, model: str, rounds: int, teacher_rounds: bool = True) -> dict[str, Any]:
-        """`rounds` rounds of `model` on the evaluation seeds (the teacher on the same seeds)."""
+    def evaluation(self, name: str, task: str, model: dict, rounds: int, teacher_rounds: bool = True) -> dict:
+        """`rounds` rounds of the model step `model` on the evaluation seeds (the teacher on the same seeds)."""
         out = self.path("evals", f"{name}.jsonl")
 
         def make() -> dict[str, Any]:
-            summary = evaluate(
-                [self.sim],
-                self.predictor(model),
-                task=task,
-                rounds=rounds,
-                seed=EVAL.start,
-                agents=self.scale.agents,
-                teacher_rounds=teacher_rounds,
-                out=out,
-                resume=True,
-                progress=self.progress,
-            )
-            return {"rounds_file": out, **summary}
+            summary = evaluate([self.sim], self.predictor(self.file(model)), task=task, rounds=rounds,
+                               seed=EVAL.start, agents=self.scale.agents, teacher_rounds=teacher_rounds, out=out,
+                               resume=True, progress=self.progress)  # fmt: skip
+            return {"path": out, "model_version": model["version"], **summary}
 
-        return self.step(f"eval:{name}", make)
+        return self.step(f"eval:{name}", make, {"rounds": rounds, "teacher_rounds": teacher_rounds})
 
-    def active(self, name: str, cfg: ActiveConfig, model: str) -> list[dict[str, Any]]:
-        """An active-learning run (its directory `cfg.run_dir`), resumable by iteration."""
+    def active(self, name: str, task: str, model: dict, data: dict, test: dict, *, strategy: str, teacher: str,
+               seed: int, budget: int, iterations: int) -> list[dict[str, Any]]:  # fmt: skip
+        """An active-learning run from the model step `model` and the data-set step `data` (its directory
+        `OUT/NAME`), resumable by iteration within a workspace; one whose models are gone starts over."""
+        run_dir = os.path.join(self.root, name)
 
         def make() -> dict[str, Any]:
-            predictor = self.predictor(model)
-            self._serving = None  # the run swaps models in
-            return {"curve": run_active(cfg, self.sim, predictor, model, self.progress, models_dir=self.root)}
+            s = self.scale
+            if not _run_resumable(run_dir):
+                shutil.rmtree(run_dir, ignore_errors=True)  # a copied workspace without its models: start over
+            cfg = ActiveConfig(task=task, data=self.file(data), run_dir=run_dir, beta=s.beta, iterations=iterations,
+                               labels_per_iteration=budget, strategy=strategy, teacher=teacher, seed=seed,
+                               eval_rounds=s.curve_rounds, agents=s.agents, epochs=s.fine_tune_epochs,
+                               test=self.file(test), train_args=s.fine_tune_args)  # fmt: skip
+            start = self.file(model)
+            predictor = self.predictor(start)
+            self._serving = None  # the run swaps its own models in
+            return {"curve": run_active(cfg, self.sim, predictor, start, self.progress, models_dir=self.root)}
 
-        return self.step(f"active:{name}", make)["curve"]
+        s = self.scale
+        settings = {"beta": s.beta, "budget": budget, "strategy": strategy, "teacher": teacher, "seed": seed,
+                    "eval_rounds": s.curve_rounds, "epochs": s.fine_tune_epochs,
+                    "train_args": s.fine_tune_args}  # fmt: skip
+        return self.step(f"active:{name}", make, settings, done=lambda r: len(r["curve"]) > iterations)["curve"]
 
     def direct(self, task: str) -> dict[str, Any]:
-        """Direct imitation of `task` at this scale: its training and test sets and its model."""
+        """Direct imitation of `task` at this scale: the steps of its training and test sets and its model."""
         s = self.scale
         train = self.dataset(task, "train", s.train_frames, s.keep)
         test = self.dataset(task, "test", s.test_frames)
-        model = self.model(f"{task}-direct", [train], [test], s.epochs)
-        return {"train": train, "test": test, "samples": read_manifest(train)["samples"], **model}
+        return {"train": train, "test": test, "model": self.model(f"{task}-direct", [train], [test], s.epochs)}
+
+
+def _run_resumable(run_dir: str) -> bool:
+    """An active-learning run directory that is absent, or whose last model is there to continue from."""
+    state = os.path.join(run_dir, "state.json")
+    if not os.path.exists(state):
+        return True
+    with open(state) as fh:
+        model = json.load(fh).get("model")
+    return model is None or os.path.exists(os.path.join(run_dir, model))
 
 
 def _episodes(manifest: dict[str, Any]) -> set[int]:
@@ -345,16 +364,16 @@ def table2(ws: Workspace) -> dict[str, Any]:
                 "ci_low": e["success_ci95"][0],
                 "ci_high": e["success_ci95"][1],
                 "teacher_success": e["teacher_success_rate"],
-                "test_error": d["test_error"],
+                "test_error": d["model"]["test_error"],
                 "rounds": e["rounds"],
-                "train_frames": d["samples"],
+                "train_frames": d["model"]["samples"],
                 "mean_frames_to_success": e["mean_frames_to_success"],
                 "collisions_per_round": e["collisions_per_round"],
                 "paper_success": paper["success"],
                 "paper_teacher": paper["teacher"],
                 "paper_test_error": paper["test_error"],
                 "goal": paper["goal"],
-                "model_version": d["version"],
+                "model_version": d["model"]["version"],
             }
         )
     shown = [
@@ -413,19 +432,19 @@ def table3(ws: Workspace) -> dict[str, Any]:
         "ratio": ratio,
         "disks_per_round": e["disks_per_round"],
         "rounds": e["rounds"],
-        "test_error": d["test_error"],
+        "test_error": d["model"]["test_error"],
         "paper_disks": paper["disks"],
         "paper_teacher_disks": paper["teacher_disks"],
         "paper_ratio": paper["ratio"],
         "paper_test_error": paper["test_error"],
         "goal": paper["goal"],
-        "model_version": d["version"],
+        "model_version": d["model"]["version"],
     }
     shown = {
         **row,
         "r": _pct(ratio),
         "pr": _pct(paper["ratio"]),
-        "err": _pct(d["test_error"]),
+        "err": _pct(d["model"]["test_error"]),
         "perr": _pct(paper["test_error"]),
         "g": f"≥ {_pct(paper['goal'])}",
         "p": f"{paper['disks']} / {paper['teacher_disks']}",
@@ -462,7 +481,7 @@ def fig9(ws: Workspace) -> dict[str, Any]:
     """Success against the time limit for reach_flag, from table2's rounds."""
     d = ws.direct("reach_flag")
     e = ws.evaluation("reach_flag-direct", "reach_flag", d["model"], ws.scale.eval_rounds)
-    rows = success_curve(load_records(e["rounds_file"]), e["time_limit"], list(ws.scale.sweep))
+    rows = success_curve(load_records(ws.file(e)), e["time_limit"], list(ws.scale.sweep))
     for row in rows:
         n = e["rounds"]
         row["ci_low"], row["ci_high"] = wilson_interval(round(row["success_rate"] * n), n)
@@ -495,38 +514,6 @@ def fig9(ws: Workspace) -> dict[str, Any]:
         bands={"network": ([r["ci_low"] for r in rows], [r["ci_high"] for r in rows])},
     )
     return {"rows": rows}
-
-
-def _active_config(
-    ws: Workspace,
-    task: str,
-    data: str,
-    test: str,
-    run: str,
-    *,
-    strategy: str,
-    teacher: str,
-    seed: int,
-    budget: int,
-    iterations: int,
-) -> ActiveConfig:
-    s = ws.scale
-    return ActiveConfig(
-        task=task,
-        data=data,
-        run_dir=os.path.join(ws.root, run),
-        beta=s.beta,
-        iterations=iterations,
-        labels_per_iteration=budget,
-        strategy=strategy,
-        teacher=teacher,
-        seed=seed,
-        eval_rounds=s.curve_rounds,
-        agents=s.agents,
-        epochs=s.fine_tune_epochs,
-        test=test,
-        train_args=s.fine_tune_args,
-    )
 
 
 def pooled(curves: list[list[dict[str, Any]]], rounds: int) -> list[dict[str, Any]]:
@@ -564,26 +551,14 @@ def fig8(ws: Workspace) -> dict[str, Any]:
     base = ws.model(f"{task}-base-{s.fig8_base_frames}", [base_data], [full["test"]], s.epochs)
     full_eval = ws.evaluation(f"{task}-direct", task, full["model"], s.eval_rounds)
     # full-data direct imitation on the curve's seeds: the first curve_rounds rounds of table2's evaluation
-    full_curve = summarise(
-        load_records(full_eval["rounds_file"])[: s.curve_rounds], task, True, full_eval["time_limit"]
-    )
+    full_curve = summarise(load_records(ws.file(full_eval))[: s.curve_rounds], task, True, full_eval["time_limit"])
     rows, series, bands, xs, errors = [], {}, {}, {}, {}
     for strategy in STRATEGIES:
         curves = []
         for seed in range(s.fig8_seeds):
-            cfg = _active_config(
-                ws,
-                task,
-                base_data,
-                full["test"],
-                f"fig8/{strategy}-seed{seed}",
-                strategy=strategy,
-                teacher="memory",
-                seed=seed,
-                budget=s.fig8_budget,
-                iterations=s.fig8_iterations,
-            )
-            curves.append(ws.active(f"fig8-{strategy}-seed{seed}", cfg, base["model"]))
+            curves.append(ws.active(f"fig8/{strategy}-seed{seed}", task, base, base_data, full["test"],
+                                    strategy=strategy, teacher="memory", seed=seed, budget=s.fig8_budget,
+                                    iterations=s.fig8_iterations))  # fmt: skip
         for row in pooled(curves, s.curve_rounds):
             rows.append({"strategy": strategy, **row})
         mine = [r for r in rows if r["strategy"] == strategy]
@@ -592,7 +567,7 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         bands[strategy] = ([r["ci_low"] for r in mine], [r["ci_high"] for r in mine])
         errors[strategy] = [r["test_error"] for r in mine]
     teacher = rows[0]
-    levels = {f"direct imitation, {full['samples']} frames": full_curve["success_rate"]}
+    levels = {f"direct imitation, {full['model']['samples']} frames": full_curve["success_rate"]}
     shown = [
         {
             **r,
@@ -607,11 +582,11 @@ def fig8(ws: Workspace) -> dict[str, Any]:
     ]
     md = (
         "# Figure 8: active learning on follow_line\n\n"
-        f"Starting model: paper_cnn on {read_manifest(base_data)['samples']} teacher frames; "
+        f"Starting model: paper_cnn on {base_data['samples']} teacher frames; "
         f"{s.fig8_budget} labels per iteration for every strategy, β = {s.beta}, {s.fig8_seeds} run "
         f"seeds, {s.curve_rounds} paired evaluation rounds per point. Full-data direct imitation "
-        f"({full['samples']} frames) on the same rounds: {_pct(full_curve['success_rate'])}. The paper: 40.7 % "
-        "before active learning, higher after (a plot only).\n\n"
+        f"({full['model']['samples']} frames) on the same rounds: {_pct(full_curve['success_rate'])}. "
+        "The paper: 40.7 % before active learning, higher after (a plot only).\n\n"
         + markdown_table(
             shown,
             {
@@ -665,19 +640,9 @@ def search(ws: Workspace) -> dict[str, Any]:
         d = ws.direct(task)
         series, bands, xs = {}, {}, {}
         for teacher in ("memory", "visual"):
-            cfg = _active_config(
-                ws,
-                task,
-                d["train"],
-                d["test"],
-                f"search/{task}-{teacher}",
-                strategy="entropy",
-                teacher=teacher,
-                seed=0,
-                budget=s.search_budget,
-                iterations=s.search_iterations,
-            )
-            curve = ws.active(f"search-{task}-{teacher}", cfg, d["model"])
+            curve = ws.active(f"search/{task}-{teacher}", task, d["model"], d["train"], d["test"],
+                              strategy="entropy", teacher=teacher, seed=0, budget=s.search_budget,
+                              iterations=s.search_iterations)  # fmt: skip
             mine = [{"task": task, "teacher": teacher, **r} for r in pooled([curve], s.curve_rounds)]
             rows += mine
             xs[teacher] = [r["labels_queried"] for r in mine]
@@ -770,3 +735,25 @@ def reproduce(experiments: list[str], *, scale: str, out: str, resume: bool, pro
             results[name]["this_run_s"] = round(time.perf_counter() - started, 1)
             resume = True
     return results
+
+
+BULKY = ("data", "models")  # top-level directories re-made from their seeds and commands
+
+
+def export_workspace(root: str, dest: str) -> list[str]:
+    """Copy what a rerun needs to resume and what a reader wants (steps.json, the experiments' tables,
+    curves and plots, per-round JSON lines, active-learning states) from workspace `root` to `dest`,
+    leaving out data sets and model files; returns the files copied (relative paths)."""
+    copied = []
+    for directory, subdirs, files in os.walk(root):
+        rel = os.path.relpath(directory, root)
+        subdirs[:] = sorted(d for d in subdirs if not (rel == "." and d in BULKY) and not d.startswith("active-"))
+        for name in sorted(files):
+            if name.endswith((".safetensors", ".tmp")):
+                continue
+            source = os.path.join(directory, name)
+            target = os.path.join(dest, rel, name)
+            os.makedirs(os.path.dirname(target), exist_ok=True)
+            shutil.copyfile(source, target)
+            copied.append(os.path.normpath(os.path.join(rel, name)))
+    return copied

@@ -1,0 +1,162 @@
+"""`agent-client reproduce ... --scale quick`: every experiment end to end with real servers, outputs checked
+for shape and sanity (columns, real numbers, intervals around their rates, curves monotone where they must
+be, equal label budgets) — not for the headline values, which need the paper scale.
+
+The experiments share one workspace, as they do for a user (fig8 and fig9 reuse table2's models and rounds),
+so the module's tests run in order; each also runs alone (it then makes what it needs).
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from agent_client.cli import main
+from agent_client.seeds import ACTIVE, TABLE, active_seed
+
+pytestmark = pytest.mark.timeout(240)  # a quick experiment starts servers and several training processes
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("reproduce")
+
+
+def run(workspace: Path, experiment: str, capsys: pytest.CaptureFixture) -> dict:
+    code = main(["reproduce", experiment, "--scale", "quick", "--out", str(workspace), "--resume"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def rate(value: str) -> float:
+    x = float(value)
+    assert math.isfinite(x) and 0.0 <= x <= 1.0, value
+    return x
+
+
+def check_outputs(workspace: Path, experiment: str, pngs: list[str]) -> dict:
+    directory = workspace / experiment
+    for name in [f"{experiment}.csv", f"{experiment}.md", *pngs]:
+        assert (directory / name).stat().st_size > 100, name
+    summary = json.loads((directory / "summary.json").read_text())
+    assert summary["experiment"] == experiment and summary["scale"] == "quick" and summary["wall_s"] > 0
+    assert "Wall time" in (directory / f"{experiment}.md").read_text()
+    return summary
+
+
+def test_seed_ranges_are_disjoint_and_bounded() -> None:
+    spans = sorted((r.start, r.stop) for r in TABLE)
+    assert all(a[1] <= b[0] for a, b in itertools.pairwise(spans))
+    seeds = {active_seed(s, i, e) for s in (0, 99) for i in (0, 99) for e in (0, 9_999)}
+    assert len(seeds) == 8 and all(ACTIVE.start <= x < ACTIVE.stop for x in seeds)
+    for bad in ((100, 0, 0), (0, 100, 0), (0, 0, 10_000), (-1, 0, 0)):
+        with pytest.raises(ValueError):
+            active_seed(*bad)
+
+
+def test_table2(workspace: Path, capsys: pytest.CaptureFixture) -> None:
+    result = run(workspace, "table2", capsys)
+    assert result["table2"]["wall_s"] > 0
+    check_outputs(workspace, "table2", ["table2.png"])
+    table = rows(workspace / "table2" / "table2.csv")
+    assert [r["task"] for r in table] == ["reach_flag", "reach_correct_object", "follow_line"]
+    for r in table:
+        assert rate(r["ci_low"]) <= rate(r["success"]) <= rate(r["ci_high"])
+        rate(r["teacher_success"])
+        rate(r["test_error"])
+        assert int(r["rounds"]) == 4 and int(r["train_frames"]) >= 240
+    md = (workspace / "table2" / "table2.md").read_text()
+    assert "| reach_correct_object |" in md and "53.1 %" in md  # the paper's figure beside ours
+
+
+def test_a_rerun_resumes_and_a_fresh_run_refuses_to_mix(workspace: Path, capsys: pytest.CaptureFixture) -> None:
+    steps = (workspace / "steps.json").read_text()
+    result = run(workspace, "table2", capsys)
+    assert (workspace / "steps.json").read_text() == steps  # nothing was made again
+    assert result["table2"]["this_run_s"] < result["table2"]["wall_s"]
+    assert main(["reproduce", "table2", "--scale", "quick", "--out", str(workspace)]) == 1
+    assert "--resume" in capsys.readouterr().err
+    assert main(["reproduce", "table2", "--scale", "paper", "--out", str(workspace), "--resume"]) == 1
+    assert "another scale" in capsys.readouterr().err
+
+
+def test_table3(workspace: Path, capsys: pytest.CaptureFixture) -> None:
+    run(workspace, "table3", capsys)
+    check_outputs(workspace, "table3", ["table3.png"])
+    (row,) = rows(workspace / "table3" / "table3.csv")
+    assert int(row["disks"]) >= 0 and int(row["teacher_disks"]) > 0 and int(row["rounds"]) == 4
+    assert float(row["ratio"]) == pytest.approx(int(row["disks"]) / int(row["teacher_disks"]))
+
+
+def test_fig9_is_read_off_table2s_rounds(workspace: Path, capsys: pytest.CaptureFixture) -> None:
+    run(workspace, "fig9", capsys)
+    check_outputs(workspace, "fig9", ["fig9.png"])
+    curve = rows(workspace / "fig9" / "fig9.csv")
+    fractions = [float(r["fraction"]) for r in curve]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    for key in ("success_rate", "teacher_success_rate"):
+        values = [rate(r[key]) for r in curve]
+        assert values == sorted(values)  # a longer limit never loses a round
+    table = {r["task"]: r for r in rows(workspace / "table2" / "table2.csv")}
+    assert float(curve[-1]["success_rate"]) == float(table["reach_flag"]["success"])
+
+
+def test_an_exported_workspace_resumes_without_its_data_and_models(
+    workspace: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    copy = tmp_path / "exported"
+    code = main(["reproduce", "fig9", "--scale", "quick", "--out", str(workspace), "--resume", "--export", str(copy)])
+    assert code == 0
+    capsys.readouterr()
+    assert (copy / "steps.json").exists() and (copy / "evals" / "reach_flag-direct.jsonl").exists()
+    assert not (copy / "data").exists() and not list(copy.rglob("*.safetensors"))
+    steps = (copy / "steps.json").read_text()
+    run(copy, "fig9", capsys)  # read off the exported rounds: no data set or model is needed, none re-made
+    assert (copy / "steps.json").read_text() == steps
+    assert (copy / "fig9" / "fig9.csv").read_text() == (workspace / "fig9" / "fig9.csv").read_text()
+
+
+def test_fig8_equal_budgets(workspace: Path, capsys: pytest.CaptureFixture) -> None:
+    run(workspace, "fig8", capsys)
+    summary = check_outputs(workspace, "fig8", ["fig8.png", "fig8-test-error.png"])
+    curve = rows(workspace / "fig8" / "fig8.csv")
+    by_strategy: dict[str, list[dict[str, str]]] = {}
+    for r in curve:
+        by_strategy.setdefault(r["strategy"], []).append(r)
+    assert sorted(by_strategy) == ["dagger", "entropy", "random"]
+    for points in by_strategy.values():
+        # every strategy queried exactly the budget each iteration: 0, 30, 60 labels
+        assert [float(p["labels_queried"]) for p in points] == [0.0, 30.0, 60.0]
+        for p in points:
+            assert rate(p["ci_low"]) <= rate(p["success"]) <= rate(p["ci_high"])
+            rate(p["test_error"])
+    starts = {points[0]["success"] for points in by_strategy.values()}
+    assert len(starts) == 1  # one starting model on the same paired seeds
+    rate(str(summary["full_data_success"]))
+
+
+def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFixture) -> None:
+    run(workspace, "search", capsys)
+    summary = check_outputs(workspace, "search", ["search-reach_flag.png", "search-reach_correct_object.png"])
+    gains = summary["gains"]
+    assert [(g["task"], g["teacher"]) for g in gains] == [
+        ("reach_flag", "memory"), ("reach_flag", "visual"),
+        ("reach_correct_object", "memory"), ("reach_correct_object", "visual"),
+    ]  # fmt: skip
+    for task in ("reach_flag", "reach_correct_object"):
+        memory, visual = (g for g in gains if g["task"] == task)
+        assert memory["start"] == visual["start"]  # the same direct-imitation model on the same seeds
+        assert memory["labels_queried"] == visual["labels_queried"] == 30
+        for g in (memory, visual):
+            assert g["gain"] == pytest.approx(g["end"] - g["start"])
