@@ -8,17 +8,17 @@ clear line on stderr and a non-zero exit code.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import sys
 import threading
 from contextlib import ExitStack
 
+from agent_client.active import STRATEGIES, ActiveConfig
 from agent_client.launcher import LaunchError, Stack
 from agent_client.reproduce import EXPERIMENTS, SCALES
 from agent_client.seeds import DEMO, EVAL, TRAIN
-from protocol import ProtocolError
+from protocol.cli import add_json_flag, emit, run_command
 from protocol.dataset import DatasetError
 
 
@@ -36,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
         if predictor:
             p.add_argument("--predictor", help="prediction server host:port (default: start one with --model)")
-            p.add_argument("--model", help="model file for a locally started predictor (default: the shipped one)")
+            p.add_argument("--model", help="model file for a locally started predictor (default: the task's shipped "
+                           "models/TASK.safetensors)")  # fmt: skip
 
     c = sub.add_parser("collect", help="the teacher drives; store frames and actions as a data set")
     c.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
@@ -69,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=16,
         help="rounds played at once, in lock-step as one vector per simulator (one batched prediction a tick)",
     )
-    e.add_argument("--time-limit", type=float, default=1.0, help="fraction of the task's time limit")
+    e.add_argument("--time-limit-fraction", type=float, default=1.0,
+                   help="play each round for this fraction of the task's time limit (default 1)")  # fmt: skip
     e.add_argument("--sweep", help="comma-separated fractions: write the success-vs-time-limit curve")
     e.add_argument("--teacher", choices=["memory", "visual"], default="memory")
     e.add_argument("--out", default=None, help="per-round JSON lines (default runs/eval-TASK.jsonl)")
@@ -80,17 +82,22 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
     a.add_argument("--model", required=True, help="the starting model")
     a.add_argument("--data", required=True, help="the original demonstration data set")
-    a.add_argument("--beta", type=float, default=0.9, help="entropy threshold (natural log; max ln 3)")
-    a.add_argument("--iterations", type=int, default=5)
-    a.add_argument("--labels-per-iteration", type=int, default=500,
-                   help="label budget per iteration, the same for every strategy")  # fmt: skip
-    a.add_argument("--max-frames-per-iteration", type=int, default=None,
+    ad = ActiveConfig(task="", data="", run_dir="")
+    a.add_argument("--beta", type=float, default=ad.beta,
+                   help=f"entropy threshold, natural log, at most ln 3 = 1.10 (default {ad.beta:g})")  # fmt: skip
+    a.add_argument("--iterations", type=int, default=ad.iterations, help=f"iterations (default {ad.iterations})")
+    a.add_argument("--labels-per-iteration", type=int, default=ad.labels_per_iteration,
+                   help=f"label budget per iteration, the same for every strategy (default "
+                   f"{ad.labels_per_iteration})")  # fmt: skip
+    a.add_argument("--max-frames-per-iteration", type=int, default=ad.max_frames_per_iteration,
                    help="stop acting after this many frames, budget spent or not (default 20x the budget)")  # fmt: skip
-    a.add_argument("--agents", type=int, default=16, help="agents acting (and evaluating) in lock-step")
-    a.add_argument("--strategy", choices=["entropy", "random", "dagger"], default="entropy")
-    a.add_argument("--teacher", choices=["memory", "visual"], default="memory")
-    a.add_argument("--eval-rounds", type=int, default=100)
-    a.add_argument("--epochs", type=int, default=3, help="fine-tuning epochs per iteration")
+    a.add_argument("--agents", type=int, default=ad.agents, help="agents acting (and evaluating) in lock-step")
+    a.add_argument("--strategy", choices=list(STRATEGIES), default=ad.strategy,
+                   help="entropy (the paper), random at entropy's query rate, or dagger")  # fmt: skip
+    a.add_argument("--teacher", choices=["memory", "visual"], default=ad.teacher, help="the teacher that answers")
+    a.add_argument("--eval-rounds", type=int, default=ad.eval_rounds,
+                   help="evaluation rounds per curve point (the evaluation range's first seeds)")  # fmt: skip
+    a.add_argument("--epochs", type=int, default=ad.epochs, help="fine-tuning epochs per iteration")
     a.add_argument("--test", help="held-out data set for the test error")
     a.add_argument(
         "--train-arg",
@@ -99,16 +106,21 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FLAG",
         help="extra flag for the fine-tuning `prediction-server train`, e.g. --train-arg=--lr=3e-4",
     )
-    a.add_argument("--seed", type=int, default=0, help="run seed 0..99: picks the acting rounds and the training seed")
+    a.add_argument("--seed", type=int, default=ad.seed,
+                   help="run seed 0..99: picks the acting rounds and the training seed")  # fmt: skip
     a.add_argument("--out", default=None, help="run directory (default runs/active-TASK-STRATEGY); reruns resume")
-    a.add_argument("--sim", help="simulator address (default: start one locally)")
+    a.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
+    a.add_argument("--predictor", help="prediction server host:port (default: start one on --model); it must read "
+                   "models from --models-dir")  # fmt: skip
+    a.add_argument("--models-dir", help="the --predictor's models directory, holding --out (default: --out)")
 
     u = sub.add_parser("up", help="start the simulator and prediction servers locally until Ctrl-C")
     u.add_argument("--workers", type=int, default=1, help="simulator processes")
     u.add_argument("--model", help="model for the predictor (default: the shipped one; 'none' for no predictor)")
 
     d = sub.add_parser("demo", help="the whole system locally on the shipped model (the README's main job)")
-    d.add_argument("--model", help="model file (default: the shipped models/reach_flag.safetensors)")
+    d.add_argument("--task", default="reach_flag", help="task to show (its shipped model is models/TASK.safetensors)")
+    d.add_argument("--model", help="model file (default: the task's shipped model)")
     d.add_argument("--rounds", type=int, default=50)
     d.add_argument("--agents", type=int, default=16, help="rounds played at once, in lock-step")
     d.add_argument("--seed", type=int, default=DEMO.start, help="round r plays seed SEED + r")
@@ -121,24 +133,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper: the paper's protocol; quick: every step end to end in small numbers")  # fmt: skip
     r.add_argument("--out", default=None, help="workspace directory shared by the experiments (default runs/SCALE)")
     r.add_argument("--resume", action="store_true", help="continue the workspace: only what is missing runs")
+    r.add_argument("--export", metavar="DIR", help="then copy the workspace without its data sets and models to DIR "
+                   "(small enough to commit; a copy resumes with --out DIR --resume)")  # fmt: skip
+    for command in (c, e, a, d, r):
+        add_json_flag(command)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; errors become one line on stderr and exit code 1."""
+    """Entry point: a user error is one line on stderr and exit code 1 (`protocol.cli`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
-    try:
-        return COMMANDS[args.command](args)
-    except (ConnectionError, ProtocolError, LaunchError, DatasetError, RuntimeError, TimeoutError, ValueError) as exc:
-        print(f"agent-client {args.command}: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"agent-client {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return run_command("agent-client", args.command, lambda: COMMANDS[args.command](args), errors=(DatasetError,))
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -150,14 +159,14 @@ def _collect(args: argparse.Namespace) -> int:
                          teacher=args.teacher, agents=args.agents, resume=args.resume, noise=args.noise,
                          keep=args.keep)  # fmt: skip
     print(f"{result['samples']} frames in {args.out} ({result['new_episodes']} new episodes)")
-    print(json.dumps(result))
+    emit(result, args.json)
     return 0
 
 
-def _model_or_shipped(model: str | None) -> str:
+def _model_or_shipped(model: str | None, task: str = "reach_flag") -> str:
     from agent_client.demo import shipped_model
 
-    return model or shipped_model()
+    return model or shipped_model(task)
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -170,10 +179,10 @@ def _evaluate(args: argparse.Namespace) -> int:
         sims = _sims(args.sim)
         predictor = args.predictor
         if not sims or not predictor:
-            local = stack.enter_context(Stack(None if predictor else _model_or_shipped(args.model)))
+            local = stack.enter_context(Stack(None if predictor else _model_or_shipped(args.model, args.task)))
             sims = sims or [local.simulator]
             predictor = predictor or local.predictor
-        fraction = 1.0 if args.sweep else args.time_limit
+        fraction = 1.0 if args.sweep else args.time_limit_fraction
         summary = evaluate(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed, agents=args.agents,
                            time_limit_fraction=fraction, teacher=args.teacher, out=out, resume=args.resume)  # fmt: skip
     _print_summary(summary)
@@ -187,7 +196,7 @@ def _evaluate(args: argparse.Namespace) -> int:
                    "fraction of the time limit", "success rate", f"{args.task}: success vs time limit")  # fmt: skip
         summary["sweep"] = rows
         print(f"curve: {base}-sweep.csv, {base}-sweep.png")
-    print(json.dumps(summary))
+    emit(summary, args.json)
     return 0
 
 
@@ -205,7 +214,7 @@ def _print_summary(s: dict) -> None:
 
 
 def _active(args: argparse.Namespace) -> int:
-    from agent_client.active import ActiveConfig, run_active
+    from agent_client.active import run_active
 
     run_dir = args.out or os.path.join("runs", f"active-{args.task}-{args.strategy}")
     cfg = ActiveConfig(task=args.task, data=args.data, run_dir=run_dir, beta=args.beta, iterations=args.iterations,
@@ -216,15 +225,19 @@ def _active(args: argparse.Namespace) -> int:
                        train_args=tuple(args.train_arg))  # fmt: skip
     os.makedirs(run_dir, exist_ok=True)
     with ExitStack() as stack:
-        # the predictor reads new models from the run directory (its --models-dir)
-        local = stack.enter_context(Stack(args.model, predictor_args=["--models-dir", run_dir]))
-        sim = args.sim or local.simulator
-        curve = run_active(cfg, sim, local.predictor, args.model)
+        sims, predictor = _sims(args.sim), args.predictor
+        if not sims or not predictor:
+            # a predictor started here reads new models from the run directory (its --models-dir)
+            local = stack.enter_context(
+                Stack(None if predictor else args.model, predictor_args=["--models-dir", run_dir])
+            )
+            sims, predictor = sims or [local.simulator], predictor or local.predictor
+        curve = run_active(cfg, sims[0], predictor, args.model, models_dir=args.models_dir if args.predictor else None)
     for row in curve:
         print(f"iteration {row['iteration']}: labels {row['labels']}, queried {row['queried']}, "
               f"success {row['success_rate']}, test error {row['test_error']}")  # fmt: skip
     print(f"curve: {run_dir}/curve.csv, {run_dir}/curve.png")
-    print(json.dumps(curve))
+    emit({"run": run_dir, "curve": curve}, args.json)
     return 0
 
 
@@ -248,8 +261,9 @@ def _up(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from agent_client.demo import demo
 
-    demo(model=args.model, out=args.out, rounds=args.rounds, agents=args.agents, seed=args.seed,
-         from_scratch=args.from_scratch)  # fmt: skip
+    result = demo(model=args.model, task=args.task, out=args.out, rounds=args.rounds, agents=args.agents,
+                  seed=args.seed, from_scratch=args.from_scratch)  # fmt: skip
+    emit(result, args.json)
     return 0
 
 
@@ -262,7 +276,14 @@ def _reproduce(args: argparse.Namespace) -> int:
     for name, result in results.items():
         print(f"{name}: {result['outputs']}/{name}.md ({result['wall_s'] / 60:.1f} min of steps; "
               f"{result['this_run_s']:.0f} s this run)")  # fmt: skip
-    print(json.dumps({name: {k: r[k] for k in ("outputs", "wall_s", "this_run_s")} for name, r in results.items()}))
+    summary: dict = {name: {k: r[k] for k in ("outputs", "wall_s", "this_run_s")} for name, r in results.items()}
+    if args.export:
+        from agent_client.reproduce import export_workspace
+
+        files = export_workspace(out, args.export)
+        print(f"exported {len(files)} files to {args.export}")
+        summary["exported"] = {"to": args.export, "files": len(files)}
+    emit(summary, args.json)
     return 0
 
 

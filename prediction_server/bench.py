@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import statistics
 import subprocess
 import sys
@@ -24,7 +23,7 @@ import torch
 
 from prediction_server.inference import Model
 from prediction_server.modelfile import ModelSpec, save_model
-from prediction_server.preprocess import PREPROCESSING
+from prediction_server.preprocess import PREPROCESSING, precision_context
 from protocol import AsyncClient, encode_image
 
 
@@ -95,13 +94,13 @@ def training_speed(spec: ModelSpec, precision: str, seconds: float, batch: int =
     module = spec.build().to(memory_format=torch.channels_last).train()
     optimizer = torch.optim.Adam(module.parameters(), lr=1e-3)
     preprocess = PREPROCESSING[spec.preprocessing]
-    frames = torch.randint(0, 256, (batch, 90, 120, 3), dtype=torch.uint8)
+    frames = torch.randint(0, 256, (batch, *spec.input_shape, 3), dtype=torch.uint8)
     labels = torch.randint(0, 3, (batch,))
     loss_fn = torch.nn.CrossEntropyLoss()
 
     def step() -> None:
         x = preprocess(frames).contiguous(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        with precision_context(precision):
             logits = module(x)
         loss = loss_fn(logits.float(), labels)
         optimizer.zero_grad()
@@ -119,8 +118,8 @@ def training_speed(spec: ModelSpec, precision: str, seconds: float, batch: int =
     return batch / statistics.median(times)
 
 
-def main(args: argparse.Namespace) -> int:
-    """Run everything and print a report (and JSON)."""
+def main(args: argparse.Namespace) -> dict[str, Any]:
+    """Run everything, print a report, and return the figures."""
     results: dict[str, Any] = {"network": args.network}
     with tempfile.TemporaryDirectory() as tmp:
         spec = ModelSpec(args.network)
@@ -153,7 +152,4 @@ def main(args: argparse.Namespace) -> int:
         results["served1_p50_minus_in_process_b1_ms"] = extra
         print(f"served p50 at 1 client - in-process batch-1 latency = {extra:.2f} ms (goal <= 0.5 ms)")
     print(f"training bf16 / fp32 = {results['training']['bf16'] / results['training']['fp32']:.2f} (goal >= 2)")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1)
-    return 0
+    return results

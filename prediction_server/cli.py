@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
+
+from prediction_server.config import TrainConfig
+from protocol.cli import add_json_flag, emit, run_command
+from protocol.server import DEFAULT_IDLE_TIMEOUT
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,7 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--max-wait-ms", type=float, default=2.0, help="longest wait for a fuller batch")
     serve.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     serve.add_argument("--precision", choices=["bf16", "fp32"], default="bf16", help="inference precision")
-    serve.add_argument("--idle-timeout", type=float, default=600.0, help="close connections idle this long (s)")
+    serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
+                       help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
 
     train = sub.add_parser("train", help="train (or fine-tune) a network on demonstration data sets")
     train.add_argument("--data", action="append", required=True, help="data set directory (repeatable)")
@@ -30,85 +34,99 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--network", help="network name (default paper_cnn, or the --init model's)")
     train.add_argument("--out", required=True, help="model file to write (atomically, best epoch)")
     train.add_argument("--init", help="start from this model's weights (fine-tuning)")
-    train.add_argument("--epochs", type=int, default=10)
-    train.add_argument("--batch-size", type=int, default=64)
-    train.add_argument("--lr", type=float, default=1e-3)
-    train.add_argument("--optimizer", choices=["adam", "sgd"], default="adam")
-    train.add_argument("--momentum", type=float, default=0.0, help="SGD momentum (the paper: 0)")
-    train.add_argument("--schedule", choices=["cosine", "constant"], default="cosine", help="learning-rate schedule")
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--val-split", type=float, default=0.1, help="fraction of episodes held out")
-    train.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
-    train.add_argument("--threads", type=int, default=None)
-    train.add_argument("--weights-dtype", choices=["float32", "float16", "bfloat16"], default="float32")
+    d = TrainConfig(data=[], out="")
+    train.add_argument("--epochs", type=int, default=d.epochs, help=f"passes over the data (default {d.epochs})")
+    train.add_argument("--batch-size", type=int, default=d.batch_size, help=f"samples a step (default {d.batch_size})")
+    train.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr:g})")
+    train.add_argument("--optimizer", choices=["adam", "sgd"], default=d.optimizer, help="optimizer (the paper: sgd)")
+    train.add_argument("--momentum", type=float, default=d.momentum, help="SGD momentum (the paper: 0)")
+    train.add_argument("--schedule", choices=["cosine", "constant"], default=d.schedule,
+                       help="learning-rate schedule (cosine decays to 0 over the epochs)")  # fmt: skip
+    train.add_argument("--seed", type=int, default=d.seed, help="seed of weights, split and order")
+    train.add_argument("--val-split", type=float, default=d.val_split,
+                       help=f"fraction of episodes held out for validation (default {d.val_split:g})")  # fmt: skip
+    train.add_argument("--precision", choices=["bf16", "fp32"], default=d.precision,
+                       help="autocast precision of the forward pass (default bf16)")  # fmt: skip
+    train.add_argument("--threads", type=int, default=d.threads, help="torch threads (default: all cores)")
+    train.add_argument("--weights-dtype", choices=["float32", "float16", "bfloat16"], default=d.weights_dtype,
+                       help="dtype of the saved weights (default float32)")  # fmt: skip
     train.add_argument("--quiet", action="store_true", help="no progress bar or per-epoch lines")
+    add_json_flag(train)
 
     init = sub.add_parser("init", help="write an untrained model file (a starting point, or a test double)")
-    init.add_argument("--network", default="paper_cnn")
-    init.add_argument("--out", required=True)
-    init.add_argument("--seed", type=int, default=0)
+    init.add_argument("--network", default="paper_cnn", help="network name (the registered networks)")
+    init.add_argument("--out", required=True, help="model file to write")
+    init.add_argument("--seed", type=int, default=0, help="seed of the random initial weights")
+    add_json_flag(init)
 
     bench = sub.add_parser("bench", help="model throughput, served throughput and latency, training speed")
-    bench.add_argument("--seconds", type=float, default=2.0)
-    bench.add_argument("--network", default="paper_cnn")
+    bench.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
+    bench.add_argument("--network", default="paper_cnn", help="network to measure")
     bench.add_argument("--clients", default="1,4,16,64", help="comma-separated client counts")
-    bench.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    add_json_flag(bench)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point."""
+    """Entry point: a user error is one line on stderr and exit code 1 (`protocol.cli`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "serve":
-        return _serve(args)
-    if args.command == "train":
-        from prediction_server.modelfile import ModelFileError
-        from prediction_server.train import TrainConfig, train
-        from protocol.dataset import DatasetError
-
-        fields = {k: v for k, v in vars(args).items() if k != "command"}
-        try:
-            summary = train(TrainConfig(**fields))
-        except (DatasetError, ModelFileError) as exc:
-            print(f"prediction-server train: {exc}", file=sys.stderr)
-            return 1
-        print(json.dumps({k: summary.get(k) for k in ("version", "best_epoch", "val_error", "test_error")}))
+    if args.command is None:
+        parser.print_help()
         return 0
-    if args.command == "init":
-        import torch
+    from prediction_server.modelfile import ModelFileError
+    from protocol.dataset import DatasetError
 
-        from prediction_server.modelfile import ModelSpec, save_model
-        from prediction_server.networks import DEFAULT_ACTIONS
+    return run_command("prediction-server", args.command, lambda: COMMANDS[args.command](args),
+                       errors=(DatasetError, ModelFileError))  # fmt: skip
 
-        torch.manual_seed(args.seed)
-        spec = ModelSpec(args.network, {}, (90, 120), DEFAULT_ACTIONS, {"untrained": True, "seed": args.seed},
-                         world=None)  # fmt: skip
-        print(save_model(args.out, spec.build(), spec))
-        return 0
-    if args.command == "bench":
-        from prediction_server.bench import main as bench_main
 
-        return bench_main(args)
-    parser.print_help()
+def _train(args: argparse.Namespace) -> int:
+    from prediction_server.train import TrainConfig, train
+
+    fields = {k: v for k, v in vars(args).items() if k not in ("command", "json")}
+    summary = train(TrainConfig(**fields))
+    emit({k: summary.get(k) for k in ("version", "best_epoch", "val_error", "test_error")}, args.json)
+    return 0
+
+
+def _init(args: argparse.Namespace) -> int:
+    import torch
+
+    from prediction_server.modelfile import ModelSpec, save_model
+    from prediction_server.networks import NETWORKS
+
+    if args.network not in NETWORKS:
+        raise ValueError(f"unknown network {args.network!r}; networks are {sorted(NETWORKS)}")
+    torch.manual_seed(args.seed)
+    # the frame shape of the default camera (ModelSpec's default); training takes it from the data instead
+    spec = ModelSpec(args.network, training={"untrained": True, "seed": args.seed}, world=None)
+    version = save_model(args.out, spec.build(), spec)
+    print(f"{args.out}: untrained {args.network}, version {version}")
+    emit({"model": args.out, "network": args.network, "version": version}, args.json)
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from prediction_server.bench import main as bench_main
+
+    emit(bench_main(args), args.json)
     return 0
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from prediction_server.modelfile import ModelFileError
     from prediction_server.server import PredictionServer
 
     models_dir = args.models_dir or os.path.dirname(os.path.abspath(args.model))
-    try:
-        server = PredictionServer(
-            args.model, models_dir=models_dir, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
-            precision=args.precision, threads=args.threads, idle_timeout=args.idle_timeout,
-        )  # fmt: skip
-    except ModelFileError as exc:
-        print(f"prediction-server: {exc}", file=sys.stderr)
-        return 2
+    server = PredictionServer(
+        args.model, models_dir=models_dir, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
+        precision=args.precision, threads=args.threads, idle_timeout=args.idle_timeout,
+    )  # fmt: skip
     server.run(args.host, args.port)
     return 0
+
+
+COMMANDS = {"serve": _serve, "train": _train, "init": _init, "bench": _bench}
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ write it back), with no msgpack, no envelope and no validation.
 from __future__ import annotations
 
 import argparse
-import json
 import socket
 import statistics
 import subprocess
@@ -20,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from protocol.cli import add_json_flag, emit
 from protocol.client import Client
 from protocol.codec import decode_image, encode_image
 from protocol.framing import DEFAULT_MAX_MESSAGE, HEADER
@@ -40,7 +40,7 @@ class EchoServer(Server):
         return {"image": encode_image(image)}
 
 
-def _serve_bare(port_out: Any) -> None:
+def _serve_bare() -> None:
     listener = socket.create_server(("127.0.0.1", 0))
     print(f"listening on 127.0.0.1:{listener.getsockname()[1]}", flush=True)
     conn, _ = listener.accept()
@@ -135,25 +135,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=3.0, help="time per measurement")
     parser.add_argument("--shape", default="90,120,3", help="frame shape, comma separated")
     parser.add_argument("--serve", choices=["bare", "protocol"], help=argparse.SUPPRESS)
-    parser.add_argument("--json", action="store_true", help="print JSON only")
+    add_json_flag(parser)
     args = parser.parse_args(argv)
     if args.serve == "bare":
-        _serve_bare(None)
+        _serve_bare()
         return
     if args.serve == "protocol":
         EchoServer().run("127.0.0.1", 0)
         return
     shape = tuple(int(d) for d in args.shape.split(","))
     results = run_bench(args.seconds, shape)
-    if args.json:
-        print(json.dumps(results))
-        return
     print(f"frame {shape} ({results['frame_bytes']} bytes), request + reply each carry the frame")
     for name in ("bare_socket", "protocol"):
         r = results[name]
         print(f"  {name:12s} {r['us_per_round_trip']:8.1f} us/round trip  {r['round_trips_per_s']:7d} round trips/s")
     print(f"  protocol rate / bare-socket rate = {results['protocol_rate_vs_bare']:.2f} (goal >= 0.50)")
-    print(json.dumps(results))
+    emit(results, args.json)
 
 
 if __name__ == "__main__":

@@ -32,6 +32,9 @@ from protocol.framing import DEFAULT_MAX_MESSAGE, HEADER, frame, too_large
 Reply = dict[str, Any] | None
 Handler = Callable[[Any, dict[str, Any]], Reply | Awaitable[Reply]]
 
+# Close a connection with nothing sent, queued or running for this long (s); the servers' CLIs use it too.
+DEFAULT_IDLE_TIMEOUT = 600.0
+
 # Stop reading a connection when this many of its requests wait to be handled (pipelining clients).
 MAX_QUEUED_PER_CONNECTION = 64
 
@@ -63,7 +66,7 @@ class Server:
     kind = "server"
     version = "0.1.0"
 
-    def __init__(self, *, max_message: int = DEFAULT_MAX_MESSAGE, idle_timeout: float = 300.0) -> None:
+    def __init__(self, *, max_message: int = DEFAULT_MAX_MESSAGE, idle_timeout: float = DEFAULT_IDLE_TIMEOUT) -> None:
         self.max_message = max_message
         self.idle_timeout = idle_timeout
         self.ops: dict[str, Handler] = {}

@@ -167,8 +167,8 @@ def over_tcp(task: str, seconds: float, clients: int, workers: int, vector_envs:
         server.wait(timeout=10)
 
 
-def main(args: argparse.Namespace) -> int:
-    """Run the benchmark and print a table (and JSON)."""
+def main(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the benchmark, print a line per task, and return the figures."""
     results: dict[str, Any] = {"tasks": {}}
     base = WorldConfig()
     big = replace_nested(base, camera={"width": 160, "height": 120})
@@ -200,10 +200,7 @@ def main(args: argparse.Namespace) -> int:
             )
         results["tasks"][task] = row
         print(line, flush=True)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1)
-    return 0
+    return results
 
 
 if __name__ == "__main__":

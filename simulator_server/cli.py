@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import subprocess
 import sys
 
+from protocol.cli import add_json_flag, emit, run_command
+from protocol.server import DEFAULT_IDLE_TIMEOUT
 from simulator_server.config import CameraConfig, WorldConfig, replace_nested
 from simulator_server.tasks import TASKS
 from simulator_server.teacher import TEACHER_MODES
@@ -33,10 +34,10 @@ def _add_camera(parser: argparse.ArgumentParser) -> None:
 
 def _config(args: argparse.Namespace) -> WorldConfig:
     if args.width < 16 or args.height < 16 or args.height % 2:
-        raise SystemExit("frame must be at least 16x16 with an even height")
+        raise ValueError("frame must be at least 16x16 with an even height")
     wall = WorldConfig().room.wall_height
     if not 0 < args.eye_height < wall or not -30 <= args.pitch <= 30:
-        raise SystemExit(f"--eye-height must be in (0, {wall}) m and --pitch in -30..30 degrees")
+        raise ValueError(f"--eye-height must be in (0, {wall}) m and --pitch in -30..30 degrees")
     camera = {"width": args.width, "height": args.height, "fov_deg": args.fov, "eye_height": args.eye_height,
               "pitch_deg": args.pitch}  # fmt: skip
     return replace_nested(WorldConfig(), camera=camera)
@@ -51,32 +52,33 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=0, help="port (0 picks a free one; printed on stdout)")
     serve.add_argument("--workers", type=int, default=1, help="processes sharing the port (SO_REUSEPORT)")
-    serve.add_argument("--idle-timeout", type=float, default=600.0, help="close connections idle this long (s)")
+    serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
+                       help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
     serve.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     _add_camera(serve)
 
     bench = sub.add_parser("bench", help="steps/s in-process and over TCP")
     bench.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
     bench.add_argument("--tasks", default=",".join(TASKS), help="comma-separated tasks")
-    bench.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    add_json_flag(bench)
     bench.add_argument("--no-tcp", action="store_true", help="in-process figures only")
 
     limits = sub.add_parser("time-limits", help="run the teacher on seeded rounds; print success and longest round")
-    limits.add_argument("--rounds", type=int, default=1000)
-    limits.add_argument("--first-seed", type=int, default=0)
-    limits.add_argument("--tasks", default=",".join(TASKS))
-    limits.add_argument("--modes", default=",".join(TEACHER_MODES))
+    limits.add_argument("--rounds", type=int, default=1000, help="rounds per task and teacher")
+    limits.add_argument("--first-seed", type=int, default=0, help="round r plays seed FIRST_SEED + r")
+    limits.add_argument("--tasks", default=",".join(TASKS), help="comma-separated tasks")
+    limits.add_argument("--modes", default=",".join(TEACHER_MODES), help="comma-separated teacher modes")
     limits.add_argument("--limit", type=int, default=5000, help="frames allowed while measuring")
-    limits.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    limits.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    limits.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    add_json_flag(limits)
 
     vis = sub.add_parser("visibility", help="fraction of teacher frames in which the task's floor marks show")
-    vis.add_argument("--rounds", type=int, default=1000)
-    vis.add_argument("--first-seed", type=int, default=0)
+    vis.add_argument("--rounds", type=int, default=1000, help="rounds per task and teacher")
+    vis.add_argument("--first-seed", type=int, default=0, help="round r plays seed FIRST_SEED + r")
     vis.add_argument("--tasks", default="follow_line,eat_disks", help="tasks with floor marks")
-    vis.add_argument("--modes", default="memory")
-    vis.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    vis.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    vis.add_argument("--modes", default="memory", help="comma-separated teacher modes")
+    vis.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    add_json_flag(vis)
 
     frames = sub.add_parser(
         "frames",
@@ -84,8 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
         "the top-down view of a teacher round of every task as PNG",
     )
     frames.add_argument("--out", default="docs", help="directory (default docs/)")
-    frames.add_argument("--seed", type=int, default=7)
+    frames.add_argument("--seed", type=int, default=7, help="the round's seed")
     _add_camera(frames)
+    add_json_flag(frames)
     return parser
 
 
@@ -108,9 +111,8 @@ def _serve_workers(args: argparse.Namespace) -> int:
     reserve.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     reserve.bind((args.host, args.port))  # bound, never listening: it holds the port, takes no connections
     host, port = reserve.getsockname()[:2]
-    argv = [sys.executable, "-m", "simulator_server.cli", "serve", "--worker", "--host", host, "--port", str(port),
-            "--idle-timeout", str(args.idle_timeout), "--width", str(args.width), "--height", str(args.height),
-            "--fov", str(args.fov), "--eye-height", str(args.eye_height), "--pitch", str(args.pitch)]  # fmt: skip
+    # each worker gets this command's own arguments (the last --host/--port win: the reserved ones)
+    argv = [sys.executable, "-m", "simulator_server.cli", *args.argv, "--worker", "--host", host, "--port", str(port)]
     children = [subprocess.Popen(argv, stdout=subprocess.PIPE, text=True) for _ in range(args.workers)]
     stopping = False
 
@@ -128,7 +130,7 @@ def _serve_workers(args: argparse.Namespace) -> int:
         line = child.stdout.readline()
         if not line.startswith("listening on"):
             stop(0, None)
-            raise SystemExit(f"a worker failed to start: {line!r}")
+            raise RuntimeError(f"a worker failed to start: {line!r}")
     print(f"listening on {host}:{port}", flush=True)
     codes = [child.wait() for child in children]
     reserve.close()
@@ -143,6 +145,7 @@ def _frames(args: argparse.Namespace) -> int:
 
     os.makedirs(args.out, exist_ok=True)
     config = _config(args)
+    written = {}
     for task in TASKS:
         env = NavigationEnv(task, config=config)
         frame, _ = env.reset(seed=args.seed)
@@ -161,6 +164,8 @@ def _frames(args: argparse.Namespace) -> int:
         cv2.imwrite(os.path.join(args.out, f"{task}.png"), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
         cv2.imwrite(os.path.join(args.out, f"{task}_top.png"), cv2.cvtColor(env.render_top(200), cv2.COLOR_RGB2BGR))
         print(f"{task}: {n} frames of teacher play -> {args.out}/{task}.png, {args.out}/{task}_top.png")
+        written[task] = {"frames": n, "strip": f"{args.out}/{task}.png", "top": f"{args.out}/{task}_top.png"}
+    emit(written, args.json)
     return 0
 
 
@@ -168,8 +173,8 @@ def _time_limits(args: argparse.Namespace) -> int:
     from simulator_server.timelimits import measure
 
     results = []
-    for task in args.tasks.split(","):
-        for mode in args.modes.split(","):
+    for task in _tasks(args.tasks):
+        for mode in _modes(args.modes):
             summary = measure(task, mode, args.rounds, args.first_seed, args.limit, args.workers)
             results.append(summary)
             print(
@@ -179,9 +184,7 @@ def _time_limits(args: argparse.Namespace) -> int:
                 f"  collisions/round {summary['collisions_per_round']:.2f}  -> limit {summary['suggested_limit']}",
                 flush=True,
             )
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1)
+    emit({"results": results}, args.json)
     return 0
 
 
@@ -189,39 +192,54 @@ def _visibility(args: argparse.Namespace) -> int:
     from simulator_server.timelimits import measure_visibility
 
     results = []
-    for task in args.tasks.split(","):
-        if task not in TASKS:
-            raise SystemExit(f"unknown task {task!r}; tasks are {sorted(TASKS)}")
-        for mode in args.modes.split(","):
+    for task in _tasks(args.tasks):
+        for mode in _modes(args.modes):
             r = measure_visibility(task, mode, args.rounds, args.first_seed, args.workers)
             results.append(r)
             print(f"{task:22s} {mode:7s} marks in view in {r['fraction'] * 100:6.2f}% of {r['frames']} teacher frames"
                   f"  (worst round: seed {r['worst_round']['seed']}, {r['worst_round']['fraction'] * 100:.1f}%)",
                   flush=True)  # fmt: skip
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1)
+    emit({"results": results}, args.json)
     return 0
+
+
+def _tasks(value: str) -> list[str]:
+    tasks = [t.strip() for t in value.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown or not tasks:
+        raise ValueError(f"unknown task(s) {unknown}; tasks are {sorted(TASKS)}")
+    return tasks
+
+
+def _modes(value: str) -> list[str]:
+    modes = [m.strip() for m in value.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in TEACHER_MODES]
+    if unknown or not modes:
+        raise ValueError(f"unknown teacher mode(s) {unknown}; modes are {list(TEACHER_MODES)}")
+    return modes
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from simulator_server.bench import main as bench_main
+
+    emit(bench_main(args), args.json)
+    return 0
+
+
+COMMANDS = {"serve": _serve, "bench": _bench, "time-limits": _time_limits, "visibility": _visibility,
+            "frames": _frames}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point."""
+    """Entry point: a user error is one line on stderr and exit code 1 (`protocol.cli`)."""
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
-    if args.command == "serve":
-        return _serve(args)
-    if args.command == "bench":
-        from simulator_server.bench import main as bench_main
-
-        return bench_main(args)
-    if args.command == "time-limits":
-        return _time_limits(args)
-    if args.command == "visibility":
-        return _visibility(args)
-    if args.command == "frames":
-        return _frames(args)
-    parser.print_help()
-    return 0
+    args.argv = argv  # `serve --workers` hands its own arguments to its workers
+    if args.command is None:
+        parser.print_help()
+        return 0
+    return run_command("simulator-server", args.command, lambda: COMMANDS[args.command](args))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,28 @@
+"""Training settings, importable without torch (the CLI takes its defaults from here)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on."""
+
+    data: list[str]
+    out: str
+    network: str | None = None  # default: paper_cnn, or the --init model's network
+    test: list[str] = field(default_factory=list)
+    init: str | None = None
+    epochs: int = 10
+    batch_size: int = 64
+    lr: float = 1e-3
+    optimizer: str = "adam"
+    schedule: str = "cosine"  # learning rate: "cosine" (decays to 0 over the epochs) or "constant"
+    momentum: float = 0.0
+    seed: int = 0
+    val_split: float = 0.1
+    precision: str = "bf16"
+    threads: int | None = None
+    weights_dtype: str = "float32"
+    quiet: bool = False
