@@ -1,6 +1,7 @@
 """`agent-client demo`: everything at once, locally, on the shipped model.
 
-Starts the simulator and prediction servers, evaluates the model on `reach_flag` with several agents
+Starts the simulator and prediction servers, evaluates the task's model (`--task`, reach_flag by default) with
+several agents
 sharing one predictor, prints the success rate and frames/s, and writes a video (first person beside the
 top-down view) and a sheet of trajectories. `--from-scratch` first collects teacher demonstrations and
 trains a network on them.
@@ -8,7 +9,6 @@ trains a network on them.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
@@ -22,17 +22,19 @@ from agent_client.launcher import LaunchError, Stack, train_model
 from agent_client.links import PredictorLink, SimLink
 from agent_client.plots import save_png, side_by_side, tile, write_video
 
-SHIPPED = "models/reach_flag.safetensors"
+SHIPPED = "models/{task}.safetensors"
 
 
-def shipped_model() -> str:
-    """The shipped model: `models/` in the working directory, else beside the installed package."""
-    if os.path.exists(SHIPPED):
-        return SHIPPED
-    beside = Path(__file__).resolve().parent.parent / SHIPPED
+def shipped_model(task: str = "reach_flag") -> str:
+    """The task's shipped model: `models/TASK.safetensors` in the working directory, else beside the installed
+    package; a `LaunchError` naming the path when there is none."""
+    relative = SHIPPED.format(task=task)
+    if os.path.exists(relative):
+        return relative
+    beside = Path(__file__).resolve().parent.parent / relative
     if beside.exists():
         return str(beside)
-    raise LaunchError(f"no shipped model found at {SHIPPED}; pass --model FILE or use --from-scratch")
+    raise LaunchError(f"no shipped model found at {relative}; pass --model FILE or use --from-scratch")
 
 
 def record_video(sim: str, predictor: str, task: str, seed: int, path: str) -> dict[str, Any]:
@@ -66,10 +68,10 @@ def trajectories(sim: str, predictor: str, task: str, seeds: list[int], path: st
     save_png(path, tile(images, columns=4))
 
 
-def train_from_scratch(sim: str, out_dir: str, frames: int, epochs: int, progress: bool) -> str:
+def train_from_scratch(sim: str, task: str, out_dir: str, frames: int, epochs: int, progress: bool) -> str:
     """Collect teacher frames and train a paper_cnn on them (a separate training process)."""
     data = os.path.join(out_dir, "demo-data")
-    collect([sim], task="reach_flag", frames=frames, seed=0, out=data, agents=16, resume=True, progress=progress)
+    collect([sim], task=task, frames=frames, seed=0, out=data, agents=16, resume=True, progress=progress)
     model = os.path.join(out_dir, "from_scratch.safetensors")
     train_model([data], model, network="paper_cnn", epochs=epochs, progress=progress)
     return model
@@ -78,6 +80,7 @@ def train_from_scratch(sim: str, out_dir: str, frames: int, epochs: int, progres
 def demo(
     *,
     model: str | None,
+    task: str = "reach_flag",
     out: str,
     rounds: int,
     agents: int,
@@ -92,27 +95,27 @@ def demo(
     started = time.perf_counter()
     if from_scratch:
         with Stack(None) as stack:
-            model = train_from_scratch(stack.simulator, out, scratch_frames, scratch_epochs, progress)
-    model = model or shipped_model()
+            model = train_from_scratch(stack.simulator, task, out, scratch_frames, scratch_epochs, progress)
+    model = model or shipped_model(task)
     with Stack(model) as stack:
         print(f"simulator at {stack.simulator}, predictor at {stack.predictor} serving {model}", flush=True)
         rounds_file = os.path.join(out, "rounds.jsonl")
         if os.path.exists(rounds_file):
             os.remove(rounds_file)  # a demo is a fresh run
-        summary = evaluate([stack.simulator], stack.predictor, task="reach_flag", rounds=rounds, seed=seed,
+        summary = evaluate([stack.simulator], stack.predictor, task=task, rounds=rounds, seed=seed,
                            agents=agents, out=rounds_file, progress=progress)  # fmt: skip
         video = os.path.join(out, "demo.mp4")
-        record_video(stack.simulator, stack.predictor, "reach_flag", seed, video)
+        record_video(stack.simulator, stack.predictor, task, seed, video)
         sheet = os.path.join(out, "trajectories.png")
-        trajectories(stack.simulator, stack.predictor, "reach_flag", [seed + i for i in range(8)], sheet)
-    low, high = summary["success_ci95"]
-    print(
-        f"reach_flag: success {summary['success_rate'] * 100:.1f}% (95% CI {low * 100:.1f}-{high * 100:.1f}%) over "
-        f"{summary['rounds']} rounds, teacher {summary['teacher_success_rate'] * 100:.1f}%; "
-        f"{summary['frames_per_s']:.0f} simulator frames/s with {agents} lock-step agents sharing one predictor",
-        flush=True,
-    )
+        trajectories(stack.simulator, stack.predictor, task, [seed + i for i in range(8)], sheet)
+    if "success_rate" in summary:
+        low, high = summary["success_ci95"]
+        score = (f"success {summary['success_rate'] * 100:.1f}% (95% CI {low * 100:.1f}-{high * 100:.1f}%) over "
+                 f"{summary['rounds']} rounds, teacher {summary['teacher_success_rate'] * 100:.1f}%")  # fmt: skip
+    else:
+        score = (f"{summary['disks_eaten']} disks in {summary['rounds']} rounds, teacher "
+                 f"{summary['teacher_disks_eaten']} on the same seeds")  # fmt: skip
+    print(f"{task}: {score}; {summary['frames_per_s']:.0f} simulator frames/s with {agents} lock-step agents sharing "
+          "one predictor", flush=True)  # fmt: skip
     print(f"video: {video}\ntrajectories: {sheet}\ntook {time.perf_counter() - started:.0f} s", flush=True)
-    result = {**summary, "model": model, "video": video, "trajectories": sheet}
-    print(json.dumps(result))
-    return result
+    return {**summary, "model": model, "video": video, "trajectories": sheet}

@@ -17,7 +17,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from protocol import Client
@@ -37,7 +37,6 @@ class Child:
     name: str
     process: subprocess.Popen[str]
     address: str
-    log: list[str] = field(default_factory=list)
 
 
 class LaunchError(RuntimeError):
@@ -83,7 +82,7 @@ def start_server(name: str, argv: list[str], kind: str, timeout: float = 60.0) -
                 stop_process(process)
                 raise LaunchError(f"{name} at {address} does not answer hello: {' | '.join(lines[-10:])}") from None
             time.sleep(0.05)
-    return Child(name, process, address, lines)
+    return Child(name, process, address)
 
 
 def stop_process(process: subprocess.Popen[str], grace: float = 10.0) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -11,7 +10,7 @@ import numpy as np
 import torch
 
 from prediction_server.modelfile import ModelSpec, load_model
-from prediction_server.preprocess import PREPROCESSING
+from prediction_server.preprocess import PREPROCESSING, precision_context
 
 PRECISIONS = ("bf16", "fp32")
 
@@ -68,8 +67,7 @@ class Model:
     def logits(self, frames: np.ndarray) -> torch.Tensor:
         """Raw outputs for a batch of frames (N, H, W, 3) uint8."""
         x = self.preprocess(frames).contiguous(memory_format=torch.channels_last)
-        autocast = torch.autocast("cpu", dtype=torch.bfloat16) if self.precision == "bf16" else contextlib.nullcontext()
-        with torch.inference_mode(), autocast:
+        with torch.inference_mode(), precision_context(self.precision):
             return self.module(x).float()
 
     def predict(self, frames: np.ndarray) -> Prediction:

@@ -40,7 +40,7 @@ class ModelSpec:
 
     network: str
     hyperparameters: dict[str, Any] = field(default_factory=dict)
-    input_shape: tuple[int, int] = (90, 120)
+    input_shape: tuple[int, int] = (90, 120)  # the default camera's frames (H, W); training reads the data's
     action_names: tuple[str, ...] = DEFAULT_ACTIONS
     training: dict[str, Any] = field(default_factory=dict)
     # the world of its training frames; None for an untrained network, which fits any world

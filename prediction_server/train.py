@@ -9,13 +9,14 @@ a killed run leaves the last good model or none, never half a file. The same see
 
 from __future__ import annotations
 
-import contextlib
+__all__ = ["TrainConfig", "error_rate", "train"]
+
 import json
 import os
 import shlex
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -23,36 +24,14 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from prediction_server.config import TrainConfig
 from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS
-from prediction_server.preprocess import PREPROCESSING
+from prediction_server.preprocess import PREPROCESSING, precision_context
 from protocol.dataset import DatasetError, Samples, load_dataset, read_manifest, same_world
 
 
-@dataclass
-class TrainConfig:
-    """Everything a training run depends on."""
-
-    data: list[str]
-    out: str
-    network: str | None = None  # default: paper_cnn, or the --init model's network
-    test: list[str] = field(default_factory=list)
-    init: str | None = None
-    epochs: int = 10
-    batch_size: int = 64
-    lr: float = 1e-3
-    optimizer: str = "adam"
-    schedule: str = "cosine"  # learning rate: "cosine" (decays to 0 over the epochs) or "constant"
-    momentum: float = 0.0
-    seed: int = 0
-    val_split: float = 0.1
-    precision: str = "bf16"
-    threads: int | None = None
-    weights_dtype: str = "float32"
-    quiet: bool = False
-
-
-def labelled(dirs: list[str], action_names: tuple[str, ...]) -> tuple[Samples, np.ndarray, int, list[str]]:
+def labelled(dirs: list[str], action_names: tuple[str, ...]) -> tuple[Samples, np.ndarray, int]:
     """Samples of the data sets, their labels as indices into `action_names`, how many were dropped."""
     parts, labels, dropped = [], [], 0
     for directory in dirs:
@@ -63,11 +42,7 @@ def labelled(dirs: list[str], action_names: tuple[str, ...]) -> tuple[Samples, n
         dropped += int((~keep).sum())
         parts.append(Samples(**{k: getattr(samples, k)[keep] for k in Samples.__dataclass_fields__}))
         labels.append(y[keep])
-    return Samples.concatenate(parts), np.concatenate(labels), dropped, dirs
-
-
-def _autocast(precision: str) -> contextlib.AbstractContextManager[Any]:
-    return torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+    return Samples.concatenate(parts), np.concatenate(labels), dropped
 
 
 def error_rate(
@@ -78,7 +53,7 @@ def error_rate(
         return float("nan")
     module.eval()
     wrong = 0
-    with torch.inference_mode(), _autocast(precision):
+    with torch.inference_mode(), precision_context(precision):
         for i in range(0, len(labels), batch):
             x = preprocess(frames[i : i + batch]).contiguous(memory_format=torch.channels_last)
             wrong += int((module(x).float().argmax(1).numpy() != labels[i : i + batch]).sum())
@@ -93,98 +68,125 @@ def _command_line() -> str:
     return " ".join(shlex.quote(a) for a in argv)
 
 
-def train(cfg: TrainConfig) -> dict[str, Any]:
-    """Run training; returns the summary written into the model file's `training` metadata."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module, ModelSpec, str | None, Any]:
+    """The network to train: the `--init` model's (its weights, version and world), or a new one of
+    `cfg.network` taking frames of `input_shape` (the data's)."""
     if cfg.init:
         module, spec, init_version = load_model(cfg.init)
         if cfg.network and cfg.network != spec.network:
-            raise SystemExit(f"--init {cfg.init} is a {spec.network}, not the --network {cfg.network} asked for")
-        init_world = spec.world
-        spec = ModelSpec(spec.network, spec.hyperparameters, spec.input_shape, spec.action_names)
-    else:
-        name = cfg.network or "paper_cnn"
-        if name not in NETWORKS:
-            raise SystemExit(f"unknown network {name!r}; networks are {sorted(NETWORKS)}")
-        init_version = None
-        spec = ModelSpec(name, {}, (90, 120), DEFAULT_ACTIONS)
-        module = spec.build()
-    module = module.to(memory_format=torch.channels_last)
-    preprocess = PREPROCESSING[spec.preprocessing]
+            raise ValueError(f"--init {cfg.init} is a {spec.network}, not the --network {cfg.network} asked for")
+        if tuple(spec.input_shape) != tuple(input_shape):
+            raise ValueError(f"data frames are {input_shape}, the --init network takes {spec.input_shape}")
+        fresh = ModelSpec(spec.network, spec.hyperparameters, spec.input_shape, spec.action_names)
+        return module, fresh, init_version, spec.world
+    name = cfg.network or "paper_cnn"
+    if name not in NETWORKS:
+        raise ValueError(f"unknown network {name!r}; networks are {sorted(NETWORKS)}")
+    spec = ModelSpec(name, {}, input_shape, DEFAULT_ACTIONS)
+    return spec.build(), spec, None, None
 
-    world = same_world([(d, read_manifest(d)) for d in [*cfg.data, *(cfg.test or [])]])
-    if cfg.init and init_world is not None and init_world != world:
-        raise DatasetError(f"--init {cfg.init} was trained on world {init_world}; the data is world {world}")
-    spec.world = world
-    samples, labels, dropped, _ = labelled(cfg.data, spec.action_names)
-    if tuple(samples.frames.shape[1:3]) != tuple(spec.input_shape):
-        raise SystemExit(f"data frames are {samples.frames.shape[1:3]}, the network takes {spec.input_shape}")
-    episodes = np.unique(samples.seed * 1_000_003 + samples.episode)
+
+def _split(samples: Samples, val_split: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Training and validation indices, holding out whole episodes (`val_split` of them)."""
+    key = samples.seed * 1_000_003 + samples.episode
+    episodes = np.unique(key)
     rng.shuffle(episodes)
-    n_val = int(round(len(episodes) * cfg.val_split)) if cfg.val_split > 0 and len(episodes) > 1 else 0
-    val_mask = np.isin(samples.seed * 1_000_003 + samples.episode, episodes[:n_val])
-    train_idx, val_idx = np.nonzero(~val_mask)[0], np.nonzero(val_mask)[0]
-    val_frames, val_labels = samples.frames[val_idx], labels[val_idx]
-    test_frames = test_labels = None
-    if cfg.test:
-        test, test_labels, _, _ = labelled(cfg.test, spec.action_names)
-        test_frames = test.frames
+    n_val = int(round(len(episodes) * val_split)) if val_split > 0 and len(episodes) > 1 else 0
+    val_mask = np.isin(key, episodes[:n_val])
+    return np.nonzero(~val_mask)[0], np.nonzero(val_mask)[0]
 
+
+def _optimizer(cfg: TrainConfig, module: nn.Module, steps: int) -> tuple[torch.optim.Optimizer, Any]:
+    """The optimizer and its learning-rate schedule over `steps` steps."""
     if cfg.optimizer == "sgd":
         optimizer: torch.optim.Optimizer = torch.optim.SGD(module.parameters(), lr=cfg.lr, momentum=cfg.momentum)
     elif cfg.optimizer == "adam":
         optimizer = torch.optim.Adam(module.parameters(), lr=cfg.lr)
     else:
-        raise SystemExit(f"optimizer {cfg.optimizer!r} is not sgd or adam")
-    steps_per_epoch = max(1, -(-len(train_idx) // cfg.batch_size))
+        raise ValueError(f"optimizer {cfg.optimizer!r} is not sgd or adam")
     if cfg.schedule == "cosine":
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=cfg.epochs * steps_per_epoch)
-    elif cfg.schedule == "constant":
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
-    else:
-        raise SystemExit(f"schedule {cfg.schedule!r} is not cosine or constant")
+        return optimizer, torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps)
+    if cfg.schedule == "constant":
+        return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
+    raise ValueError(f"schedule {cfg.schedule!r} is not cosine or constant")
+
+
+def _epoch(cfg: TrainConfig, epoch: int, module: nn.Module, preprocess: Any, frames: torch.Tensor,
+           labels: torch.Tensor, order: np.ndarray, optimizer: torch.optim.Optimizer,
+           scheduler: Any) -> tuple[float, int, float]:  # fmt: skip
+    """One pass over `order`; mean training loss, samples seen, seconds."""
+    module.train()
     loss_fn = nn.CrossEntropyLoss()
+    total, seen = 0.0, 0
+    started = time.perf_counter()
+    bar = tqdm(range(0, len(order), cfg.batch_size), desc=f"epoch {epoch}/{cfg.epochs}", unit="batch",
+               leave=False, disable=cfg.quiet)  # fmt: skip
+    for i in bar:
+        idx = torch.from_numpy(order[i : i + cfg.batch_size])
+        x = preprocess(frames[idx]).contiguous(memory_format=torch.channels_last)
+        with precision_context(cfg.precision):
+            logits = module(x)
+        loss = loss_fn(logits.float(), labels[idx])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        scheduler.step()
+        total += float(loss.detach()) * len(idx)
+        seen += len(idx)
+        bar.set_postfix(loss=f"{total / seen:.4f}")
+    return total / max(seen, 1), seen, time.perf_counter() - started
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Run training; returns the summary written into the model file's `training` metadata.
+
+    Steps: read the data sets (one world; frames of one shape, from their manifests), build or load the
+    network, hold out whole episodes for validation, then train epoch by epoch, saving the best epoch by
+    validation error (training loss without a validation set) atomically as soon as it is reached.
+    """
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    manifests = [(d, read_manifest(d)) for d in [*cfg.data, *(cfg.test or [])]]
+    world = same_world(manifests)
+    shapes = {tuple(m["frame_shape"][:2]) for _, m in manifests}
+    if len(shapes) != 1:
+        raise DatasetError(f"the data sets hold frames of different shapes {sorted(shapes)}")
+    module, spec, init_version, init_world = _network(cfg, shapes.pop())
+    if cfg.init and init_world is not None and init_world != world:
+        raise DatasetError(f"--init {cfg.init} was trained on world {init_world}; the data is world {world}")
+    spec.world = world
+    module = module.to(memory_format=torch.channels_last)
+    preprocess = PREPROCESSING[spec.preprocessing]
+    samples, labels, dropped = labelled(cfg.data, spec.action_names)
+    train_idx, val_idx = _split(samples, cfg.val_split, rng)
+    val_frames, val_labels = samples.frames[val_idx], labels[val_idx]
+    test_frames = test_labels = None
+    if cfg.test:
+        test, test_labels, _ = labelled(cfg.test, spec.action_names)
+        test_frames = test.frames
+    optimizer, scheduler = _optimizer(cfg, module, cfg.epochs * max(1, -(-len(train_idx) // cfg.batch_size)))
     frames_t = torch.from_numpy(samples.frames)
     labels_t = torch.from_numpy(labels.astype(np.int64))
     history, best, best_epoch = [], float("inf"), -1
     summary: dict[str, Any] = {}
     for epoch in range(1, cfg.epochs + 1):
-        module.train()
         order = train_idx[rng.permutation(len(train_idx))]
-        total, seen = 0.0, 0
-        started = time.perf_counter()
-        bar = tqdm(range(0, len(order), cfg.batch_size), desc=f"epoch {epoch}/{cfg.epochs}", unit="batch",
-                   leave=False, disable=cfg.quiet)  # fmt: skip
-        for i in bar:
-            idx = torch.from_numpy(order[i : i + cfg.batch_size])
-            x = preprocess(frames_t[idx]).contiguous(memory_format=torch.channels_last)
-            with _autocast(cfg.precision):
-                logits = module(x)
-            loss = loss_fn(logits.float(), labels_t[idx])
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            scheduler.step()
-            total += float(loss.detach()) * len(idx)
-            seen += len(idx)
-            bar.set_postfix(loss=f"{total / seen:.4f}")
-        train_time = time.perf_counter() - started
+        loss, seen, seconds = _epoch(cfg, epoch, module, preprocess, frames_t, labels_t, order, optimizer, scheduler)
         val_error = error_rate(module, preprocess, val_frames, val_labels, cfg.precision)
         test_error = (
             error_rate(module, preprocess, test_frames, test_labels, cfg.precision) if test_frames is not None else None
         )
         row = {
             "epoch": epoch,
-            "train_loss": round(total / max(seen, 1), 5),
+            "train_loss": round(loss, 5),
             "val_error": None if np.isnan(val_error) else round(val_error, 5),
             "test_error": None if test_error is None else round(test_error, 5),
-            "samples_per_s": round(seen / train_time, 1),
+            "samples_per_s": round(seen / seconds, 1),
         }
         history.append(row)
-        score = val_error if not np.isnan(val_error) else total / max(seen, 1)
+        score = val_error if not np.isnan(val_error) else loss
         if score <= best:
             best, best_epoch = score, epoch
             summary = {
