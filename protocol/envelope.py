@@ -18,10 +18,10 @@ _MISSING = object()
 
 
 def ok_reply(request_id: int | None, fields: dict[str, Any] | None = None) -> dict[str, Any]:
-    """A success reply carrying the handler's fields."""
-    reply: dict[str, Any] = {"id": request_id, "ok": True}
-    if fields:
-        reply.update(fields)
+    """A success reply carrying the handler's fields; the envelope's `id` and `ok` win over any field of the
+    same name, and a success carries no `error`."""
+    reply: dict[str, Any] = {k: v for k, v in (fields or {}).items() if k != "error"}
+    reply.update(id=request_id, ok=True)
     return reply
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 from collections.abc import Iterator
 from typing import Any
 
@@ -18,8 +19,10 @@ class ToyServer(Server):
 
     kind = "toy"
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, announce_naps: bool = False, **kwargs: Any) -> None:
         super().__init__(**kwargs)
+        self.napping = threading.Event()  # set when a nap has begun: tests wait on it, not on a sleep
+        self.announce_naps = announce_naps  # a server in another process says "napping" on stdout instead
         self.register("echo", self.echo)
         self.register("add", self.add)
         self.register("boom", self.boom)
@@ -39,6 +42,9 @@ class ToyServer(Server):
         raise RuntimeError("the handler fell over")
 
     async def nap(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        self.napping.set()
+        if self.announce_naps:
+            print("napping", flush=True)
         await asyncio.sleep(float(request.get("seconds", 0.05)))
         return {"slept": True}
 

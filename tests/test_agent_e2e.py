@@ -72,8 +72,10 @@ def test_tiny_pipeline_with_real_processes(tmp_path: Path) -> None:
         link.close()
         summary = evaluate([sim], predictor, task="reach_flag", rounds=3, seed=5, agents=2,
                            time_limit_fraction=0.1, out=str(tmp_path / "eval.jsonl"), progress=False)  # fmt: skip
-        assert summary["rounds"] == 3 and 0 <= summary["success_rate"] <= 1
-        assert len(load_records(str(tmp_path / "eval.jsonl"))) == 3
+        records = load_records(str(tmp_path / "eval.jsonl"))
+        assert summary["rounds"] == len(records) == 3 and sorted(r.seed for r in records) == [5, 6, 7]
+        assert summary["success_rate"] == sum(r.success for r in records) / 3
+        assert all(r.frames <= summary["time_limit"] and r.teacher_frames <= summary["time_limit"] for r in records)
     finally:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=30) == 0

@@ -78,7 +78,8 @@ def test_thirty_two_clients_each_get_their_own_answers(served: tuple) -> None:
     for t in threads:
         t.join(timeout=60)
     assert not failures
-    stats = Client(*address).request("stats")
+    with Client(*address) as client:
+        stats = client.request("stats")
     assert stats["requests"] >= 128
     assert max(int(k) for k in stats["batch_sizes"]) > 1, "requests from many clients should share batches"
 

@@ -91,3 +91,10 @@ def test_blocking_framing_handles_partial_reads_and_limits() -> None:
         with pytest.raises(ProtocolError) as info:
             recv_message(b, max_size=1024)
         assert info.value.code == ErrorCode.MESSAGE_TOO_LARGE
+
+
+def test_reply_fields_cannot_overwrite_the_envelope() -> None:
+    from protocol.envelope import ok_reply
+
+    reply = ok_reply(7, {"id": 99, "ok": False, "error": {"code": "x"}, "frame": 1})
+    assert reply == {"id": 7, "ok": True, "frame": 1}

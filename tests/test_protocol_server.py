@@ -200,17 +200,18 @@ def test_idle_connections_are_closed() -> None:
 
 
 def test_shutdown_finishes_in_flight_requests() -> None:
-    thread = ServerThread(ToyServer())
+    server = ToyServer()
+    thread = ServerThread(server)
     address = thread.start()
-    client = Client(*address)
-    request_id = client.send("nap", seconds=0.3)
-    time.sleep(0.05)
-    thread.stop(grace=5)
-    assert client.receive(request_id)["slept"] is True
+    with Client(*address) as client:
+        request_id = client.send("nap", seconds=0.3)
+        assert server.napping.wait(10)  # the request is in flight
+        thread.stop(grace=5)
+        assert client.receive(request_id)["slept"] is True
 
 
 def test_serve_process_announces_its_port_and_stops_on_sigterm() -> None:
-    code = "from tests.conftest import ToyServer; ToyServer().run('127.0.0.1', 0)"
+    code = "from tests.conftest import ToyServer; ToyServer(announce_naps=True).run('127.0.0.1', 0)"
     proc = subprocess.Popen(
         [sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=os.path.dirname(os.path.dirname(__file__))
     )
@@ -221,7 +222,7 @@ def test_serve_process_announces_its_port_and_stops_on_sigterm() -> None:
         port = int(line.rsplit(":", 1)[1])
         with Client("127.0.0.1", port) as client:
             request_id = client.send("nap", seconds=0.3)
-            time.sleep(0.05)
+            assert proc.stdout.readline().strip() == "napping"  # the request is in flight
             proc.send_signal(signal.SIGTERM)
             assert client.receive(request_id)["slept"] is True
         assert proc.wait(timeout=10) == 0

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from simulator_server.config import BACKWARD, FORWARD, RoomConfig, WorldConfig
+from simulator_server.config import ACTIONS, BACKWARD, FORWARD, RoomConfig, WorldConfig
 from simulator_server.physics import Physics
 from simulator_server.rooms import Room, make_room, room_from_polygon
 
@@ -70,8 +70,22 @@ def test_l_room_reflex_corner_holds_when_pushed_into() -> None:
 
 
 def test_backward_moves_too() -> None:
+    """The backward action, driven through the environment as an agent sends it, walks the agent back along
+    its heading until the wall behind stops it."""
+    from simulator_server.env import NavigationEnv
+
+    env = NavigationEnv("reach_flag")
+    _, info = env.reset(seed=3)
+    start = info["pose"]
+    assert ACTIONS[BACKWARD] == "backward"
+    _, _, _, _, info = env.step(BACKWARD)
+    pose = info["pose"]
+    heading = math.radians(start["heading_deg"])
+    moved = np.array([pose["x"] - start["x"], pose["y"] - start["y"]])
+    assert pose["heading_deg"] == start["heading_deg"]
+    assert moved @ np.array([math.cos(heading), math.sin(heading)]) == pytest.approx(-AGENT.step, abs=1e-3)
     room = room_from_polygon(np.array([[0, 0], [6, 0], [6, 6], [0, 6]], dtype=float))
     physics = Physics(room, AGENT, PHYS, np.array([3.0, 3.0]))
     for _ in range(100):
         physics.move(-0.1, 0.0)
-    assert BACKWARD == 1 and abs(physics.position[0] - AGENT.radius) < 0.05
+    assert abs(physics.position[0] - AGENT.radius) < 0.05

@@ -1,0 +1,48 @@
+"""The Node.js client in `examples/`, written from PROTOCOL.md alone, plays the same rounds as the Python
+agent: same seeds and model, same outcomes (the policy is a deterministic argmax). Skipped without `node`."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from agent_client.demo import shipped_model
+from agent_client.evaluate import play_policy_round
+from agent_client.launcher import Stack
+from agent_client.links import PredictorLink, SimLink
+
+NODE = shutil.which("node")
+CLIENT = Path(__file__).resolve().parent.parent / "examples" / "node_client.js"
+
+
+@pytest.mark.skipif(NODE is None, reason="node is not installed")
+def test_the_node_client_plays_the_rounds_the_python_agent_plays() -> None:
+    seeds = [1_000_000, 1_000_001]
+    with Stack(shipped_model()) as stack:
+        done = subprocess.run([NODE, str(CLIENT), stack.simulator, stack.predictor, "--seed", str(seeds[0]),
+                               "--rounds", "2"], capture_output=True, text=True, timeout=50)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        rounds = json.loads(done.stdout.strip().splitlines()[-1])["rounds"]
+        sim, predictor = SimLink(stack.simulator), PredictorLink(stack.predictor)
+        try:
+            expected = [play_policy_round(sim, predictor, "reach_flag", s, sim.time_limit("reach_flag")) for s in seeds]
+        finally:
+            sim.close()
+            predictor.close()
+    assert [r["seed"] for r in rounds] == seeds
+    assert [(r["success"], r["frames"], r["collisions"]) for r in rounds] == [
+        (e["success"], e["frames"], e["collisions"]) for e in expected
+    ]
+
+
+@pytest.mark.skipif(NODE is None, reason="node is not installed")
+def test_the_node_client_reports_a_protocol_error_in_one_line() -> None:
+    with Stack(None) as stack:
+        # the simulator in the predictor's place: the client checks the kind each hello names
+        done = subprocess.run([NODE, str(CLIENT), stack.simulator, stack.simulator, "--rounds", "1"],
+                              capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert done.returncode == 1 and "expected a simulator and a predictor" in done.stderr
