@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=TRAIN.start,
                    help="episode i plays the round with seed SEED + i (test sets: from 500000)")  # fmt: skip
     c.add_argument("--out", required=True, help="data set directory")
-    c.add_argument("--teacher", choices=["memory", "visual"], default="memory")
+    c.add_argument("--teacher", choices=["memory", "visual"], default="memory", help="the teacher that drives")
     c.add_argument("--agents", type=int, default=16,
                    help="episodes played at once, in lock-step (two vectors per simulator)")  # fmt: skip
     c.add_argument("--resume", action="store_true", help="continue an existing data set")
@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="the network drives; success rate against the teacher on the same seeds")
     e.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
-    e.add_argument("--rounds", type=int, default=100)
+    e.add_argument("--rounds", type=int, default=100, help="rounds the network plays (and the teacher, same seeds)")
     e.add_argument("--seed", type=int, default=EVAL.start, help="round r plays seed SEED + r")
     e.add_argument(
         "--agents",
@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--time-limit-fraction", type=float, default=1.0,
                    help="play each round for this fraction of the task's time limit (default 1)")  # fmt: skip
     e.add_argument("--sweep", help="comma-separated fractions: write the success-vs-time-limit curve")
-    e.add_argument("--teacher", choices=["memory", "visual"], default="memory")
+    e.add_argument("--teacher", choices=["memory", "visual"], default="memory",
+                   help="the teacher that plays the same seeds for comparison")  # fmt: skip
     e.add_argument("--out", default=None, help="per-round JSON lines (default runs/eval-TASK.jsonl)")
     e.add_argument("--resume", action="store_true", help="continue the rounds in --out")
     servers(e, predictor=True)
@@ -121,10 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the whole system locally on the shipped model (the README's main job)")
     d.add_argument("--task", default="reach_flag", help="task to show (its shipped model is models/TASK.safetensors)")
     d.add_argument("--model", help="model file (default: the task's shipped model)")
-    d.add_argument("--rounds", type=int, default=50)
+    d.add_argument("--rounds", type=int, default=50, help="evaluation rounds")
     d.add_argument("--agents", type=int, default=16, help="rounds played at once, in lock-step")
     d.add_argument("--seed", type=int, default=DEMO.start, help="round r plays seed SEED + r")
-    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--out", default="runs/demo", help="output directory (video, trajectories, rounds)")
     d.add_argument("--from-scratch", action="store_true", help="collect, train and then evaluate")
 
     r = sub.add_parser("reproduce", help="the paper's tables and figures, one command each (resumable)")

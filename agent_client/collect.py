@@ -10,139 +10,12 @@ episodes already on disk are skipped.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
-from dataclasses import dataclass
 
-import numpy as np
 from tqdm import tqdm
 
-from agent_client.links import SimLink, SimVecLink
-from agent_client.lockstep import step_or_reconnect
+from agent_client.links import SimVecLink
+from agent_client.lockstep import Episode, record_rounds, spread
 from protocol.dataset import DatasetWriter
-
-
-@dataclass
-class Episode:
-    """One teacher round, as recorded."""
-
-    index: int
-    seed: int
-    frames: list[np.ndarray]
-    actions: list[str]
-    success: bool
-
-
-NOISE_ACTIONS = ("turn_left", "turn_right", "forward")
-
-
-def play_teacher_round(
-    sim: SimLink, task: str, seed: int, teacher: str, index: int, noise: float = 0.0, keep: float = 1.0
-) -> Episode:
-    """Play one round with the teacher's actions (which come with each step, no extra round trip).
-
-    With `noise` > 0, each step performs a random action with that probability instead of the teacher's
-    (the recorded label is still the teacher's): the data then covers states just off the teacher's
-    path, where a learned policy ends up when it errs (the DART remedy for covariate shift).
-    With `keep` < 1 each frame is stored with that probability: the same number of frames then comes
-    from more rounds (more rooms, palettes and lighting) and neighbouring frames are less alike.
-    """
-    frame, info = sim.reset(task, seed, teacher=teacher, label=True)
-    recorder = _Recorder(index, seed, noise, keep)
-    while True:
-        action = recorder.act(frame, info["teacher_action"])
-        frame, _, terminated, truncated, info = sim.step(action)
-        if terminated or truncated:
-            return recorder.episode(bool(info["success"]))
-
-
-class _Recorder:
-    """One episode being recorded: which frames it keeps and which actions it performs (noise), drawn from
-    its own generator seeded by the round's seed, so it records the same whoever plays it."""
-
-    def __init__(self, index: int, seed: int, noise: float, keep: float) -> None:
-        self.index, self.seed, self.noise, self.keep = index, seed, noise, keep
-        self.rng = np.random.default_rng([seed, 7919])
-        self.frames: list[np.ndarray] = []
-        self.actions: list[str] = []
-
-    def act(self, frame: np.ndarray, label: str) -> str:
-        """Record (frame, label) if kept; the action to perform."""
-        if self.keep >= 1 or self.rng.random() < self.keep:
-            self.frames.append(frame.copy())
-            self.actions.append(label)
-        if self.noise > 0 and self.rng.random() < self.noise:
-            return NOISE_ACTIONS[int(self.rng.integers(len(NOISE_ACTIONS)))]
-        return label
-
-    def episode(self, success: bool) -> Episode:
-        """The finished episode."""
-        return Episode(self.index, self.seed, self.frames, self.actions, success)
-
-
-def record_rounds(
-    sim: SimVecLink,
-    task: str,
-    take: Callable[[], int | None],
-    seed: int,
-    done: Callable[[Episode], None],
-    *,
-    slots: int,
-    teacher: str = "memory",
-    noise: float = 0.0,
-    keep: float = 1.0,
-) -> None:
-    """Record teacher episodes `take()` (None: no more) in `slots` lock-step rounds; `done(episode)` for each."""
-    active: dict[int, _Recorder] = {}
-    for i in range(slots):
-        index = take()
-        if index is None:
-            break
-        active[i] = _Recorder(index, seed + index, noise, keep)
-    if not active:
-        return
-    n = len(active)
-
-    def start_all() -> tuple[np.ndarray, list[str]]:
-        # a retired slot's environment is a placeholder that is never stepped
-        seeds = [active[i].seed if i in active else 0 for i in range(n)]
-        frames, infos = sim.reset_many(task, seeds, teacher=teacher, label=True)
-        return frames, [info["teacher_action"] for info in infos]
-
-    frames, labels = start_all()
-    retried = False
-    while active:
-        actions: list[str | None] = [None] * n
-        for i, recorder in active.items():
-            actions[i] = recorder.act(frames[i], labels[i])
-        result = step_or_reconnect(sim, actions, retried)
-        retried = result is None
-        if result is None:  # the episodes in flight start over (the same data)
-            for i, recorder in active.items():
-                active[i] = _Recorder(recorder.index, recorder.seed, noise, keep)
-            frames, labels = start_all()
-            continue
-        frames, _, terminated, truncated, infos = result
-        restart: list[int] = []
-        for i in list(active):
-            info = infos[i]
-            assert info is not None
-            if not (terminated[i] or truncated[i]):
-                labels[i] = info["teacher_action"]
-                continue
-            done(active[i].episode(bool(info["success"])))
-            index = take()
-            if index is None:
-                del active[i]
-            else:
-                active[i] = _Recorder(index, seed + index, noise, keep)
-                restart.append(i)
-        if restart:
-            new, new_infos = sim.reset_many(task, [active[i].seed for i in restart], indices=restart,
-                                            teacher=teacher, label=True)  # fmt: skip
-            frames = frames.copy()
-            for j, i in enumerate(restart):
-                frames[i] = new[j]
-                labels[i] = new_infos[j]["teacher_action"]
 
 
 def collect(
@@ -164,7 +37,7 @@ def collect(
     # kernel spreads connections), and one vector steps while the other's reply is on its way
     addresses = [sims[i % len(sims)] for i in range(min(agents, 2 * len(sims)))]
     links = [SimVecLink(address, name=f"collector{i}") for i, address in enumerate(addresses)]
-    slots = [agents // len(links) + (i < agents % len(links)) for i in range(len(links))]
+    slots = spread(agents, len(links))
     actions = links[0].actions
     try:
         links[0].time_limit(task)  # an unknown task is a clear error before anything is written

@@ -17,9 +17,10 @@ from typing import Any
 import numpy as np
 
 from agent_client.collect import collect
-from agent_client.evaluate import evaluate, play_policy_round
+from agent_client.evaluate import evaluate
 from agent_client.launcher import LaunchError, Stack, train_model
 from agent_client.links import PredictorLink, SimLink
+from agent_client.lockstep import play_policy_round
 from agent_client.plots import save_png, side_by_side, tile, write_video
 
 SHIPPED = "models/{task}.safetensors"

@@ -19,8 +19,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from agent_client.links import PredictorLink, SimLink, SimVecLink, require_same_world
-from agent_client.lockstep import PredictorLost, play_rounds
+from agent_client.links import PredictorLink, SimVecLink, require_same_world
+from agent_client.lockstep import PredictorLost, in_threads, play_rounds, spread
 from agent_client.stats import wilson_interval
 
 
@@ -37,25 +37,6 @@ class RoundRecord:
     teacher_success: bool | None  # None: the teacher did not play (`evaluate(..., teacher_rounds=False)`)
     teacher_frames: int | None
     teacher_score: int | None
-
-
-def play_policy_round(
-    sim: SimLink, predictor: PredictorLink, task: str, seed: int, time_limit: int, on_frame: Any = None
-) -> dict[str, Any]:
-    """The network plays one round; `on_frame(frame, info)` sees every frame (for videos)."""
-    frame, info = sim.reset(task, seed, time_limit=time_limit)
-    while True:
-        if on_frame is not None:
-            on_frame(frame, info)
-        try:
-            action = predictor.predict(frame)["action"]
-        except ConnectionError as exc:
-            raise PredictorLost(str(exc)) from None
-        frame, _, terminated, truncated, info = sim.step(action)
-        if terminated or truncated:
-            if on_frame is not None:
-                on_frame(frame, info)
-            return info
 
 
 def evaluate(
@@ -80,7 +61,7 @@ def evaluate(
     """
     # one lock-step vector per simulator, the agents spread over them
     links = [SimVecLink(address, name="evaluator") for address in sims[:agents]]
-    slots = [agents // len(links) + (i < agents % len(links)) for i in range(len(links))]
+    slots = spread(agents, len(links))
     pred_link = PredictorLink(predictor, name="evaluator")
     require_same_world(links[0], pred_link.model_info())
     full_limit = links[0].time_limit(task)
@@ -96,15 +77,14 @@ def evaluate(
                     records[rec.round] = rec
     todo = [r for r in range(rounds) if r not in records]
     lock = threading.Lock()
-    failure: list[BaseException] = []
+    failed = threading.Event()  # one vector failed: the others take no new rounds
     sink = open(out, "a") if out else None  # noqa: SIM115 - closed in the finally below
     bar = tqdm(total=rounds, initial=rounds - len(todo), desc=f"evaluate {task}", unit="round", disable=not progress)
-    steps = [0]
     started = time.perf_counter()
 
     def take() -> tuple[int, int] | None:
         with lock:
-            if failure or not todo:
+            if failed.is_set() or not todo:
                 return None
             r = todo.pop(0)
             return r, seed + r
@@ -121,27 +101,26 @@ def evaluate(
                 sink.flush()
             bar.update(1)
 
-    def run(i: int) -> None:
+    def run(i: int) -> int:
         # its own predictor connection per simulator: predict_batch calls of two vectors interleave freely
         pred = pred_link if i == 0 else PredictorLink(predictor, name=f"evaluator{i}")
         try:
-            played = play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher,
-                                 teacher_rounds=teacher_rounds)  # fmt: skip
-            with lock:
-                steps[0] += played
-        except BaseException as exc:
-            with lock:
-                failure.append(exc)
+            return play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher,
+                               teacher_rounds=teacher_rounds)  # fmt: skip
+        except BaseException:
+            failed.set()
+            raise
         finally:
             if i:
                 pred.close()
 
-    threads = [threading.Thread(target=run, args=(i,), daemon=True) for i in range(len(links))]
     try:
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        steps = sum(in_threads(len(links), run))
+    except BaseException as exc:
+        where = f"; {len(records)} finished rounds are in {out}, rerun with --resume" if out else ""
+        if isinstance(exc, PredictorLost):
+            raise PredictorLost(f"the predictor at {predictor} went away: {exc}{where}") from None
+        raise RuntimeError(f"evaluation stopped: {exc}{where}") from exc
     finally:
         bar.close()
         if sink:
@@ -149,15 +128,9 @@ def evaluate(
         for link in (*links, pred_link):
             link.close()
     elapsed = time.perf_counter() - started
-    if failure:
-        exc = failure[0]
-        where = f"; {len(records)} finished rounds are in {out}, rerun with --resume" if out else ""
-        if isinstance(exc, PredictorLost):
-            raise PredictorLost(f"the predictor at {predictor} went away: {exc}{where}") from None
-        raise RuntimeError(f"evaluation stopped: {exc}{where}") from exc
     summary = summarise(list(records.values()), task, links[0].has_success[task], limit)
     # simulator frames (the network's rounds and the teacher's) per second of this run
-    summary["frames_per_s"] = steps[0] / elapsed if elapsed > 0 and steps[0] else None
+    summary["frames_per_s"] = steps / elapsed if elapsed > 0 and steps else None
     return summary
 
 

@@ -96,6 +96,23 @@ def stop_process(process: subprocess.Popen[str], grace: float = 10.0) -> None:
             process.wait(timeout=5)
 
 
+def start_simulator(workers: int = 1) -> Child:
+    """`simulator-server serve` on a free loopback port with `workers` processes."""
+    return start_server("simulator", ["-m", "simulator_server.cli", "serve", "--port", "0", "--workers",
+                                      str(workers)], "simulator")  # fmt: skip
+
+
+def start_predictor(model: str, models_dir: str | None = None, extra: list[str] | None = None) -> Child:
+    """`prediction-server serve` of `model` on a free loopback port; `load_model` reads from `models_dir`
+    (default: the model's directory)."""
+    if not os.path.exists(model):
+        raise LaunchError(f"model file {model} does not exist")
+    argv = ["-m", "prediction_server.cli", "serve", "--model", model, "--port", "0"]
+    if models_dir:
+        argv += ["--models-dir", models_dir]
+    return start_server("predictor", [*argv, *(extra or [])], "predictor")
+
+
 class Stack:
     """The two servers, started together and stopped together (a context manager)."""
 
@@ -108,13 +125,9 @@ class Stack:
     def start(self) -> Stack:
         """Start the simulator and (with a model) the predictor."""
         try:
-            sim_argv = ["-m", "simulator_server.cli", "serve", "--port", "0", "--workers", str(self.workers)]
-            self.children.append(start_server("simulator", sim_argv, "simulator"))
+            self.children.append(start_simulator(self.workers))
             if self.model:
-                if not os.path.exists(self.model):
-                    raise LaunchError(f"model file {self.model} does not exist")
-                pred_argv = ["-m", "prediction_server.cli", "serve", "--model", self.model, "--port", "0"]
-                self.children.append(start_server("predictor", [*pred_argv, *self.predictor_args], "predictor"))
+                self.children.append(start_predictor(self.model, extra=self.predictor_args))
         except BaseException:
             self.stop()
             raise

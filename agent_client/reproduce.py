@@ -33,7 +33,7 @@ from typing import Any
 from agent_client.active import STRATEGIES, ActiveConfig, run_active
 from agent_client.collect import collect
 from agent_client.evaluate import evaluate, load_records, success_curve, summarise
-from agent_client.launcher import Stack, start_server, stop_process, train_model
+from agent_client.launcher import Stack, start_predictor, stop_process, train_model
 from agent_client.links import PredictorLink
 from agent_client.plots import plot_bars, plot_lines, write_csv
 from agent_client.seeds import EVAL, TEST, TRAIN
@@ -167,11 +167,7 @@ class Workspace:
     def predictor(self, model: str) -> str:
         """The predictor's address (reading models from the workspace), serving the model file `model`."""
         if self._predictor is None:
-            child = start_server(
-                "predictor",
-                ["-m", "prediction_server.cli", "serve", "--model", model, "--port", "0", "--models-dir", self.root],
-                "predictor",
-            )
+            child = start_predictor(model, models_dir=self.root)
             self._stack.callback(stop_process, child.process)
             self._predictor, self._serving = child.address, model
         if model != self._serving:

@@ -214,8 +214,8 @@ def test_a_model_of_another_world_is_refused_with_a_clear_error(tmp_path: Path, 
 
 
 def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path: Path) -> None:
-    from agent_client.evaluate import play_policy_round
     from agent_client.links import SimLink
+    from agent_client.lockstep import play_policy_round
 
     model = init_model(tmp_path / "m.safetensors", seed=3)
     with Stack(str(model)) as stack:
@@ -239,8 +239,8 @@ def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path
 
 
 def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:
-    from agent_client.collect import play_teacher_round
     from agent_client.links import SimLink
+    from agent_client.lockstep import play_teacher_round
     from protocol.dataset import load_dataset
 
     with Stack(None) as stack:

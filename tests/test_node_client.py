@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 from agent_client.demo import shipped_model
-from agent_client.evaluate import play_policy_round
 from agent_client.launcher import Stack
 from agent_client.links import PredictorLink, SimLink
+from agent_client.lockstep import play_policy_round
 
 NODE = shutil.which("node")
 CLIENT = Path(__file__).resolve().parent.parent / "examples" / "node_client.js"
