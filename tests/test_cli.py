@@ -1,0 +1,66 @@
+"""The one CLI convention of the three commands: a JSON object as the last stdout line (and in `--json FILE`),
+a user error as one line on stderr with exit code 1, help on every flag."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from agent_client.cli import build_parser as agent_parser
+from prediction_server.cli import build_parser as predictor_parser
+from simulator_server.cli import build_parser as simulator_parser
+
+PARSERS = {"agent-client": agent_parser, "simulator-server": simulator_parser, "prediction-server": predictor_parser}
+MODULES = {"agent-client": "agent_client.cli", "simulator-server": "simulator_server.cli",
+           "prediction-server": "prediction_server.cli"}  # fmt: skip
+
+
+def run(prog: str, *argv: str, timeout: float = 50) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", MODULES[prog], *argv], capture_output=True, text=True,
+                          timeout=timeout)  # fmt: skip
+
+
+@pytest.mark.parametrize("prog", sorted(PARSERS))
+def test_every_flag_has_help_and_every_summary_command_takes_json(prog: str) -> None:
+    (sub,) = (a for a in PARSERS[prog]()._actions if isinstance(a, argparse._SubParsersAction))
+    for command, parser in sub.choices.items():
+        flags = {s for a in parser._actions for s in a.option_strings}
+        missing = [a.option_strings for a in parser._actions if a.option_strings and a.help is None]
+        assert not missing, f"{prog} {command}: flags without help {missing}"
+        if command not in ("serve", "up"):  # servers run until stopped; every other command ends in a summary
+            assert "--json" in flags, f"{prog} {command} has no --json FILE"
+
+
+@pytest.mark.parametrize(
+    ("prog", "argv", "says"),
+    [
+        ("prediction-server", ["train", "--data", "/nonexistent", "--out", "/tmp/never.safetensors"], "no manifest"),
+        ("simulator-server", ["time-limits", "--tasks", "fly", "--rounds", "1"], "unknown task"),
+        ("simulator-server", ["frames", "--width", "8"], "at least 16x16"),
+        (
+            "agent-client",
+            ["collect", "--task", "reach_flag", "--frames", "1", "--out", "/tmp/x", "--sim", "127.0.0.1:1"],
+            "127.0.0.1:1",
+        ),
+        ("prediction-server", ["init", "--network", "nope", "--out", "/tmp/never.safetensors"], "unknown network"),
+    ],
+)
+def test_a_user_error_is_one_line_and_exit_code_1(prog: str, argv: list[str], says: str) -> None:
+    done = run(prog, *argv)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 1 and len(lines) == 1, done.stderr
+    assert lines[0].startswith(f"{prog} {argv[0]}: ") and says in lines[0]
+
+
+def test_the_summary_is_the_last_stdout_line_and_the_json_file(tmp_path: Path) -> None:
+    out = tmp_path / "summary.json"
+    done = run("prediction-server", "init", "--network", "small_cnn", "--out", str(tmp_path / "m.safetensors"),
+               "--json", str(out))  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    last = json.loads(done.stdout.strip().splitlines()[-1])
+    assert last == json.loads(out.read_text()) and last["network"] == "small_cnn" and len(last["version"]) == 12
