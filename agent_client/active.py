@@ -167,12 +167,16 @@ def run_active(
     initial_model: str,
     progress: bool = True,
     models_dir: str | None = None,
+    start_evaluation: dict[str, Any] | None = None,
 ) -> list[dict]:
     """Algorithm 1 for `cfg.iterations` iterations; returns the curve (and writes it as CSV and PNG).
 
     The predictor must read models from `models_dir` (its `--models-dir`; default `cfg.run_dir`), which holds
-    the run directory. A rerun continues after the last
-    finished iteration; a rerun whose configuration differs (other than in `iterations`) is a `ValueError`.
+    the run directory. `start_evaluation`, the summary of `evaluate` for `initial_model` on the curve's seeds
+    (`cfg.eval_rounds` rounds from the evaluation range's start, with the teacher), is the curve's first
+    point when given (several runs from one model share it) instead of evaluating again. A rerun continues
+    after the last finished iteration; a rerun whose configuration differs (other than in `iterations`) is a
+    `ValueError`.
     """
     if cfg.strategy not in STRATEGIES:
         raise ValueError(f"strategy {cfg.strategy!r} is not one of {STRATEGIES}")
@@ -197,7 +201,8 @@ def run_active(
         pred_link.load_model(ref(state["model"]))  # resume from the last finished iteration's model
         require_same_world(sim_link, pred_link.model_info())
         if not state["curve"]:
-            state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, 0, progress))
+            state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, 0, progress,
+                                         result=start_evaluation))  # fmt: skip
             _save(state_path, state, cfg)
         for iteration in range(len(state["curve"]), cfg.iterations + 1):
             active_dir = os.path.join(cfg.run_dir, f"active-{iteration:02d}")
@@ -233,11 +238,15 @@ def _settings(cfg: ActiveConfig) -> dict[str, Any]:
 
 
 def _point(cfg: ActiveConfig, sim: str, predictor: str, pred_link: PredictorLink, iteration: int, labels: int,
-           queried: int, visited: int, progress: bool,
-           entropy_rate: float | None = None) -> dict[str, Any]:  # fmt: skip
+           queried: int, visited: int, progress: bool, entropy_rate: float | None = None,
+           result: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
     # the teacher's rounds on the same seeds are played once, with the starting model's point
-    result = evaluate([sim], predictor, task=cfg.task, rounds=cfg.eval_rounds, seed=EVAL.start, agents=cfg.agents,
-                      teacher=cfg.teacher, teacher_rounds=iteration == 0, progress=progress)  # fmt: skip
+    if result is None:
+        result = evaluate([sim], predictor, task=cfg.task, rounds=cfg.eval_rounds, seed=EVAL.start,
+                          agents=cfg.agents, teacher=cfg.teacher, teacher_rounds=iteration == 0,
+                          progress=progress)  # fmt: skip
+    elif result["rounds"] != cfg.eval_rounds:
+        raise ValueError(f"the starting evaluation has {result['rounds']} rounds, the curve {cfg.eval_rounds}")
     info = pred_link.model_info()
     score = result.get("success_rate", result.get("disks_per_round"))
     teacher = result.get("teacher_success_rate", result.get("teacher_disks_eaten"))

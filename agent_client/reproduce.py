@@ -275,9 +275,10 @@ class Workspace:
         return self.step(f"eval:{name}", make, {"rounds": rounds, "teacher_rounds": teacher_rounds})
 
     def active(self, name: str, task: str, model: dict, data: dict, test: dict, *, strategy: str, teacher: str,
-               seed: int, budget: int, iterations: int) -> list[dict[str, Any]]:  # fmt: skip
+               seed: int, budget: int, iterations: int, start: dict | None = None) -> list[dict[str, Any]]:  # fmt: skip
         """An active-learning run from the model step `model` and the data-set step `data` (its directory
-        `OUT/NAME`), resumable by iteration within a workspace; one whose models are gone starts over."""
+        `OUT/NAME`), resumable by iteration within a workspace; one whose models are gone starts over.
+        `start`: the evaluation step of `model` on the curve's seeds, shared by runs from the same model."""
         run_dir = os.path.join(self.root, name)
 
         def make() -> dict[str, Any]:
@@ -288,10 +289,14 @@ class Workspace:
                                labels_per_iteration=budget, strategy=strategy, teacher=teacher, seed=seed,
                                eval_rounds=s.curve_rounds, agents=s.agents, epochs=s.fine_tune_epochs,
                                test=self.file(test), train_args=s.fine_tune_args)  # fmt: skip
-            start = self.file(model)
-            predictor = self.predictor(start)
+            first = self.file(model)
+            predictor = self.predictor(first)
             self._serving = None  # the run swaps its own models in
-            return {"curve": run_active(cfg, self.sim, predictor, start, self.progress, models_dir=self.root)}
+            return {
+                "curve": run_active(
+                    cfg, self.sim, predictor, first, self.progress, models_dir=self.root, start_evaluation=start
+                )
+            }
 
         s = self.scale
         settings = {"beta": s.beta, "budget": budget, "strategy": strategy, "teacher": teacher, "seed": seed,
@@ -545,6 +550,7 @@ def fig8(ws: Workspace) -> dict[str, Any]:
     base_data = ws.dataset(task, "train", s.fig8_base_frames, s.keep)
     full = ws.direct(task)
     base = ws.model(f"{task}-base-{s.fig8_base_frames}", [base_data], [full["test"]], s.epochs)
+    start = ws.evaluation(f"{task}-base-{s.fig8_base_frames}", task, base, s.curve_rounds)  # every run's point 0
     full_eval = ws.evaluation(f"{task}-direct", task, full["model"], s.eval_rounds)
     # full-data direct imitation on the curve's seeds: the first curve_rounds rounds of table2's evaluation
     full_curve = summarise(load_records(ws.file(full_eval))[: s.curve_rounds], task, True, full_eval["time_limit"])
@@ -554,7 +560,7 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         for seed in range(s.fig8_seeds):
             curves.append(ws.active(f"fig8/{strategy}-seed{seed}", task, base, base_data, full["test"],
                                     strategy=strategy, teacher="memory", seed=seed, budget=s.fig8_budget,
-                                    iterations=s.fig8_iterations))  # fmt: skip
+                                    iterations=s.fig8_iterations, start=start))  # fmt: skip
         for row in pooled(curves, s.curve_rounds):
             rows.append({"strategy": strategy, **row})
         mine = [r for r in rows if r["strategy"] == strategy]
@@ -562,8 +568,8 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         series[strategy] = [r["success"] for r in mine]
         bands[strategy] = ([r["ci_low"] for r in mine], [r["ci_high"] for r in mine])
         errors[strategy] = [r["test_error"] for r in mine]
-    teacher = rows[0]
-    levels = {f"direct imitation, {full['model']['samples']} frames": full_curve["success_rate"]}
+    levels = {f"direct imitation, {full['model']['samples']} frames": full_curve["success_rate"],
+              "teacher": start["teacher_success_rate"]}  # fmt: skip
     shown = [
         {
             **r,
@@ -601,7 +607,7 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         "rows": rows,
         "full_data_success": full_curve["success_rate"],
         "base_frames": s.fig8_base_frames,
-        "teacher_success": teacher.get("teacher_success"),
+        "teacher_success": start["teacher_success_rate"],
     }
     directory = _write(ws, "fig8", rows, md, summary)
     plot_lines(

@@ -29,8 +29,9 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def run(workspace: Path, experiment: str, capsys: pytest.CaptureFixture) -> dict:
     code = main(["reproduce", experiment, "--scale", "quick", "--out", str(workspace), "--resume"])
-    out = capsys.readouterr().out
-    assert code == 0, out
+    captured = capsys.readouterr()
+    assert code == 0, captured.err.strip().splitlines()[-3:]
+    out = captured.out
     return json.loads(out.strip().splitlines()[-1])
 
 
