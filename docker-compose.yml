@@ -1,5 +1,6 @@
 # The three services of ActiveNav. `docker compose up --scale agent=4` runs four evaluating agents
 # against one simulator service (two worker processes) and one prediction server (dynamic batching).
+# `TASK=follow_line docker compose up` evaluates another task's shipped model (models/TASK.safetensors).
 services:
   simulator:
     build: .
@@ -12,7 +13,7 @@ services:
 
   predictor:
     build: .
-    command: ["prediction-server", "serve", "--model", "models/reach_flag.safetensors", "--host", "0.0.0.0",
+    command: ["prediction-server", "serve", "--model", "models/${TASK:-reach_flag}.safetensors", "--host", "0.0.0.0",
               "--port", "6000", "--max-batch", "64", "--max-wait-ms", "2"]
     healthcheck:
       test: ["CMD", "python", "-m", "protocol.health", "127.0.0.1:6000", "--expect", "predictor"]
@@ -22,7 +23,7 @@ services:
 
   agent:
     build: .
-    command: ["agent-client", "evaluate", "--task", "reach_flag", "--rounds", "100", "--agents", "2",
+    command: ["agent-client", "evaluate", "--task", "${TASK:-reach_flag}", "--rounds", "100", "--agents", "2",
               "--sim", "simulator:5555", "--predictor", "predictor:6000", "--out", "/tmp/eval.jsonl"]
     depends_on:
       simulator:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 import pytest
@@ -18,9 +19,14 @@ COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 PARSERS = {"simulator-server": simulator_parser, "prediction-server": predictor_parser, "agent-client": agent_parser}
 
 
-def parse(command: list[str]) -> argparse.Namespace:
+def interpolate(arg: str, env: dict[str, str]) -> str:
+    """Compose's `${VAR:-default}`: the variable's value from `env`, else the default."""
+    return re.sub(r"\$\{(\w+):-([^}]*)\}", lambda m: env.get(m.group(1), m.group(2)), arg)
+
+
+def parse(command: list[str], env: dict[str, str] | None = None) -> argparse.Namespace:
     """Parse a service's command with the program's own parser (a bad command exits: the test fails)."""
-    program, *args = command
+    program, *args = (interpolate(a, env or {}) for a in command)
     return PARSERS[program]().parse_args(args)
 
 
@@ -38,6 +44,16 @@ def test_server_commands_parse_and_listen_on_all_interfaces() -> None:
     assert sim.command == "serve" and sim.host == "0.0.0.0" and sim.workers >= 1
     assert pred.command == "serve" and pred.host == "0.0.0.0"
     assert (ROOT / pred.model).exists(), "the predictor serves the shipped model"
+
+
+def test_every_shipped_model_can_be_chosen_with_task() -> None:
+    services = COMPOSE["services"]
+    shipped = sorted(p.stem for p in (ROOT / "models").glob("*.safetensors"))
+    assert "reach_flag" in shipped
+    for task in shipped:
+        pred = parse(services["predictor"]["command"], {"TASK": task})
+        agent = parse(services["agent"]["command"], {"TASK": task})
+        assert (ROOT / pred.model).exists() and agent.task == task
 
 
 def test_agent_command_parses_and_points_at_the_services() -> None:
