@@ -555,13 +555,15 @@ def fig8(ws: Workspace) -> dict[str, Any]:
     # full-data direct imitation on the curve's seeds: the first curve_rounds rounds of table2's evaluation
     full_curve = summarise(load_records(ws.file(full_eval))[: s.curve_rounds], task, True, full_eval["time_limit"])
     rows, series, bands, xs, errors = [], {}, {}, {}, {}
+    curves: dict[str, list[list[dict[str, Any]]]] = {strategy: [] for strategy in STRATEGIES}
+    for seed in range(s.fig8_seeds):  # seed by seed: a run stopped part-way has whole comparisons so far
+        for strategy in STRATEGIES:
+            curves[strategy].append(ws.active(f"fig8/{strategy}-seed{seed}", task, base, base_data, full["test"],
+                                              strategy=strategy, teacher="memory", seed=seed,
+                                              budget=s.fig8_budget, iterations=s.fig8_iterations,
+                                              start=start))  # fmt: skip
     for strategy in STRATEGIES:
-        curves = []
-        for seed in range(s.fig8_seeds):
-            curves.append(ws.active(f"fig8/{strategy}-seed{seed}", task, base, base_data, full["test"],
-                                    strategy=strategy, teacher="memory", seed=seed, budget=s.fig8_budget,
-                                    iterations=s.fig8_iterations, start=start))  # fmt: skip
-        for row in pooled(curves, s.curve_rounds):
+        for row in pooled(curves[strategy], s.curve_rounds):
             rows.append({"strategy": strategy, **row})
         mine = [r for r in rows if r["strategy"] == strategy]
         xs[strategy] = [r["labels_queried"] for r in mine]
