@@ -116,7 +116,7 @@ def evaluate(
 
     try:
         steps = sum(in_threads(len(links), run))
-    except BaseException as exc:
+    except Exception as exc:  # Ctrl-C and the like pass through as they are
         where = f"; {len(records)} finished rounds are in {out}, rerun with --resume" if out else ""
         if isinstance(exc, PredictorLost):
             raise PredictorLost(f"the predictor at {predictor} went away: {exc}{where}") from None
