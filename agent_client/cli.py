@@ -134,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper: the paper's protocol; quick: every step end to end in small numbers")  # fmt: skip
     r.add_argument("--out", default=None, help="workspace directory shared by the experiments (default runs/SCALE)")
     r.add_argument("--resume", action="store_true", help="continue the workspace: only what is missing runs")
+    r.add_argument("--report", action="store_true",
+                   help="run nothing: write the outputs from the finished steps (fig8: its finished runs)")  # fmt: skip
     r.add_argument("--export", metavar="DIR", help="then copy the workspace without its data sets and models to DIR "
                    "(small enough to commit; a copy resumes with --out DIR --resume)")  # fmt: skip
     for command in (c, e, a, d, r):
@@ -273,7 +275,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
     experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
     out = args.out or os.path.join("runs", f"reproduce-{args.scale}")
-    results = reproduce(experiments, scale=args.scale, out=out, resume=args.resume)
+    results = reproduce(experiments, scale=args.scale, out=out, resume=args.resume, report_only=args.report)
     for name, result in results.items():
         print(f"{name}: {result['outputs']}/{name}.md ({result['wall_s'] / 60:.1f} min of steps; "
               f"{result['this_run_s']:.0f} s this run)")  # fmt: skip

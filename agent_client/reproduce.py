@@ -119,6 +119,10 @@ SEARCH_TASKS = ("reach_flag", "reach_correct_object")
 EXPERIMENTS = ("table2", "table3", "fig8", "fig9", "search")
 
 
+class StepMissing(RuntimeError):
+    """A report-only run needs a step that has not been made yet."""
+
+
 class Workspace:
     """The output directory of one scale: servers started on demand, and every finished step cached.
 
@@ -127,8 +131,10 @@ class Workspace:
     needs it, and refuses to go on if the re-made data set or model is not the one the cached results used.
     """
 
-    def __init__(self, root: str, scale: Scale, *, resume: bool = False, progress: bool = True) -> None:
+    def __init__(self, root: str, scale: Scale, *, resume: bool = False, progress: bool = True,
+                 report_only: bool = False) -> None:  # fmt: skip
         self.root = os.path.abspath(root)
+        self.report_only = report_only  # make nothing: a step not made yet is `StepMissing`
         self.scale = scale
         self.progress = progress
         self.state_path = os.path.join(self.root, "steps.json")
@@ -197,6 +203,8 @@ class Workspace:
             raise ValueError(f"{name} was made with {cached.get('settings')}, this run asks for {settings}: "
                              "choose another --out")  # fmt: skip
         if cached is None or (done is not None and not done(cached["result"])):
+            if self.report_only:
+                raise StepMissing(name)
             self._make(name, settings)
         return {**self.state["steps"][name]["result"], "step": name}
 
@@ -228,7 +236,8 @@ class Workspace:
 
     def wall_s(self, names: list[str]) -> float:
         """The wall time the named steps took when they were made (each counted once)."""
-        return round(sum(self.state["steps"][n]["wall_s"] for n in dict.fromkeys(names)), 1)
+        steps = self.state["steps"]
+        return round(sum(steps[n]["wall_s"] for n in dict.fromkeys(names) if n in steps), 1)
 
     def path(self, *parts: str) -> str:
         """A path inside the workspace (its directory made)."""
@@ -556,12 +565,18 @@ def fig8(ws: Workspace) -> dict[str, Any]:
     full_curve = summarise(load_records(ws.file(full_eval))[: s.curve_rounds], task, True, full_eval["time_limit"])
     rows, series, bands, xs, errors = [], {}, {}, {}, {}
     curves: dict[str, list[list[dict[str, Any]]]] = {strategy: [] for strategy in STRATEGIES}
+    missing = []
     for seed in range(s.fig8_seeds):  # seed by seed: a run stopped part-way has whole comparisons so far
         for strategy in STRATEGIES:
-            curves[strategy].append(ws.active(f"fig8/{strategy}-seed{seed}", task, base, base_data, full["test"],
-                                              strategy=strategy, teacher="memory", seed=seed,
-                                              budget=s.fig8_budget, iterations=s.fig8_iterations,
-                                              start=start))  # fmt: skip
+            try:
+                curves[strategy].append(ws.active(f"fig8/{strategy}-seed{seed}", task, base, base_data,
+                                                  full["test"], strategy=strategy, teacher="memory", seed=seed,
+                                                  budget=s.fig8_budget, iterations=s.fig8_iterations,
+                                                  start=start))  # fmt: skip
+            except StepMissing as exc:  # report-only: the runs finished so far
+                missing.append(str(exc.args[0]))
+    if not all(curves.values()):
+        raise StepMissing(f"fig8 needs at least one finished run of every strategy; missing {missing}")
     for strategy in STRATEGIES:
         for row in pooled(curves[strategy], s.curve_rounds):
             rows.append({"strategy": strategy, **row})
@@ -587,8 +602,9 @@ def fig8(ws: Workspace) -> dict[str, Any]:
     md = (
         "# Figure 8: active learning on follow_line\n\n"
         f"Starting model: paper_cnn on {base_data['samples']} teacher frames; "
-        f"{s.fig8_budget} labels per iteration for every strategy, β = {s.beta}, {s.fig8_seeds} run "
-        f"seeds, {s.curve_rounds} paired evaluation rounds per point. Full-data direct imitation "
+        f"{s.fig8_budget} labels per iteration for every strategy, β = {s.beta}, run seeds "
+        f"{ {k: len(v) for k, v in curves.items()} } of {s.fig8_seeds}, {s.curve_rounds} paired evaluation rounds "
+        "per point. Full-data direct imitation "
         f"({full['model']['samples']} frames) on the same rounds: {_pct(full_curve['success_rate'])}. "
         "The paper: 40.7 % before active learning, higher after (a plot only).\n\n"
         + markdown_table(
@@ -610,6 +626,8 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         "full_data_success": full_curve["success_rate"],
         "base_frames": s.fig8_base_frames,
         "teacher_success": start["teacher_success_rate"],
+        "seeds": {k: len(v) for k, v in curves.items()},
+        "missing_runs": missing,
     }
     directory = _write(ws, "fig8", rows, md, summary)
     plot_lines(
@@ -720,8 +738,10 @@ RUNNERS: dict[str, Callable[[Workspace], dict[str, Any]]] = {
 }
 
 
-def reproduce(experiments: list[str], *, scale: str, out: str, resume: bool, progress: bool = True) -> dict[str, Any]:
-    """Run the named experiments (in the order given) in the workspace `out`; returns their summaries."""
+def reproduce(experiments: list[str], *, scale: str, out: str, resume: bool, progress: bool = True,
+              report_only: bool = False) -> dict[str, Any]:  # fmt: skip
+    """Run the named experiments (in the order given) in the workspace `out`; returns their summaries.
+    `report_only`: make nothing, write the outputs from the steps finished so far (fig8: the runs finished)."""
     unknown = [e for e in experiments if e not in RUNNERS]
     if unknown or scale not in SCALES:
         raise ValueError(
@@ -729,7 +749,8 @@ def reproduce(experiments: list[str], *, scale: str, out: str, resume: bool, pro
             f"(or all), scales {list(SCALES)}"
         )
     results = {}
-    with Workspace(out, SCALES[scale], resume=resume, progress=progress) as ws:
+    with Workspace(out, SCALES[scale], resume=resume or report_only, progress=progress,
+                   report_only=report_only) as ws:  # fmt: skip
         for name in experiments:
             started = time.perf_counter()
             ws.used = []

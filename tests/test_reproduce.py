@@ -90,6 +90,10 @@ def test_a_rerun_resumes_and_a_fresh_run_refuses_to_mix(workspace: Path, capsys:
     assert "--resume" in capsys.readouterr().err
     assert main(["reproduce", "table2", "--scale", "paper", "--out", str(workspace), "--resume"]) == 1
     assert "another scale" in capsys.readouterr().err
+    # --report makes nothing: fig8's steps are not there yet
+    assert main(["reproduce", "fig8", "--scale", "quick", "--out", str(workspace), "--report"]) == 1
+    assert "data:follow_line-memory-train-120" in capsys.readouterr().err
+    assert (workspace / "steps.json").read_text() == steps
 
 
 def test_table3(workspace: Path, capsys: pytest.CaptureFixture) -> None:
@@ -145,6 +149,9 @@ def test_fig8_equal_budgets(workspace: Path, capsys: pytest.CaptureFixture) -> N
     starts = {points[0]["success"] for points in by_strategy.values()}
     assert len(starts) == 1  # one starting model on the same paired seeds
     rate(str(summary["full_data_success"]))
+    csv_text = (workspace / "fig8" / "fig8.csv").read_text()
+    assert main(["reproduce", "fig8", "--scale", "quick", "--out", str(workspace), "--report"]) == 0
+    assert (workspace / "fig8" / "fig8.csv").read_text() == csv_text  # the same outputs from the cached runs
 
 
 def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFixture) -> None:
