@@ -14,7 +14,7 @@ import threading
 from tqdm import tqdm
 
 from agent_client.links import SimVecLink
-from agent_client.lockstep import Episode, record_rounds, spread
+from agent_client.lockstep import Episode, in_threads, record_rounds, spread
 from protocol.dataset import DatasetWriter
 
 
@@ -48,67 +48,55 @@ def collect(
     writer = DatasetWriter(out, action_names=actions, frame_shape=links[0].frame_shape, resume=resume,
                            world=links[0].world)  # fmt: skip
     done = writer.episodes
-    finished: dict[int, Episode] = {}
-    failures: list[BaseException] = []
-    lock = threading.Condition()
-    next_index = [0]
-    stop = threading.Event()
+    lock = threading.Lock()
+    failed = threading.Event()  # one vector failed: the others take no new episodes
+    finished: dict[int, Episode] = {}  # played, waiting for the episodes before them
+    progress_bar = tqdm(total=frames, initial=min(writer.samples, frames), desc=f"collect {task}", unit="frame",
+                        disable=not progress)  # fmt: skip
+    count = {"taken": 0, "next": 0, "written": writer.samples, "episodes": 0, "successes": 0}
 
     def take() -> int | None:
         with lock:
-            while next_index[0] in done:
-                next_index[0] += 1
-            if stop.is_set():
+            if failed.is_set() or count["written"] >= frames:
                 return None
-            i = next_index[0]
-            next_index[0] += 1
-            return i
+            while count["taken"] in done:
+                count["taken"] += 1
+            count["taken"] += 1
+            return count["taken"] - 1
 
     def finish(episode: Episode) -> None:
+        """Write the episodes that are next in index order (until the data set holds `frames`)."""
         with lock:
             finished[episode.index] = episode
-            lock.notify_all()
+            while count["written"] < frames:
+                while count["next"] in done:
+                    count["next"] += 1
+                ready = finished.pop(count["next"], None)
+                if ready is None:
+                    return
+                for step, (frame, action) in enumerate(zip(ready.frames, ready.actions, strict=True)):
+                    writer.add(frame, actions.index(action), task=task, source="demo", seed=ready.seed,
+                               episode=ready.index, step=step)  # fmt: skip
+                writer.maybe_flush()
+                count["written"] += len(ready.frames)
+                count["episodes"] += 1
+                count["successes"] += ready.success
+                count["next"] += 1
+                progress_bar.update(min(len(ready.frames), max(0, frames - progress_bar.n)))
 
     def agent(i: int) -> None:
         try:
             record_rounds(links[i], task, take, seed, finish, slots=slots[i], teacher=teacher, noise=noise, keep=keep)
-        except BaseException as exc:
-            with lock:
-                failures.append(exc)
-                stop.set()
-                lock.notify_all()
+        except BaseException:
+            failed.set()
+            raise
 
-    threads = [threading.Thread(target=agent, args=(i,), daemon=True) for i in range(len(links))]
-    for t in threads:
-        t.start()
-    bar = tqdm(total=frames, initial=min(writer.samples, frames), desc=f"collect {task}", unit="frame",
-               disable=not progress)  # fmt: skip
-    written, index, successes, episodes = writer.samples, 0, 0, 0
     try:
-        while written < frames:
-            with lock:
-                while index in done:
-                    index += 1
-                while index not in finished and not failures:
-                    lock.wait(timeout=1.0)
-                if failures:
-                    raise failures[0]
-                episode = finished.pop(index)
-            for step, (frame, action) in enumerate(zip(episode.frames, episode.actions, strict=True)):
-                writer.add(frame, actions.index(action), task=task, source="demo", seed=episode.seed,
-                           episode=episode.index, step=step)  # fmt: skip
-            writer.maybe_flush()
-            written += len(episode.frames)
-            successes += episode.success
-            episodes += 1
-            bar.update(min(len(episode.frames), max(0, frames - bar.n)))
-            index += 1
+        in_threads(len(links), agent)
     finally:
-        stop.set()
         writer.close()
-        bar.close()
-        for t in threads:
-            t.join(timeout=30)
+        progress_bar.close()
         for link in links:
             link.close()
-    return {"out": out, "samples": writer.samples, "new_episodes": episodes, "teacher_successes": successes}
+    return {"out": out, "samples": writer.samples, "new_episodes": count["episodes"],
+            "teacher_successes": count["successes"]}  # fmt: skip
