@@ -528,11 +528,14 @@ def fig9(ws: Workspace) -> dict[str, Any]:
 
 def pooled(curves: list[list[dict[str, Any]]], rounds: int) -> list[dict[str, Any]]:
     """Curves of several run seeds, point by point: mean labels and test error, success pooled over every
-    seed's rounds with a Wilson interval, and the seeds' range."""
+    seed's rounds with a Wilson interval (a model shared by several runs counted once), and the seeds'
+    range."""
     rows = []
     for points in zip(*curves, strict=False):
-        wins = sum(round(p["success_rate"] * rounds) for p in points)
-        n = rounds * len(points)
+        # the same model (every run's shared starting point) is one model's rounds, not len(points) models'
+        distinct = list({p["model_version"]: p for p in points}.values())
+        wins = sum(round(p["success_rate"] * rounds) for p in distinct)
+        n = rounds * len(distinct)
         low, high = wilson_interval(wins, n)
         errors = [p["test_error"] for p in points if isinstance(p["test_error"], int | float)]
         rows.append(
@@ -636,7 +639,9 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         series,
         "labels queried",
         "success rate",
-        f"Figure 8: follow_line ({s.fig8_seeds} seeds x {s.curve_rounds} rounds per point)",
+        "Figure 8: follow_line (run seeds "
+        + ", ".join(f"{k} {len(v)}" for k, v in curves.items())
+        + f"; {s.curve_rounds} rounds a point)",
         bands=bands,
         xs=xs,
         levels=levels,
