@@ -220,11 +220,13 @@ class Workspace:
             wall = seconds + (old["wall_s"] if old else 0)
             self.state["steps"][name] = {"wall_s": round(wall, 1), "settings": settings or {}, "result": result}
         else:  # a missing output re-made: it must be the one the cached results were made from
-            for key in ("version", "samples"):
+            # (a model file's version hashes its metadata too, timings included, so a retrained model is
+            # compared by what its training measured; the weights of a seeded training come out the same)
+            for key in ("samples", "best_epoch", "val_error", "test_error"):
                 if key in old["result"] and old["result"][key] != result.get(key):
                     raise ValueError(f"{name} re-made has {key} {result.get(key)}, the cached results used "
                                      f"{old['result'][key]}: start a fresh workspace")  # fmt: skip
-            old["remade_s"] = seconds
+            old["result"], old["remade_s"] = result, seconds
         atomic_write(self.state_path, json.dumps(self.state, indent=1).encode())
 
     def file(self, result: dict[str, Any]) -> str:

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from agent_client.cli import main
+from agent_client.reproduce import SCALES, Workspace, export_workspace
 from agent_client.seeds import ACTIVE, TABLE, active_seed
 
 pytestmark = pytest.mark.timeout(240)  # a quick experiment starts servers and several training processes
@@ -152,6 +153,21 @@ def test_fig8_equal_budgets(workspace: Path, capsys: pytest.CaptureFixture) -> N
     csv_text = (workspace / "fig8" / "fig8.csv").read_text()
     assert main(["reproduce", "fig8", "--scale", "quick", "--out", str(workspace), "--report"]) == 0
     assert (workspace / "fig8" / "fig8.csv").read_text() == csv_text  # the same outputs from the cached runs
+
+
+def test_a_model_missing_from_an_export_is_retrained_the_same(workspace: Path, tmp_path: Path) -> None:
+    copy = tmp_path / "exported"
+    export_workspace(str(workspace), str(copy))
+    with Workspace(str(copy), SCALES["quick"], resume=True, progress=False) as ws:
+        data = ws.dataset("follow_line", "train", 120, 0.5)
+        test = ws.dataset("follow_line", "test", 120)
+        base = ws.model("follow_line-base-120", [data], [test], 1)
+        assert not Path(copy, base["path"]).exists()
+        made = Path(ws.file(base))  # the data sets, then the model, re-made from their seeds: accepted
+    assert made.exists()
+    steps = json.loads((copy / "steps.json").read_text())["steps"]
+    assert steps["model:follow_line-base-120"]["result"]["test_error"] == base["test_error"]
+    assert "remade_s" in steps["model:follow_line-base-120"]
 
 
 def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFixture) -> None:
