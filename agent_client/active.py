@@ -20,6 +20,7 @@ every output lives in the run directory, and a rerun continues after the last fi
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import shutil
@@ -86,7 +87,7 @@ def act_and_query(
     frames go into `writer`. Returns frames visited, labels queried and entropy's rate above beta."""
     rng = np.random.default_rng([cfg.seed, iteration])
     n = cfg.agents
-    episodes = iter(range(10**9))
+    episodes = itertools.count()
     seeds = [active_seed(cfg.seed, iteration, next(episodes)) for _ in range(n)]
     steps = [0] * n
     visited = queried = above_beta = 0

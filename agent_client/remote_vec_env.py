@@ -19,6 +19,7 @@ from gymnasium.vector.utils import batch_space
 
 from agent_client.links import SimVecLink
 from agent_client.remote_env import check_task_and_teacher, reset_options
+from protocol.vector import vector_seeds
 
 
 class RemoteVecEnv(VectorEnv):
@@ -44,14 +45,7 @@ class RemoteVecEnv(VectorEnv):
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every environment: `seed` an int (env i gets seed + i), a list, or None."""
-        if seed is None:
-            seeds: list[int | None] = [None] * self.num_envs
-        elif isinstance(seed, int):
-            seeds = [seed + i for i in range(self.num_envs)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"seed has {len(seeds)} entries for {self.num_envs} environments")
+        seeds = vector_seeds(seed, self.num_envs)
         self._options = reset_options(self.link, options, self.teacher, self.label)
         frames, infos = self.link.reset_many(self.task, seeds, **self._options)
         self._frames = frames.copy()

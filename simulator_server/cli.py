@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+from typing import Any
 
 from protocol.cli import add_json_flag, emit, run_command
 from protocol.server import DEFAULT_IDLE_TIMEOUT
@@ -203,20 +204,21 @@ def _visibility(args: argparse.Namespace) -> int:
     return 0
 
 
+def _names(value: str, known: Any, what: str) -> list[str]:
+    """A comma-separated list of names, each one of `known` (a clear `ValueError` otherwise)."""
+    names = [n.strip() for n in value.split(",") if n.strip()]
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise ValueError(f"unknown {what}(s) {unknown}; {what}s are {sorted(known)}")
+    return names
+
+
 def _tasks(value: str) -> list[str]:
-    tasks = [t.strip() for t in value.split(",") if t.strip()]
-    unknown = [t for t in tasks if t not in TASKS]
-    if unknown or not tasks:
-        raise ValueError(f"unknown task(s) {unknown}; tasks are {sorted(TASKS)}")
-    return tasks
+    return _names(value, TASKS, "task")
 
 
 def _modes(value: str) -> list[str]:
-    modes = [m.strip() for m in value.split(",") if m.strip()]
-    unknown = [m for m in modes if m not in TEACHER_MODES]
-    if unknown or not modes:
-        raise ValueError(f"unknown teacher mode(s) {unknown}; modes are {list(TEACHER_MODES)}")
-    return modes
+    return _names(value, TEACHER_MODES, "teacher mode")
 
 
 def _bench(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from protocol.vector import vector_seeds
 from simulator_server.batch import render_batch
 from simulator_server.config import WorldConfig
 from simulator_server.env import NavigationEnv
@@ -50,14 +51,7 @@ class NavigationVectorEnv(VectorEnv):
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every environment: `seed` an int (env i gets seed + i), a list of seeds, or None."""
-        if seed is None:
-            seeds: list[int | None] = [None] * self.num_envs
-        elif isinstance(seed, int):
-            seeds = [seed + i for i in range(self.num_envs)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"seed has {len(seeds)} entries for {self.num_envs} environments")
+        seeds = vector_seeds(seed, self.num_envs)
         infos: dict[str, Any] = {}
         for i, (env, s) in enumerate(zip(self.envs, seeds, strict=True)):
             _, info = env.reset(seed=s, options=options)
