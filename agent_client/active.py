@@ -89,7 +89,6 @@ def act_and_query(
     n = cfg.agents
     episodes = itertools.count()
     seeds = [active_seed(cfg.seed, iteration, next(episodes)) for _ in range(n)]
-    steps = [0] * n
     visited = queried = above_beta = 0
     budget, cap = cfg.labels_per_iteration, cfg.frame_cap
     bar = tqdm(total=budget, desc=f"iteration {iteration} querying", unit="label", disable=not progress)
@@ -99,9 +98,12 @@ def act_and_query(
         return sim.reset_many(cfg.task, [seeds[i] for i in chosen], indices=indices, teacher=cfg.teacher,
                               label=True)  # fmt: skip
 
-    frames, infos = start(None)
-    frames = frames.copy()
-    labels = [info["teacher_action"] for info in infos]
+    def start_all() -> tuple[np.ndarray, list[str], list[int]]:
+        """Every agent's round (re)started: frames, the teacher's labels, steps played."""
+        frames, infos = start(None)
+        return frames.copy(), [info["teacher_action"] for info in infos], [0] * n
+
+    frames, labels, steps = start_all()
     retried = False
     while queried < budget and visited < cap:
         try:
@@ -128,8 +130,7 @@ def act_and_query(
         result = step_or_reconnect(sim, actions, retried)
         retried = result is None
         if result is None:  # the rounds in flight start over (what was queried stays)
-            frames, infos = start(None)
-            frames, labels, steps = frames.copy(), [info["teacher_action"] for info in infos], [0] * n
+            frames, labels, steps = start_all()
             continue
         frames, _, terminated, truncated, infos = result
         frames = frames.copy()
