@@ -15,7 +15,8 @@ while the agent keeps acting with its own argmax. K agents act in lock-step (one
 `predict_batch` per tick); their rounds' seeds come from the active-learning range of `agent_client.seeds`,
 and the curve's evaluation rounds are the evaluation range's first `eval_rounds` seeds, the same for every
 strategy, run seed and iteration (paired). Training runs as a `prediction-server train --init` process;
-every output lives in the run directory, and a rerun continues after the last finished iteration.
+every output lives in the run directory (the curve as `curve.csv`, `curve.png`, `report.html` and TensorBoard
+scalars under `tensorboard/`), and a rerun continues after the last finished iteration.
 """
 
 from __future__ import annotations
@@ -36,9 +37,12 @@ from agent_client.launcher import train_model
 from agent_client.links import PredictorLink, SimVecLink, require_same_world
 from agent_client.lockstep import PredictorLost, step_or_reconnect
 from agent_client.plots import plot_lines, write_csv
+from agent_client.report import Report, percent
 from agent_client.seeds import EVAL, active_seed
 from protocol.atomicfile import atomic_write
+from protocol.cli import command_line
 from protocol.dataset import DatasetWriter, read_manifest
+from protocol.tbevents import write_scalars
 
 STRATEGIES = ("entropy", "random", "dagger")
 
@@ -275,3 +279,44 @@ def _save(path: str, state: dict, cfg: ActiveConfig) -> None:
         series["test error"] = [row["test_error"] for row in curve]
     plot_lines(os.path.join(cfg.run_dir, "curve.png"), [row["labels"] for row in curve], series,
                "labels used", "rate", f"{cfg.task}: {cfg.strategy} (beta {cfg.beta})")  # fmt: skip
+    board = os.path.join(cfg.run_dir, "tensorboard")
+    for row in curve:  # one event file per iteration, written once (`tensorboard --logdir RUN/tensorboard`)
+        if not os.path.exists(os.path.join(board, f"events.out.tfevents.{row['iteration']:04d}.activenav")):
+            write_scalars(board, f"{row['iteration']:04d}", row["iteration"],
+                          {f"active/{k}": row[k] for k in ("labels", "queried", "visited", "query_rate",
+                                                           "success_rate", "test_error")})  # fmt: skip
+    _report(cfg, state)
+
+
+def _score(row: dict[str, Any]) -> str:
+    """A curve point's success with its interval, or eat_disks' disks per round."""
+    if isinstance(row["success_ci95"], list):
+        return percent(row["success_rate"], row["success_ci95"])
+    return f"{row['success_rate']:.2f} disks/round"
+
+
+def _report(cfg: ActiveConfig, state: dict[str, Any]) -> str:
+    """RUN/report.html: the curve as a table and a plot, the run's settings, and the command."""
+    report = Report(f"ActiveNav active learning: {cfg.task}, {cfg.strategy}",
+                    f"β {cfg.beta:g}, {cfg.labels_per_iteration} labels/iteration, run seed {cfg.seed}")  # fmt: skip
+    rows = [
+        {
+            "iteration": row["iteration"],
+            "labels": row["labels"],
+            "queried": row["queried"],
+            "frames visited": row["visited"],
+            "entropy > β rate": percent(row["query_rate"]),
+            "success (95 % CI)": _score(row),
+            "test error": percent(row["test_error"]),
+            "model": f"model-{row['iteration']:02d}.safetensors ({row['model_version']})",
+        }
+        for row in state["curve"]
+    ]
+    report.heading("Curve").table(rows).image(os.path.join(cfg.run_dir, "curve.png"), "success and test error "
+                                              "against the labels used")  # fmt: skip
+    report.link(os.path.join(cfg.run_dir, "curve.csv"), "the curve as CSV")
+    report.heading("Settings").table([{"setting": k, "value": v} for k, v in state["config"].items()])
+    report.paragraph(f"Starting data: {cfg.data}; test data: {cfg.test or '—'}. TensorBoard: tensorboard --logdir "
+                     f"{os.path.join(cfg.run_dir, 'tensorboard')}")  # fmt: skip
+    report.heading("Command").code([command_line()])
+    return report.write(os.path.join(cfg.run_dir, "report.html"))

@@ -18,7 +18,7 @@ from agent_client.active import STRATEGIES, ActiveConfig
 from agent_client.launcher import LaunchError, Stack
 from agent_client.reproduce import EXPERIMENTS, SCALES
 from agent_client.seeds import DEMO, EVAL, TRAIN
-from protocol.cli import add_json_flag, emit, run_command
+from protocol.cli import add_json_flag, command_line, emit, run_command
 from protocol.dataset import DatasetError
 
 
@@ -128,6 +128,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="runs/demo", help="output directory (video, trajectories, rounds)")
     d.add_argument("--from-scratch", action="store_true", help="collect, train and then evaluate")
 
+    w = sub.add_parser("watch", help="annotated rounds of a model: its probabilities, entropy against β, the teacher")
+    w.add_argument("--task", default="reach_flag", help="task to watch")
+    w.add_argument("--model", help="model file (default: the task's shipped model)")
+    w.add_argument("--seeds", help="comma-separated round seeds to watch (default: picked from --rounds evaluated)")
+    w.add_argument("--rounds", type=int, default=20,
+                   help="without --seeds: rounds evaluated first (network only) to pick from")  # fmt: skip
+    w.add_argument("--count", type=int, default=3,
+                   help="without --seeds: rounds watched (the first failed one among them, if any)")  # fmt: skip
+    w.add_argument("--seed", type=int, default=DEMO.start, help="without --seeds: evaluated round r plays SEED + r")
+    w.add_argument("--beta", type=float, default=ad.beta, help="the entropy threshold drawn on the panel")
+    w.add_argument("--out", help="output directory (default runs/watch-TASK): watch.webm, watch.mp4, report.html")
+    w.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
+    w.add_argument("--predictor", help="prediction server host:port (default: start one on --model)")
+
     r = sub.add_parser("reproduce", help="the paper's tables and figures, one command each (resumable)")
     r.add_argument("experiment", choices=[*EXPERIMENTS, "all"], help="what to reproduce (all: every one, in order)")
     r.add_argument("--scale", choices=sorted(SCALES), default="paper",
@@ -138,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run nothing: write the outputs from the finished steps (fig8: its finished runs)")  # fmt: skip
     r.add_argument("--export", metavar="DIR", help="then copy the workspace without its data sets and models to DIR "
                    "(small enough to commit; a copy resumes with --out DIR --resume)")  # fmt: skip
-    for command in (c, e, a, d, r):
+    for command in (c, e, a, d, w, r):
         add_json_flag(command)
     return parser
 
@@ -173,8 +187,10 @@ def _model_or_shipped(model: str | None, task: str = "reach_flag") -> str:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from agent_client.demo import serving
     from agent_client.evaluate import evaluate, load_records, success_curve
     from agent_client.plots import plot_lines, write_csv
+    from agent_client.report import evaluation_page
 
     out = args.out or os.path.join("runs", f"eval-{args.task}.jsonl")
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
@@ -188,17 +204,21 @@ def _evaluate(args: argparse.Namespace) -> int:
         fraction = 1.0 if args.sweep else args.time_limit_fraction
         summary = evaluate(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed, agents=args.agents,
                            time_limit_fraction=fraction, teacher=args.teacher, out=out, resume=args.resume)  # fmt: skip
+        model = serving(predictor)
     _print_summary(summary)
+    base = os.path.splitext(out)[0]
     if args.sweep:
         fractions = [float(f) for f in args.sweep.split(",")]
         rows = success_curve(load_records(out), summary["time_limit"], fractions)
-        base = os.path.splitext(out)[0]
         write_csv(base + "-sweep.csv", rows)
         plot_lines(base + "-sweep.png", [r["fraction"] for r in rows],
                    {"network": [r["success_rate"] for r in rows], "teacher": [r["teacher_success_rate"] for r in rows]},
                    "fraction of the time limit", "success rate", f"{args.task}: success vs time limit")  # fmt: skip
         summary["sweep"] = rows
         print(f"curve: {base}-sweep.csv, {base}-sweep.png")
+    summary["report"] = evaluation_page(base + ".html", summary, model, command_line(), out,
+                                        base + "-sweep.png" if args.sweep else None)  # fmt: skip
+    print(f"report: {summary['report']}")
     emit(summary, args.json)
     return 0
 
@@ -270,6 +290,17 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _watch(args: argparse.Namespace) -> int:
+    from agent_client.demo import watch
+
+    seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else None
+    result = watch(task=args.task, model=args.model, seeds=seeds, rounds=args.rounds, count=args.count,
+                   seed=args.seed, beta=args.beta, out=args.out or os.path.join("runs", f"watch-{args.task}"),
+                   sim=_sims(args.sim), predictor=args.predictor)  # fmt: skip
+    emit(result, args.json)
+    return 0
+
+
 def _reproduce(args: argparse.Namespace) -> int:
     from agent_client.reproduce import reproduce
 
@@ -291,7 +322,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo,
-            "reproduce": _reproduce}  # fmt: skip
+            "watch": _watch, "reproduce": _reproduce}  # fmt: skip
 
 
 if __name__ == "__main__":

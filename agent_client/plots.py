@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
-from collections.abc import Sequence
+import sys
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -116,12 +118,34 @@ def save_png(path: str, rgb: np.ndarray) -> None:
     cv2.imwrite(path, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
 
 
+@contextlib.contextmanager
+def _stderr_silenced() -> Iterator[None]:
+    """File descriptor 2 points at /dev/null for the duration (C libraries write there directly)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+CODECS = {".webm": "VP80", ".mp4": "mp4v"}  # VP8 WebM plays in browsers; OpenCV's MP4 (MPEG-4 part 2) does not
+
+
 def write_video(path: str, frames: Sequence[np.ndarray], fps: int = 20) -> None:
-    """RGB frames (all the same size) to an MP4 file."""
+    """RGB frames (all the same size, even width and height) to a video file: `.webm` (VP8) or `.mp4`."""
     import cv2
 
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in CODECS:
+        raise ValueError(f"video {path}: the name must end in {' or '.join(CODECS)}")
     h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with _stderr_silenced():  # FFmpeg's WebM muxer knows no codec tags and says so once per file, harmlessly
+        writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*CODECS[ext]), fps, (w, h))
     if not writer.isOpened():
         raise RuntimeError(f"cannot write video {path}")
     for frame in frames:

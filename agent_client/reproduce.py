@@ -1,6 +1,7 @@
 """`agent-client reproduce EXPERIMENT`: the paper's tables and figures, one command each.
 
-Experiments (each writes `EXP.csv`, `EXP.md`, `EXP.png` and `summary.json` under `OUT/EXP/`):
+Experiments (each writes `EXP.csv`, `EXP.md`, `EXP.png` and `summary.json` under `OUT/EXP/`; every run
+rewrites `OUT/report.html`, one page with every finished experiment):
 
 - `table2`: direct imitation on reach_flag, reach_correct_object and follow_line: train, test error on other
   seeds' frames, success over the evaluation rounds with 95 % intervals, the teacher on the same seeds.
@@ -36,6 +37,7 @@ from agent_client.evaluate import evaluate, load_records, success_curve, summari
 from agent_client.launcher import Stack, start_predictor, stop_process, train_model
 from agent_client.links import PredictorLink
 from agent_client.plots import plot_bars, plot_lines, write_csv
+from agent_client.report import Report
 from agent_client.seeds import EVAL, TEST, TRAIN
 from agent_client.stats import wilson_interval
 from protocol.atomicfile import atomic_write
@@ -766,7 +768,38 @@ def reproduce(experiments: list[str], *, scale: str, out: str, resume: bool, pro
             results[name]["wall_s"] = ws.wall_s(ws.used)
             results[name]["this_run_s"] = round(time.perf_counter() - started, 1)
             resume = True
+        results_page(ws)
     return results
+
+
+def results_page(ws: Workspace) -> str:
+    """OUT/report.html: every experiment finished in the workspace (its table, notes and plots, in the order
+    of `EXPERIMENTS`), the steps behind them with their wall times and model versions, and the commands that
+    make them."""
+    report = Report(f"ActiveNav: the paper reproduced ({ws.scale.name} scale)", ws.root)
+    done = [e for e in EXPERIMENTS if os.path.exists(os.path.join(ws.root, e, "summary.json"))]
+    for exp in done:
+        directory = os.path.join(ws.root, exp)
+        with open(os.path.join(directory, f"{exp}.md")) as fh:
+            report.markdown(fh.read())
+        for name in sorted(os.listdir(directory)):
+            if name.endswith(".png"):
+                report.image(os.path.join(directory, name), f"{exp}: {name}")
+        report.link(os.path.join(directory, f"{exp}.csv"), f"{exp} as CSV")
+    if not done:
+        report.paragraph("No experiment has finished in this workspace yet.")
+    steps = []
+    for name, step in ws.state["steps"].items():
+        result = step["result"]
+        detail = {k: result[k] for k in ("version", "model_version", "test_error", "success_rate", "samples")
+                  if k in result}  # fmt: skip
+        steps.append({"step": name, "minutes": round(step["wall_s"] / 60, 1), "result": json.dumps(detail)})
+    report.heading("Steps").table(steps)
+    report.heading("Commands").code(
+        [f"agent-client reproduce {e} --scale {ws.scale.name} --out {ws.root} --resume" for e in EXPERIMENTS]
+        + [f"agent-client reproduce all --scale {ws.scale.name} --out {ws.root} --report  # the outputs only"]
+    )
+    return report.write(os.path.join(ws.root, "report.html"))
 
 
 BULKY = ("data", "models")  # top-level directories re-made from their seeds and commands

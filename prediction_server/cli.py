@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--weights-dtype", choices=["float32", "float16", "bfloat16"], default=d.weights_dtype,
                        help="dtype of the saved weights (default float32)")  # fmt: skip
     train.add_argument("--quiet", action="store_true", help="no progress bar or per-epoch lines")
+    train.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files to DIR (train loss, "
+                       "validation and test error, samples/s, learning rate); needs the tensorboard extra")  # fmt: skip
     add_json_flag(train)
 
     init = sub.add_parser("init", help="write an untrained model file (a starting point, or a test double)")

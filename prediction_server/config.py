@@ -26,3 +26,4 @@ class TrainConfig:
     threads: int | None = None
     weights_dtype: str = "float32"
     quiet: bool = False
+    tensorboard: str | None = None  # directory for TensorBoard event files (needs the `tensorboard` extra)

@@ -12,9 +12,6 @@ from __future__ import annotations
 __all__ = ["TrainConfig", "error_rate", "train"]
 
 import json
-import os
-import shlex
-import sys
 import time
 from dataclasses import asdict
 from typing import Any
@@ -28,6 +25,7 @@ from prediction_server.config import TrainConfig
 from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS
 from prediction_server.preprocess import PREPROCESSING, precision_context
+from protocol.cli import command_line
 from protocol.dataset import DatasetError, Samples, load_dataset, read_manifest, same_world
 
 
@@ -58,14 +56,6 @@ def error_rate(
             x = preprocess(frames[i : i + batch]).contiguous(memory_format=torch.channels_last)
             wrong += int((module(x).float().argmax(1).numpy() != labels[i : i + batch]).sum())
     return wrong / len(labels)
-
-
-def _command_line() -> str:
-    """The command that is running, as a person would type it."""
-    argv = sys.argv
-    if os.path.basename(argv[0]) in ("prediction-server", "cli.py"):
-        argv = ["prediction-server", *argv[1:]]
-    return " ".join(shlex.quote(a) for a in argv)
 
 
 def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module, ModelSpec, str | None, Any]:
@@ -137,6 +127,18 @@ def _epoch(cfg: TrainConfig, epoch: int, module: nn.Module, preprocess: Any, fra
     return total / max(seen, 1), seen, time.perf_counter() - started
 
 
+def _board(directory: str | None) -> Any:
+    """A `torch.utils.tensorboard.SummaryWriter` on `directory`, or None without one; a `ValueError` when the
+    `tensorboard` package is missing."""
+    if not directory:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise ValueError("--tensorboard needs the tensorboard package: pip install 'activenav[tensorboard]'") from None
+    return SummaryWriter(directory)
+
+
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run training; returns the summary written into the model file's `training` metadata.
 
@@ -166,11 +168,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.test:
         test, test_labels, _ = labelled(cfg.test, spec.action_names)
         test_frames = test.frames
-    optimizer, scheduler = _optimizer(cfg, module, cfg.epochs * max(1, -(-len(train_idx) // cfg.batch_size)))
+    steps_per_epoch = max(1, -(-len(train_idx) // cfg.batch_size))
+    optimizer, scheduler = _optimizer(cfg, module, cfg.epochs * steps_per_epoch)
     frames_t = torch.from_numpy(samples.frames)
     labels_t = torch.from_numpy(labels.astype(np.int64))
     history, best, best_epoch = [], float("inf"), -1
     summary: dict[str, Any] = {}
+    board = _board(cfg.tensorboard)
     for epoch in range(1, cfg.epochs + 1):
         order = train_idx[rng.permutation(len(train_idx))]
         loss, seen, seconds = _epoch(cfg, epoch, module, preprocess, frames_t, labels_t, order, optimizer, scheduler)
@@ -186,11 +190,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             "samples_per_s": round(seen / seconds, 1),
         }
         history.append(row)
+        if board is not None:
+            _log_epoch(board, epoch * steps_per_epoch, row, scheduler.get_last_lr()[0])
         score = val_error if not np.isnan(val_error) else loss
         if score <= best:
             best, best_epoch = score, epoch
             summary = {
-                "command": _command_line(),
+                "command": command_line(),
                 "config": asdict(cfg),
                 "data": cfg.data,
                 "test_data": cfg.test,
@@ -209,5 +215,17 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         row["saved"] = best_epoch == epoch
         if not cfg.quiet:
             print(json.dumps(row), flush=True)  # after the save: a printed epoch is on disk if it was best
+    if board is not None:
+        board.close()
     summary["history"] = history
     return summary
+
+
+def _log_epoch(board: Any, step: int, row: dict[str, Any], lr: float) -> None:
+    """One epoch's scalars at optimizer step `step`."""
+    for tag, key in (("train/loss", "train_loss"), ("val/error", "val_error"), ("test/error", "test_error"),
+                     ("train/samples_per_s", "samples_per_s")):  # fmt: skip
+        if row[key] is not None:
+            board.add_scalar(tag, row[key], step)
+    board.add_scalar("train/learning_rate", lr, step)
+    board.flush()

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shlex
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -20,6 +22,23 @@ from protocol.atomicfile import atomic_write
 from protocol.errors import ProtocolError
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, ProtocolError, RuntimeError, KeyError)
+
+
+PROGRAMS = {"simulator_server": "simulator-server", "prediction_server": "prediction-server",
+            "agent_client": "agent-client"}  # fmt: skip
+
+
+def command_line(argv: list[str] | None = None) -> str:
+    """The running command (`sys.argv`) as a person would type it: a package's `cli.py` (`python -m
+    agent_client.cli ...`) is named by its console script (`agent-client ...`); arguments shell-quoted."""
+    argv = list(sys.argv if argv is None else argv)
+    head = argv[0] if argv else ""
+    parent = os.path.basename(os.path.dirname(head))
+    if os.path.basename(head) == "cli.py" and parent in PROGRAMS:
+        argv[0] = PROGRAMS[parent]
+    elif os.path.basename(head) in PROGRAMS.values():
+        argv[0] = os.path.basename(head)
+    return " ".join(shlex.quote(a) for a in argv)
 
 
 def add_json_flag(parser: argparse.ArgumentParser) -> None:

@@ -170,6 +170,9 @@ def test_active_learning_runs_and_writes_its_curve(tmp_path: Path) -> None:
     assert (run / "curve.csv").exists() and (run / "curve.png").stat().st_size > 1000
     versions = {row["model_version"] for row in state["curve"]}
     assert len(versions) == 3  # each iteration hot-swapped a new model in
+    page = (run / "report.html").read_text()
+    assert "curve.png" in page and all(v in page for v in versions)
+    assert len(list((run / "tensorboard").glob("events.out.tfevents.*"))) == 3  # one per curve point
 
 
 def test_a_dropped_simulator_session_is_reconnected_and_the_round_retried(tmp_path: Path) -> None:

@@ -114,3 +114,22 @@ def test_training_refuses_to_mix_worlds_and_records_the_world(toy: tuple[Path, P
     with pytest.raises(DatasetError, match="was trained on world"):
         train(TrainConfig(data=[str(toy[0])], init=str(out), out=str(tmp_path / "x"), epochs=1, quiet=True))
     assert not (tmp_path / "m").exists() and not (tmp_path / "x").exists()
+
+
+def test_tensorboard_events_hold_every_epoch(toy: tuple[Path, Path], tmp_path: Path) -> None:
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    board = tmp_path / "board"
+    cfg = TrainConfig(data=[str(toy[0])], test=[str(toy[1])], network="small_cnn", out=str(tmp_path / "m.safetensors"),
+                      epochs=2, batch_size=32, seed=3, quiet=True, tensorboard=str(board))  # fmt: skip
+    summary = train(cfg)
+    events = EventAccumulator(str(board))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"train/loss", "val/error", "test/error", "train/samples_per_s", "train/learning_rate"} <= tags
+    losses = events.Scalars("train/loss")
+    assert [round(e.value, 4) for e in losses] == [round(r["train_loss"], 4) for r in summary["history"]]
+    steps = [e.step for e in losses]
+    assert steps == sorted(steps) and len(set(steps)) == 2  # one point per epoch, at its optimizer step
+    assert events.Scalars("test/error")[-1].value == pytest.approx(summary["history"][-1]["test_error"], abs=1e-6)
