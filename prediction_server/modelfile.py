@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import stat
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,51 +85,103 @@ def version_of(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()[:12]
 
 
+MAX_MODEL_BYTES = 512 * 2**20  # the largest model file read (the paper's CNN is 12.7 MB)
+MAX_HEADER_BYTES = 1 * 2**20  # safetensors header (tensor table and metadata)
+MAX_INPUT_SIDE = 1024  # frames of at most 1024 × 1024
+ACTION_VOCABULARY = ("forward", "backward", "turn_left", "turn_right")  # the simulator's actions
+
+
 def _read_metadata(path: Path, data: bytes) -> dict[str, Any]:
     if len(data) < 8:
         raise ModelFileError(f"{path} is truncated ({len(data)} bytes): not a model file")
     (header_len,) = struct.unpack("<Q", data[:8])
-    if header_len > len(data) - 8 or header_len > 100_000_000:
+    if header_len > len(data) - 8 or header_len > MAX_HEADER_BYTES:
         raise ModelFileError(f"{path} is truncated or not a safetensors file (header of {header_len} bytes)")
     try:
         header = json.loads(data[8 : 8 + header_len])
         meta = json.loads(header["__metadata__"]["activenav"])
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, RecursionError):
         raise ModelFileError(f"{path} is not an ActiveNav model file (no activenav metadata)") from None
-    if meta.get("format") != FORMAT:
-        raise ModelFileError(f"{path} has format {meta.get('format')!r}; this server reads {FORMAT!r}")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else meta
+        raise ModelFileError(f"{path} has format {got!r}; this server reads {FORMAT!r}")
     return meta
 
 
-def load_model(path: str | os.PathLike[str]) -> tuple[nn.Module, ModelSpec, str]:
-    """Read a model file: the network in eval mode (float32 weights), its spec, its version."""
-    path = Path(path)
+def _read_bytes(path: Path, max_bytes: int) -> bytes:
+    """The file's bytes: a regular file (not a FIFO or a device) of at most `max_bytes`, checked before reading."""
     try:
-        data = path.read_bytes()
+        info = path.stat()
     except FileNotFoundError:
         raise ModelFileError(f"model file {path} does not exist") from None
+    except (OSError, ValueError) as exc:  # ValueError: a path with a NUL byte
+        raise ModelFileError(f"model file {path} cannot be read: {getattr(exc, 'strerror', None) or exc}") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise ModelFileError(f"model file {path} is not a regular file")
+    if info.st_size > max_bytes:
+        raise ModelFileError(f"model file {path} is {info.st_size} bytes, more than the {max_bytes} allowed")
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(max_bytes + 1)
     except OSError as exc:
         raise ModelFileError(f"model file {path} cannot be read: {exc.strerror}") from None
-    meta = _read_metadata(path, data)
-    if meta["network"] not in NETWORKS:
-        raise ModelFileError(f"{path} names network {meta['network']!r}, unknown here; known: {sorted(NETWORKS)}")
-    spec = ModelSpec(
-        network=meta["network"],
-        hyperparameters=dict(meta.get("hyperparameters", {})),
-        input_shape=tuple(meta["input_shape"]),
-        action_names=tuple(meta["action_names"]),
-        training=dict(meta.get("training", {})),
-        world=meta.get("world", {"version": 1}),
-    )
+    if len(data) > max_bytes:
+        raise ModelFileError(f"model file {path} grew past the {max_bytes} bytes allowed while it was read")
+    return data
+
+
+def _spec(path: Path, meta: dict[str, Any]) -> ModelSpec:
+    """The spec a file's metadata describes, every field checked before anything is allocated."""
+    if meta.get("network") not in NETWORKS:
+        raise ModelFileError(f"{path} names network {meta.get('network')!r}, unknown here; known: {sorted(NETWORKS)}")
+    shape = meta.get("input_shape")
+    if (not isinstance(shape, list) or len(shape) != 2
+            or not all(isinstance(v, int) and 8 <= v <= MAX_INPUT_SIDE for v in shape)):  # fmt: skip
+        raise ModelFileError(f"{path}: input_shape {shape!r} is not [H, W] with sides 8..{MAX_INPUT_SIDE}")
+    actions = meta.get("action_names")
+    if (not isinstance(actions, list) or not 2 <= len(actions) <= len(ACTION_VOCABULARY)
+            or len(set(actions)) != len(actions) or not set(actions) <= set(ACTION_VOCABULARY)):  # fmt: skip
+        raise ModelFileError(f"{path}: action_names {actions!r} are not distinct names from {list(ACTION_VOCABULARY)}")
+    hyper = meta.get("hyperparameters", {})
+    defaults = NETWORKS[meta["network"]].defaults
+    if not isinstance(hyper, dict) or not set(hyper) <= set(defaults):
+        raise ModelFileError(f"{path}: hyperparameters {hyper!r}; network {meta['network']!r} has {sorted(defaults)}")
+    for key, value in hyper.items():
+        if type(value) is not type(defaults[key]) or (isinstance(value, int) and not 1 <= value <= 1_000_000):
+            raise ModelFileError(f"{path}: hyperparameter {key}={value!r} is not a {type(defaults[key]).__name__} "
+                                 "in range")  # fmt: skip
+    training, world = meta.get("training", {}), meta.get("world", {"version": 1})
+    if not isinstance(training, dict) or not (world is None or isinstance(world, dict)):
+        raise ModelFileError(f"{path}: training or world metadata is not an object")
+    return ModelSpec(meta["network"], dict(hyper), (shape[0], shape[1]), tuple(actions), dict(training), world)
+
+
+@dataclass
+class ModelData:
+    """A model file read and checked, not yet built: its spec, float32 weights and version."""
+
+    spec: ModelSpec
+    tensors: dict[str, torch.Tensor]
+    version: str
+
+
+def read_model_file(path: str | os.PathLike[str], max_bytes: int = MAX_MODEL_BYTES) -> ModelData:
+    """Read and check a model file without building its network (the prediction server does this off its
+    inference thread): a regular file of at most `max_bytes`, ActiveNav metadata whose every field is in range,
+    weights whose names and shapes are exactly the network's (checked on a network built on the meta device,
+    which allocates nothing), all finite. Every failure is a `ModelFileError` naming the file."""
+    path = Path(path)
+    data = _read_bytes(path, max_bytes)
+    spec = _spec(path, _read_metadata(path, data))
     try:
         tensors = load_tensors(data)
     except Exception as exc:
         raise ModelFileError(f"{path} is truncated or corrupt: {exc}") from None
     try:
-        module = spec.build()
-    except (KeyError, TypeError) as exc:
+        with torch.device("meta"):
+            expected = spec.build().state_dict()
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise ModelFileError(f"{path}: cannot build its network: {exc}") from None
-    expected = module.state_dict()
     missing = sorted(set(expected) - set(tensors))
     extra = sorted(set(tensors) - set(expected))
     wrong = [k for k in expected if k in tensors and tensors[k].shape != expected[k].shape]
@@ -143,6 +196,25 @@ def load_model(path: str | os.PathLike[str]) -> tuple[nn.Module, ModelSpec, str]
             if part
         )
         raise ModelFileError(f"{path} does not fit network {spec.network!r}: {detail}")
-    module.load_state_dict({k: v.to(torch.float32) for k, v in tensors.items()})
-    module.eval()
-    return module, spec, version_of(data)
+    weights = {}
+    for name, tensor in tensors.items():
+        if not tensor.is_floating_point():
+            raise ModelFileError(f"{path}: weight {name} is {tensor.dtype}, not floating point")
+        weights[name] = tensor.to(torch.float32)
+        if not bool(torch.isfinite(weights[name]).all()):
+            raise ModelFileError(f"{path}: weight {name} holds NaN or infinite values")
+    return ModelData(spec, weights, version_of(data))
+
+
+def build_model(model: ModelData) -> nn.Module:
+    """The network of a checked model file, its weights loaded, in eval mode."""
+    module = model.spec.build()
+    module.load_state_dict(model.tensors)
+    return module.eval()
+
+
+def load_model(path: str | os.PathLike[str], max_bytes: int = MAX_MODEL_BYTES) -> tuple[nn.Module, ModelSpec, str]:
+    """Read a model file (`read_model_file`, its errors) and build it: the network in eval mode (float32
+    weights), its spec, its version."""
+    model = read_model_file(path, max_bytes)
+    return build_model(model), model.spec, model.version

@@ -14,10 +14,12 @@ import torch
 
 from prediction_server.batcher import Batcher
 from prediction_server.inference import Model, Prediction
-from prediction_server.modelfile import ModelFileError
+from prediction_server.modelfile import ModelData, ModelFileError, build_model, read_model_file
 from protocol import ErrorCode, ProtocolError, Server, Session, decode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
+
+LOAD_DEADLINE_S = 30.0  # longest a load_model may spend reading and checking its file
 
 
 class PredictionServer(Server):
@@ -42,7 +44,8 @@ class PredictionServer(Server):
         if threads:
             self.batcher.call(torch.set_num_threads, threads)
         if not isinstance(model, Model):
-            model = self.batcher.call(_load_and_warm, Path(model), precision)  # ModelFileError if bad
+            path = Path(model)
+            model = self.batcher.call(_build_and_warm, read_model_file(path), path, precision)  # ModelFileError
         self.batcher.swap(model)
         self._swap_lock: asyncio.Lock | None = None
         for op in ("predict", "predict_batch", "model_info", "load_model", "stats"):
@@ -101,7 +104,12 @@ class PredictionServer(Server):
         async with self._swap_lock:
             previous = self.model
             try:
-                model = await self.batcher.run(_load_and_warm, path, previous.precision)
+                # read and checked off the inference thread (a slow disk stalls no batch), then built there
+                try:
+                    data = await asyncio.wait_for(asyncio.to_thread(read_model_file, path), LOAD_DEADLINE_S)
+                except TimeoutError:
+                    raise ModelFileError(f"reading {path} took longer than {LOAD_DEADLINE_S:g} s") from None
+                model = await self.batcher.run(_build_and_warm, data, path, previous.precision)
             except ModelFileError as exc:
                 message = f"{exc}; still serving {previous.name} {previous.version}"
                 raise ProtocolError(ErrorCode.MODEL_ERROR, message) from None
@@ -128,14 +136,16 @@ class PredictionServer(Server):
         }
 
     def _confined(self, raw: str) -> Path:
+        if "\0" in raw or len(raw) > 4096:
+            raise bad_argument("model path holds a NUL byte or is longer than 4096 characters")
         path = (self.models_dir / raw).resolve()
         if os.path.commonpath([path, self.models_dir]) != str(self.models_dir):
             raise bad_argument(f"model path {raw!r} is outside the models directory {self.models_dir}")
         return path
 
 
-def _load_and_warm(path: Path, precision: str) -> Model:
-    model = Model.from_file(path, precision)
+def _build_and_warm(data: ModelData, path: Path, precision: str) -> Model:
+    model = Model(build_model(data), data.spec, data.version, path.stem, precision)
     model.warm_up()
     return model
 

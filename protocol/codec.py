@@ -6,6 +6,7 @@ array's byte length must match its shape and dtype before numpy sees it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -17,6 +18,16 @@ from protocol.errors import ErrorCode, ProtocolError, bad_argument
 # dtypes an array may travel as; anything else is refused rather than guessed.
 ARRAY_DTYPES = frozenset({"uint8", "int8", "int16", "int32", "int64", "float16", "float32", "float64"})
 MAX_ARRAY_DIMS = 5
+# Decoding cost bounded by what the bytes are for, not by how small msgpack can write them: a one-byte empty
+# array becomes a Python list of ~60 bytes, so a message may hold at most this many maps and arrays
+# (the largest legitimate one, a step_many reply for 256 environments, holds about 1,300) and arrays of at
+# most MAX_ELEMENTS elements; msgpack itself refuses nesting deeper than its stack.
+MAX_CONTAINERS = 65_536
+MAX_ELEMENTS = 1 << 20
+
+
+class _TooMany(Exception):
+    pass
 
 
 def pack(message: dict[str, Any]) -> bytes:
@@ -27,6 +38,15 @@ def pack(message: dict[str, Any]) -> bytes:
 def unpack(body: bytes | bytearray | memoryview, max_size: int | None = None) -> dict[str, Any]:
     """Parse one message body; raise `ProtocolError(bad_message)` unless it is a map with string keys."""
     limit = max_size if max_size is not None else len(body)
+    containers = 0
+
+    def count(container: Any) -> Any:
+        nonlocal containers
+        containers += 1
+        if containers > MAX_CONTAINERS:
+            raise _TooMany
+        return container
+
     try:
         message = msgpack.unpackb(
             body,
@@ -34,10 +54,15 @@ def unpack(body: bytes | bytearray | memoryview, max_size: int | None = None) ->
             strict_map_key=True,
             max_bin_len=limit,
             max_str_len=limit,
-            max_array_len=limit,
-            max_map_len=limit,
+            max_array_len=min(limit, MAX_ELEMENTS),
+            max_map_len=min(limit, MAX_ELEMENTS),
             max_ext_len=0,
+            list_hook=count,
+            object_hook=count,
         )
+    except _TooMany:
+        message = f"a message holds at most {MAX_CONTAINERS} maps and arrays"
+        raise ProtocolError(ErrorCode.BAD_MESSAGE, message) from None
     except Exception as exc:  # msgpack raises a zoo of types for garbage; all mean the same here.
         raise ProtocolError(ErrorCode.BAD_MESSAGE, f"body is not valid msgpack: {exc}") from None
     if not isinstance(message, dict):
@@ -94,7 +119,7 @@ def decode_image(
     if not isinstance(data, bytes | bytearray):
         raise bad_argument(f"{name}.data must be binary, got {type(data).__name__}")
     itemsize = np.dtype(got_dtype).itemsize
-    expected = int(np.prod(got_shape, dtype=np.int64)) * itemsize
+    expected = math.prod(got_shape) * itemsize  # exact: a shape of 2**60 is a mismatch, not an overflow
     if len(data) != expected:
         raise bad_argument(
             f"{name}.data has {len(data)} bytes, but shape {tuple(got_shape)} of {got_dtype} needs {expected}"

@@ -1,0 +1,129 @@
+"""What one misbehaving client or one bad model file can do to a server: get a clear error, and nothing else.
+
+Each attack runs against a real prediction server on 127.0.0.1; afterwards a bystander connection must still
+be served by the model it was served before.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import struct
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save as save_tensors
+
+from prediction_server.inference import Model
+from prediction_server.modelfile import FORMAT, MAX_MODEL_BYTES, ModelFileError, ModelSpec, read_model_file, save_model
+from prediction_server.server import PredictionServer
+from protocol import PROTOCOL_VERSION, Client, ProtocolError, encode_image
+from protocol.framing import recv_message, send_message
+from protocol.thread import ServerThread
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[tuple[str, int], Path]]:
+    torch.manual_seed(0)
+    spec = ModelSpec("small_cnn")
+    save_model(tmp_path / "first.safetensors", spec.build(), spec)
+    server = PredictionServer(Model.from_file(tmp_path / "first.safetensors", "fp32"), models_dir=tmp_path)
+    thread = ServerThread(server)
+    yield thread.start(), tmp_path
+    thread.stop()
+
+
+def still_first(address: tuple[str, int]) -> None:
+    with Client(*address, name="bystander") as client:
+        frame = np.zeros((90, 120, 3), np.uint8)
+        assert client.request("predict", image=encode_image(frame))["model"]["name"] == "first"
+
+
+def write_raw_model(path: Path, tensors: dict[str, torch.Tensor], **meta: object) -> Path:
+    spec = ModelSpec("small_cnn")
+    base = {"format": FORMAT, "network": "small_cnn", "hyperparameters": {}, "input_shape": [90, 120],
+            "preprocessing": spec.preprocessing, "action_names": list(spec.action_names), "training": {},
+            "world": None}  # fmt: skip
+    path.write_bytes(save_tensors(tensors, metadata={"activenav": json.dumps({**base, **meta})}))
+    return path
+
+
+def small_weights() -> dict[str, torch.Tensor]:
+    torch.manual_seed(1)
+    return {k: v.clone() for k, v in ModelSpec("small_cnn").build().state_dict().items()}
+
+
+def bad_model_files(directory: Path) -> dict[str, str]:
+    """name -> what the error says."""
+    os.mkfifo(directory / "fifo.safetensors")
+    with open(directory / "huge.safetensors", "wb") as fh:  # sparse: no disk used, and never read
+        fh.truncate(MAX_MODEL_BYTES + 1)
+    weights = small_weights()
+    nan = dict(weights)
+    nan[next(iter(nan))] = torch.full_like(nan[next(iter(nan))], float("nan"))
+    write_raw_model(directory / "nan.safetensors", nan)
+    write_raw_model(directory / "actions.safetensors", weights, action_names=["forward", "rm -rf", "turn_left"])
+    write_raw_model(directory / "hidden.safetensors", weights, hyperparameters={"hidden": 50000})
+    write_raw_model(directory / "shape.safetensors", weights, input_shape=[90, 10**9])
+    (directory / "deep.safetensors").write_bytes(struct.pack("<Q", 30000) + b"[" * 30000)
+    return {
+        "fifo.safetensors": "not a regular file",
+        "huge.safetensors": "allowed",
+        "nan.safetensors": "NaN",
+        "actions.safetensors": "action_names",
+        "hidden.safetensors": "does not fit",
+        "shape.safetensors": "input_shape",
+        "deep.safetensors": "not an ActiveNav model file",
+    }
+
+
+@pytest.mark.timeout(60)
+def test_bad_model_files_are_model_errors_and_the_old_model_serves_on(served: tuple) -> None:
+    address, directory = served
+    cases = bad_model_files(directory)
+    with Client(*address, name="admin", timeout=20) as admin:
+        for name, says in cases.items():
+            with pytest.raises(ProtocolError, match=says) as info:
+                admin.request("load_model", path=name)
+            assert info.value.code == "model_error" and name in str(info.value)
+            assert "still serving first" in str(info.value)
+            still_first(address)
+        with pytest.raises(ProtocolError) as info:
+            admin.request("load_model", path="a\0b.safetensors")
+        assert info.value.code == "bad_argument"
+    still_first(address)
+
+
+def test_reading_a_bad_model_file_allocates_nothing_big(tmp_path: Path) -> None:
+    cases = bad_model_files(tmp_path)
+    for name, says in cases.items():
+        with pytest.raises(ModelFileError, match=says):
+            read_model_file(tmp_path / name)
+
+
+def raw(address: tuple[str, int]) -> socket.socket:
+    sock = socket.create_connection(address, timeout=10)
+    send_message(sock, {"id": 0, "op": "hello", "protocol": PROTOCOL_VERSION, "client": "raw"})
+    assert recv_message(sock)["ok"]
+    return sock
+
+
+def test_codec_edge_cases_are_bad_arguments_and_the_connection_goes_on(served: tuple) -> None:
+    address, _ = served
+    sock = raw(address)
+    huge = {"shape": [2**60, 90, 120, 3], "dtype": "uint8", "data": b"\0" * 10}
+    send_message(sock, {"id": 1, "op": "predict_batch", "images": huge})
+    reply = recv_message(sock)
+    assert not reply["ok"] and reply["error"]["code"] == "bad_argument"
+    # a message of 70,000 empty arrays: refused after 65,536, not expanded into 70,000 lists and served
+    body = msgpack.packb({"id": 2, "op": "predict", "junk": [[] for _ in range(70_000)]})
+    sock.sendall(struct.pack(">I", len(body)) + body)
+    reply = recv_message(sock)
+    assert not reply["ok"] and reply["error"]["code"] == "bad_message" and "65536" in reply["error"]["message"]
+    sock.close()
+    still_first(address)
