@@ -108,6 +108,12 @@ def _serve_workers(args: argparse.Namespace) -> int:
     """N worker processes on one port: the parent reserves the port, the kernel spreads connections."""
     import socket
 
+    if args.port:  # SO_REUSEPORT would let this group share a port another group serves: refuse instead
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind((args.host, args.port))
+            except OSError as exc:
+                raise OSError(f"cannot serve on {args.host}:{args.port}: {exc.strerror} (another server?)") from None
     reserve = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     reserve.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     reserve.bind((args.host, args.port))  # bound, never listening: it holds the port, takes no connections

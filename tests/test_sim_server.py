@@ -121,6 +121,11 @@ def test_serve_with_two_workers_on_one_port() -> None:
         for client in clients:
             assert client.request("reset", task="reach_flag", seed=5)["info"]["frames"] == 0
             client.close()
+        # a second group on the same port is refused, with one clear line (SO_REUSEPORT would have let it in)
+        second = subprocess.run([sys.executable, "-m", "simulator_server.cli", "serve", "--port", str(port),
+                                 "--workers", "2"], capture_output=True, text=True, timeout=30)  # fmt: skip
+        assert second.returncode == 1 and f"cannot serve on 127.0.0.1:{port}" in second.stderr
+        assert "in use" in second.stderr and second.stdout == ""
         proc.terminate()
         assert proc.wait(timeout=15) == 0
     finally:
