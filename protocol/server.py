@@ -35,8 +35,17 @@ Handler = Callable[[Any, dict[str, Any]], Reply | Awaitable[Reply]]
 # Close a connection with nothing sent, queued or running for this long (s); the servers' CLIs use it too.
 DEFAULT_IDLE_TIMEOUT = 600.0
 
-# Stop reading a connection when this many of its requests wait to be handled (pipelining clients).
+# Stop reading a connection when this many of its requests, or this many bytes of them, wait to be handled
+# (pipelining clients); it is read again when half of that is left.
 MAX_QUEUED_PER_CONNECTION = 64
+MAX_QUEUED_BYTES = 32 * 2**20
+# Most connections a server holds at once; one more is answered `overloaded` and closed.
+DEFAULT_MAX_CONNECTIONS = 512
+# A connection that has not said hello this long after connecting is closed (s).
+HELLO_TIMEOUT = 10.0
+# One connection's queued requests are handled for at most this long (s) before the event loop turns to the
+# others (round robin): 300 pipelined resets cannot hold everyone else's single step.
+TURN_BUDGET_S = 0.005
 
 
 def _event_loop_runner() -> Callable[[Awaitable[None]], None]:
@@ -66,9 +75,18 @@ class Server:
     kind = "server"
     version = "0.1.0"
 
-    def __init__(self, *, max_message: int = DEFAULT_MAX_MESSAGE, idle_timeout: float = DEFAULT_IDLE_TIMEOUT) -> None:
+    def __init__(
+        self,
+        *,
+        max_message: int = DEFAULT_MAX_MESSAGE,
+        idle_timeout: float = DEFAULT_IDLE_TIMEOUT,
+        max_connections: int = DEFAULT_MAX_CONNECTIONS,
+        hello_timeout: float = HELLO_TIMEOUT,
+    ) -> None:
         self.max_message = max_message
         self.idle_timeout = idle_timeout
+        self.max_connections = max_connections
+        self.hello_timeout = hello_timeout
         self.ops: dict[str, Handler] = {}
         self.counters: Counter[str] = Counter()
         self.address: tuple[str, int] | None = None
@@ -89,7 +107,14 @@ class Server:
 
     def limits(self) -> dict[str, Any]:
         """What the `hello` reply advertises under `limits`; subclasses add their own."""
-        return {"max_message": self.max_message, "idle_timeout_s": self.idle_timeout}
+        return {
+            "max_message": self.max_message,
+            "idle_timeout_s": self.idle_timeout,
+            "hello_timeout_s": self.hello_timeout,
+            "max_connections": self.max_connections,
+            "max_queued_requests": MAX_QUEUED_PER_CONNECTION,
+            "max_queued_bytes": MAX_QUEUED_BYTES,
+        }
 
     async def on_shutdown(self) -> None:
         """Hook for subclasses that hold resources beyond connections (worker threads, models)."""
@@ -215,8 +240,11 @@ class _Connection(asyncio.Protocol):
         self.read_paused = False
         self.closing = False
         self.drain_then_close = False
-        self.last_activity = self.loop.time()
+        self.last_activity = self.loop.time()  # the last whole request received, or reply sent
         self.idle_timer: asyncio.TimerHandle | None = None
+        self.sizes: collections.deque[int] = collections.deque()  # the queued requests' sizes in bytes
+        self.queued_bytes = 0
+        self.scheduled = False  # a `_process` turn is waiting in the event loop
 
     # transport callbacks
 
@@ -226,13 +254,21 @@ class _Connection(asyncio.Protocol):
         if sock is not None and sock.family in (socket.AF_INET, socket.AF_INET6):
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         peer = transport.get_extra_info("peername")
+        if len(self.server._connections) >= self.server.max_connections:
+            self.server.counters["error.overloaded"] += 1
+            message = f"this {self.server.kind} holds {self.server.max_connections} connections, its maximum"
+            self._send(error_reply(None, ProtocolError(ErrorCode.OVERLOADED, message)))
+            self._close()
+            return
         self.session = self.server.new_session(f"{peer[0]}:{peer[1]}" if peer else "?")
         self.server._connections.add(self)
         self.server.counters["connections"] += 1
-        self.idle_timer = self.loop.call_later(self.server.idle_timeout, self._check_idle)
+        self.idle_timer = self.loop.call_later(min(self.server.hello_timeout, self.server.idle_timeout),
+                                               self._check_idle)  # fmt: skip
 
     def data_received(self, data: bytes) -> None:
-        self.last_activity = self.loop.time()
+        if self.session is None or self.closing:
+            return  # refused at connect, or closing: nothing more is read
         buffer = self.buffer
         buffer += data
         limit = self.server.max_message
@@ -251,6 +287,9 @@ class _Connection(asyncio.Protocol):
                 break
             with memoryview(buffer) as view:
                 body = view[start + HEADER.size : end]
+                self.last_activity = self.loop.time()  # a whole request: trickled bytes do not count
+                self.queued_bytes += length
+                self.sizes.append(length)
                 try:
                     self.queue.append(unpack(body, limit))
                 except ProtocolError as exc:
@@ -261,7 +300,9 @@ class _Connection(asyncio.Protocol):
             start = end
         if start:
             del buffer[:start]
-        if len(self.queue) > MAX_QUEUED_PER_CONNECTION and not self.read_paused:
+        if (
+            len(self.queue) > MAX_QUEUED_PER_CONNECTION or self.queued_bytes > MAX_QUEUED_BYTES
+        ) and not self.read_paused:
             self.read_paused = True
             self.transport.pause_reading()  # type: ignore[union-attr]
         self._process()
@@ -273,6 +314,7 @@ class _Connection(asyncio.Protocol):
     def connection_lost(self, exc: Exception | None) -> None:
         self.closing = True
         self.queue.clear()
+        self.sizes.clear()
         if self.idle_timer is not None:
             self.idle_timer.cancel()
         self.server._connections.discard(self)
@@ -294,8 +336,16 @@ class _Connection(asyncio.Protocol):
     # request processing
 
     def _process(self) -> None:
+        self.scheduled = False
+        deadline = self.loop.time() + TURN_BUDGET_S
         while self.queue and not self.busy and not self.write_paused and not self.closing:
+            if self.loop.time() > deadline:  # the others' turn: continue after what the loop has ready
+                if not self.scheduled:
+                    self.scheduled = True
+                    self.loop.call_soon(self._process)
+                return
             message = self.queue.popleft()
+            self.queued_bytes -= self.sizes.popleft()
             if isinstance(message, ProtocolError):
                 self._send(error_reply(None, message))
                 continue
@@ -307,7 +357,8 @@ class _Connection(asyncio.Protocol):
                 self.busy = True
                 self.loop.create_task(self._finish(reply))
                 return
-        if self.read_paused and len(self.queue) <= MAX_QUEUED_PER_CONNECTION // 2 and not self.closing:
+        if (self.read_paused and len(self.queue) <= MAX_QUEUED_PER_CONNECTION // 2
+                and self.queued_bytes <= MAX_QUEUED_BYTES // 2 and not self.closing):  # fmt: skip
             self.read_paused = False
             self.transport.resume_reading()  # type: ignore[union-attr]
         if (self.server._closing or self.drain_then_close) and not self.busy and not self.queue:
@@ -323,11 +374,17 @@ class _Connection(asyncio.Protocol):
     def _send(self, message: dict[str, Any]) -> None:
         if self.transport is None or self.transport.is_closing():
             return
+        self.last_activity = self.loop.time()
         self.transport.writelines(frame(message))
 
     # closing
 
     def _check_idle(self) -> None:
+        assert self.session is not None
+        if not self.session.greeted and not self.closing:
+            self.server.counters["hello_timeouts"] += 1
+            self._close()
+            return
         idle = self.loop.time() - self.last_activity
         if idle >= self.server.idle_timeout and not self.busy and not self.queue:
             self.server.counters["idle_timeouts"] += 1

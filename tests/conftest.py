@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -27,6 +28,16 @@ class ToyServer(Server):
         self.register("add", self.add)
         self.register("boom", self.boom)
         self.register("nap", self.nap)
+        self.register("spin", self.spin)
+        self.handled: list[str] = []  # the client name of every `spin`/`add`, in the order handled
+
+    def spin(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
+        """Hold the event loop for `ms` milliseconds, as a heavy synchronous op (a reset) does."""
+        until = time.perf_counter() + float(request.get("ms", 1)) / 1000
+        while time.perf_counter() < until:
+            pass
+        self.handled.append(session.client or "?")
+        return {}
 
     def echo(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
         image = decode_image(request.get("image"), shape=(None, None, 3))
@@ -36,6 +47,7 @@ class ToyServer(Server):
         a, b = request.get("a"), request.get("b")
         if not isinstance(a, int) or not isinstance(b, int):
             raise bad_argument("a and b must be ints")
+        self.handled.append(session.client or "?")
         return {"sum": a + b}
 
     def boom(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:

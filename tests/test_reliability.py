@@ -25,6 +25,7 @@ from prediction_server.server import PredictionServer
 from protocol import PROTOCOL_VERSION, Client, ProtocolError, encode_image
 from protocol.framing import recv_message, send_message
 from protocol.thread import ServerThread
+from tests.conftest import ToyServer
 
 
 @pytest.fixture
@@ -127,3 +128,91 @@ def test_codec_edge_cases_are_bad_arguments_and_the_connection_goes_on(served: t
     assert not reply["ok"] and reply["error"]["code"] == "bad_message" and "65536" in reply["error"]["message"]
     sock.close()
     still_first(address)
+
+
+def toy(**limits: float) -> tuple[ServerThread, tuple[str, int]]:
+    thread = ServerThread(ToyServer(**limits))
+    return thread, thread.start()
+
+
+def closed_by_server(sock: socket.socket, within: float) -> bool:
+    """True when the server closes `sock` within `within` seconds (what it sends first is read and dropped)."""
+    sock.settimeout(within)
+    try:
+        while sock.recv(65536):
+            pass
+    except TimeoutError:
+        return False
+    except ConnectionResetError:
+        pass
+    return True
+
+
+def test_one_connection_pipelining_heavy_ops_does_not_hold_a_bystander() -> None:
+    thread, address = toy(idle_timeout=30.0)
+    try:
+        bystander = Client(*address, name="bystander")
+        attacker = raw(address)  # says hello as "raw"
+        burst = b"".join(frame_bytes({"id": i, "op": "spin", "ms": 2}) for i in range(1, 201))
+        attacker.sendall(burst)  # 200 × 2 ms of work in one write
+        assert bystander.request("add", a=1, b=2)["sum"] == 3
+        for _ in range(200):
+            assert recv_message(attacker)["ok"]
+        handled = thread.server.handled
+        # round robin: the bystander's request is handled within the attacker's first turns, not after all 200
+        assert handled.index("bystander") < 100, handled.index("bystander")
+        bystander.close()
+        attacker.close()
+    finally:
+        thread.stop()
+
+
+def frame_bytes(message: dict) -> bytes:
+    body = msgpack.packb(message)
+    return struct.pack(">I", len(body)) + body
+
+
+def test_connections_beyond_the_maximum_are_refused_with_overloaded() -> None:
+    thread, address = toy(max_connections=3)
+    try:
+        held = [Client(*address, name=f"c{i}") for i in range(3)]
+        extra = socket.create_connection(address, timeout=5)
+        reply = recv_message(extra)
+        assert (
+            not reply["ok"] and reply["error"]["code"] == "overloaded" and "3 connections" in reply["error"]["message"]
+        )
+        assert closed_by_server(extra, 5)
+        held.pop().close()
+        with Client(*address, name="later") as later:  # a freed slot is served again
+            assert later.request("add", a=2, b=2)["sum"] == 4
+        assert held[0].request("add", a=1, b=1)["sum"] == 2
+        for client in held:
+            client.close()
+    finally:
+        thread.stop()
+
+
+def test_a_silent_connection_is_closed_at_the_hello_deadline_and_a_trickle_cannot_keep_one_open() -> None:
+    thread, address = toy(hello_timeout=0.3, idle_timeout=0.6)
+    try:
+        silent = socket.create_connection(address, timeout=5)
+        assert closed_by_server(silent, 5)  # never said hello
+        trickler = raw(address)
+        trickler.settimeout(0.1)
+        trickler.sendall(struct.pack(">I", 100_000))  # a request of 100,000 bytes is coming...
+        closed = False
+        for _ in range(60):  # ... one byte every 0.1 s: bytes, but never a whole request
+            try:
+                trickler.send(b"\0")
+                if trickler.recv(1) == b"":
+                    closed = True
+                    break
+            except TimeoutError:
+                continue
+            except (BrokenPipeError, ConnectionResetError):
+                closed = True
+                break
+        assert closed, "trickled bytes kept the connection open past its idle timeout"
+        assert thread.server.counters["hello_timeouts"] == 1 and thread.server.counters["idle_timeouts"] == 1
+    finally:
+        thread.stop()
