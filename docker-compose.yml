@@ -13,8 +13,12 @@ services:
 
   predictor:
     build: .
+    # load_model (hot swaps) only with a token: ACTIVENAV_CONTROL_TOKEN=... docker compose up; without one the
+    # predictor serves its model and refuses swaps (it is bound beyond loopback)
     command: ["prediction-server", "serve", "--model", "models/${TASK:-reach_flag}.safetensors", "--host", "0.0.0.0",
-              "--port", "6000", "--max-batch", "64", "--max-wait-ms", "2"]
+              "--port", "6000", "--max-batch", "64", "--max-wait-ms", "2", "--model-control"]
+    environment:
+      ACTIVENAV_CONTROL_TOKEN: "${ACTIVENAV_CONTROL_TOKEN:-}"
     healthcheck:
       test: ["CMD", "python", "-m", "protocol.health", "127.0.0.1:6000", "--expect", "predictor"]
       interval: 5s
@@ -25,6 +29,8 @@ services:
     build: .
     command: ["agent-client", "evaluate", "--task", "${TASK:-reach_flag}", "--rounds", "100", "--agents", "2",
               "--sim", "simulator:5555", "--predictor", "predictor:6000", "--out", "/tmp/eval.jsonl"]
+    environment:
+      ACTIVENAV_CONTROL_TOKEN: "${ACTIVENAV_CONTROL_TOKEN:-}"
     depends_on:
       simulator:
         condition: service_healthy

@@ -103,11 +103,11 @@ def start_simulator(workers: int = 1) -> Child:
 
 
 def start_predictor(model: str, models_dir: str | None = None, extra: list[str] | None = None) -> Child:
-    """`prediction-server serve` of `model` on a free loopback port; `load_model` reads from `models_dir`
-    (default: the model's directory)."""
+    """`prediction-server serve` of `model` on a free loopback port, with model control on (the launcher's
+    commands hot-swap models); `load_model` reads from `models_dir` (default: the model's directory)."""
     if not os.path.exists(model):
         raise LaunchError(f"model file {model} does not exist")
-    argv = ["-m", "prediction_server.cli", "serve", "--model", model, "--port", "0"]
+    argv = ["-m", "prediction_server.cli", "serve", "--model", model, "--port", "0", "--model-control"]
     if models_dir:
         argv += ["--models-dir", models_dir]
     return start_server("predictor", [*argv, *(extra or [])], "predictor")

@@ -5,11 +5,13 @@ Both talk through `protocol.Client` only; neither server package (nor torch) is 
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
 
 from protocol import Client, decode_image, encode_image
+from protocol.server import CONTROL_TOKEN_ENV
 
 
 def require_same_world(sim: SimLink, model: dict[str, Any]) -> None:
@@ -137,9 +139,11 @@ class PredictorLink:
         """The server's largest batch (from its `hello` limits)."""
         return int(self.client.server_info.get("limits", {}).get("max_batch", 16))
 
-    def load_model(self, path: str) -> dict[str, Any]:
-        """Hot-swap the served model (path relative to the predictor's models directory)."""
-        return self.client.request("load_model", path=path)
+    def load_model(self, path: str, token: str | None = None) -> dict[str, Any]:
+        """Hot-swap the served model (path relative to the predictor's models directory); `token`, default
+        $ACTIVENAV_CONTROL_TOKEN, is sent when there is one (a predictor started with --control-token wants it)."""
+        token = token if token is not None else os.environ.get(CONTROL_TOKEN_ENV)
+        return self.client.request("load_model", path=path, **({"token": token} if token else {}))
 
     def model_info(self) -> dict[str, Any]:
         """The serving model's metadata."""

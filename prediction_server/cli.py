@@ -8,7 +8,7 @@ import sys
 
 from prediction_server.config import TrainConfig
 from protocol.cli import add_json_flag, emit, run_command
-from protocol.server import DEFAULT_IDLE_TIMEOUT
+from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -19,7 +19,12 @@ def build_parser() -> argparse.ArgumentParser:
     serve = sub.add_parser("serve", help="serve a model to many agents with dynamic batching")
     serve.add_argument("--model", required=True, help="model file to serve")
     serve.add_argument("--models-dir", help="directory load_model may read from (default: the model's directory)")
-    serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; beyond loopback, "
+                       "load_model needs --control-token)")  # fmt: skip
+    serve.add_argument("--model-control", action="store_true",
+                       help="allow load_model (hot swaps; off by default, as in Triton's explicit mode)")  # fmt: skip
+    serve.add_argument("--control-token", default=os.environ.get(CONTROL_TOKEN_ENV) or None, metavar="TOKEN",
+                       help=f"load_model must carry TOKEN (default ${CONTROL_TOKEN_ENV})")  # fmt: skip
     serve.add_argument("--port", type=int, default=0, help="port (0 picks a free one; printed on stdout)")
     serve.add_argument("--max-batch", type=int, default=64, help="most frames in one forward pass")
     serve.add_argument("--max-wait-ms", type=float, default=2.0, help="longest wait for a fuller batch")
@@ -123,6 +128,7 @@ def _serve(args: argparse.Namespace) -> int:
     server = PredictionServer(
         args.model, models_dir=models_dir, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
         precision=args.precision, threads=args.threads, idle_timeout=args.idle_timeout,
+        model_control=args.model_control, control_token=args.control_token,
     )  # fmt: skip
     server.run(args.host, args.port)
     return 0

@@ -6,7 +6,10 @@ Ops (see PROTOCOL.md): `hello`, `predict`, `predict_batch`, `model_info`, `load_
 from __future__ import annotations
 
 import asyncio
+import hmac
+import ipaddress
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -36,9 +39,14 @@ class PredictionServer(Server):
         max_wait_ms: float = 2.0,
         precision: str = "bf16",
         threads: int | None = None,
+        model_control: bool = False,
+        control_token: str | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
+        self.model_control = model_control  # load_model on at all (Triton's explicit model control)
+        self.control_token = control_token or None  # then, if set, load_model must carry it
+        self.exposed = False  # bound beyond loopback (set by `start`)
         self.models_dir = Path(models_dir).resolve()
         self.batcher = Batcher(None, max_batch=max_batch, max_wait_ms=max_wait_ms)  # type: ignore[arg-type]
         if threads:
@@ -52,21 +60,30 @@ class PredictionServer(Server):
             self.register(op, getattr(self, f"op_{op}"))
 
     async def start(self, host: str = "127.0.0.1", port: int = 0, *, reuse_port: bool = False) -> tuple[str, int]:
-        """Start the batch loop, then accept connections."""
+        """Start the batch loop, then accept connections; beyond loopback with model control and no token,
+        warn on stderr (control ops are then refused)."""
         self.batcher.start()
         self._swap_lock = asyncio.Lock()
-        return await super().start(host, port, reuse_port=reuse_port)
+        address = await super().start(host, port, reuse_port=reuse_port)
+        self.exposed = not _loopback(address[0])
+        if self.exposed and self.model_control and not self.control_token:
+            print(f"predictor: bound to {address[0]}, beyond loopback, with --model-control but no --control-token: "
+                  "anyone who reaches it could swap the model, so load_model is refused", file=sys.stderr,
+                  flush=True)  # fmt: skip
+        return address
 
     async def on_shutdown(self) -> None:
         """Stop the batch loop."""
         await self.batcher.stop()
 
     def limits(self) -> dict[str, Any]:
-        """Adds the batch limit and the frame shape."""
+        """Adds the batch limit, the frame shape, and whether `load_model` is allowed (and needs a token)."""
         return {
             **super().limits(),
             "max_batch": self.batcher.max_batch,
             "frame_shape": list(self.batcher.model.frame_shape),
+            "model_control": self._control_refusal() is None,
+            "control_token": bool(self.control_token),
         }
 
     @property
@@ -97,8 +114,27 @@ class PredictionServer(Server):
         """The serving model's name, version, network, actions, input, training metadata."""
         return self.model.info()
 
+    def _control_refusal(self) -> str | None:
+        """Why control ops are refused on this server, or None when they are allowed (with the token, if set)."""
+        if not self.model_control:
+            return "load_model is off on this predictor (start it with --model-control to allow it)"
+        if self.exposed and not self.control_token:
+            return "load_model is refused: this predictor is bound beyond loopback without a --control-token"
+        return None
+
+    def _authorize(self, request: dict[str, Any]) -> None:
+        refusal = self._control_refusal()
+        if refusal:
+            raise ProtocolError(ErrorCode.NOT_ALLOWED, refusal)
+        if self.control_token:
+            token = request.get("token")
+            if not isinstance(token, str) or not hmac.compare_digest(token.encode(), self.control_token.encode()):
+                raise ProtocolError(ErrorCode.NOT_ALLOWED, "load_model needs this predictor's control token "
+                                    "(field 'token'; the agent sends $ACTIVENAV_CONTROL_TOKEN)")  # fmt: skip
+
     async def op_load_model(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
         """Load, validate and warm up a model from the models directory, then swap it in between batches."""
+        self._authorize(request)
         path = self._confined(field(request, "path", str))
         assert self._swap_lock is not None
         async with self._swap_lock:
@@ -142,6 +178,13 @@ class PredictionServer(Server):
         if os.path.commonpath([path, self.models_dir]) != str(self.models_dir):
             raise bad_argument(f"model path {raw!r} is outside the models directory {self.models_dir}")
         return path
+
+
+def _loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def _build_and_warm(data: ModelData, path: Path, precision: str) -> Model:

@@ -32,6 +32,10 @@ from protocol.framing import DEFAULT_MAX_MESSAGE, HEADER, frame, too_large
 Reply = dict[str, Any] | None
 Handler = Callable[[Any, dict[str, Any]], Reply | Awaitable[Reply]]
 
+# The environment variable holding a predictor's control token, for the server (`--control-token`'s default)
+# and for the agent, which sends it with `load_model`.
+CONTROL_TOKEN_ENV = "ACTIVENAV_CONTROL_TOKEN"
+
 # Close a connection with nothing sent, queued or running for this long (s); the servers' CLIs use it too.
 DEFAULT_IDLE_TIMEOUT = 600.0
 

@@ -44,6 +44,10 @@ def test_server_commands_parse_and_listen_on_all_interfaces() -> None:
     assert sim.command == "serve" and sim.host == "0.0.0.0" and sim.workers >= 1
     assert pred.command == "serve" and pred.host == "0.0.0.0"
     assert (ROOT / pred.model).exists(), "the predictor serves the shipped model"
+    # model control beyond loopback goes with the token, which both the predictor and the agent get
+    assert pred.model_control
+    for name in ("predictor", "agent"):
+        assert services[name]["environment"]["ACTIVENAV_CONTROL_TOKEN"] == "${ACTIVENAV_CONTROL_TOKEN:-}"
 
 
 def test_every_shipped_model_can_be_chosen_with_task() -> None:

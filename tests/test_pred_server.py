@@ -28,7 +28,8 @@ def make_model(directory: Path, name: str, network: str = "small_cnn", seed: int
 @pytest.fixture
 def served(tmp_path: Path) -> Iterator[tuple[tuple[str, int], Path]]:
     path = make_model(tmp_path, "first")
-    server = PredictionServer(Model.from_file(path, "fp32"), models_dir=tmp_path, max_batch=16, max_wait_ms=2)
+    server = PredictionServer(Model.from_file(path, "fp32"), models_dir=tmp_path, max_batch=16, max_wait_ms=2,
+                              model_control=True)  # fmt: skip
     thread = ServerThread(server)
     yield thread.start(), tmp_path
     thread.stop()

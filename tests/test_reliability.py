@@ -10,6 +10,8 @@ import json
 import os
 import socket
 import struct
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -33,7 +35,8 @@ def served(tmp_path: Path) -> Iterator[tuple[tuple[str, int], Path]]:
     torch.manual_seed(0)
     spec = ModelSpec("small_cnn")
     save_model(tmp_path / "first.safetensors", spec.build(), spec)
-    server = PredictionServer(Model.from_file(tmp_path / "first.safetensors", "fp32"), models_dir=tmp_path)
+    server = PredictionServer(Model.from_file(tmp_path / "first.safetensors", "fp32"), models_dir=tmp_path,
+                              model_control=True)  # fmt: skip
     thread = ServerThread(server)
     yield thread.start(), tmp_path
     thread.stop()
@@ -216,3 +219,67 @@ def test_a_silent_connection_is_closed_at_the_hello_deadline_and_a_trickle_canno
         assert thread.server.counters["hello_timeouts"] == 1 and thread.server.counters["idle_timeouts"] == 1
     finally:
         thread.stop()
+
+
+def test_model_control_is_off_by_default_and_then_needs_its_token(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    spec = ModelSpec("small_cnn")
+    for name in ("first", "second"):
+        save_model(tmp_path / f"{name}.safetensors", spec.build(), spec)
+    plain = ServerThread(PredictionServer(tmp_path / "first.safetensors", models_dir=tmp_path))
+    guarded = ServerThread(PredictionServer(tmp_path / "first.safetensors", models_dir=tmp_path, model_control=True,
+                                            control_token="s3cret"))  # fmt: skip
+    try:
+        with Client(*plain.start(), name="admin") as admin:
+            assert admin.server_info["limits"]["model_control"] is False
+            with pytest.raises(ProtocolError, match="--model-control") as info:
+                admin.request("load_model", path="second.safetensors")
+            assert info.value.code == "not_allowed"
+        with Client(*guarded.start(), name="admin") as admin:
+            limits = admin.server_info["limits"]
+            assert limits["model_control"] is True and limits["control_token"] is True
+            for token in ({}, {"token": "wrong"}, {"token": 7}):
+                with pytest.raises(ProtocolError, match="control token") as info:
+                    admin.request("load_model", path="second.safetensors", **token)
+                assert info.value.code == "not_allowed"
+            assert admin.request("load_model", path="second.safetensors", token="s3cret")["model"]["name"] == "second"
+    finally:
+        plain.stop()
+        guarded.stop()
+
+
+def test_beyond_loopback_without_a_token_control_is_refused_with_a_warning(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    spec = ModelSpec("small_cnn")
+    save_model(tmp_path / "first.safetensors", spec.build(), spec)
+    ip = next((a for a in _local_addresses() if not a.startswith("127.")), None)
+    if ip is None:
+        pytest.skip("this machine has no address beyond loopback")
+    proc = subprocess.Popen([sys.executable, "-m", "prediction_server.cli", "serve", "--model",
+                             str(tmp_path / "first.safetensors"), "--host", ip, "--port", "0", "--model-control"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "ACTIVENAV_CONTROL_TOKEN": ""})  # fmt: skip
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        host, port = proc.stdout.readline().split()[-1].rsplit(":", 1)
+        assert "beyond loopback" in proc.stderr.readline()
+        with Client(host, int(port), name="remote") as admin:
+            assert admin.server_info["limits"]["model_control"] is False
+            with pytest.raises(ProtocolError, match="without a --control-token") as info:
+                admin.request("load_model", path="first.safetensors")
+            assert info.value.code == "not_allowed"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=15)
+
+
+def _local_addresses() -> list[str]:
+    """This machine's IPv4 addresses (those a UDP socket would use to reach somewhere; no packet is sent)."""
+    found = []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect(("10.255.255.255", 1))
+            found.append(probe.getsockname()[0])
+        except OSError:
+            pass
+    return found
