@@ -8,7 +8,7 @@ import sys
 
 from prediction_server.config import TrainConfig
 from protocol.cli import add_json_flag, emit, run_command
-from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT
+from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,6 +32,12 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--precision", choices=["bf16", "fp32"], default="bf16", help="inference precision")
     serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
                        help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
+    serve.add_argument(
+        "--max-connections",
+        type=int,
+        default=DEFAULT_MAX_CONNECTIONS,
+        help=f"most connections at once; one more is refused (default {DEFAULT_MAX_CONNECTIONS})",
+    )
 
     train = sub.add_parser("train", help="train (or fine-tune) a network on demonstration data sets")
     train.add_argument("--data", action="append", required=True, help="data set directory (repeatable)")
@@ -128,7 +134,7 @@ def _serve(args: argparse.Namespace) -> int:
     server = PredictionServer(
         args.model, models_dir=models_dir, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
         precision=args.precision, threads=args.threads, idle_timeout=args.idle_timeout,
-        model_control=args.model_control, control_token=args.control_token,
+        max_connections=args.max_connections, model_control=args.model_control, control_token=args.control_token,
     )  # fmt: skip
     server.run(args.host, args.port)
     return 0

@@ -10,8 +10,8 @@ import sys
 from typing import Any
 
 from protocol.cli import add_json_flag, emit, run_command
-from protocol.server import DEFAULT_IDLE_TIMEOUT
-from simulator_server.config import CameraConfig, WorldConfig, replace_nested
+from protocol.server import DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
+from simulator_server.config import DEFAULT_MAX_ENVIRONMENTS, CameraConfig, WorldConfig, replace_nested
 from simulator_server.tasks import TASKS
 from simulator_server.teacher import TEACHER_MODES
 
@@ -55,6 +55,18 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--workers", type=int, default=1, help="processes sharing the port (SO_REUSEPORT)")
     serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
                        help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
+    serve.add_argument(
+        "--max-connections",
+        type=int,
+        default=DEFAULT_MAX_CONNECTIONS,
+        help=f"most connections at once; one more is refused (default {DEFAULT_MAX_CONNECTIONS})",
+    )
+    serve.add_argument(
+        "--max-environments",
+        type=int,
+        default=DEFAULT_MAX_ENVIRONMENTS,
+        help=f"most environments, all sessions together (default {DEFAULT_MAX_ENVIRONMENTS})",
+    )
     serve.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     _add_camera(serve)
 
@@ -98,7 +110,8 @@ def _serve(args: argparse.Namespace) -> int:
 
     config = _config(args)
     if args.workers <= 1 or args.worker:
-        server = SimulatorServer(config, idle_timeout=args.idle_timeout)
+        server = SimulatorServer(config, idle_timeout=args.idle_timeout, max_connections=args.max_connections,
+                                 max_environments=args.max_environments)  # fmt: skip
         server.run(args.host, args.port, reuse_port=args.worker, announce=True)
         return 0
     return _serve_workers(args)

@@ -6,6 +6,9 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+# Environments alive in a simulator server, all sessions together (about 0.6 MB each): one more is `overloaded`.
+DEFAULT_MAX_ENVIRONMENTS = 2048
+
 WORLD_VERSION = 2
 """Bumped whenever frames or rules of the world change (2: camera at 0.4 m looking 6° down, cached textures,
 follow_line's visible pursuit teacher). Data sets and model files record it; training and serving refuse to

@@ -6,6 +6,10 @@ vector of K environments in one session, `reset_many` and `step_many` (one messa
 
 from __future__ import annotations
 
+import asyncio
+import ctypes
+import ctypes.util
+import gc
 from typing import Any
 
 import numpy as np
@@ -14,29 +18,51 @@ from protocol import ErrorCode, ProtocolError, Server, Session, encode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
 from simulator_server.batch import render_batch
-from simulator_server.config import ACTIONS, WORLD_VERSION, WorldConfig, world_description
+from simulator_server.config import ACTIONS, DEFAULT_MAX_ENVIRONMENTS, WORLD_VERSION, WorldConfig, world_description
 from simulator_server.env import EpisodeOver, NavigationEnv
 from simulator_server.tasks import TASKS
 from simulator_server.teacher import TEACHER_MODES
 
 MAX_SEED = 2**63 - 1
+
+
+def _libc() -> Any:
+    """glibc, for `malloc_trim` (None elsewhere: freed memory is then the allocator's to return)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return libc if hasattr(libc, "malloc_trim") else None
+    except OSError:
+        return None
+
+
+_LIBC = _libc()
 MAX_VECTOR = 64  # environments in one session's vector (K frames of 32 KB per reply)
 
 
 class SimSession(Session):
-    """A connection's environments, one per task used (so switching tasks costs nothing after the first)."""
+    """A connection's environments, one per task used (so switching tasks costs nothing after the first),
+    and its vector: at most 4 + MAX_VECTOR environments."""
 
-    def __init__(self, peer: str) -> None:
+    def __init__(self, peer: str, server: SimulatorServer | None = None) -> None:
         super().__init__(peer)
+        self.server = server
         self.envs: dict[str, NavigationEnv] = {}
         self.env: NavigationEnv | None = None
         self.vector: list[NavigationEnv] = []  # reset_many / step_many
 
+    @property
+    def environments(self) -> int:
+        """Environments this session holds."""
+        return len(self.envs) + len(self.vector)
+
     def close(self) -> None:
-        """Drop the environments."""
+        """Drop the environments (and have the server hand their memory back to the system soon)."""
+        held = self.environments
         self.envs.clear()
         self.env = None
         self.vector = []
+        if held and self.server is not None:
+            self.server.release_memory_soon()
 
 
 class SimulatorServer(Server):
@@ -44,20 +70,50 @@ class SimulatorServer(Server):
 
     kind = "simulator"
 
-    def __init__(self, config: WorldConfig | None = None, **kwargs: Any) -> None:
+    def __init__(self, config: WorldConfig | None = None, max_environments: int = DEFAULT_MAX_ENVIRONMENTS,
+                 **kwargs: Any) -> None:  # fmt: skip
         super().__init__(**kwargs)
         self.config = config or WorldConfig()
+        self.max_environments = max_environments
+        self._trim: asyncio.TimerHandle | None = None
         for op in ("list_tasks", "reset", "step", "teacher", "render_top", "close", "reset_many", "step_many"):
             self.register(op, getattr(self, f"op_{op}"))
 
     def new_session(self, peer: str) -> SimSession:
         """A session with no environment yet."""
-        return SimSession(peer)
+        return SimSession(peer, self)
 
     def limits(self) -> dict[str, Any]:
-        """Adds the frame shape to the base limits."""
+        """Adds the frame shape, the world version and the environment limits to the base limits."""
         cam = self.config.camera
-        return {**super().limits(), "frame_shape": [cam.height, cam.width, 3], "world_version": WORLD_VERSION}
+        return {**super().limits(), "frame_shape": [cam.height, cam.width, 3], "world_version": WORLD_VERSION,
+                "max_vector": MAX_VECTOR, "max_environments": self.max_environments}  # fmt: skip
+
+    def _make_room(self, session: SimSession, more: int) -> None:
+        """`overloaded` unless the server can hold `more` environments beyond those alive now."""
+        alive = sum(c.session.environments for c in self._connections if isinstance(c.session, SimSession))
+        if more > 0 and alive + more > self.max_environments:
+            self.counters["error.overloaded"] += 1
+            raise ProtocolError(ErrorCode.OVERLOADED, f"this simulator holds {alive} environments and may hold "
+                                f"{self.max_environments}; retry later or use another")  # fmt: skip
+
+    def release_memory_soon(self) -> None:
+        """Once the closes of the next half second are done: collect cycles and hand freed heap to the system
+        (glibc keeps freed memory of many small objects otherwise; 400 environments held 180 MB after they were
+        dropped)."""
+        if self._trim is not None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            return
+        self._trim = loop.call_later(0.5, self._release_memory)
+
+    def _release_memory(self) -> None:
+        self._trim = None
+        gc.collect()
+        if _LIBC is not None:
+            _LIBC.malloc_trim(0)
 
     # --- ops --------------------------------------------------------------------------------------------
 
@@ -89,6 +145,7 @@ class SimulatorServer(Server):
         options = _reset_options(request)
         env = session.envs.get(task)
         if env is None:
+            self._make_room(session, 1)
             env = session.envs[task] = NavigationEnv(task, config=self.config)
         session.env = env
         frame, info = env.reset(seed=seed, options=options)
@@ -105,6 +162,7 @@ class SimulatorServer(Server):
         indices = request.get("indices")
         if indices is None:
             kept = [env for env in session.vector if env.task_name == task][: len(seeds)]
+            self._make_room(session, len(seeds) - len(session.vector))
             # a vector's environments skip their own rendering: the frames of a message are one batch
             session.vector = kept + [NavigationEnv(task, config=self.config, render=False)
                                      for _ in range(len(seeds) - len(kept))]  # fmt: skip

@@ -12,6 +12,7 @@ import socket
 import struct
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from prediction_server.server import PredictionServer
 from protocol import PROTOCOL_VERSION, Client, ProtocolError, encode_image
 from protocol.framing import recv_message, send_message
 from protocol.thread import ServerThread
+from simulator_server.server import SimulatorServer
 from tests.conftest import ToyServer
 
 
@@ -283,3 +285,54 @@ def _local_addresses() -> list[str]:
         except OSError:
             pass
     return found
+
+
+def test_environments_are_capped_across_sessions(tmp_path: Path) -> None:
+    thread = ServerThread(SimulatorServer(max_environments=5))
+    address = thread.start()
+    try:
+        first, second = Client(*address, name="first"), Client(*address, name="second")
+        first.request("reset_many", task="reach_flag", seeds=[1, 2, 3, 4])
+        with pytest.raises(ProtocolError, match="holds 4 environments and may hold 5") as info:
+            second.request("reset_many", task="reach_flag", seeds=[5, 6])
+        assert info.value.code == "overloaded"
+        second.request("reset", task="reach_flag", seed=7)  # the fifth
+        first.request("reset_many", task="reach_flag", seeds=[1, 2])  # a smaller vector frees two
+        second.request("reset_many", task="reach_flag", seeds=[5, 6])
+        first.close()
+        second.close()
+    finally:
+        thread.stop()
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS")) / 1024
+
+
+@pytest.mark.timeout(120)
+def test_a_simulator_gives_back_the_memory_of_closed_sessions() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0"],
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        host, port = proc.stdout.readline().split()[-1].rsplit(":", 1)
+        with Client(host, int(port)) as warm:  # textures and caches, which stay
+            for task in ("reach_flag", "follow_line", "reach_correct_object", "eat_disks"):
+                warm.request("reset_many", task=task, seeds=[1])
+        base = rss_mb(proc.pid)
+        clients = [Client(host, int(port), name=f"c{i}") for i in range(40)]
+        for i, client in enumerate(clients):
+            client.request("reset_many", task="eat_disks", seeds=list(range(i * 10, i * 10 + 10)))
+        held = rss_mb(proc.pid)
+        assert held - base > 100, (base, held)  # 400 environments
+        for client in clients:
+            client.close()
+        deadline = time.monotonic() + 10
+        while rss_mb(proc.pid) > base + 0.3 * (held - base) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        after = rss_mb(proc.pid)
+        assert after <= base + 0.3 * (held - base), f"RSS {base:.0f} MB → {held:.0f} MB held → {after:.0f} MB closed"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=15)
