@@ -39,7 +39,7 @@ from agent_client.lockstep import PredictorLost, step_or_reconnect
 from agent_client.plots import plot_lines, write_csv
 from agent_client.report import Report, percent
 from agent_client.seeds import EVAL, active_seed
-from protocol.atomicfile import atomic_write
+from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.cli import command_line
 from protocol.dataset import DatasetWriter, read_manifest
 from protocol.tbevents import write_scalars
@@ -187,6 +187,7 @@ def run_active(
     if cfg.strategy not in STRATEGIES:
         raise ValueError(f"strategy {cfg.strategy!r} is not one of {STRATEGIES}")
     os.makedirs(cfg.run_dir, exist_ok=True)
+    remove_leftovers(cfg.run_dir, recursive=True)  # of writes a kill interrupted
     state_path = os.path.join(cfg.run_dir, "state.json")
     state = json.loads(Path(state_path).read_text()) if os.path.exists(state_path) else {"curve": [], "model": None}
     settings = _settings(cfg)

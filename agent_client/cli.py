@@ -16,6 +16,7 @@ from contextlib import ExitStack
 
 from agent_client.active import STRATEGIES, ActiveConfig
 from agent_client.launcher import LaunchError, Stack
+from agent_client.links import TIMEOUT_ENV
 from agent_client.reproduce import EXPERIMENTS, SCALES
 from agent_client.seeds import DEMO, EVAL, TRAIN
 from protocol.cli import add_json_flag, command_line, emit, run_command
@@ -30,6 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used by tests that check docker-compose.yml against it)."""
     parser = argparse.ArgumentParser(prog="agent-client", description="Collect demonstrations, evaluate, and "
                                      "run active learning against ActiveNav servers.")  # fmt: skip
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        metavar="S",
+        help="seconds to wait for one reply from a server (default $ACTIVENAV_TIMEOUT, else 60)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     def servers(p: argparse.ArgumentParser, predictor: bool) -> None:
@@ -161,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point: a user error is one line on stderr and exit code 1 (`protocol.cli`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.timeout is not None:  # for every link of this command, and the processes it starts
+        os.environ[TIMEOUT_ENV] = str(args.timeout)
     if args.command is None:
         parser.print_help()
         return 0

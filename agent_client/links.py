@@ -13,6 +13,17 @@ import numpy as np
 from protocol import Client, decode_image, encode_image
 from protocol.server import CONTROL_TOKEN_ENV
 
+TIMEOUT_ENV = "ACTIVENAV_TIMEOUT"  # seconds a link waits for a reply (`agent-client --timeout` sets it)
+
+
+def default_timeout() -> float:
+    """How long a link waits for one reply: $ACTIVENAV_TIMEOUT seconds, else 60."""
+    raw = os.environ.get(TIMEOUT_ENV, "")
+    try:
+        return float(raw) if raw else 60.0
+    except ValueError:
+        raise ValueError(f"${TIMEOUT_ENV} is {raw!r}, not a number of seconds") from None
+
 
 def require_same_world(sim: SimLink, model: dict[str, Any]) -> None:
     """Refuse to run a model (its `model_info`) in a simulator world it was not trained on."""
@@ -27,7 +38,8 @@ def require_same_world(sim: SimLink, model: dict[str, Any]) -> None:
 class SimLink:
     """One simulator session. `reconnect()` opens a fresh session after the server dropped this one."""
 
-    def __init__(self, address: str, name: str = "agent", timeout: float = 60.0) -> None:
+    def __init__(self, address: str, name: str = "agent", timeout: float | None = None) -> None:
+        timeout = timeout or default_timeout()
         self.address = address
         self.name = name
         self.timeout = timeout
@@ -117,9 +129,9 @@ class SimVecLink(SimLink):
 class PredictorLink:
     """A connection to a prediction server."""
 
-    def __init__(self, address: str, name: str = "agent", timeout: float = 60.0) -> None:
+    def __init__(self, address: str, name: str = "agent", timeout: float | None = None) -> None:
         self.address = address
-        self.client = Client.connect(address, name=name, expect="predictor", timeout=timeout)
+        self.client = Client.connect(address, name=name, expect="predictor", timeout=timeout or default_timeout())
 
     def predict(self, frame: np.ndarray) -> dict[str, Any]:
         """`action`, `probs`, `entropy`, `model` for one RGB frame."""

@@ -40,7 +40,7 @@ from agent_client.plots import plot_bars, plot_lines, write_csv
 from agent_client.report import Report
 from agent_client.seeds import EVAL, TEST, TRAIN
 from agent_client.stats import wilson_interval
-from protocol.atomicfile import atomic_write
+from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.dataset import read_manifest
 
 
@@ -148,6 +148,8 @@ class Workspace:
                 raise ValueError(f"{self.root} holds earlier runs; pass --resume to continue them or choose --out")
             if state["scale"]["name"] != scale.name:
                 raise ValueError(f"{self.root} holds runs of another scale ({state['scale']['name']}); choose --out")
+            if not report_only:
+                remove_leftovers(self.root, recursive=True)  # of writes a kill interrupted
             state["scale"] = asdict(scale)  # each step records the settings it was made with (`step`)
         self.state = state
         self.used: list[str] = []

@@ -23,3 +23,16 @@ def atomic_write(path: str | os.PathLike[str], data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def remove_leftovers(directory: str | os.PathLike[str], recursive: bool = False) -> list[str]:
+    """Delete the temporary files that writes interrupted by a kill left in `directory` (and below it, with
+    `recursive`): `.NAME.*.tmp`, as `atomic_write` names them. Returns the names removed. A resumed run calls
+    it before writing again."""
+    removed = []
+    root = Path(directory)
+    for tmp in root.rglob(".*.tmp") if recursive else root.glob(".*.tmp"):
+        if tmp.is_file():
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp.name)
+    return removed

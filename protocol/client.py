@@ -60,6 +60,7 @@ class Client:
         expect: str | None = None,
     ) -> None:
         self.address = f"{host}:{port}"
+        self.label = f"the {expect} at {self.address}" if expect else self.address  # for messages
         self.max_message = max_message
         try:
             self.sock = socket.create_connection((host, port), timeout=connect_timeout)
@@ -70,6 +71,7 @@ class Client:
         self._reader = SocketReader(self.sock, max_message)
         self._ids = itertools.count(1)
         self._stash: dict[int, dict[str, Any]] = {}
+        self._ops: dict[int, str] = {}  # the op of each request not answered yet
         try:
             self.server_info = _check_hello(
                 self.request("hello", protocol=PROTOCOL_VERSION, client=name), self.address, expect
@@ -77,6 +79,7 @@ class Client:
         except BaseException:
             self.sock.close()
             raise
+        self.label = f"the {self.server_info.get('server', 'server')} at {self.address}"
 
     @classmethod
     def connect(cls, address: str, **kwargs: Any) -> Client:
@@ -90,7 +93,8 @@ class Client:
         try:
             send_message(self.sock, {"id": request_id, "op": op, **fields})
         except OSError as exc:
-            raise ConnectionError(f"lost connection to {self.address} while sending '{op}': {exc}") from None
+            raise ConnectionError(f"lost connection to {self.label} while sending '{op}': {exc}") from None
+        self._ops[request_id] = op
         return request_id
 
     def receive(self, request_id: int) -> dict[str, Any]:
@@ -99,19 +103,22 @@ class Client:
             try:
                 reply = self._reader.read()
             except TimeoutError:
-                raise TimeoutError(f"no reply from {self.address} within {self.sock.gettimeout()} s") from None
+                op = self._ops.get(request_id, "?")
+                raise TimeoutError(f"no reply to '{op}' from {self.label} within {self.sock.gettimeout()} s (raise "
+                                   "the client's timeout if the server is just slow)") from None  # fmt: skip
             except ConnectionClosed:
-                raise ConnectionError(f"{self.address} closed the connection") from None
+                raise ConnectionError(f"{self.label} closed the connection") from None
             except ProtocolError as exc:
-                raise ConnectionError(f"{self.address} does not speak this protocol: {exc.message}") from None
+                raise ConnectionError(f"{self.label} does not speak this protocol: {exc.message}") from None
             except OSError as exc:
-                raise ConnectionError(f"lost connection to {self.address}: {exc}") from None
+                raise ConnectionError(f"lost connection to {self.label}: {exc}") from None
             reply_id = reply.get("id")
             if not isinstance(reply_id, int):
                 # An error the server could not tie to a request (oversize or unreadable message).
                 raise ProtocolError.from_wire(reply.get("error"))
             self._stash[reply_id] = reply
         reply = self._stash.pop(request_id)
+        self._ops.pop(request_id, None)
         if not reply.get("ok"):
             raise ProtocolError.from_wire(reply.get("error"))
         return reply

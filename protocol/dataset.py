@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.atomicfile import atomic_write
+from protocol.atomicfile import atomic_write, remove_leftovers
 
 FORMAT = "activenav-dataset"
 VERSION = 1
@@ -94,6 +94,7 @@ class DatasetWriter:
                     f"{self.directory} holds frames of world {world_of(self.manifest)}, the simulator is {world}: "
                     "collect into a new directory"
                 )
+            remove_leftovers(self.directory)  # half-written shards or manifests of a killed writer
             listed = {s["file"] for s in self.manifest["shards"]}
             for stray in self.directory.glob("shard-*.npz"):
                 if stray.name not in listed:

@@ -336,3 +336,30 @@ def test_a_simulator_gives_back_the_memory_of_closed_sessions() -> None:
     finally:
         proc.terminate()
         proc.wait(timeout=15)
+
+
+def test_the_agents_timeout_is_configurable_and_its_message_names_the_server_and_op(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from agent_client.links import PredictorLink
+
+    # a listener that accepts and never answers: the hello itself times out
+    with socket.create_server(("127.0.0.1", 0)) as silent:
+        monkeypatch.setenv("ACTIVENAV_TIMEOUT", "0.3")
+        says = r"no reply to 'hello' from the predictor at 127\.0\.0\.1:\d+ within 0\.3"
+        with pytest.raises(TimeoutError, match=says):
+            PredictorLink(f"127.0.0.1:{silent.getsockname()[1]}")
+
+
+def test_a_resumed_data_set_drops_the_leftovers_of_an_interrupted_write(tmp_path: Path) -> None:
+    from protocol.dataset import DatasetWriter, load_dataset
+
+    with DatasetWriter(tmp_path, action_names=("forward",), frame_shape=(4, 4, 3), shard_size=2) as writer:
+        for step in range(3):
+            writer.add(np.zeros((4, 4, 3), np.uint8), 0, task="t", source="demo", seed=0, episode=0, step=step)
+    (tmp_path / ".shard-00009.npz.abc123.tmp").write_bytes(b"half a shard")
+    (tmp_path / ".manifest.json.xyz.tmp").write_bytes(b"{")
+    with DatasetWriter(tmp_path, action_names=("forward",), frame_shape=(4, 4, 3), resume=True):
+        pass
+    assert not list(tmp_path.glob(".*.tmp"))
+    assert len(load_dataset(tmp_path)[0].actions) == 3
