@@ -49,7 +49,7 @@ DEFAULT_MAX_CONNECTIONS = 512
 HELLO_TIMEOUT = 10.0
 # One connection's queued requests are handled for at most this long (s) before the event loop turns to the
 # others (round robin): 300 pipelined resets cannot hold everyone else's single step.
-TURN_BUDGET_S = 0.005
+TURN_BUDGET_S = 0.002
 
 
 def _event_loop_runner() -> Callable[[Awaitable[None]], None]:

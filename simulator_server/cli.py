@@ -70,6 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     _add_camera(serve)
 
+    fair = sub.add_parser("fairness", help="a bystander's step latency while another connection pipelines work")
+    fair.add_argument("--rounds", type=int, default=3, help="rounds of each attack (the median is reported)")
+    add_json_flag(fair)
+
     bench = sub.add_parser("bench", help="steps/s in-process and over TCP")
     bench.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
     bench.add_argument("--tasks", default=",".join(TASKS), help="comma-separated tasks")
@@ -247,8 +251,23 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"serve": _serve, "bench": _bench, "time-limits": _time_limits, "visibility": _visibility,
-            "frames": _frames}  # fmt: skip
+def _fairness(args: argparse.Namespace) -> int:
+    from simulator_server.fairness import main as fairness_main
+
+    result = fairness_main(args.rounds)
+    base = result["unloaded"]
+    print(f"bystander alone: p50 {base['p50_ms']} ms, p99 {base['p99_ms']} ms")
+    for row in result["attacks"]:
+        print(
+            f"{row['attack']:>8} (bursts of {row['burst']}): p50 {row['p50_ms']} ms, p99 {row['p99_ms']} ms "
+            f"({row['p99_ratio']}x alone; goal {row['goal_ms']} ms: {'met' if row['meets_goal'] else 'MISSED'})"
+        )
+    emit(result, args.json)
+    return 0
+
+
+COMMANDS = {"serve": _serve, "bench": _bench, "fairness": _fairness, "time-limits": _time_limits,
+            "visibility": _visibility, "frames": _frames}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,6 +17,7 @@ import numpy as np
 from protocol import ErrorCode, ProtocolError, Server, Session, encode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
+from protocol.server import TURN_BUDGET_S
 from simulator_server.batch import render_batch
 from simulator_server.config import ACTIONS, DEFAULT_MAX_ENVIRONMENTS, WORLD_VERSION, WorldConfig, world_description
 from simulator_server.env import EpisodeOver, NavigationEnv
@@ -151,7 +152,7 @@ class SimulatorServer(Server):
         frame, info = env.reset(seed=seed, options=options)
         return {"frame": encode_image(frame), "info": _wire_info(info), "time_limit": env.time_limit}
 
-    def op_reset_many(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
+    async def op_reset_many(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
         """Start rounds in the session's vector: `task`, `seeds` (one per environment), optional `indices`
         (which environments; default all, and the vector becomes `len(seeds)` environments), and the options
         of `reset`. A null seed continues that environment's own generator (Gymnasium's `reset(seed=None)`).
@@ -178,12 +179,18 @@ class SimulatorServer(Server):
                     raise bad_argument(f"index {i} is not in the vector of {len(session.vector)} environments")
                 if session.vector[i].task_name != task:
                     raise bad_argument(f"environment {i} plays {session.vector[i].task_name}, not {task}")
-        infos = [_wire_info(session.vector[i].reset(seed=seed, options=dict(options))[1])
-                 for i, seed in zip(indices, seeds, strict=True)]  # fmt: skip
-        frames = _render([session.vector[i] for i in indices])
+        # up to 64 worlds to generate: other connections get their turns in between (this one's queue waits)
+        vector, infos = session.vector, []
+        loop = asyncio.get_running_loop()
+        turn_ends = loop.time() + TURN_BUDGET_S
+        for i, seed in zip(indices, seeds, strict=True):
+            if loop.time() > turn_ends:
+                await asyncio.sleep(0)
+                turn_ends = loop.time() + TURN_BUDGET_S
+            infos.append(_wire_info(vector[i].reset(seed=seed, options=dict(options))[1]))
+        frames = _render([vector[i] for i in indices])
         assert frames is not None  # indices has at least one entry
-        return {"frames": encode_image(frames), "infos": infos,
-                "time_limit": session.vector[indices[0]].time_limit}  # fmt: skip
+        return {"frames": encode_image(frames), "infos": infos, "time_limit": vector[indices[0]].time_limit}
 
     def op_step_many(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
         """One action per environment of the vector (by name; null leaves that environment as it is, as
