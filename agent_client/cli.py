@@ -149,6 +149,14 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
     w.add_argument("--predictor", help="prediction server host:port (default: start one on --model)")
 
+    k = sub.add_parser("soak", help="N agents for M minutes against one simulator and predictor: errors, latency, RSS")
+    k.add_argument("--task", default="reach_flag", help="task the agents play")
+    k.add_argument("--model", help="model file (default: the task's shipped model)")
+    k.add_argument("--agents", type=int, default=8, help="agents, each in its own thread with its own connections")
+    k.add_argument("--minutes", type=float, default=10.0, help="how long")
+    k.add_argument("--sim", help="simulator address host:port (default: start one locally; RSS is sampled then)")
+    k.add_argument("--predictor", help="prediction server host:port (default: start one on --model)")
+
     r = sub.add_parser("reproduce", help="the paper's tables and figures, one command each (resumable)")
     r.add_argument("experiment", choices=[*EXPERIMENTS, "all"], help="what to reproduce (all: every one, in order)")
     r.add_argument("--scale", choices=sorted(SCALES), default="paper",
@@ -159,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run nothing: write the outputs from the finished steps (fig8: its finished runs)")  # fmt: skip
     r.add_argument("--export", metavar="DIR", help="then copy the workspace without its data sets and models to DIR "
                    "(small enough to commit; a copy resumes with --out DIR --resume)")  # fmt: skip
-    for command in (c, e, a, d, w, r):
+    for command in (c, e, a, d, w, k, r):
         add_json_flag(command)
     return parser
 
@@ -310,6 +318,22 @@ def _watch(args: argparse.Namespace) -> int:
     return 0
 
 
+def _soak(args: argparse.Namespace) -> int:
+    from agent_client.soak import soak
+
+    model = None if args.predictor else _model_or_shipped(args.model, args.task)
+    result = soak(task=args.task, model=model, agents=args.agents, minutes=args.minutes, sim=args.sim,
+                  predictor=args.predictor)  # fmt: skip
+    memory = ", ".join(f"{name} RSS {m['min_mb']}–{m['max_mb']} MB (trend {m['trend_mb']:+} MB)"
+                       for name, m in result["memory"].items() if m["min_mb"] is not None)  # fmt: skip
+    print(f"{result['rounds']} rounds, {result['frames']} frames ({result['frames_per_s']}/s) in {result['seconds']} s "
+          f"with {result['agents']} agents; {result['errors']} errors; step p50/p99 {result['step_ms']['p50']}/"
+          f"{result['step_ms']['p99']} ms, predict {result['predict_ms']['p50']}/{result['predict_ms']['p99']} ms; "
+          f"{memory}")  # fmt: skip
+    emit(result, args.json)
+    return 0
+
+
 def _reproduce(args: argparse.Namespace) -> int:
     from agent_client.reproduce import reproduce
 
@@ -331,7 +355,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo,
-            "watch": _watch, "reproduce": _reproduce}  # fmt: skip
+            "watch": _watch, "soak": _soak, "reproduce": _reproduce}  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -363,3 +363,12 @@ def test_a_resumed_data_set_drops_the_leftovers_of_an_interrupted_write(tmp_path
         pass
     assert not list(tmp_path.glob(".*.tmp"))
     assert len(load_dataset(tmp_path)[0].actions) == 3
+
+
+def test_the_soak_command_plays_and_samples_both_servers(capsys: pytest.CaptureFixture) -> None:
+    from agent_client.cli import main as agent_main
+
+    assert agent_main(["soak", "--minutes", "0.1", "--agents", "2"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["errors"] == 0 and result["frames"] > 0 and result["step_ms"]["p50"] is not None
+    assert set(result["memory"]) == {"simulator", "predictor"} and result["memory"]["simulator"]["min_mb"] > 10
