@@ -372,3 +372,39 @@ def test_the_soak_command_plays_and_samples_both_servers(capsys: pytest.CaptureF
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["errors"] == 0 and result["frames"] > 0 and result["step_ms"]["p50"] is not None
     assert set(result["memory"]) == {"simulator", "predictor"} and result["memory"]["simulator"]["min_mb"] > 10
+
+
+@pytest.mark.timeout(120)
+def test_pipelined_big_messages_whose_replies_go_unread_do_not_grow_the_server() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0"],
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        host, port = proc.stdout.readline().split()[-1].rsplit(":", 1)
+        address = (host, int(port))
+        sock = raw(address)
+        send_message(sock, {"id": 1, "op": "reset", "task": "reach_flag", "seed": 1})
+        recv_message(sock)
+        base = rss_mb(proc.pid)
+        # 100 requests of 7 MiB, each asking for a 3 MB picture, and not one reply read
+        body = msgpack.packb({"id": 2, "op": "render_top", "size": 1024, "pad": b"\0" * (7 * 2**20)})
+        message = struct.pack(">I", len(body)) + body
+        sock.settimeout(0.5)
+        sent = 0
+        deadline = time.monotonic() + 20
+        while sent < 100 and time.monotonic() < deadline:
+            try:
+                sock.sendall(message)
+                sent += 1
+            except TimeoutError:  # the server stopped reading us: back-pressure, as it should
+                break
+        peak = rss_mb(proc.pid)
+        assert sent < 100, "the server read 700 MiB from a client that reads no replies"
+        assert peak - base < 200, f"RSS {base:.0f} → {peak:.0f} MB after {sent} messages of 7 MiB"
+        still = Client(*address, name="bystander")
+        assert still.request("reset", task="reach_flag", seed=2)["info"]["frames"] == 0
+        still.close()
+        sock.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=15)
