@@ -43,6 +43,9 @@ DEFAULT_IDLE_TIMEOUT = 600.0
 # (pipelining clients); it is read again when half of that is left.
 MAX_QUEUED_PER_CONNECTION = 64
 MAX_QUEUED_BYTES = 32 * 2**20
+# ... and all connections together: past this, a connection that adds to the queues is paused too, until the
+# server's queued bytes are down to half of it.
+MAX_SERVER_QUEUED_BYTES = 256 * 2**20
 # Most connections a server holds at once; one more is answered `overloaded` and closed.
 DEFAULT_MAX_CONNECTIONS = 512
 # A connection that has not said hello this long after connecting is closed (s).
@@ -97,6 +100,8 @@ class Server:
         self._server: asyncio.base_events.Server | None = None
         self._connections: set[_Connection] = set()
         self._closing = False
+        self.queued_bytes = 0  # requests read but not handled yet, all connections together
+        self._starved: set[_Connection] = set()  # paused because the server's queues were full
         self.register("hello", self._hello)
 
     # --- extension points ---------------------------------------------------------------------------
@@ -118,6 +123,7 @@ class Server:
             "max_connections": self.max_connections,
             "max_queued_requests": MAX_QUEUED_PER_CONNECTION,
             "max_queued_bytes": MAX_QUEUED_BYTES,
+            "max_server_queued_bytes": MAX_SERVER_QUEUED_BYTES,
         }
 
     async def on_shutdown(self) -> None:
@@ -293,6 +299,7 @@ class _Connection(asyncio.Protocol):
                 body = view[start + HEADER.size : end]
                 self.last_activity = self.loop.time()  # a whole request: trickled bytes do not count
                 self.queued_bytes += length
+                self.server.queued_bytes += length
                 self.sizes.append(length)
                 try:
                     self.queue.append(unpack(body, limit))
@@ -304,11 +311,15 @@ class _Connection(asyncio.Protocol):
             start = end
         if start:
             del buffer[:start]
+        over_server = self.server.queued_bytes > MAX_SERVER_QUEUED_BYTES
         if (
-            len(self.queue) > MAX_QUEUED_PER_CONNECTION or self.queued_bytes > MAX_QUEUED_BYTES
+            len(self.queue) > MAX_QUEUED_PER_CONNECTION or self.queued_bytes > MAX_QUEUED_BYTES or over_server
         ) and not self.read_paused:
             self.read_paused = True
             self.transport.pause_reading()  # type: ignore[union-attr]
+            if over_server:
+                self.server._starved.add(self)
+                self.server.counters["paused_for_server_queue"] += 1
         self._process()
 
     def eof_received(self) -> bool | None:
@@ -319,6 +330,8 @@ class _Connection(asyncio.Protocol):
         self.closing = True
         self.queue.clear()
         self.sizes.clear()
+        self._unqueue(self.queued_bytes)
+        self.server._starved.discard(self)
         if self.idle_timer is not None:
             self.idle_timer.cancel()
         self.server._connections.discard(self)
@@ -349,7 +362,7 @@ class _Connection(asyncio.Protocol):
                     self.loop.call_soon(self._process)
                 return
             message = self.queue.popleft()
-            self.queued_bytes -= self.sizes.popleft()
+            self._unqueue(self.sizes.popleft())
             if isinstance(message, ProtocolError):
                 self._send(error_reply(None, message))
                 continue
@@ -361,12 +374,28 @@ class _Connection(asyncio.Protocol):
                 self.busy = True
                 self.loop.create_task(self._finish(reply))
                 return
-        if (self.read_paused and len(self.queue) <= MAX_QUEUED_PER_CONNECTION // 2
-                and self.queued_bytes <= MAX_QUEUED_BYTES // 2 and not self.closing):  # fmt: skip
-            self.read_paused = False
-            self.transport.resume_reading()  # type: ignore[union-attr]
+        self._maybe_resume()
         if (self.server._closing or self.drain_then_close) and not self.busy and not self.queue:
             self._close()
+
+    def _unqueue(self, size: int) -> None:
+        """`size` bytes of this connection's queue were handled (or dropped); wake the starved ones when the
+        server's queues are down to half their limit."""
+        self.queued_bytes -= size
+        server = self.server
+        server.queued_bytes -= size
+        if server._starved and server.queued_bytes <= MAX_SERVER_QUEUED_BYTES // 2:
+            starved, server._starved = server._starved, set()
+            for conn in starved:
+                conn._maybe_resume()
+
+    def _maybe_resume(self) -> None:
+        """Read this connection again if it was paused and its queue (and the server's) is down to half."""
+        if (self.read_paused and len(self.queue) <= MAX_QUEUED_PER_CONNECTION // 2 and not self.closing
+                and self.queued_bytes <= MAX_QUEUED_BYTES // 2 and self not in self.server._starved
+                and self.server.queued_bytes <= MAX_SERVER_QUEUED_BYTES // 2):  # fmt: skip
+            self.read_paused = False
+            self.transport.resume_reading()  # type: ignore[union-attr]
 
     async def _finish(self, pending: Awaitable[dict[str, Any]]) -> None:
         reply = await pending

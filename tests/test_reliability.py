@@ -12,6 +12,7 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -408,3 +409,30 @@ def test_pipelined_big_messages_whose_replies_go_unread_do_not_grow_the_server()
     finally:
         proc.terminate()
         proc.wait(timeout=15)
+
+
+def test_connections_paused_for_the_servers_queue_limit_are_woken_again(monkeypatch: pytest.MonkeyPatch) -> None:
+    import protocol.server
+
+    monkeypatch.setattr(protocol.server, "MAX_SERVER_QUEUED_BYTES", 2 * 2**20)  # all connections together
+    thread, address = toy(idle_timeout=30.0)
+    try:
+        # a nap holds each connection's queue while 29 requests of 512 KiB pile up behind it: 15 MiB a client
+        nap = msgpack.packb({"id": 1, "op": "nap", "seconds": 0.3})
+        body = msgpack.packb({"id": 2, "op": "spin", "ms": 1, "pad": b"\0" * 2**19})
+        burst = struct.pack(">I", len(nap)) + nap + (struct.pack(">I", len(body)) + body) * 29
+        socks = [raw(address) for _ in range(3)]
+        writers = [threading.Thread(target=s.sendall, args=(burst,)) for s in socks]
+        for w in writers:
+            w.start()
+        for s in socks:  # every request is answered: paused connections were resumed, none is stuck
+            for _ in range(30):
+                assert recv_message(s)["ok"]
+        for w in writers:
+            w.join(timeout=30)
+        assert thread.server.queued_bytes == 0
+        assert thread.server.counters["paused_for_server_queue"] > 0  # the limit was reached, and recovered from
+        for s in socks:
+            s.close()
+    finally:
+        thread.stop()
