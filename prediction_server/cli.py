@@ -62,6 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--weights-dtype", choices=["float32", "float16", "bfloat16"], default=d.weights_dtype,
                        help="dtype of the saved weights (default float32)")  # fmt: skip
     train.add_argument("--quiet", action="store_true", help="no progress bar or per-epoch lines")
+    train.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        default=d.device,
+        help="auto: CUDA where present; under torchrun each rank uses its LOCAL_RANK's GPU",
+    )
     train.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files to DIR (train loss, "
                        "validation and test error, samples/s, learning rate); needs the tensorboard extra")  # fmt: skip
     add_json_flag(train)
@@ -99,6 +105,8 @@ def _train(args: argparse.Namespace) -> int:
 
     fields = {k: v for k, v in vars(args).items() if k not in ("command", "json")}
     summary = train(TrainConfig(**fields))
+    if "rank" in summary:  # a torchrun rank other than 0: rank 0 reports
+        return 0
     emit({k: summary.get(k) for k in ("version", "best_epoch", "val_error", "test_error")}, args.json)
     return 0
 

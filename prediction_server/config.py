@@ -27,3 +27,4 @@ class TrainConfig:
     weights_dtype: str = "float32"
     quiet: bool = False
     tensorboard: str | None = None  # directory for TensorBoard event files (needs the `tensorboard` extra)
+    device: str = "auto"  # "cpu", "cuda", or "auto" (CUDA where present); under torchrun, one device per rank

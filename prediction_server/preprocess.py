@@ -33,11 +33,12 @@ def rgb(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
 PREPROCESSING = {"luminance": luminance, "rgb": rgb}
 
 
-def precision_context(precision: str) -> contextlib.AbstractContextManager[Any]:
-    """The one place precision is spelt: `bf16` is CPU autocast to bfloat16 (AMX/AVX-512 run it about twice
-    as fast here), `fp32` leaves the forward pass as it is. Used by inference, training and the bench."""
+def precision_context(precision: str, device_type: str = "cpu") -> contextlib.AbstractContextManager[Any]:
+    """The one place precision is spelt: `bf16` is autocast to bfloat16 on `device_type` (AMX/AVX-512 CPUs run
+    it about twice as fast here), `fp32` leaves the forward pass as it is. Used by inference, training and the
+    bench."""
     if precision == "bf16":
-        return torch.autocast("cpu", dtype=torch.bfloat16)
+        return torch.autocast(device_type, dtype=torch.bfloat16)
     if precision == "fp32":
         return contextlib.nullcontext()
     raise ValueError(f"precision {precision!r} is not bf16 or fp32")

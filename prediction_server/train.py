@@ -12,8 +12,9 @@ from __future__ import annotations
 __all__ = ["TrainConfig", "error_rate", "train"]
 
 import json
+import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -43,18 +44,18 @@ def labelled(dirs: list[str], action_names: tuple[str, ...]) -> tuple[Samples, n
     return Samples.concatenate(parts), np.concatenate(labels), dropped
 
 
-def error_rate(
-    module: nn.Module, preprocess: Any, frames: np.ndarray, labels: np.ndarray, precision: str, batch: int = 256
-) -> float:
+def error_rate(module: nn.Module, preprocess: Any, frames: np.ndarray, labels: np.ndarray, precision: str,
+               batch: int = 256, device: torch.device | None = None) -> float:  # fmt: skip
     """Fraction of frames whose argmax differs from the label."""
     if len(labels) == 0:
         return float("nan")
+    device = device or torch.device("cpu")
     module.eval()
     wrong = 0
-    with torch.inference_mode(), precision_context(precision):
+    with torch.inference_mode(), precision_context(precision, device.type):
         for i in range(0, len(labels), batch):
-            x = preprocess(frames[i : i + batch]).contiguous(memory_format=torch.channels_last)
-            wrong += int((module(x).float().argmax(1).numpy() != labels[i : i + batch]).sum())
+            x = preprocess(frames[i : i + batch]).contiguous(memory_format=torch.channels_last).to(device)
+            wrong += int((module(x).float().argmax(1).cpu().numpy() != labels[i : i + batch]).sum())
     return wrong / len(labels)
 
 
@@ -101,29 +102,70 @@ def _optimizer(cfg: TrainConfig, module: nn.Module, steps: int) -> tuple[torch.o
     raise ValueError(f"schedule {cfg.schedule!r} is not cosine or constant")
 
 
+@dataclass(frozen=True)
+class Dist:
+    """Where this process trains: its rank among `world` processes (torchrun's environment; 0 of 1 alone) and
+    its device."""
+
+    rank: int = 0
+    world: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def main(self) -> bool:
+        """The process that evaluates, prints and saves."""
+        return self.rank == 0
+
+
+def _dist(cfg: TrainConfig) -> Dist:
+    """This process's place: alone, or one rank of a `torchrun` group (its process group started here: gloo
+    on CPU, nccl on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    if cfg.device not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"device {cfg.device!r} is not auto, cpu or cuda")
+    cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
+    if cuda and not torch.cuda.is_available():
+        raise ValueError("--device cuda, but torch sees no CUDA device")
+    device = torch.device("cuda", local) if cuda else torch.device("cpu")
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if cuda else "gloo")
+    return Dist(rank, world, device)
+
+
 def _epoch(cfg: TrainConfig, epoch: int, module: nn.Module, preprocess: Any, frames: torch.Tensor,
-           labels: torch.Tensor, order: np.ndarray, optimizer: torch.optim.Optimizer,
-           scheduler: Any) -> tuple[float, int, float]:  # fmt: skip
-    """One pass over `order`; mean training loss, samples seen, seconds."""
+           labels: torch.Tensor, order: np.ndarray, optimizer: torch.optim.Optimizer, scheduler: Any,
+           dist: Dist | None = None) -> tuple[float, int, float]:  # fmt: skip
+    """One pass over `order` in global batches of `cfg.batch_size`, each split over the ranks (every rank
+    holds the same `order`; the gradients are averaged by DDP, so a step is the step one process would take on
+    the whole batch). A last batch smaller than the number of ranks is left out. Mean training loss over
+    every rank's samples, samples seen by all ranks, seconds."""
+    dist = dist or Dist()
     module.train()
     loss_fn = nn.CrossEntropyLoss()
     total, seen = 0.0, 0
     started = time.perf_counter()
-    bar = tqdm(range(0, len(order), cfg.batch_size), desc=f"epoch {epoch}/{cfg.epochs}", unit="batch",
-               leave=False, disable=cfg.quiet)  # fmt: skip
+    starts = [i for i in range(0, len(order), cfg.batch_size) if len(order[i : i + cfg.batch_size]) >= dist.world]
+    bar = tqdm(starts, desc=f"epoch {epoch}/{cfg.epochs}", unit="batch", leave=False,
+               disable=cfg.quiet or not dist.main)  # fmt: skip
     for i in bar:
-        idx = torch.from_numpy(order[i : i + cfg.batch_size])
-        x = preprocess(frames[idx]).contiguous(memory_format=torch.channels_last)
-        with precision_context(cfg.precision):
+        batch = order[i : i + cfg.batch_size]
+        idx = torch.from_numpy(np.array_split(batch, dist.world)[dist.rank])
+        x = preprocess(frames[idx]).contiguous(memory_format=torch.channels_last).to(dist.device)
+        with precision_context(cfg.precision, dist.device.type):
             logits = module(x)
-        loss = loss_fn(logits.float(), labels[idx])
+        loss = loss_fn(logits.float(), labels[idx].to(dist.device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         scheduler.step()
         total += float(loss.detach()) * len(idx)
-        seen += len(idx)
-        bar.set_postfix(loss=f"{total / seen:.4f}")
+        seen += len(batch)
+        bar.set_postfix(loss=f"{total * dist.world / seen:.4f}")
+    if dist.world > 1:  # every rank's loss sum, for the epoch's mean
+        summed = torch.tensor([total], dtype=torch.float64, device=dist.device)
+        torch.distributed.all_reduce(summed)
+        total = float(summed.item())
     return total / max(seen, 1), seen, time.perf_counter() - started
 
 
@@ -145,9 +187,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     Steps: read the data sets (one world; frames of one shape, from their manifests), build or load the
     network, hold out whole episodes for validation, then train epoch by epoch, saving the best epoch by
     validation error (training loss without a validation set) atomically as soon as it is reached.
+    Under `torchrun` every rank reads the same data and takes its share of each batch (DDP averages the
+    gradients); rank 0 alone evaluates, prints, writes TensorBoard events and saves, and only it returns the
+    summary (the others return `{"rank": r}`).
     """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    dist = _dist(cfg)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     manifests = [(d, read_manifest(d)) for d in [*cfg.data, *(cfg.test or [])]]
@@ -159,7 +205,14 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.init and init_world is not None and init_world != world:
         raise DatasetError(f"--init {cfg.init} was trained on world {init_world}; the data is world {world}")
     spec.world = world
-    module = module.to(memory_format=torch.channels_last)
+    module = module.to(dist.device, memory_format=torch.channels_last)
+    trained: nn.Module = module
+    if dist.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        trained = DistributedDataParallel(
+            module, device_ids=[dist.device.index] if dist.device.type == "cuda" else None
+        )
     preprocess = PREPROCESSING[spec.preprocessing]
     samples, labels, dropped = labelled(cfg.data, spec.action_names)
     train_idx, val_idx = _split(samples, cfg.val_split, rng)
@@ -168,19 +221,25 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.test:
         test, test_labels, _ = labelled(cfg.test, spec.action_names)
         test_frames = test.frames
-    steps_per_epoch = max(1, -(-len(train_idx) // cfg.batch_size))
+    steps_per_epoch = max(1, sum(1 for i in range(0, len(train_idx), cfg.batch_size)
+                                 if len(train_idx) - i >= dist.world))  # fmt: skip
     optimizer, scheduler = _optimizer(cfg, module, cfg.epochs * steps_per_epoch)
     frames_t = torch.from_numpy(samples.frames)
     labels_t = torch.from_numpy(labels.astype(np.int64))
     history, best, best_epoch = [], float("inf"), -1
     summary: dict[str, Any] = {}
-    board = _board(cfg.tensorboard)
+    board = _board(cfg.tensorboard) if dist.main else None
     for epoch in range(1, cfg.epochs + 1):
-        order = train_idx[rng.permutation(len(train_idx))]
-        loss, seen, seconds = _epoch(cfg, epoch, module, preprocess, frames_t, labels_t, order, optimizer, scheduler)
-        val_error = error_rate(module, preprocess, val_frames, val_labels, cfg.precision)
+        order = train_idx[rng.permutation(len(train_idx))]  # the same on every rank: the same seed
+        loss, seen, seconds = _epoch(cfg, epoch, trained, preprocess, frames_t, labels_t, order, optimizer, scheduler,
+                                     dist)  # fmt: skip
+        if not dist.main:
+            continue  # rank 0 evaluates and saves; the next epoch's first all-reduce waits for it
+        val_error = error_rate(module, preprocess, val_frames, val_labels, cfg.precision, device=dist.device)
         test_error = (
-            error_rate(module, preprocess, test_frames, test_labels, cfg.precision) if test_frames is not None else None
+            error_rate(module, preprocess, test_frames, test_labels, cfg.precision, device=dist.device)
+            if test_frames is not None
+            else None
         )
         row = {
             "epoch": epoch,
@@ -201,6 +260,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 "data": cfg.data,
                 "test_data": cfg.test,
                 "samples": int(len(train_idx)),
+                "processes": dist.world,
                 "val_samples": int(len(val_idx)),
                 "dropped_samples": dropped,
                 "init": {"path": cfg.init, "version": init_version} if cfg.init else None,
@@ -217,6 +277,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             print(json.dumps(row), flush=True)  # after the save: a printed epoch is on disk if it was best
     if board is not None:
         board.close()
+    if dist.world > 1:
+        torch.distributed.barrier()  # the others wait for rank 0's last save
+        torch.distributed.destroy_process_group()
+    if not dist.main:
+        return {"rank": dist.rank}
     summary["history"] = history
     return summary
 

@@ -133,3 +133,27 @@ def test_tensorboard_events_hold_every_epoch(toy: tuple[Path, Path], tmp_path: P
     steps = [e.step for e in losses]
     assert steps == sorted(steps) and len(set(steps)) == 2  # one point per epoch, at its optimizer step
     assert events.Scalars("test/error")[-1].value == pytest.approx(summary["history"][-1]["test_error"], abs=1e-6)
+
+
+@pytest.mark.timeout(120)
+def test_two_processes_under_torchrun_train_the_model_one_process_trains(
+    toy: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """DDP on CPU (gloo): each rank takes half of every batch and the gradients are averaged, so the model is
+    the single process's, up to float rounding."""
+    common = ["train", "--data", str(toy[0]), "--test", str(toy[1]), "--network", "small_cnn", "--epochs", "2",
+              "--batch-size", "32", "--precision", "fp32", "--quiet", "--threads", "1", "--seed", "3"]  # fmt: skip
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m",
+                          "prediction_server.cli", *common, "--out", str(tmp_path / "two.safetensors")],
+                         capture_output=True, text=True, timeout=100)  # fmt: skip
+    assert two.returncode == 0, two.stderr[-2000:]
+    reports = [line for line in two.stdout.splitlines() if line.startswith("{")]
+    assert len(reports) == 1  # rank 0 alone reports
+    one = subprocess.run([sys.executable, "-m", "prediction_server.cli", *common, "--out",
+                          str(tmp_path / "one.safetensors")], capture_output=True, text=True, timeout=100)  # fmt: skip
+    assert one.returncode == 0, one.stderr[-2000:]
+    single, _, _ = load_model(tmp_path / "one.safetensors")
+    double, spec, _ = load_model(tmp_path / "two.safetensors")
+    assert spec.training["processes"] == 2
+    for (name, a), b in zip(single.state_dict().items(), double.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-3, msg=f"{name} differs between 1 and 2 processes")
