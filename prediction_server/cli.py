@@ -30,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--max-wait-ms", type=float, default=2.0, help="longest wait for a fuller batch")
     serve.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     serve.add_argument("--precision", choices=["bf16", "fp32"], default="bf16", help="inference precision")
+    serve.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N, or auto (CUDA where present)")
     serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
                        help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
     serve.add_argument(
@@ -142,7 +143,8 @@ def _serve(args: argparse.Namespace) -> int:
     server = PredictionServer(
         args.model, models_dir=models_dir, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
         precision=args.precision, threads=args.threads, idle_timeout=args.idle_timeout,
-        max_connections=args.max_connections, model_control=args.model_control, control_token=args.control_token,
+        max_connections=args.max_connections, device=args.device, model_control=args.model_control,
+        control_token=args.control_token,
     )  # fmt: skip
     server.run(args.host, args.port)
     return 0

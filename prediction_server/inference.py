@@ -30,13 +30,30 @@ def entropy(probs: np.ndarray) -> np.ndarray:
     return -(p * np.log(p)).sum(axis=-1)
 
 
+def resolve_device(device: str | torch.device) -> torch.device:
+    """`auto` (CUDA where present, else the CPU), `cpu`, `cuda` or `cuda:N`; a `ValueError` for a CUDA device
+    torch cannot see."""
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}, but torch sees no CUDA device")
+    try:
+        return torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"device {device!r} is not auto, cpu, cuda or cuda:N") from None
+
+
 class Model:
     """A network and everything about it; `predict()` takes raw RGB uint8 frames."""
 
-    def __init__(self, module: torch.nn.Module, spec: ModelSpec, version: str, name: str, precision: str = "bf16"):
+    def __init__(self, module: torch.nn.Module, spec: ModelSpec, version: str, name: str, precision: str = "bf16",
+                 device: str | torch.device = "cpu"):  # fmt: skip
         if precision not in PRECISIONS:
             raise ValueError(f"precision {precision!r} is not one of {PRECISIONS}")
-        self.module = module.to(memory_format=torch.channels_last)
+        self.device = resolve_device(device)
+        self.module = module.to(self.device, memory_format=torch.channels_last)
         self.spec = spec
         self.version = version
         self.name = name
@@ -45,10 +62,11 @@ class Model:
         self.frame_shape = (*spec.input_shape, 3)
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike[str], precision: str = "bf16") -> Model:
+    def from_file(cls, path: str | os.PathLike[str], precision: str = "bf16", device: str = "cpu") -> Model:
         """Load a model file (see `modelfile.load_model` for its errors)."""
         module, spec, version = load_model(path)
-        return cls(module, spec, version, os.path.splitext(os.path.basename(os.fspath(path)))[0], precision)
+        name = os.path.splitext(os.path.basename(os.fspath(path)))[0]
+        return cls(module, spec, version, name, precision, device)
 
     def info(self) -> dict[str, Any]:
         """What `model_info` reports."""
@@ -60,19 +78,20 @@ class Model:
             "input_shape": list(self.frame_shape),
             "preprocessing": self.spec.preprocessing,
             "precision": self.precision,
+            "device": str(self.device),
             "training": self.spec.training,
             "world": self.spec.world,
         }
 
     def logits(self, frames: np.ndarray) -> torch.Tensor:
         """Raw outputs for a batch of frames (N, H, W, 3) uint8."""
-        x = self.preprocess(frames).contiguous(memory_format=torch.channels_last)
-        with torch.inference_mode(), precision_context(self.precision):
+        x = self.preprocess(frames).contiguous(memory_format=torch.channels_last).to(self.device)
+        with torch.inference_mode(), precision_context(self.precision, self.device.type):
             return self.module(x).float()
 
     def predict(self, frames: np.ndarray) -> Prediction:
         """Probabilities, entropies and argmax actions for a batch."""
-        probs = torch.softmax(self.logits(frames), dim=1).numpy()
+        probs = torch.softmax(self.logits(frames), dim=1).cpu().numpy()
         names = self.spec.action_names
         return Prediction(probs, entropy(probs), [names[i] for i in probs.argmax(axis=1)])
 

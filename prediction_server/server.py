@@ -41,6 +41,7 @@ class PredictionServer(Server):
         threads: int | None = None,
         model_control: bool = False,
         control_token: str | None = None,
+        device: str = "cpu",
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
@@ -53,7 +54,7 @@ class PredictionServer(Server):
             self.batcher.call(torch.set_num_threads, threads)
         if not isinstance(model, Model):
             path = Path(model)
-            model = self.batcher.call(_build_and_warm, read_model_file(path), path, precision)  # ModelFileError
+            model = self.batcher.call(_build_and_warm, read_model_file(path), path, precision, device)
         self.batcher.swap(model)
         self._swap_lock: asyncio.Lock | None = None
         for op in ("predict", "predict_batch", "model_info", "load_model", "stats"):
@@ -145,7 +146,7 @@ class PredictionServer(Server):
                     data = await asyncio.wait_for(asyncio.to_thread(read_model_file, path), LOAD_DEADLINE_S)
                 except TimeoutError:
                     raise ModelFileError(f"reading {path} took longer than {LOAD_DEADLINE_S:g} s") from None
-                model = await self.batcher.run(_build_and_warm, data, path, previous.precision)
+                model = await self.batcher.run(_build_and_warm, data, path, previous.precision, previous.device)
             except ModelFileError as exc:
                 message = f"{exc}; still serving {previous.name} {previous.version}"
                 raise ProtocolError(ErrorCode.MODEL_ERROR, message) from None
@@ -187,8 +188,8 @@ def _loopback(host: str) -> bool:
         return False
 
 
-def _build_and_warm(data: ModelData, path: Path, precision: str) -> Model:
-    model = Model(build_model(data), data.spec, data.version, path.stem, precision)
+def _build_and_warm(data: ModelData, path: Path, precision: str, device: Any) -> Model:
+    model = Model(build_model(data), data.spec, data.version, path.stem, precision, device)
     model.warm_up()
     return model
 

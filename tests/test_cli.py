@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from agent_client.cli import build_parser as agent_parser
 from prediction_server.cli import build_parser as predictor_parser
@@ -36,6 +37,9 @@ def test_every_flag_has_help_and_every_summary_command_takes_json(prog: str) -> 
             assert "--json" in flags, f"{prog} {command} has no --json FILE"
 
 
+CUDA = torch.cuda.is_available()
+
+
 @pytest.mark.parametrize(
     ("prog", "argv", "says"),
     [
@@ -48,6 +52,12 @@ def test_every_flag_has_help_and_every_summary_command_takes_json(prog: str) -> 
             "127.0.0.1:1",
         ),
         ("prediction-server", ["init", "--network", "nope", "--out", "/tmp/never.safetensors"], "unknown network"),
+        pytest.param(
+            "prediction-server",
+            ["serve", "--model", "models/reach_flag.safetensors", "--device", "cuda"],
+            "no CUDA device",
+            marks=pytest.mark.skipif(CUDA, reason="a CUDA device is present"),
+        ),  # fmt: skip
     ],
 )
 def test_a_user_error_is_one_line_and_exit_code_1(prog: str, argv: list[str], says: str) -> None:
