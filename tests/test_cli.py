@@ -57,7 +57,7 @@ CUDA = torch.cuda.is_available()
             ["serve", "--model", "models/reach_flag.safetensors", "--device", "cuda"],
             "no CUDA device",
             marks=pytest.mark.skipif(CUDA, reason="a CUDA device is present"),
-        ),  # fmt: skip
+        ),
     ],
 )
 def test_a_user_error_is_one_line_and_exit_code_1(prog: str, argv: list[str], says: str) -> None:
