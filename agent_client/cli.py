@@ -157,6 +157,13 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--sim", help="simulator address host:port (default: start one locally; RSS is sampled then)")
     k.add_argument("--predictor", help="prediction server host:port (default: start one on --model)")
 
+    b = sub.add_parser("bench", help="evaluation frames/s end to end against the CNN alone, in one run")
+    b.add_argument("--task", default="reach_flag", help="task to evaluate")
+    b.add_argument("--model", help="model file (default: the task's shipped model)")
+    b.add_argument("--agents", type=int, default=16, help="lock-step agents (and the CNN's batch size)")
+    b.add_argument("--rounds", type=int, default=200, help="evaluation rounds measured")
+    b.add_argument("--seconds", type=float, default=3.0, help="time for the in-process CNN measurement")
+
     r = sub.add_parser("reproduce", help="the paper's tables and figures, one command each (resumable)")
     r.add_argument("experiment", choices=[*EXPERIMENTS, "all"], help="what to reproduce (all: every one, in order)")
     r.add_argument("--scale", choices=sorted(SCALES), default="paper",
@@ -167,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run nothing: write the outputs from the finished steps (fig8: its finished runs)")  # fmt: skip
     r.add_argument("--export", metavar="DIR", help="then copy the workspace without its data sets and models to DIR "
                    "(small enough to commit; a copy resumes with --out DIR --resume)")  # fmt: skip
-    for command in (c, e, a, d, w, k, r):
+    for command in (c, e, a, d, w, k, b, r):
         add_json_flag(command)
     return parser
 
@@ -334,6 +341,19 @@ def _soak(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    from agent_client.bench import bench
+
+    r = bench(task=args.task, model=_model_or_shipped(args.model, args.task), agents=args.agents, rounds=args.rounds,
+              seconds=args.seconds)  # fmt: skip
+    print(f"evaluation, {r['agents']} lock-step agents, network only: {r['evaluation_frames_per_s']:.0f} frames/s "
+          f"({r['rounds']} rounds in {r['evaluation_seconds']} s; with the teacher's rounds "
+          f"{r['evaluation_with_teacher_frames_per_s']:.0f}/s)\nthe CNN alone, in-process bf16 batch {r['agents']}: "
+          f"{r['cnn_in_process_frames_per_s']:.0f} frames/s\nratio {r['ratio']:.2f} (goal >= {r['goal']})")  # fmt: skip
+    emit(r, args.json)
+    return 0
+
+
 def _reproduce(args: argparse.Namespace) -> int:
     from agent_client.reproduce import reproduce
 
@@ -355,7 +375,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo,
-            "watch": _watch, "soak": _soak, "reproduce": _reproduce}  # fmt: skip
+            "watch": _watch, "soak": _soak, "bench": _bench, "reproduce": _reproduce}  # fmt: skip
 
 
 if __name__ == "__main__":

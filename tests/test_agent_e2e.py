@@ -257,3 +257,11 @@ def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_p
             assert (data.frames[mine] == np.stack(episode.frames)).all()
             assert [sim.actions[a] for a in data.actions[mine]] == episode.actions
         sim.close()
+
+
+def test_the_end_to_end_bench_measures_both_sides(capsys: pytest.CaptureFixture[str]) -> None:
+    assert agent_main(["bench", "--rounds", "4", "--agents", "2", "--seconds", "0.3"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["evaluation_frames_per_s"] > 0 and result["cnn_in_process_frames_per_s"] > 0
+    ratio = result["evaluation_frames_per_s"] / result["cnn_in_process_frames_per_s"]
+    assert result["ratio"] == pytest.approx(ratio, rel=0.02, abs=0.01)
