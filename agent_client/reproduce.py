@@ -645,7 +645,7 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         series,
         "labels queried",
         "success rate",
-        "Figure 8: follow_line (run seeds "
+        "Figure 8: follow_line\n(run seeds "
         + ", ".join(f"{k} {len(v)}" for k, v in curves.items())
         + f"; {s.curve_rounds} rounds a point)",
         bands=bands,
@@ -784,7 +784,7 @@ def results_page(ws: Workspace) -> str:
         directory = os.path.join(ws.root, exp)
         with open(os.path.join(directory, f"{exp}.md")) as fh:
             report.markdown(fh.read())
-        for name in sorted(os.listdir(directory)):
+        for name in sorted(os.listdir(directory), key=lambda n: (n != f"{exp}.png", n)):  # its main plot first
             if name.endswith(".png"):
                 report.image(os.path.join(directory, name), f"{exp}: {name}")
         report.link(os.path.join(directory, f"{exp}.csv"), f"{exp} as CSV")
