@@ -788,6 +788,9 @@ def results_page(ws: Workspace) -> str:
             if name.endswith(".png"):
                 report.image(os.path.join(directory, name), f"{exp}: {name}")
         report.link(os.path.join(directory, f"{exp}.csv"), f"{exp} as CSV")
+        for run in sorted(os.listdir(directory)):  # active-learning runs keep a page of their own
+            if os.path.exists(os.path.join(directory, run, "report.html")):
+                report.link(os.path.join(directory, run, "report.html"), f"{exp}: the run {run}")
     if not done:
         report.paragraph("No experiment has finished in this workspace yet.")
     steps = []
