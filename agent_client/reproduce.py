@@ -689,7 +689,7 @@ def search(ws: Workspace) -> dict[str, Any]:
             series,
             "labels queried",
             "success rate",
-            f"{task}: active learning, memory vs visual teacher ({s.curve_rounds} rounds per point)",
+            f"{task}: active learning, memory vs visual teacher\n({s.curve_rounds} rounds per point)",
             bands=bands,
             xs=xs,
         )
