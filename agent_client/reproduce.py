@@ -778,7 +778,9 @@ def results_page(ws: Workspace) -> str:
     """OUT/report.html: every experiment finished in the workspace (its table, notes and plots, in the order
     of `EXPERIMENTS`), the steps behind them with their wall times and model versions, and the commands that
     make them."""
-    report = Report(f"ActiveNav: the paper reproduced ({ws.scale.name} scale)", ws.root)
+    shown = os.path.relpath(ws.root)  # as the commands below would be typed from here
+    shown = ws.root if shown.startswith("..") else shown
+    report = Report(f"ActiveNav: the paper reproduced ({ws.scale.name} scale)", f"workspace {shown}")
     done = [e for e in EXPERIMENTS if os.path.exists(os.path.join(ws.root, e, "summary.json"))]
     for exp in done:
         directory = os.path.join(ws.root, exp)
@@ -801,8 +803,8 @@ def results_page(ws: Workspace) -> str:
         steps.append({"step": name, "minutes": round(step["wall_s"] / 60, 1), "result": json.dumps(detail)})
     report.heading("Steps").table(steps)
     report.heading("Commands").code(
-        [f"agent-client reproduce {e} --scale {ws.scale.name} --out {ws.root} --resume" for e in EXPERIMENTS]
-        + [f"agent-client reproduce all --scale {ws.scale.name} --out {ws.root} --report  # the outputs only"]
+        [f"agent-client reproduce {e} --scale {ws.scale.name} --out {shown} --resume" for e in EXPERIMENTS]
+        + [f"agent-client reproduce all --scale {ws.scale.name} --out {shown} --report  # the outputs only"]
     )
     return report.write(os.path.join(ws.root, "report.html"))
 
