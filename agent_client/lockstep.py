@@ -158,21 +158,29 @@ def _restart(sim: SimVecLink, task: str, slots: dict[int, _Slot], time_limit: in
 
 
 def play_policy_round(
-    sim: SimLink, predictor: PredictorLink, task: str, seed: int, time_limit: int, on_frame: Any = None
+    sim: SimLink,
+    predictor: PredictorLink,
+    task: str,
+    seed: int,
+    time_limit: int,
+    on_frame: Callable[[np.ndarray, dict[str, Any], dict[str, Any] | None], None] | None = None,
+    label: bool = False,
 ) -> dict[str, Any]:
-    """The network plays one round; `on_frame(frame, info)` sees every frame (for videos)."""
-    frame, info = sim.reset(task, seed, time_limit=time_limit)
+    """The network plays one round; its final info. `on_frame(frame, info, prediction)` sees every frame with
+    the prediction acted on, and the last frame with None (for videos); with `label` every info carries the
+    teacher's action, which is never performed."""
+    frame, info = sim.reset(task, seed, time_limit=time_limit, label=label)
     while True:
-        if on_frame is not None:
-            on_frame(frame, info)
         try:
-            action = predictor.predict(frame)["action"]
+            prediction = predictor.predict(frame)
         except ConnectionError as exc:
             raise PredictorLost(str(exc)) from None
-        frame, _, terminated, truncated, info = sim.step(action)
+        if on_frame is not None:
+            on_frame(frame, info, prediction)
+        frame, _, terminated, truncated, info = sim.step(prediction["action"])
         if terminated or truncated:
             if on_frame is not None:
-                on_frame(frame, info)
+                on_frame(frame, info, None)
             return info
 
 

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from agent_client.links import PredictorLink, SimLink
-from agent_client.lockstep import PredictorLost
+from agent_client.lockstep import play_policy_round
 
 HEIGHT = 240  # every column of a picture is this tall
 FIRST_PERSON_WIDTH = 320  # the 120×90 frame at ×8/3
@@ -93,10 +93,10 @@ def outcome_of(task: str, info: dict[str, Any], truncated: bool) -> tuple[str, b
         return f"ate {info.get('score', 0)} disks", None
     if info.get("success"):
         return "SUCCESS", True
-    if truncated:
-        return "FAILURE: time limit", False
     events = [e for e in info.get("events", []) if e != "collision"]  # e.g. reached_ball, left_line
-    return "FAILURE" + (f": {events[-1].replace('_', ' ')}" if events else ""), False
+    if events:
+        return f"FAILURE: {events[-1].replace('_', ' ')}", False
+    return ("FAILURE: time limit" if truncated else "FAILURE"), False
 
 
 def panel(step: Step) -> np.ndarray:
@@ -159,30 +159,29 @@ def watch_round(sim: SimLink, predictor: PredictorLink, task: str, seed: int, be
     """The network plays the round of `seed` (argmax, as in evaluation; `time_limit` default: the task's) while
     the teacher labels each frame."""
     limit = time_limit or sim.time_limit(task)
-    frame, info = sim.reset(task, seed, time_limit=limit, label=True)
-    watched = Watched(seed, info)
-    agree = above = 0
-    while True:
-        try:
-            prediction = predictor.predict(frame)
-        except ConnectionError as exc:
-            raise PredictorLost(str(exc)) from None
-        teacher = info.get("teacher_action")
+    watched = Watched(seed, {})
+    counts = {"agree": 0, "above": 0}
+    last: list[Step] = []
+
+    def picture(frame: np.ndarray, info: dict[str, Any], prediction: dict[str, Any] | None) -> None:
+        if prediction is None:  # the end: the last step's panel with the outcome, held
+            step = last[0]
+            # a failure without a failure event ran out of time (a terminating failure always names itself)
+            step.outcome, step.success = outcome_of(task, info, info["frames"] >= limit)
+            step.frame = int(info.get("frames", step.frame))
+            watched.pictures += [compose(frame, sim.render_top(TOP_SIZE), step)] * HOLD_FRAMES
+            return
         step = Step(seed, int(info.get("frames", 0)), limit, prediction["probs"], float(prediction["entropy"]), beta,
-                    prediction["action"], teacher)  # fmt: skip
-        agree += teacher == prediction["action"]
-        above += step.entropy > beta
+                    prediction["action"], info.get("teacher_action"))  # fmt: skip
+        counts["agree"] += step.teacher_action == step.action
+        counts["above"] += step.entropy > beta
+        last[:] = [step]
         watched.pictures.append(compose(frame, sim.render_top(TOP_SIZE), step))
-        frame, _, terminated, truncated, info = sim.step(prediction["action"])
-        if terminated or truncated:
-            break
-    n = len(watched.pictures)
-    watched.info, watched.agreement, watched.above_beta = info, agree / n, above / n
-    step.outcome, step.success = outcome_of(task, info, bool(truncated and not terminated))
-    watched.outcome, watched.success = step.outcome, step.success
-    step.frame = int(info.get("frames", step.frame))
-    last = compose(frame, sim.render_top(TOP_SIZE), step)
-    watched.pictures += [last] * HOLD_FRAMES
+
+    watched.info = play_policy_round(sim, predictor, task, seed, limit, on_frame=picture, label=True)
+    n = len(watched.pictures) - HOLD_FRAMES
+    watched.agreement, watched.above_beta = counts["agree"] / n, counts["above"] / n
+    watched.outcome, watched.success = last[0].outcome or "", last[0].success
     return watched
 
 
