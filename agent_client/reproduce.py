@@ -37,7 +37,7 @@ from agent_client.evaluate import evaluate, load_records, success_curve, summari
 from agent_client.launcher import Stack, start_predictor, stop_process, train_model
 from agent_client.links import PredictorLink
 from agent_client.plots import plot_bars, plot_lines, write_csv
-from agent_client.report import Report
+from agent_client.report import Report, percent
 from agent_client.seeds import EVAL, TEST, TRAIN
 from agent_client.stats import wilson_interval
 from protocol.atomicfile import atomic_write, remove_leftovers
@@ -341,10 +341,6 @@ def _episodes(manifest: dict[str, Any]) -> set[int]:
     return {e for shard in manifest["shards"] for e in shard["episodes"]}
 
 
-def _pct(x: float | None) -> str:
-    return "—" if x is None or x == "" else f"{100 * x:.1f} %"
-
-
 def markdown_table(rows: list[dict[str, Any]], columns: dict[str, str]) -> str:
     """A markdown table of `rows`, the keys of `columns` as cells and its values as headers."""
     lines = ["| " + " | ".join(columns.values()) + " |", "|" + "---|" * len(columns)]
@@ -395,13 +391,13 @@ def table2(ws: Workspace) -> dict[str, Any]:
     shown = [
         {
             **r,
-            "ours": f"{_pct(r['success'])} ({_pct(r['ci_low'])}–{_pct(r['ci_high'])})",
-            "teacher": _pct(r["teacher_success"]),
-            "paper": _pct(r["paper_success"])
-            + (f" (teacher {_pct(r['paper_teacher'])})" if r["paper_teacher"] else ""),
-            "err": _pct(r["test_error"]),
-            "perr": _pct(r["paper_test_error"]),
-            "g": f"≥ {_pct(r['goal'])}",
+            "ours": f"{percent(r['success'])} ({percent(r['ci_low'])}–{percent(r['ci_high'])})",
+            "teacher": percent(r["teacher_success"]),
+            "paper": percent(r["paper_success"])
+            + (f" (teacher {percent(r['paper_teacher'])})" if r["paper_teacher"] else ""),
+            "err": percent(r["test_error"]),
+            "perr": percent(r["paper_test_error"]),
+            "g": f"≥ {percent(r['goal'])}",
         }
         for r in rows
     ]
@@ -458,11 +454,11 @@ def table3(ws: Workspace) -> dict[str, Any]:
     }
     shown = {
         **row,
-        "r": _pct(ratio),
-        "pr": _pct(paper["ratio"]),
-        "err": _pct(d["model"]["test_error"]),
-        "perr": _pct(paper["test_error"]),
-        "g": f"≥ {_pct(paper['goal'])}",
+        "r": percent(ratio),
+        "pr": percent(paper["ratio"]),
+        "err": percent(d["model"]["test_error"]),
+        "perr": percent(paper["test_error"]),
+        "g": f"≥ {percent(paper['goal'])}",
         "p": f"{paper['disks']} / {paper['teacher_disks']}",
     }
     md = "# Table 3: eat_disks\n\n" + markdown_table(
@@ -505,9 +501,9 @@ def fig9(ws: Workspace) -> dict[str, Any]:
         {
             "f": f"{r['fraction']:g}",
             "frames": f"{r['frames']:.0f}",
-            "n": _pct(r["success_rate"]),
-            "ci": f"{_pct(r['ci_low'])}–{_pct(r['ci_high'])}",
-            "t": _pct(r["teacher_success_rate"]),
+            "n": percent(r["success_rate"]),
+            "ci": f"{percent(r['ci_low'])}–{percent(r['ci_high'])}",
+            "t": percent(r["teacher_success_rate"]),
         }
         for r in rows
     ]
@@ -600,10 +596,10 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         {
             **r,
             "lq": f"{r['labels_queried']:.0f}",
-            "sr": _pct(r["success"]),
-            "ci": f"{_pct(r['ci_low'])}–{_pct(r['ci_high'])}",
-            "rng": f"{_pct(r['success_min'])}–{_pct(r['success_max'])}",
-            "err": _pct(r["test_error"]) if r["test_error"] != "" else "—",
+            "sr": percent(r["success"]),
+            "ci": f"{percent(r['ci_low'])}–{percent(r['ci_high'])}",
+            "rng": f"{percent(r['success_min'])}–{percent(r['success_max'])}",
+            "err": percent(r["test_error"]) if r["test_error"] != "" else "—",
             "qr": f"{r['query_rate']:.3f}",
         }
         for r in rows
@@ -614,7 +610,7 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         f"{s.fig8_budget} labels per iteration for every strategy, β = {s.beta}, run seeds "
         f"{ {k: len(v) for k, v in curves.items()} } of {s.fig8_seeds}, {s.curve_rounds} paired evaluation rounds "
         "per point. Full-data direct imitation "
-        f"({full['model']['samples']} frames) on the same rounds: {_pct(full_curve['success_rate'])}. "
+        f"({full['model']['samples']} frames) on the same rounds: {percent(full_curve['success_rate'])}. "
         "The paper: 40.7 % before active learning, higher after (a plot only).\n\n"
         + markdown_table(
             shown,
@@ -705,14 +701,14 @@ def search(ws: Workspace) -> dict[str, Any]:
                     "end": mine[-1]["success"],
                     "gain": mine[-1]["success"] - mine[0]["success"],
                     "labels_queried": mine[-1]["labels_queried"],
-                    "end_ci": f"{_pct(mine[-1]['ci_low'])}–{_pct(mine[-1]['ci_high'])}",
+                    "end_ci": f"{percent(mine[-1]['ci_low'])}–{percent(mine[-1]['ci_high'])}",
                 }
             )
     shown = [
         {
             **g,
-            "s": _pct(g["start"]),
-            "e": _pct(g["end"]),
+            "s": percent(g["start"]),
+            "e": percent(g["end"]),
             "g": f"{100 * g['gain']:+.1f} points",
             "lq": f"{g['labels_queried']:.0f}",
         }
