@@ -23,7 +23,8 @@ from agent_client.links import PredictorLink, SimLink
 from agent_client.seeds import DEMO
 
 
-def _rss_mb(pid: int) -> float | None:
+def rss_mb(pid: int) -> float | None:
+    """Resident memory of process `pid` in MB (/proc), None when it cannot be read."""
     try:
         with open(f"/proc/{pid}/status") as fh:
             return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS")) / 1024
@@ -106,7 +107,7 @@ def soak(*, task: str, model: str | None, agents: int, minutes: float, sim: str 
         while time.perf_counter() < end:
             time.sleep(min(sample_s, max(end - time.perf_counter(), 0)))
             for name, pid in pids.items():
-                rss = _rss_mb(pid)
+                rss = rss_mb(pid)
                 if rss is not None:
                     memory[name].append(rss)
             bar.n = int(time.perf_counter() - started)

@@ -23,6 +23,8 @@ import pytest
 import torch
 from safetensors.torch import save as save_tensors
 
+from agent_client.launcher import start_simulator, stop_process
+from agent_client.soak import rss_mb
 from prediction_server.inference import Model
 from prediction_server.modelfile import FORMAT, MAX_MODEL_BYTES, ModelFileError, ModelSpec, read_model_file, save_model
 from prediction_server.server import PredictionServer
@@ -306,18 +308,12 @@ def test_environments_are_capped_across_sessions(tmp_path: Path) -> None:
         thread.stop()
 
 
-def rss_mb(pid: int) -> float:
-    with open(f"/proc/{pid}/status") as fh:
-        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS")) / 1024
-
-
 @pytest.mark.timeout(120)
 def test_a_simulator_gives_back_the_memory_of_closed_sessions() -> None:
-    proc = subprocess.Popen([sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0"],
-                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    child = start_simulator()
+    proc = child.process
     try:
-        assert proc.stdout is not None
-        host, port = proc.stdout.readline().split()[-1].rsplit(":", 1)
+        host, port = child.address.rsplit(":", 1)
         with Client(host, int(port)) as warm:  # textures and caches, which stay
             for task in ("reach_flag", "follow_line", "reach_correct_object", "eat_disks"):
                 warm.request("reset_many", task=task, seeds=[1])
@@ -335,8 +331,7 @@ def test_a_simulator_gives_back_the_memory_of_closed_sessions() -> None:
         after = rss_mb(proc.pid)
         assert after <= base + 0.3 * (held - base), f"RSS {base:.0f} MB → {held:.0f} MB held → {after:.0f} MB closed"
     finally:
-        proc.terminate()
-        proc.wait(timeout=15)
+        stop_process(proc)
 
 
 def test_the_agents_timeout_is_configurable_and_its_message_names_the_server_and_op(
@@ -377,11 +372,10 @@ def test_the_soak_command_plays_and_samples_both_servers(capsys: pytest.CaptureF
 
 @pytest.mark.timeout(120)
 def test_pipelined_big_messages_whose_replies_go_unread_do_not_grow_the_server() -> None:
-    proc = subprocess.Popen([sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0"],
-                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    child = start_simulator()
+    proc = child.process
     try:
-        assert proc.stdout is not None
-        host, port = proc.stdout.readline().split()[-1].rsplit(":", 1)
+        host, port = child.address.rsplit(":", 1)
         address = (host, int(port))
         sock = raw(address)
         send_message(sock, {"id": 1, "op": "reset", "task": "reach_flag", "seed": 1})
@@ -407,8 +401,7 @@ def test_pipelined_big_messages_whose_replies_go_unread_do_not_grow_the_server()
         still.close()
         sock.close()
     finally:
-        proc.terminate()
-        proc.wait(timeout=15)
+        stop_process(proc)
 
 
 def test_connections_paused_for_the_servers_queue_limit_are_woken_again(monkeypatch: pytest.MonkeyPatch) -> None:
