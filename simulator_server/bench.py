@@ -11,12 +11,14 @@ random policy through `simulator-server serve`, with 1 and 4 client processes, a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -148,23 +150,30 @@ def _remote_vector_client(args: tuple[int, str, float, int]) -> float:
         envs.close()
 
 
-def over_tcp(task: str, seconds: float, clients: int, workers: int, vector_envs: int = 0) -> float:
-    """Total steps/s over TCP with `clients` client processes against a server with `workers` processes;
-    each client a `RemoteVecEnv` of `vector_envs` environments (auto-resets counted) if given."""
+@contextlib.contextmanager
+def served(workers: int = 1) -> Iterator[tuple[str, int]]:
+    """`simulator-server serve` with `workers` processes on a free loopback port, for a bench: its address,
+    and the server stopped afterwards."""
     cmd = [sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0", "--workers", str(workers)]
     server = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     try:
         assert server.stdout is not None
-        port = int(server.stdout.readline().rsplit(":", 1)[1])
-        with mp.get_context("spawn").Pool(clients) as pool:
-            if vector_envs:
-                rates = pool.map(_remote_vector_client, [(port, task, seconds, vector_envs)] * clients)
-            else:
-                rates = pool.map(_tcp_client, [(port, task, seconds, 17 + i) for i in range(clients)])
-        return float(sum(rates))
+        host, port = server.stdout.readline().split()[-1].rsplit(":", 1)
+        yield host, int(port)
     finally:
         server.terminate()
         server.wait(timeout=10)
+
+
+def over_tcp(task: str, seconds: float, clients: int, workers: int, vector_envs: int = 0) -> float:
+    """Total steps/s over TCP with `clients` client processes against a server with `workers` processes;
+    each client a `RemoteVecEnv` of `vector_envs` environments (auto-resets counted) if given."""
+    with served(workers) as (_, port), mp.get_context("spawn").Pool(clients) as pool:
+        if vector_envs:
+            rates = pool.map(_remote_vector_client, [(port, task, seconds, vector_envs)] * clients)
+        else:
+            rates = pool.map(_tcp_client, [(port, task, seconds, 17 + i) for i in range(clients)])
+    return float(sum(rates))
 
 
 def main(args: argparse.Namespace) -> dict[str, Any]:

@@ -19,8 +19,6 @@ from __future__ import annotations
 import socket
 import statistics
 import struct
-import subprocess
-import sys
 import threading
 import time
 from typing import Any
@@ -29,6 +27,7 @@ import msgpack
 
 from protocol import PROTOCOL_VERSION, Client
 from protocol.framing import SocketReader
+from simulator_server.bench import served
 
 ATTACKS = {
     "resets": lambda i: {"id": i, "op": "reset", "task": "reach_correct_object", "seed": i},
@@ -105,12 +104,7 @@ def measure(address: tuple[str, int], kind: str, steps: int = 200) -> dict[str, 
 
 def main(rounds: int = 3) -> dict[str, Any]:
     """Serve, measure unloaded, then each attack `rounds` times; the medians over rounds."""
-    proc = subprocess.Popen([sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0"],
-                            stdout=subprocess.PIPE, text=True)  # fmt: skip
-    try:
-        assert proc.stdout is not None
-        host, port = proc.stdout.readline().split()[-1].rsplit(":", 1)
-        address = (host, int(port))
+    with served() as address:
         _bystander(address, 100)  # warm up (textures, caches)
         alone = _bystander(address, 400)
         base_p99 = _percentile(alone, 0.99)
@@ -124,8 +118,5 @@ def main(rounds: int = 3) -> dict[str, Any]:
             results.append({"attack": kind, "burst": COUNTS[kind], "sent_median": sent,
                             "p50_ms": round(p50, 2), "p99_ms": round(p99, 2), "p99_ratio": round(p99 / base_p99, 1),
                             "goal_ms": round(goal, 1), "meets_goal": p99 <= goal})  # fmt: skip
-        return {"unloaded": {"p50_ms": round(statistics.median(alone), 2), "p99_ms": round(base_p99, 2)},
-                "attacks": results, "rounds": rounds}  # fmt: skip
-    finally:
-        proc.terminate()
-        proc.wait(timeout=15)
+    return {"unloaded": {"p50_ms": round(statistics.median(alone), 2), "p99_ms": round(base_p99, 2)},
+            "attacks": results, "rounds": rounds}  # fmt: skip
