@@ -12,6 +12,8 @@ rewrites `OUT/report.html`, one page with every finished experiment):
 - `fig9`: success against the time limit for reach_flag (read off table2's rounds).
 - `search`: active learning on reach_flag and reach_correct_object, queries answered by the memory teacher
   and by the visual teacher.
+- `recipes`: direct imitation again where table2 missed its goal, with one change each (the visual teacher's
+  demonstrations; twice the demonstrations), on the same evaluation rounds as table2's row.
 
 Every step (a data set, a model, an evaluation, an active-learning run) is cached in `OUT/steps.json` with
 its wall time once finished, and is itself resumable (collection and evaluation append, active learning
@@ -66,6 +68,13 @@ class Scale:
     fine_tune_args: tuple[str, ...]
     beta: float
     sweep: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+    # `recipes`: (task, the demonstrating teacher, training frames as a multiple of train_frames)
+    recipes: tuple[tuple[str, str, int], ...] = (
+        ("reach_correct_object", "visual", 1),
+        ("reach_flag", "memory", 2),
+        ("reach_correct_object", "memory", 2),
+        ("reach_flag", "visual", 1),
+    )
 
 
 SCALES = {
@@ -106,6 +115,7 @@ SCALES = {
         fine_tune_epochs=1,
         fine_tune_args=(),
         beta=0.5,
+        recipes=(("reach_correct_object", "visual", 1),),
     ),
 }
 
@@ -118,7 +128,7 @@ PAPER = {
 }
 TABLE2_TASKS = ("reach_flag", "reach_correct_object", "follow_line")
 SEARCH_TASKS = ("reach_flag", "reach_correct_object")
-EXPERIMENTS = ("table2", "table3", "fig8", "fig9", "search")
+EXPERIMENTS = ("table2", "table3", "fig8", "fig9", "search", "recipes")
 
 
 class StepMissing(RuntimeError):
@@ -736,12 +746,86 @@ def search(ws: Workspace) -> dict[str, Any]:
     return {"rows": rows, "gains": gains}
 
 
+def recipes(ws: Workspace) -> dict[str, Any]:
+    """Table 2's direct imitation with one change per row (`Scale.recipes`), against table2's own row: the
+    same network, epochs, test set and evaluation rounds. The visual teacher's labels follow from the frame
+    alone; twice the frames come from twice the rounds."""
+    s = ws.scale
+    rows = []
+    for task, teacher, times in s.recipes:
+        d = ws.direct(task)
+        base = ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)
+        train = ws.dataset(task, "train", s.train_frames * times, s.keep, teacher)
+        model = ws.model(f"{task}-{teacher}-x{times}", [train], [d["test"]], s.epochs)
+        e = ws.evaluation(f"{task}-{teacher}-x{times}", task, model, s.eval_rounds, teacher_rounds=False)
+        rows.append(
+            {
+                "task": task,
+                "teacher": teacher,
+                "frames_multiple": times,
+                "train_frames": model["samples"],
+                "train_rounds": train["rounds"],
+                "success": e["success_rate"],
+                "ci_low": e["success_ci95"][0],
+                "ci_high": e["success_ci95"][1],
+                "table2_success": base["success_rate"],
+                "gain": e["success_rate"] - base["success_rate"],
+                "test_error": model["test_error"],
+                "table2_test_error": d["model"]["test_error"],
+                "rounds": e["rounds"],
+                "goal": PAPER[task]["goal"],
+                "model_version": model["version"],
+            }
+        )
+    shown = [
+        {
+            **r,
+            "recipe": f"{r['teacher']} teacher, {r['train_frames']:,} frames ({r['train_rounds']:,} rounds)",
+            "ours": f"{percent(r['success'])} ({percent(r['ci_low'])}–{percent(r['ci_high'])})",
+            "base": percent(r["table2_success"]),
+            "g": f"{100 * r['gain']:+.1f} points",
+            "err": f"{percent(r['test_error'])} (table2 {percent(r['table2_test_error'])})",
+            "goal_": f"≥ {percent(r['goal'])}",
+        }
+        for r in rows
+    ]
+    md = (
+        "# Recipes: direct imitation with one change\n\n"
+        f"paper_cnn, {s.epochs} epochs, the table2 row's test set (the memory teacher's labels) and its "
+        f"{s.eval_rounds} evaluation rounds; each row changes one thing of table2's training set.\n\n"
+        + markdown_table(
+            shown,
+            {
+                "task": "task",
+                "recipe": "training set",
+                "ours": "success (95 % CI)",
+                "base": "table2",
+                "g": "gain",
+                "err": "test error",
+                "goal_": "goal",
+            },
+        )
+    )
+    directory = _write(ws, "recipes", rows, md, {"rows": rows})
+    labels = [f"{r['task']}\n{r['teacher']} teacher, {r['frames_multiple']}x frames" for r in rows]
+    plot_bars(
+        os.path.join(directory, "recipes.png"),
+        labels,
+        {"recipe": [r["success"] for r in rows], "table2": [r["table2_success"] for r in rows]},
+        "success rate",
+        f"Recipes against table2 ({s.eval_rounds} rounds each)",
+        errors={"recipe": ([r["ci_low"] for r in rows], [r["ci_high"] for r in rows])},
+    )
+    return {"rows": rows}
+
+
 RUNNERS: dict[str, Callable[[Workspace], dict[str, Any]]] = {
     "table2": table2,
     "table3": table3,
     "fig8": fig8,
     "fig9": fig9,
     "search": search,
+    "recipes": recipes,
 }
 
 

@@ -184,3 +184,18 @@ def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFix
         assert memory["labels_queried"] == visual["labels_queried"] == 30
         for g in (memory, visual):
             assert g["gain"] == pytest.approx(g["end"] - g["start"])
+
+
+def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFixture) -> None:
+    run(workspace, "recipes", capsys)
+    check_outputs(workspace, "recipes", ["recipes.png"])
+    (row,) = rows(workspace / "recipes" / "recipes.csv")
+    assert (row["task"], row["teacher"], int(row["frames_multiple"])) == ("reach_correct_object", "visual", 1)
+    table = {r["task"]: r for r in rows(workspace / "table2" / "table2.csv")}
+    assert float(row["table2_success"]) == float(table["reach_correct_object"]["success"])  # the same rounds
+    assert float(row["gain"]) == pytest.approx(float(row["success"]) - float(row["table2_success"]))
+    assert rate(row["ci_low"]) <= rate(row["success"]) <= rate(row["ci_high"]) and int(row["rounds"]) == 4
+    assert int(row["train_frames"]) >= 240 and row["model_version"] != table["reach_correct_object"]["model_version"]
+    steps = json.loads((workspace / "steps.json").read_text())["steps"]
+    assert "data:reach_correct_object-visual-train-240-keep0.5" in steps  # the visual teacher drove it
+    assert "recipes" in (workspace / "report.html").read_text()
