@@ -83,39 +83,33 @@ def render_batch(worlds: list[World]) -> np.ndarray:
     )
     t_row = r0.rows_by_size[None] * depth[:, None, :]
     t_row += r0.wall_row_offset
-    is_wall = (t_row >= 0) & (t_row < np.float32(size))
-    index = t_row.astype(np.int32)
-    index *= size
-    index += col_base[:, None, :]
+    is_wall = t_row.view(np.uint32) < r0.wall_size_bits  # 0 <= t < size, as Renderer.index_image tests it
+    wall_index = t_row.astype(np.int32)
+    wall_index *= size
+    wall_index += col_base[:, None, :]
 
+    # floor and ceiling, as Renderer.index_image: the texel (x, y) of each pixel on its row's grid, (N, 2, H, W);
+    # every world's tiles have the same size (textures.TILE), so one mask and shift serve all
     scale = r0.floor_scale
     origin = np.array([r.scene.floor_origin for r in renderers], dtype=np.float64)
     # as the single-world path rounds it: the offset to float32 first, then the float32 product
-    px = ((poses[:, 0] - origin[:, 0]).astype(np.float32) * scale)[:, None, None]
-    py = ((poses[:, 1] - origin[:, 1]).astype(np.float32) * scale)[:, None, None]
-    dx, dy = dirs[:, None, :, 0], dirs[:, None, :, 1]
-    # floor: every world's tile has the same size (textures.TILE), so one mask and shift serve all
-    fx = (r0.floor_distance_texels[None] * dx + px).astype(np.int32)
-    fy = (r0.floor_distance_texels[None] * dy + py).astype(np.int32)
-    floor_index = fy & r0.floor_mask
-    floor_index <<= r0.floor_shift
-    floor_index += fx & r0.floor_mask
-    floor_index += np.stack([r.floor_row_base for r in renderers])
+    camera = np.stack([(poses[:, k] - origin[:, k]).astype(np.float32) * scale for k in (0, 1)], axis=1)
+    camera = camera[:, :, None, None]
+    texel = r0.row_texels[None, None] * np.ascontiguousarray(dirs.transpose(0, 2, 1))[:, :, None, :]
+    texel[:, :, :split] += camera * np.float32(0.5)
+    texel[:, :, split:] += camera
+    texel = texel.astype(np.int32)
+    tiled = texel & r0.tile_mask
+    index = tiled[:, 1] << r0.tile_shift
+    index += tiled[:, 0]
+    index += np.stack([r.row_base for r in renderers])
     for i, r in enumerate(renderers):
         paint = r.scene.paint
         if paint is not None:
-            cell = fy[i] * np.int32(paint.shape[1])
-            cell += fx[i]
-            floor_index[i] += r.scene.paint_offsets.take(paint.take(cell, mode="clip"))
-    np.copyto(index[:, split:], floor_index, where=~is_wall[:, split:])
-    if split:
-        cx = (r0.ceiling_distance_texels[None] * dx + px / np.float32(2)).astype(np.int32)
-        cy = (r0.ceiling_distance_texels[None] * dy + py / np.float32(2)).astype(np.int32)
-        cw = r0.scene.ceiling.width
-        ceiling_index = (cy & (cw - 1)) * cw
-        ceiling_index += cx & (cw - 1)
-        ceiling_index += np.stack([r.ceiling_row_base for r in renderers])
-        np.copyto(index[:, :split], ceiling_index, where=~is_wall[:, :split])
+            cell = texel[i, 1, split:] * np.int32(paint.shape[1])
+            cell += texel[i, 0, split:]
+            index[i, split:] += r.scene.paint_offsets.take(paint.take(cell, mode="clip"))
+    np.copyto(index, wall_index, where=is_wall)
     for i, (world, r) in enumerate(zip(worlds, renderers, strict=True)):
         if world.sprites:
             r._draw_sprites(index[i], depth[i], float(poses[i, 0]), float(poses[i, 1]), world.heading, world.sprites)

@@ -93,58 +93,75 @@ class Renderer:
         self.scene: Scene | None = None
 
     def set_scene(self, scene: Scene) -> None:
-        """Use `scene` for the following frames; precomputes the per-row light levels."""
+        """Use `scene` for the following frames; precomputes what depends on the scene but not the pose."""
         self.scene = scene
         store = scene.store
+        tile = scene.floor.width
+        if scene.ceiling.width != tile or tile & (tile - 1):
+            raise ValueError(f"floor and ceiling tiles must be one power-of-two size: {tile}, {scene.ceiling.width}")
+        self.tile_mask = np.int32(tile - 1)
+        self.tile_shift = np.int32(tile.bit_length() - 1)
         fd, cd = self.floor_distance[:, 0], self.ceiling_distance[:, 0]
         floor_level = store.level(scene.floor_brightness / (1 + scene.attenuation * fd))
-        tile = scene.floor.width
-        self.floor_mask = np.int32(tile - 1)
-        self.floor_shift = np.int32(tile.bit_length() - 1)
-        # With paint, the tile's offset comes per pixel from `paint_offsets`; without, it is part of the row base.
-        base = 0 if scene.paint is not None else scene.floor.offset
-        self.floor_row_base = (base + floor_level * scene.floor.size).astype(np.int32)[:, None]
         ceiling_level = store.level(scene.ceiling_brightness / (1 + scene.attenuation * cd))
-        self.ceiling_row_base = (scene.ceiling.offset + ceiling_level * scene.ceiling.size).astype(np.int32)[:, None]
+        # With paint, the floor tile's offset comes per pixel from `paint_offsets`; without, it is in the row base.
+        floor_base = 0 if scene.paint is not None else scene.floor.offset
+        # Ceiling rows [0, split) and floor rows [split, H) share one set of per-row tables: the distance in
+        # texels (the ceiling tile has texels twice the floor's) and the store offset of the row's light level.
         scale = np.float32(1.0 / scene.floor_texel)
         self.floor_scale = scale
-        self.floor_distance_texels = self.floor_distance * scale
-        # the ceiling tile has texels twice the floor's
-        self.ceiling_distance_texels = self.ceiling_distance * (scale / np.float32(2))
+        self.row_texels = np.concatenate(
+            [self.ceiling_distance * (scale / np.float32(2)), self.floor_distance * scale]
+        ).astype(np.float32)
+        self.row_base = np.concatenate(
+            [scene.ceiling.offset + ceiling_level * scene.ceiling.size, floor_base + floor_level * scene.floor.size]
+        ).astype(np.int32)[:, None]
+        self.row_base_image = np.ascontiguousarray(np.broadcast_to(self.row_base, (self.height, self.width)))
         size = scene.wall_texture_size
         self.rows_by_size = self.rows[:, None] * np.float32(size / (float(self.focal) * float(self.wall_height)))
         self.wall_row_offset = np.float32((float(self.wall_height) - float(self.eye)) * size / float(self.wall_height))
+        self.wall_size_bits = np.float32(size).view(np.uint32)
         walls = scene.walls.astype(np.float32)
-        self.wall_a = walls[:, :2]
-        self.wall_e = walls[:, 2:] - walls[:, :2]
-        self.wall_length = np.linalg.norm(self.wall_e, axis=1).astype(np.float32)
+        a, e = walls[:, :2], walls[:, 2:] - walls[:, :2]
+        self.wall_a, self.wall_e = a, e
+        nw = len(e)
+        self.wall_length = np.linalg.norm(e, axis=1).astype(np.float32)
         self.wall_texels_per_m = np.float32(scene.wall_texture_size / float(self.wall_height))
+        # cast()'s (2, 2S) matrix: [e_y; -e_x] for cross(d, e), then [-(a - p)_y; (a - p)_x] for cross(a - p, d),
+        # the latter written per pose as [-a_y; a_x] - [-p_y; p_x] (negation and subtraction commute exactly).
+        self.cross_matrix = np.empty((2, 2 * nw), dtype=np.float32)
+        self.cross_matrix[0, :nw], self.cross_matrix[1, :nw] = e[:, 1], -e[:, 0]
+        self.wall_a_turned = np.stack([-a[:, 1], a[:, 0]])
+        self.wall_e_rows = np.ascontiguousarray(e.T)
+        self.hit_rows = np.arange(self.width) * nw  # flat offset of each column's row in (W, S) arrays
 
     def cast(self, x: float, y: float, heading: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Ray directions (W, 2) and, per column, the depth, wall index and distance along that wall."""
         c, s = np.cos(heading), np.sin(heading)
         # direction of column i: forward + offset_i * right, right = (sin, -cos)
-        dirs = np.empty((self.width, 2), dtype=np.float32)
-        np.multiply(self.column_offsets, np.float32(s), out=dirs[:, 0])
-        dirs[:, 0] += np.float32(c)
-        np.multiply(self.column_offsets, np.float32(-c), out=dirs[:, 1])
-        dirs[:, 1] += np.float32(s)
-        ap = self.wall_a - np.array([x, y], dtype=np.float32)
-        e = self.wall_e
-        nw = len(e)
+        dirs = self.column_offsets[:, None] * np.array([s, -c], dtype=np.float32)
+        dirs += np.array([c, s], dtype=np.float32)
+        nw = len(self.wall_e)
+        m = self.cross_matrix
+        pose = np.array([[-y], [x]], dtype=np.float32)
+        np.subtract(self.wall_a_turned, pose, out=m[:, nw:])
         # cross(d, e) and cross(a - p, d) for all rays and walls at once, as one (W, 2) @ (2, 2S) product.
-        m = np.empty((2, 2 * nw), dtype=np.float32)
-        m[0, :nw], m[1, :nw] = e[:, 1], -e[:, 0]
-        m[0, nw:], m[1, nw:] = -ap[:, 1], ap[:, 0]
         prod = dirs @ m
         denom = prod[:, :nw]
         inv = np.float32(1.0) / np.where(denom == 0, np.float32(1e-30), denom)
-        t = (ap[:, 0] * e[:, 1] - ap[:, 1] * e[:, 0])[None, :] * inv
+        # cross(a - p, e) per wall: (a - p)_x e_y + (-(a - p)_y) e_x
+        terms = m[:, nw:] * self.wall_e_rows
+        t = (terms[1] + terms[0])[None, :] * inv
         u = prod[:, nw:] * inv
-        t[(t <= 1e-4) | (u < 0) | (u > 1)] = np.inf
+        miss = t <= 1e-4
+        miss |= u < 0
+        miss |= u > 1
+        np.copyto(t, np.float32(np.inf), where=miss)
         seg = t.argmin(axis=1)
-        depth = t[self.columns, seg]
-        along = u[self.columns, seg] * self.wall_length[seg]
+        hit = self.hit_rows + seg
+        depth = t.take(hit)
+        along = u.take(hit)
+        along *= self.wall_length.take(seg)
         return dirs, depth, seg, along
 
     def index_image(self, x: float, y: float, heading: float, sprites: list[Sprite]) -> tuple[np.ndarray, np.ndarray]:
@@ -153,49 +170,46 @@ class Renderer:
         assert scene is not None, "set_scene first"
         dirs, depth, seg, along = self.cast(x, y, heading)
         np.minimum(depth, np.float32(1e4), out=depth)
-        split = self.split
 
         # walls: light level and texel column per column, texel row per pixel
         size = scene.wall_texture_size
-        level = scene.store.level(scene.wall_brightness[seg] / (1 + np.float32(scene.attenuation) * depth))
-        col_base = (
-            scene.wall_offsets[seg]
-            + level * (size * size)
-            + ((along * self.wall_texels_per_m).astype(np.int32) & (size - 1))
-        )
+        brightness = scene.wall_brightness.take(seg)
+        brightness /= 1 + np.float32(scene.attenuation) * depth
+        col_base = scene.store.level(brightness)
+        col_base *= size * size
+        col_base += scene.wall_offsets.take(seg)
+        texel_column = (along * self.wall_texels_per_m).astype(np.int32)
+        texel_column &= size - 1
+        col_base += texel_column
         # The texel row as a float: rows with 0 <= t < size are the wall, the rest floor or ceiling.
         t = self.rows_by_size * depth[None, :]
         t += self.wall_row_offset
-        is_wall = (t >= 0) & (t < np.float32(size))
-        index = t.astype(np.int32)
-        index *= size
-        index += col_base[None, :]
+        # 0 <= t < size in one pass: t is never NaN or -0.0 (depths are finite, wall_row_offset > 0), and the
+        # bits of non-negative floats order as the floats do, while a negative float's sign bit makes it huge
+        is_wall = t.view(np.uint32) < self.wall_size_bits
+        wall_index = t.astype(np.int32)
+        wall_index *= size
+        wall_index += col_base[None, :]
 
+        # floor and ceiling: the world point of each pixel as a texel (x, y) of the row's grid, in one (2, H, W)
+        # array; the floor rows also look up the round's paint there
         fo_x, fo_y = scene.floor_origin
-        px, py = np.float32((x - fo_x) * self.floor_scale), np.float32((y - fo_y) * self.floor_scale)
-        # floor (rows below the horizon): the world point of each pixel, as a texel of the floor tile and paint
-        fx = (self.floor_distance_texels * dirs[:, 0][None, :] + px).astype(np.int32)
-        fy = (self.floor_distance_texels * dirs[:, 1][None, :] + py).astype(np.int32)
-        mask, shift = self.floor_mask, self.floor_shift
-        floor_index = fy & mask
-        floor_index <<= shift
-        floor_index += fx & mask
-        floor_index += self.floor_row_base
+        camera = np.array([[[(x - fo_x) * self.floor_scale]], [[(y - fo_y) * self.floor_scale]]], dtype=np.float32)
+        texel = self.row_texels[None] * np.ascontiguousarray(dirs.T)[:, None, :]  # C order: the rest runs fast
+        split = self.split
+        texel[:, :split] += camera * np.float32(0.5)
+        texel[:, split:] += camera
+        texel = texel.astype(np.int32)
+        tiled = texel & self.tile_mask
+        index = tiled[1] << self.tile_shift
+        index += tiled[0]
+        index += self.row_base_image  # not the (H, 1) column: a broadcast add costs twice a plain one
         if scene.paint is not None:
             paint = scene.paint
-            cell = fy * np.int32(paint.shape[1])
-            cell += fx
-            floor_index += scene.paint_offsets.take(paint.take(cell, mode="clip"))
-        np.copyto(index[split:], floor_index, where=~is_wall[split:])
-        # ceiling (rows above): a tile of twice the texel, repeated
-        if split:
-            cx = (self.ceiling_distance_texels * dirs[:, 0][None, :] + px / np.float32(2)).astype(np.int32)
-            cy = (self.ceiling_distance_texels * dirs[:, 1][None, :] + py / np.float32(2)).astype(np.int32)
-            cw = scene.ceiling.width
-            ceiling_index = (cy & (cw - 1)) * cw
-            ceiling_index += cx & (cw - 1)
-            ceiling_index += self.ceiling_row_base
-            np.copyto(index[:split], ceiling_index, where=~is_wall[:split])
+            cell = texel[1, split:] * np.int32(paint.shape[1])
+            cell += texel[0, split:]
+            index[split:] += scene.paint_offsets.take(paint.take(cell, mode="clip"))
+        np.copyto(index, wall_index, where=is_wall)
         if sprites:
             self._draw_sprites(index, depth, x, y, heading, sprites)
         return index, depth
@@ -240,7 +254,7 @@ class Renderer:
             assert tex.alpha is not None
             mask = tex.alpha[tr[:, None], tc[None, :]]
             mask &= (depth[c0:c1] > z)[None, :]
-            level = int(store.level(sp.brightness / (1 + scene.attenuation * z)))
+            level = store.level_of(sp.brightness / (1 + scene.attenuation * z))
             texels = (tr * tex.width + (tex.offset + level * tex.size))[:, None] + tc[None, :]
             np.copyto(index[r0:r1, c0:c1], texels, where=mask)
 

@@ -132,6 +132,10 @@ class TextureStore:
         """Light level index for a brightness in [0, 1] (clipped)."""
         return np.clip(np.rint(np.asarray(brightness) * self.levels) - 1, 0, self.levels - 1).astype(np.int32)
 
+    def level_of(self, brightness: float) -> int:
+        """`level()` of one brightness, without numpy's per-call cost (`round` rounds half to even, as `rint`)."""
+        return min(max(round(brightness * self.levels) - 1, 0), self.levels - 1)
+
 
 def texture_for(key: tuple[Any, ...]) -> np.ndarray:
     """The image of texture `key`: ("floor", colour, style, variant), ("wall", colour, style, variant),
