@@ -41,6 +41,7 @@ class Physics:
         self.agent_shape.friction = 0.0
         self.agent_shape.elasticity = 0.0
         self.space.add(self.body, self.agent_shape)
+        self._position = self._read_position()
 
     def add_pillar(self, centre: np.ndarray, radius: float) -> None:
         """A static round obstacle (a pedestal)."""
@@ -50,9 +51,14 @@ class Physics:
 
     @property
     def position(self) -> np.ndarray:
-        """The agent's centre."""
+        """The agent's centre: a read-only array, replaced (never changed) by each `move`."""
+        return self._position
+
+    def _read_position(self) -> np.ndarray:
         p = self.body.position
-        return np.array([p.x, p.y])
+        position = np.array([p.x, p.y])
+        position.flags.writeable = False
+        return position
 
     def move(self, dx: float, dy: float) -> bool:
         """Try to move the agent by (dx, dy); returns True if something stopped part of the move."""
@@ -66,5 +72,6 @@ class Physics:
         self.body.velocity = (0.0, 0.0)
         self.space.step(1.0 / n)
         self.body.velocity = (0.0, 0.0)
+        self._position = self._read_position()
         moved = (self.body.position - before).length
         return moved < self.config.collision_fraction * math.hypot(dx, dy)

@@ -43,7 +43,7 @@ class Teacher:
         self.explore_point: np.ndarray | None = None
         self.still_frames = 0  # frames since the agent last moved
         self.unstick = False  # visual mode: walking away from a spot where it turned a full turn
-        self._last = self.world.position.copy()
+        self._last = self.world.position  # read-only, replaced by every move
         self.observe()
 
     def observe(self) -> None:
@@ -60,8 +60,8 @@ class Teacher:
                     if target.key not in self.known and self._visible(target):
                         self.known[target.key] = target.position
         p = self.world.position
-        moved = bool(np.any(p != self._last))
-        self._last = p.copy()
+        moved = p is not self._last and (p[0] != self._last[0] or p[1] != self._last[1])
+        self._last = p
         self.still_frames = 0 if moved else self.still_frames + 1
         if self.unstick:
             if np.linalg.norm(self.explore_point - p) < 0.4 or self.still_frames >= self.config.explore_after_turns:

@@ -122,7 +122,7 @@ class World:
         for centre, radius in pillars:
             self.physics.add_pillar(centre, radius)
         self.heading = float(heading)
-        self.trajectory = [self.position.copy()]
+        self.trajectory = [self.position]  # positions are read-only arrays, replaced by each move
 
     # --- floor painting -------------------------------------------------------------------------------
 
@@ -209,7 +209,7 @@ class World:
             collided = self.physics.move(
                 sign * agent.step * math.cos(self.heading), sign * agent.step * math.sin(self.heading)
             )
-            self.trajectory.append(self.position.copy())
+            self.trajectory.append(self.position)
         else:
             raise ValueError(f"unknown action id {action}")
         return collided
