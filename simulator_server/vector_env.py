@@ -52,12 +52,9 @@ class NavigationVectorEnv(VectorEnv):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset every environment: `seed` an int (env i gets seed + i), a list of seeds, or None."""
         seeds = vector_seeds(seed, self.num_envs)
-        infos: dict[str, Any] = {}
-        for i, (env, s) in enumerate(zip(self.envs, seeds, strict=True)):
-            _, info = env.reset(seed=s, options=options)
-            infos = self._add_info(infos, info, i)
+        infos = [env.reset(seed=s, options=options)[1] for env, s in zip(self.envs, seeds, strict=True)]
         self._autoreset[:] = False
-        return self._render(), infos
+        return self._render(), merge_infos(infos, self.num_envs)
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """One action per environment; environments that ended on the last step are reset instead."""
@@ -65,15 +62,15 @@ class NavigationVectorEnv(VectorEnv):
         rewards = np.zeros(self.num_envs, dtype=np.float64)
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = np.zeros(self.num_envs, dtype=bool)
-        infos: dict[str, Any] = {}
+        infos = []
         for i, env in enumerate(self.envs):
             if self._autoreset[i]:
                 _, info = env.reset()
             else:
                 _, rewards[i], terminated[i], truncated[i], info = env.step(actions[i])
-            infos = self._add_info(infos, info, i)
+            infos.append(info)
         self._autoreset = terminated | truncated
-        return self._render(), rewards, terminated, truncated, infos
+        return self._render(), rewards, terminated, truncated, merge_infos(infos, self.num_envs)
 
     def _render(self) -> np.ndarray:
         frames = render_batch([env.world for env in self.envs])
@@ -97,3 +94,35 @@ class NavigationVectorEnv(VectorEnv):
     def get_attr(self, name: str) -> tuple[Any, ...]:
         """Attribute `name` of every environment."""
         return tuple(getattr(env, name) for env in self.envs)
+
+
+def merge_infos(infos: list[dict[str, Any]], num_envs: int) -> dict[str, Any]:
+    """The vector info of per-environment `infos` (entry i is environment i's), exactly as Gymnasium's
+    `VectorEnv._add_info` builds it one environment at a time: an array per key, typed by the first value
+    (numbers and bools by their type, arrays stacked, anything else an object array), a boolean mask `_key`
+    of the environments that have it, dictionaries merged recursively. One array and one assignment per key
+    instead of one per key and environment: several times faster at 16 environments."""
+    where: dict[str, list[int]] = {}
+    for i, info in enumerate(infos):
+        for key in info:
+            where.setdefault(key, []).append(i)
+    merged: dict[str, Any] = {}
+    for key, envs in where.items():
+        first = infos[envs[0]][key]
+        if key != "final_obs" and isinstance(first, dict):
+            having = set(envs)
+            array: Any = merge_infos([infos[i][key] if i in having else {} for i in range(len(infos))], num_envs)
+        elif key != "final_obs" and (type(first) in (int, float, bool) or issubclass(type(first), np.number)):
+            array = np.zeros(num_envs, dtype=type(first))
+            array[envs] = [infos[i][key] for i in envs]
+        elif key != "final_obs" and isinstance(first, np.ndarray):
+            array = np.zeros((num_envs, *first.shape), dtype=first.dtype)
+            array[envs] = [infos[i][key] for i in envs]
+        else:
+            array = np.full(num_envs, fill_value=None, dtype=object)
+            for i in envs:  # one by one: a list value is one object, not a row
+                array[i] = infos[i][key]
+        mask = np.zeros(num_envs, dtype=np.bool_)
+        mask[envs] = True
+        merged[key], merged[f"_{key}"] = array, mask
+    return merged

@@ -338,14 +338,46 @@ def test_the_native_vector_env_returns_what_separate_envs_return(task: str) -> N
             got, want = native.step(actions), separate.step(actions)
             for a, b in zip(got[:4], want[:4], strict=True):
                 np.testing.assert_array_equal(a, b)
-            for key in ("teacher_action", "_teacher_action", "frames", "score", "_is_success"):
-                if key in want[4] or key in got[4]:
-                    np.testing.assert_array_equal(got[4][key], want[4][key])
+            assert_infos_equal(got[4], want[4])
             ended += int((got[2] | got[3]).sum())
         assert task == "eat_disks" or ended >= 2
     finally:
         native.close()
         separate.close()
+
+
+def assert_infos_equal(got: dict, want: dict) -> None:
+    assert list(got) == list(want)
+    for key, value in want.items():
+        if isinstance(value, dict):
+            assert_infos_equal(got[key], value)
+        else:
+            assert got[key].dtype == value.dtype and got[key].shape == value.shape, key
+            assert [repr(x) for x in got[key].tolist()] == [repr(x) for x in value.tolist()], key
+
+
+def test_merge_infos_builds_what_gymnasiums_add_info_builds() -> None:
+    from gymnasium.vector import SyncVectorEnv
+
+    from simulator_server.vector_env import merge_infos
+
+    env = NavigationEnv("eat_disks", label=True)
+    _, first = env.reset(seed=4)
+    infos = [first]
+    for action in (0, 2, 0, 0):
+        infos.append(env.step(action)[4])
+    # keys some environments lack, a key first seen after the first environment, and unusual values
+    infos[1] = {**infos[1], "is_success": False, "extra": {"nested": np.float32(2.5)}}
+    infos[3] = {k: v for k, v in infos[3].items() if k != "teacher_action"}
+    infos[4] = {**infos[4], "events": ["collision", "ate"], "array": np.arange(3), "final_obs": np.zeros(2)}
+    gym_env = SyncVectorEnv([lambda: NavigationEnv("reach_flag")] * len(infos))
+    try:
+        want: dict = {}
+        for i, info in enumerate(infos):
+            want = gym_env._add_info(want, info, i)
+    finally:
+        gym_env.close()
+    assert_infos_equal(merge_infos(infos, len(infos)), want)
 
 
 def test_marks_in_view_are_counted_from_the_renderer() -> None:
