@@ -2,7 +2,16 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+
+def distance(a: np.ndarray, b: np.ndarray) -> float:
+    """`float(np.linalg.norm(a - b))` of two float64 2-D points, bit for bit (the same `dot` and square root),
+    without `norm`'s Python overhead: the per-step checks (reached, eaten, arrived) call it."""
+    d = a - b
+    return math.sqrt(d.dot(d))
 
 
 def point_segment_distance(points: np.ndarray, segments: np.ndarray) -> np.ndarray:

@@ -41,7 +41,7 @@ class Physics:
         self.agent_shape.friction = 0.0
         self.agent_shape.elasticity = 0.0
         self.space.add(self.body, self.agent_shape)
-        self._position = self._read_position()
+        self._keep(self.body.position)
 
     def add_pillar(self, centre: np.ndarray, radius: float) -> None:
         """A static round obstacle (a pedestal)."""
@@ -54,11 +54,9 @@ class Physics:
         """The agent's centre: a read-only array, replaced (never changed) by each `move`."""
         return self._position
 
-    def _read_position(self) -> np.ndarray:
-        p = self.body.position
-        position = np.array([p.x, p.y])
-        position.flags.writeable = False
-        return position
+    def _keep(self, p: pymunk.Vec2d) -> None:
+        self._position = np.array([p.x, p.y])
+        self._position.flags.writeable = False
 
     def move(self, dx: float, dy: float) -> bool:
         """Try to move the agent by (dx, dy); returns True if something stopped part of the move."""
@@ -72,6 +70,7 @@ class Physics:
         self.body.velocity = (0.0, 0.0)
         self.space.step(1.0 / n)
         self.body.velocity = (0.0, 0.0)
-        self._position = self._read_position()
-        moved = (self.body.position - before).length
+        after = self.body.position
+        self._keep(after)
+        moved = math.sqrt((after.x - before.x) ** 2 + (after.y - before.y) ** 2)  # Vec2d.length, term for term
         return moved < self.config.collision_fraction * math.hypot(dx, dy)

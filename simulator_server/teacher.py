@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from simulator_server.config import FORWARD, TURN_LEFT, TURN_RIGHT
+from simulator_server.geometry import distance
 from simulator_server.navigation import Planner
 from simulator_server.tasks.base import Target, Task
 
@@ -64,7 +65,7 @@ class Teacher:
         self._last = p
         self.still_frames = 0 if moved else self.still_frames + 1
         if self.unstick:
-            if np.linalg.norm(self.explore_point - p) < 0.4 or self.still_frames >= self.config.explore_after_turns:
+            if distance(self.explore_point, p) < 0.4 or self.still_frames >= self.config.explore_after_turns:
                 self.unstick, self.explore_point, self.still_frames = False, None, 0
             return
         if self._pool():
@@ -76,7 +77,7 @@ class Teacher:
                 self.explore_point, self.unstick, self.still_frames = self._pick_explore_point(p), True, 0
             return
         self.search_frames += 1
-        if self.explore_point is not None and np.linalg.norm(self.explore_point - p) < 0.4:
+        if self.explore_point is not None and distance(self.explore_point, p) < 0.4:
             self.explore_point = None
             self.search_frames = 0  # arrived: look around again
         if self.explore_point is None and self.search_frames >= self.config.explore_after_turns:

@@ -8,6 +8,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from simulator_server.geometry import distance
 from simulator_server.world import World
 
 
@@ -93,4 +94,4 @@ class Task:
     def reached(self, point: np.ndarray, radius: float) -> bool:
         """Whether the agent's body is within `reach` of a round thing of `radius` at `point`."""
         gap = self.config.task.reach + self.config.agent.radius + radius
-        return float(np.linalg.norm(self.world.position - point)) < gap
+        return distance(self.world.position, point) < gap

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from simulator_server.geometry import distance
 from simulator_server.rooms import make_room
 from simulator_server.tasks.base import Outcome, Target, Task
 from simulator_server.world import Entity
@@ -87,7 +88,7 @@ class EatDisks(Task):
         outcome = Outcome()
         for item in list(self.disks):
             _, entity = item
-            if np.linalg.norm(p - entity.position) < r:
+            if distance(p, entity.position) < r:
                 self.disks.remove(item)
                 self.world.entities.remove(entity)
                 self._paint(entity.position, None)  # disks never overlap: erasing one leaves the others
