@@ -13,7 +13,7 @@ rewrites `OUT/report.html`, one page with every finished experiment):
 - `search`: active learning on reach_flag and reach_correct_object, queries answered by the memory teacher
   and by the visual teacher.
 - `recipes`: direct imitation again where table2 missed its goal, with one change each (the visual teacher's
-  demonstrations; twice the demonstrations), on the same evaluation rounds as table2's row.
+  demonstrations, twice the demonstrations, or the RGB network), on the same evaluation rounds as table2's row.
 
 Every step (a data set, a model, an evaluation, an active-learning run) is cached in `OUT/steps.json` with
 its wall time once finished, and is itself resumable (collection and evaluation append, active learning
@@ -68,12 +68,13 @@ class Scale:
     fine_tune_args: tuple[str, ...]
     beta: float
     sweep: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
-    # `recipes`: (task, the demonstrating teacher, training frames as a multiple of train_frames)
-    recipes: tuple[tuple[str, str, int], ...] = (
-        ("reach_correct_object", "visual", 1),
-        ("reach_flag", "memory", 2),
-        ("reach_correct_object", "memory", 2),
-        ("reach_flag", "visual", 1),
+    # `recipes`: (task, the demonstrating teacher, training frames as a multiple of train_frames, network)
+    recipes: tuple[tuple[str, str, int, str], ...] = (
+        ("reach_correct_object", "visual", 1, "paper_cnn"),
+        ("reach_correct_object", "memory", 1, "rgb_cnn"),
+        ("reach_flag", "memory", 2, "paper_cnn"),
+        ("reach_correct_object", "memory", 2, "paper_cnn"),
+        ("reach_flag", "memory", 1, "rgb_cnn"),
     )
 
 
@@ -115,7 +116,7 @@ SCALES = {
         fine_tune_epochs=1,
         fine_tune_args=(),
         beta=0.5,
-        recipes=(("reach_correct_object", "visual", 1),),
+        recipes=(("reach_correct_object", "visual", 1, "rgb_cnn"),),  # both changes at once, to test both paths
     ),
 }
 
@@ -276,16 +277,17 @@ class Workspace:
 
         return self.step(f"data:{name}", make)
 
-    def model(self, name: str, data: list[dict], test: list[dict], epochs: int) -> dict[str, Any]:
-        """paper_cnn trained from scratch with `prediction-server train` on the data-set steps `data`."""
+    def model(self, name: str, data: list[dict], test: list[dict], epochs: int,
+              network: str = "paper_cnn") -> dict[str, Any]:  # fmt: skip
+        """`network` trained from scratch with `prediction-server train` on the data-set steps `data`."""
         out = self.path("models", f"{name}.safetensors")
 
         def make() -> dict[str, Any]:
-            summary = train_model([self.file(d) for d in data], out, network="paper_cnn", epochs=epochs, seed=0,
+            summary = train_model([self.file(d) for d in data], out, network=network, epochs=epochs, seed=0,
                                   test=[self.file(t) for t in test], progress=self.progress)  # fmt: skip
             return {"path": out, "samples": sum(d["samples"] for d in data), **summary}
 
-        return self.step(f"model:{name}", make, {"epochs": epochs, "network": "paper_cnn", "seed": 0})
+        return self.step(f"model:{name}", make, {"epochs": epochs, "network": network, "seed": 0})
 
     def evaluation(self, name: str, task: str, model: dict, rounds: int, teacher_rounds: bool = True) -> dict:
         """`rounds` rounds of the model step `model` on the evaluation seeds (the teacher on the same seeds)."""
@@ -752,17 +754,19 @@ def recipes(ws: Workspace) -> dict[str, Any]:
     alone; twice the frames come from twice the rounds."""
     s = ws.scale
     rows = []
-    for task, teacher, times in s.recipes:
+    for task, teacher, times, network in s.recipes:
         d = ws.direct(task)
         base = ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)
         train = ws.dataset(task, "train", s.train_frames * times, s.keep, teacher)
-        model = ws.model(f"{task}-{teacher}-x{times}", [train], [d["test"]], s.epochs)
-        e = ws.evaluation(f"{task}-{teacher}-x{times}", task, model, s.eval_rounds, teacher_rounds=False)
+        name = f"{task}-{teacher}-x{times}" + ("" if network == "paper_cnn" else f"-{network}")
+        model = ws.model(name, [train], [d["test"]], s.epochs, network)
+        e = ws.evaluation(name, task, model, s.eval_rounds, teacher_rounds=False)
         rows.append(
             {
                 "task": task,
                 "teacher": teacher,
                 "frames_multiple": times,
+                "network": network,
                 "train_frames": model["samples"],
                 "train_rounds": train["rounds"],
                 "success": e["success_rate"],
@@ -780,7 +784,8 @@ def recipes(ws: Workspace) -> dict[str, Any]:
     shown = [
         {
             **r,
-            "recipe": f"{r['teacher']} teacher, {r['train_frames']:,} frames ({r['train_rounds']:,} rounds)",
+            "recipe": f"{r['network']}, {r['teacher']} teacher, {r['train_frames']:,} frames "
+            f"({r['train_rounds']:,} rounds)",
             "ours": f"{percent(r['success'])} ({percent(r['ci_low'])}–{percent(r['ci_high'])})",
             "base": percent(r["table2_success"]),
             "g": f"{100 * r['gain']:+.1f} points",
@@ -791,8 +796,9 @@ def recipes(ws: Workspace) -> dict[str, Any]:
     ]
     md = (
         "# Recipes: direct imitation with one change\n\n"
-        f"paper_cnn, {s.epochs} epochs, the table2 row's test set (the memory teacher's labels) and its "
-        f"{s.eval_rounds} evaluation rounds; each row changes one thing of table2's training set.\n\n"
+        f"{s.epochs} epochs from scratch, the table2 row's test set (the memory teacher's labels) and its "
+        f"{s.eval_rounds} evaluation rounds; each row changes one thing of table2's paper_cnn on 1x the memory "
+        "teacher's frames: the teacher, the number of frames, or the network.\n\n"
         + markdown_table(
             shown,
             {
@@ -807,7 +813,7 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         )
     )
     directory = _write(ws, "recipes", rows, md, {"rows": rows})
-    labels = [f"{r['task']}\n{r['teacher']} teacher, {r['frames_multiple']}x frames" for r in rows]
+    labels = [f"{r['task']}\n{r['network']}, {r['teacher']}, {r['frames_multiple']}x" for r in rows]
     plot_bars(
         os.path.join(directory, "recipes.png"),
         labels,
