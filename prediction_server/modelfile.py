@@ -165,14 +165,33 @@ class ModelData:
     version: str
 
 
-def read_model_file(path: str | os.PathLike[str], max_bytes: int = MAX_MODEL_BYTES) -> ModelData:
-    """Read and check a model file without building its network (the prediction server does this off its
-    inference thread): a regular file of at most `max_bytes`, ActiveNav metadata whose every field is in range,
-    weights whose names and shapes are exactly the network's (checked on a network built on the meta device,
-    which allocates nothing), all finite. Every failure is a `ModelFileError` naming the file."""
+@dataclass(frozen=True)
+class ModelBytes:
+    """A model file read and its metadata checked, its tensors not yet decoded (`read_model_bytes`)."""
+
+    path: Path
+    data: bytes
+    spec: ModelSpec
+
+
+def read_model_bytes(path: str | os.PathLike[str], max_bytes: int = MAX_MODEL_BYTES) -> ModelBytes:
+    """The file's bytes and its spec: a regular file of at most `max_bytes` whose ActiveNav metadata has every
+    field in range. No torch: the prediction server reads on a thread of its own, under a deadline (a slow
+    disk or a FIFO stalls no batch); `check_model` then decodes the weights on the inference thread."""
     path = Path(path)
     data = _read_bytes(path, max_bytes)
-    spec = _spec(path, _read_metadata(path, data))
+    return ModelBytes(path, data, _spec(path, _read_metadata(path, data)))
+
+
+def check_model(raw: ModelBytes) -> ModelData:
+    """The weights of a read file, checked: names and shapes exactly the network's (compared with a network
+    built on the meta device, which allocates nothing), floating point, all finite.
+
+    This runs torch operations: call it on the thread that will run the model. A second thread that runs
+    torch gets its own OpenMP team, and with more team threads than cores GNU OpenMP stops spinning between
+    parallel regions: the paper's CNN then ran a batch of 16 about 30 % slower on the thread that served it.
+    """
+    path, data, spec = raw.path, raw.data, raw.spec
     try:
         tensors = load_tensors(data)
     except Exception as exc:
@@ -204,6 +223,12 @@ def read_model_file(path: str | os.PathLike[str], max_bytes: int = MAX_MODEL_BYT
         if not bool(torch.isfinite(weights[name]).all()):
             raise ModelFileError(f"{path}: weight {name} holds NaN or infinite values")
     return ModelData(spec, weights, version_of(data))
+
+
+def read_model_file(path: str | os.PathLike[str], max_bytes: int = MAX_MODEL_BYTES) -> ModelData:
+    """Read and check a model file without building its network: `read_model_bytes`, then `check_model`
+    (on this thread). Every failure is a `ModelFileError` naming the file."""
+    return check_model(read_model_bytes(path, max_bytes))
 
 
 def build_model(model: ModelData) -> nn.Module:

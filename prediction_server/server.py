@@ -17,7 +17,7 @@ import torch
 
 from prediction_server.batcher import Batcher
 from prediction_server.inference import Model, Prediction
-from prediction_server.modelfile import ModelData, ModelFileError, build_model, read_model_file
+from prediction_server.modelfile import ModelBytes, ModelFileError, build_model, check_model, read_model_bytes
 from protocol import ErrorCode, ProtocolError, Server, Session, decode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
@@ -54,7 +54,7 @@ class PredictionServer(Server):
             self.batcher.call(torch.set_num_threads, threads)
         if not isinstance(model, Model):
             path = Path(model)
-            model = self.batcher.call(_build_and_warm, read_model_file(path), path, precision, device)
+            model = self.batcher.call(_build_and_warm, read_model_bytes(path), precision, device)
         self.batcher.swap(model)
         self._swap_lock: asyncio.Lock | None = None
         for op in ("predict", "predict_batch", "model_info", "load_model", "stats"):
@@ -141,12 +141,13 @@ class PredictionServer(Server):
         async with self._swap_lock:
             previous = self.model
             try:
-                # read and checked off the inference thread (a slow disk stalls no batch), then built there
+                # read off the inference thread (a slow disk stalls no batch), then checked and built there (torch
+                # on a second thread would slow every batch: `check_model`)
                 try:
-                    data = await asyncio.wait_for(asyncio.to_thread(read_model_file, path), LOAD_DEADLINE_S)
+                    raw = await asyncio.wait_for(asyncio.to_thread(read_model_bytes, path), LOAD_DEADLINE_S)
                 except TimeoutError:
                     raise ModelFileError(f"reading {path} took longer than {LOAD_DEADLINE_S:g} s") from None
-                model = await self.batcher.run(_build_and_warm, data, path, previous.precision, previous.device)
+                model = await self.batcher.run(_build_and_warm, raw, previous.precision, previous.device)
             except ModelFileError as exc:
                 message = f"{exc}; still serving {previous.name} {previous.version}"
                 raise ProtocolError(ErrorCode.MODEL_ERROR, message) from None
@@ -188,8 +189,10 @@ def _loopback(host: str) -> bool:
         return False
 
 
-def _build_and_warm(data: ModelData, path: Path, precision: str, device: Any) -> Model:
-    model = Model(build_model(data), data.spec, data.version, path.stem, precision, device)
+def _build_and_warm(raw: ModelBytes, precision: str, device: Any) -> Model:
+    """On the inference thread: the weights checked, the network built and run once."""
+    data = check_model(raw)
+    model = Model(build_model(data), data.spec, data.version, raw.path.stem, precision, device)
     model.warm_up()
     return model
 
