@@ -81,7 +81,7 @@ def render_batch(worlds: list[World]) -> np.ndarray:
         + level * (size * size)
         + ((along * r0.wall_texels_per_m).astype(np.int32) & (size - 1))
     )
-    t_row = r0.rows_by_size[None] * depth[:, None, :]
+    t_row = np.einsum("h,nw->nhw", r0.rows_by_size, depth)
     t_row += r0.wall_row_offset
     is_wall = t_row.view(np.uint32) < r0.wall_size_bits  # 0 <= t < size, as Renderer.index_image tests it
     wall_index = t_row.astype(np.int32)
@@ -95,15 +95,15 @@ def render_batch(worlds: list[World]) -> np.ndarray:
     # as the single-world path rounds it: the offset to float32 first, then the float32 product
     camera = np.stack([(poses[:, k] - origin[:, k]).astype(np.float32) * scale for k in (0, 1)], axis=1)
     camera = camera[:, :, None, None]
-    texel = r0.row_texels[None, None] * np.ascontiguousarray(dirs.transpose(0, 2, 1))[:, :, None, :]
+    texel = np.einsum("h,nkw->nkhw", r0.row_texels, np.ascontiguousarray(dirs.transpose(0, 2, 1)))
     texel[:, :, :split] += camera * np.float32(0.5)
     texel[:, :, split:] += camera
     texel = texel.astype(np.int32)
     tiled = texel & r0.tile_mask
     index = tiled[:, 1] << r0.tile_shift
     index += tiled[:, 0]
-    index += np.stack([r.row_base for r in renderers])
-    for i, r in enumerate(renderers):
+    for i, r in enumerate(renderers):  # world by world: the loop costs less than a broadcast (N, H, 1) add
+        index[i] += r.row_base_image
         paint = r.scene.paint
         if paint is not None:
             cell = texel[i, 1, split:] * np.int32(paint.shape[1])

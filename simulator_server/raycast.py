@@ -112,13 +112,13 @@ class Renderer:
         self.floor_scale = scale
         self.row_texels = np.concatenate(
             [self.ceiling_distance * (scale / np.float32(2)), self.floor_distance * scale]
-        ).astype(np.float32)
+        ).astype(np.float32)[:, 0]
         self.row_base = np.concatenate(
             [scene.ceiling.offset + ceiling_level * scene.ceiling.size, floor_base + floor_level * scene.floor.size]
         ).astype(np.int32)[:, None]
         self.row_base_image = np.ascontiguousarray(np.broadcast_to(self.row_base, (self.height, self.width)))
         size = scene.wall_texture_size
-        self.rows_by_size = self.rows[:, None] * np.float32(size / (float(self.focal) * float(self.wall_height)))
+        self.rows_by_size = self.rows * np.float32(size / (float(self.focal) * float(self.wall_height)))
         self.wall_row_offset = np.float32((float(self.wall_height) - float(self.eye)) * size / float(self.wall_height))
         self.wall_size_bits = np.float32(size).view(np.uint32)
         walls = scene.walls.astype(np.float32)
@@ -182,7 +182,8 @@ class Renderer:
         texel_column &= size - 1
         col_base += texel_column
         # The texel row as a float: rows with 0 <= t < size are the wall, the rest floor or ceiling.
-        t = self.rows_by_size * depth[None, :]
+        # outer products by einsum: the same float32 products as broadcasting, in about two thirds of the time
+        t = np.einsum("h,w->hw", self.rows_by_size, depth)
         t += self.wall_row_offset
         # 0 <= t < size in one pass: t is never NaN or -0.0 (depths are finite, wall_row_offset > 0), and the
         # bits of non-negative floats order as the floats do, while a negative float's sign bit makes it huge
@@ -195,7 +196,7 @@ class Renderer:
         # array; the floor rows also look up the round's paint there
         fo_x, fo_y = scene.floor_origin
         camera = np.array([[[(x - fo_x) * self.floor_scale]], [[(y - fo_y) * self.floor_scale]]], dtype=np.float32)
-        texel = self.row_texels[None] * np.ascontiguousarray(dirs.T)[:, None, :]  # C order: the rest runs fast
+        texel = np.einsum("h,kw->khw", self.row_texels, np.ascontiguousarray(dirs.T))  # C order: the rest runs fast
         split = self.split
         texel[:, :split] += camera * np.float32(0.5)
         texel[:, split:] += camera
