@@ -19,7 +19,7 @@ from gymnasium.vector.utils import batch_space
 
 from agent_client.links import SimVecLink
 from agent_client.remote_env import check_task_and_teacher, reset_options
-from protocol.vector import vector_seeds
+from protocol.vector import merge_infos, vector_seeds
 
 
 class RemoteVecEnv(VectorEnv):
@@ -38,7 +38,6 @@ class RemoteVecEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._autoreset = np.zeros(num_envs, dtype=bool)
-        self._frames = np.zeros((num_envs, *self.link.frame_shape), dtype=np.uint8)
         self._options: dict[str, Any] = {}
 
     def reset(
@@ -48,12 +47,8 @@ class RemoteVecEnv(VectorEnv):
         seeds = vector_seeds(seed, self.num_envs)
         self._options = reset_options(self.link, options, self.teacher, self.label)
         frames, infos = self.link.reset_many(self.task, seeds, **self._options)
-        self._frames = frames.copy()
         self._autoreset[:] = False
-        vector_infos: dict[str, Any] = {}
-        for i, info in enumerate(infos):
-            vector_infos = self._add_info(vector_infos, self._local(info), i)
-        return self._frames.copy(), vector_infos
+        return frames.copy(), merge_infos([self._local(info) for info in infos], self.num_envs)
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """One action per environment; environments that ended on the last step are reset instead."""
@@ -63,11 +58,12 @@ class RemoteVecEnv(VectorEnv):
         rewards = np.zeros(self.num_envs, dtype=np.float64)
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = np.zeros(self.num_envs, dtype=bool)
-        vector_infos: dict[str, Any] = {}
         step_infos: list[dict[str, Any] | None] = [None] * self.num_envs
+        # the observations: a new writable array each step (the reply's frames are a read-only view of it)
+        observations = np.empty((self.num_envs, *self.link.frame_shape), dtype=np.uint8)
         if any(name is not None for name in names):
             frames, r, term, trunc, step_infos = self.link.step_many(names)
-            self._frames = frames.copy()
+            observations[...] = frames  # every environment's frame, those that did not step included
             for i, name in enumerate(names):
                 if name is not None:
                     rewards[i], terminated[i], truncated[i] = r[i], term[i], trunc[i]
@@ -75,13 +71,12 @@ class RemoteVecEnv(VectorEnv):
         if reset:
             frames, reset_infos = self.link.reset_many(self.task, [None] * len(reset), indices=reset, **self._options)
             for j, i in enumerate(reset):
-                self._frames[i] = frames[j]
+                observations[i] = frames[j]
                 step_infos[i] = reset_infos[j]
-        for i, info in enumerate(step_infos):
-            assert info is not None
-            vector_infos = self._add_info(vector_infos, self._local(info), i)
+        infos = [self._local(info) for info in step_infos if info is not None]
+        assert len(infos) == self.num_envs
         self._autoreset = terminated | truncated
-        return self._frames.copy(), rewards, terminated, truncated, vector_infos
+        return observations, rewards, terminated, truncated, merge_infos(infos, self.num_envs)
 
     def _local(self, info: dict[str, Any]) -> dict[str, Any]:
         if "teacher_action" in info:

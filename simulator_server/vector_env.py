@@ -17,7 +17,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from protocol.vector import vector_seeds
+from protocol.vector import merge_infos, vector_seeds
 from simulator_server.batch import render_batch
 from simulator_server.config import WorldConfig
 from simulator_server.env import NavigationEnv
@@ -94,35 +94,3 @@ class NavigationVectorEnv(VectorEnv):
     def get_attr(self, name: str) -> tuple[Any, ...]:
         """Attribute `name` of every environment."""
         return tuple(getattr(env, name) for env in self.envs)
-
-
-def merge_infos(infos: list[dict[str, Any]], num_envs: int) -> dict[str, Any]:
-    """The vector info of per-environment `infos` (entry i is environment i's), exactly as Gymnasium's
-    `VectorEnv._add_info` builds it one environment at a time: an array per key, typed by the first value
-    (numbers and bools by their type, arrays stacked, anything else an object array), a boolean mask `_key`
-    of the environments that have it, dictionaries merged recursively. One array and one assignment per key
-    instead of one per key and environment: several times faster at 16 environments."""
-    where: dict[str, list[int]] = {}
-    for i, info in enumerate(infos):
-        for key in info:
-            where.setdefault(key, []).append(i)
-    merged: dict[str, Any] = {}
-    for key, envs in where.items():
-        first = infos[envs[0]][key]
-        if key != "final_obs" and isinstance(first, dict):
-            having = set(envs)
-            array: Any = merge_infos([infos[i][key] if i in having else {} for i in range(len(infos))], num_envs)
-        elif key != "final_obs" and (type(first) in (int, float, bool) or issubclass(type(first), np.number)):
-            array = np.zeros(num_envs, dtype=type(first))
-            array[envs] = [infos[i][key] for i in envs]
-        elif key != "final_obs" and isinstance(first, np.ndarray):
-            array = np.zeros((num_envs, *first.shape), dtype=first.dtype)
-            array[envs] = [infos[i][key] for i in envs]
-        else:
-            array = np.full(num_envs, fill_value=None, dtype=object)
-            for i in envs:  # one by one: a list value is one object, not a row
-                array[i] = infos[i][key]
-        mask = np.zeros(num_envs, dtype=np.bool_)
-        mask[envs] = True
-        merged[key], merged[f"_{key}"] = array, mask
-    return merged

@@ -359,7 +359,7 @@ def assert_infos_equal(got: dict, want: dict) -> None:
 def test_merge_infos_builds_what_gymnasiums_add_info_builds() -> None:
     from gymnasium.vector import SyncVectorEnv
 
-    from simulator_server.vector_env import merge_infos
+    from protocol.vector import merge_infos
 
     env = NavigationEnv("eat_disks", label=True)
     _, first = env.reset(seed=4)
