@@ -72,9 +72,10 @@ class Scale:
     recipes: tuple[tuple[str, str, int, str], ...] = (
         ("reach_correct_object", "visual", 1, "paper_cnn"),
         ("reach_correct_object", "memory", 1, "rgb_cnn"),
+        ("reach_correct_object", "memory", 2, "rgb_cnn"),  # the two changes that each helped, together
         ("reach_flag", "memory", 2, "paper_cnn"),
-        ("reach_correct_object", "memory", 2, "paper_cnn"),
         ("reach_flag", "memory", 1, "rgb_cnn"),
+        ("reach_correct_object", "memory", 2, "paper_cnn"),
     )
 
 
