@@ -68,14 +68,16 @@ class Scale:
     fine_tune_args: tuple[str, ...]
     beta: float
     sweep: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
-    # `recipes`: (task, the demonstrating teacher, training frames as a multiple of train_frames, network)
-    recipes: tuple[tuple[str, str, int, str], ...] = (
-        ("reach_correct_object", "visual", 1, "paper_cnn"),
-        ("reach_correct_object", "memory", 1, "rgb_cnn"),
-        ("reach_correct_object", "memory", 2, "rgb_cnn"),  # the two changes that each helped, together
-        ("reach_flag", "memory", 2, "paper_cnn"),
-        ("reach_flag", "memory", 1, "rgb_cnn"),
-        ("reach_correct_object", "memory", 2, "paper_cnn"),
+    # `recipes`: (task, the demonstrating teacher, training frames as a multiple of train_frames, network,
+    # training seed); table2's own recipe with another seed measures how much a retraining alone moves success
+    recipes: tuple[tuple[str, str, int, str, int], ...] = (
+        ("reach_correct_object", "visual", 1, "paper_cnn", 0),
+        ("reach_correct_object", "memory", 1, "rgb_cnn", 0),
+        ("reach_correct_object", "memory", 2, "rgb_cnn", 0),  # the two changes that each helped, together
+        ("reach_flag", "memory", 2, "paper_cnn", 0),
+        ("reach_flag", "memory", 1, "rgb_cnn", 0),
+        ("reach_flag", "memory", 1, "paper_cnn", 1),
+        ("reach_correct_object", "memory", 2, "paper_cnn", 0),
     )
 
 
@@ -117,7 +119,7 @@ SCALES = {
         fine_tune_epochs=1,
         fine_tune_args=(),
         beta=0.5,
-        recipes=(("reach_correct_object", "visual", 1, "rgb_cnn"),),  # both changes at once, to test both paths
+        recipes=(("reach_correct_object", "visual", 1, "rgb_cnn", 1),),  # all changes at once: every path runs
     ),
 }
 
@@ -278,17 +280,18 @@ class Workspace:
 
         return self.step(f"data:{name}", make)
 
-    def model(self, name: str, data: list[dict], test: list[dict], epochs: int,
-              network: str = "paper_cnn") -> dict[str, Any]:  # fmt: skip
-        """`network` trained from scratch with `prediction-server train` on the data-set steps `data`."""
+    def model(self, name: str, data: list[dict], test: list[dict], epochs: int, network: str = "paper_cnn",
+              seed: int = 0) -> dict[str, Any]:  # fmt: skip
+        """`network` trained from scratch (training seed `seed`) with `prediction-server train` on the data-set
+        steps `data`."""
         out = self.path("models", f"{name}.safetensors")
 
         def make() -> dict[str, Any]:
-            summary = train_model([self.file(d) for d in data], out, network=network, epochs=epochs, seed=0,
+            summary = train_model([self.file(d) for d in data], out, network=network, epochs=epochs, seed=seed,
                                   test=[self.file(t) for t in test], progress=self.progress)  # fmt: skip
             return {"path": out, "samples": sum(d["samples"] for d in data), **summary}
 
-        return self.step(f"model:{name}", make, {"epochs": epochs, "network": network, "seed": 0})
+        return self.step(f"model:{name}", make, {"epochs": epochs, "network": network, "seed": seed})
 
     def evaluation(self, name: str, task: str, model: dict, rounds: int, teacher_rounds: bool = True) -> dict:
         """`rounds` rounds of the model step `model` on the evaluation seeds (the teacher on the same seeds)."""
@@ -755,12 +758,13 @@ def recipes(ws: Workspace) -> dict[str, Any]:
     alone; twice the frames come from twice the rounds."""
     s = ws.scale
     rows = []
-    for task, teacher, times, network in s.recipes:
+    for task, teacher, times, network, seed in s.recipes:
         d = ws.direct(task)
         base = ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)
         train = ws.dataset(task, "train", s.train_frames * times, s.keep, teacher)
         name = f"{task}-{teacher}-x{times}" + ("" if network == "paper_cnn" else f"-{network}")
-        model = ws.model(name, [train], [d["test"]], s.epochs, network)
+        name += f"-seed{seed}" if seed else ""
+        model = ws.model(name, [train], [d["test"]], s.epochs, network, seed)
         e = ws.evaluation(name, task, model, s.eval_rounds, teacher_rounds=False)
         rows.append(
             {
@@ -768,6 +772,7 @@ def recipes(ws: Workspace) -> dict[str, Any]:
                 "teacher": teacher,
                 "frames_multiple": times,
                 "network": network,
+                "seed": seed,
                 "train_frames": model["samples"],
                 "train_rounds": train["rounds"],
                 "success": e["success_rate"],
@@ -786,7 +791,7 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         {
             **r,
             "recipe": f"{r['network']}, {r['teacher']} teacher, {r['train_frames']:,} frames "
-            f"({r['train_rounds']:,} rounds)",
+            f"({r['train_rounds']:,} rounds)" + (f", training seed {r['seed']}" if r["seed"] else ""),
             "ours": f"{percent(r['success'])} ({percent(r['ci_low'])}–{percent(r['ci_high'])})",
             "base": percent(r["table2_success"]),
             "g": f"{100 * r['gain']:+.1f} points",
@@ -799,7 +804,7 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         "# Recipes: direct imitation with one change\n\n"
         f"{s.epochs} epochs from scratch, the table2 row's test set (the memory teacher's labels) and its "
         f"{s.eval_rounds} evaluation rounds; each row changes one thing of table2's paper_cnn on 1x the memory "
-        "teacher's frames: the teacher, the number of frames, or the network.\n\n"
+        "teacher's frames and training seed 0: the teacher, the number of frames, the network, or the seed.\n\n"
         + markdown_table(
             shown,
             {
@@ -814,7 +819,7 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         )
     )
     directory = _write(ws, "recipes", rows, md, {"rows": rows})
-    labels = [f"{r['task']}\n{r['network']}, {r['teacher']}, {r['frames_multiple']}x" for r in rows]
+    labels = [f"{r['task']}\n{r['network']}, {r['teacher']}, {r['frames_multiple']}x, seed {r['seed']}" for r in rows]
     plot_bars(
         os.path.join(directory, "recipes.png"),
         labels,

@@ -190,8 +190,8 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
     run(workspace, "recipes", capsys)
     check_outputs(workspace, "recipes", ["recipes.png"])
     (row,) = rows(workspace / "recipes" / "recipes.csv")
-    recipe = (row["task"], row["teacher"], int(row["frames_multiple"]), row["network"])
-    assert recipe == ("reach_correct_object", "visual", 1, "rgb_cnn")
+    recipe = (row["task"], row["teacher"], int(row["frames_multiple"]), row["network"], int(row["seed"]))
+    assert recipe == ("reach_correct_object", "visual", 1, "rgb_cnn", 1)
     table = {r["task"]: r for r in rows(workspace / "table2" / "table2.csv")}
     assert float(row["table2_success"]) == float(table["reach_correct_object"]["success"])  # the same rounds
     assert float(row["gain"]) == pytest.approx(float(row["success"]) - float(row["table2_success"]))
@@ -199,5 +199,9 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
     assert int(row["train_frames"]) >= 240 and row["model_version"] != table["reach_correct_object"]["model_version"]
     steps = json.loads((workspace / "steps.json").read_text())["steps"]
     assert "data:reach_correct_object-visual-train-240-keep0.5" in steps  # the visual teacher drove it
-    assert steps["model:reach_correct_object-visual-x1-rgb_cnn"]["settings"]["network"] == "rgb_cnn"
+    assert steps["model:reach_correct_object-visual-x1-rgb_cnn-seed1"]["settings"] == {
+        "epochs": 1,
+        "network": "rgb_cnn",
+        "seed": 1,
+    }
     assert "recipes" in (workspace / "report.html").read_text()
