@@ -758,14 +758,19 @@ def recipes(ws: Workspace) -> dict[str, Any]:
     alone; twice the frames come from twice the rounds."""
     s = ws.scale
     rows = []
+    missing = []
     for task, teacher, times, network, seed in s.recipes:
-        d = ws.direct(task)
-        base = ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)
-        train = ws.dataset(task, "train", s.train_frames * times, s.keep, teacher)
         name = f"{task}-{teacher}-x{times}" + ("" if network == "paper_cnn" else f"-{network}")
         name += f"-seed{seed}" if seed else ""
-        model = ws.model(name, [train], [d["test"]], s.epochs, network, seed)
-        e = ws.evaluation(name, task, model, s.eval_rounds, teacher_rounds=False)
+        try:
+            d = ws.direct(task)
+            base = ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)
+            train = ws.dataset(task, "train", s.train_frames * times, s.keep, teacher)
+            model = ws.model(name, [train], [d["test"]], s.epochs, network, seed)
+            e = ws.evaluation(name, task, model, s.eval_rounds, teacher_rounds=False)
+        except StepMissing:  # report-only: the rows finished so far
+            missing.append(name)
+            continue
         rows.append(
             {
                 "task": task,
@@ -800,6 +805,8 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         }
         for r in rows
     ]
+    if not rows:
+        raise StepMissing(f"recipes has no finished row yet; missing {missing}")
     md = (
         "# Recipes: direct imitation with one change\n\n"
         f"{s.epochs} epochs from scratch, the table2 row's test set (the memory teacher's labels) and its "
@@ -817,8 +824,9 @@ def recipes(ws: Workspace) -> dict[str, Any]:
                 "goal_": "goal",
             },
         )
+        + (f"\nNot run yet: {', '.join(missing)}.\n" if missing else "")
     )
-    directory = _write(ws, "recipes", rows, md, {"rows": rows})
+    directory = _write(ws, "recipes", rows, md, {"rows": rows, "missing": missing})
     labels = [f"{r['task']}\n{r['network']}, {r['teacher']}, {r['frames_multiple']}x, seed {r['seed']}" for r in rows]
     plot_bars(
         os.path.join(directory, "recipes.png"),

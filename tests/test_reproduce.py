@@ -205,3 +205,9 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
         "seed": 1,
     }
     assert "recipes" in (workspace / "report.html").read_text()
+
+
+def test_recipes_report_only_needs_a_finished_row(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(["reproduce", "recipes", "--scale", "quick", "--out", str(tmp_path / "empty"), "--report"]) == 1
+    assert "recipes has no finished row yet" in capsys.readouterr().err
+    assert not (tmp_path / "empty" / "recipes").exists()
