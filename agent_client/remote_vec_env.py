@@ -59,7 +59,7 @@ class RemoteVecEnv(VectorEnv):
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = np.zeros(self.num_envs, dtype=bool)
         step_infos: list[dict[str, Any] | None] = [None] * self.num_envs
-        # the observations: a new writable array each step (the reply's frames are a read-only view of it)
+        # the observations: a new writable array each step (the frames decoded from a reply are read-only)
         observations = np.empty((self.num_envs, *self.link.frame_shape), dtype=np.uint8)
         if any(name is not None for name in names):
             frames, r, term, trunc, step_infos = self.link.step_many(names)
