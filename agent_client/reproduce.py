@@ -792,6 +792,8 @@ def recipes(ws: Workspace) -> dict[str, Any]:
                 "model_version": model["version"],
             }
         )
+    if not rows:
+        raise StepMissing(f"recipes has no finished row yet; missing {missing}")
     shown = [
         {
             **r,
@@ -805,8 +807,6 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         }
         for r in rows
     ]
-    if not rows:
-        raise StepMissing(f"recipes has no finished row yet; missing {missing}")
     md = (
         "# Recipes: direct imitation with one change\n\n"
         f"{s.epochs} epochs from scratch, the table2 row's test set (the memory teacher's labels) and its "

@@ -87,8 +87,7 @@ class Renderer:
         above = np.maximum(-rows[: self.split].astype(np.float64), 1e-3)
         self.floor_distance = np.minimum(float(self.eye) * f / below, 1e4).astype(np.float32)[:, None]
         self.ceiling_distance = np.minimum((wall_height - float(self.eye)) * f / above, 1e4).astype(np.float32)[:, None]
-        self.columns = np.arange(self.width)
-        self.centres_x = self.columns.astype(np.float32) + np.float32(0.5)
+        self.centres_x = np.arange(self.width, dtype=np.float32) + np.float32(0.5)
         self.centres_y = np.arange(self.height, dtype=np.float32) + np.float32(0.5)
         self.scene: Scene | None = None
 
@@ -113,10 +112,11 @@ class Renderer:
         self.row_texels = np.concatenate(
             [self.ceiling_distance * (scale / np.float32(2)), self.floor_distance * scale]
         ).astype(np.float32)[:, 0]
-        self.row_base = np.concatenate(
+        row_base = np.concatenate(
             [scene.ceiling.offset + ceiling_level * scene.ceiling.size, floor_base + floor_level * scene.floor.size]
-        ).astype(np.int32)[:, None]
-        self.row_base_image = np.ascontiguousarray(np.broadcast_to(self.row_base, (self.height, self.width)))
+        ).astype(np.int32)
+        # a full image, not an (H, 1) column: a broadcast add costs twice a plain one
+        self.row_base_image = np.ascontiguousarray(np.broadcast_to(row_base[:, None], (self.height, self.width)))
         size = scene.wall_texture_size
         self.rows_by_size = self.rows * np.float32(size / (float(self.focal) * float(self.wall_height)))
         self.wall_row_offset = np.float32((float(self.wall_height) - float(self.eye)) * size / float(self.wall_height))
@@ -204,7 +204,7 @@ class Renderer:
         tiled = texel & self.tile_mask
         index = tiled[1] << self.tile_shift
         index += tiled[0]
-        index += self.row_base_image  # not the (H, 1) column: a broadcast add costs twice a plain one
+        index += self.row_base_image
         if scene.paint is not None:
             paint = scene.paint
             cell = texel[1, split:] * np.int32(paint.shape[1])
