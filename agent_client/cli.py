@@ -17,6 +17,7 @@ from contextlib import ExitStack
 from agent_client.active import STRATEGIES, ActiveConfig
 from agent_client.launcher import LaunchError, Stack
 from agent_client.links import TIMEOUT_ENV
+from agent_client.policy import ARGMAX, Policy
 from agent_client.reproduce import EXPERIMENTS, SCALES
 from agent_client.seeds import DEMO, EVAL, TRAIN
 from protocol.cli import add_json_flag, command_line, emit, run_command
@@ -25,6 +26,13 @@ from protocol.dataset import DatasetError
 
 def _sims(value: str | None) -> list[str] | None:
     return [a.strip() for a in value.split(",") if a.strip()] if value else None
+
+
+def _policy(value: str) -> Policy:
+    try:
+        return Policy.parse(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds to wait for one reply from a server (default $ACTIVENAV_TIMEOUT, else 60)",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    def policy_option(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--policy", type=_policy, default=ARGMAX, metavar="POLICY",
+                       help="how the network's output becomes an action: argmax (default, the paper's), sample (a "
+                       "draw from it, seeded by the round's seed) or sample:T (at temperature T)")  # fmt: skip
 
     def servers(p: argparse.ArgumentParser, predictor: bool) -> None:
         p.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
@@ -82,6 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--sweep", help="comma-separated fractions: write the success-vs-time-limit curve")
     e.add_argument("--teacher", choices=["memory", "visual"], default="memory",
                    help="the teacher that plays the same seeds for comparison")  # fmt: skip
+    policy_option(e)
     e.add_argument("--out", default=None, help="per-round JSON lines (default runs/eval-TASK.jsonl)")
     e.add_argument("--resume", action="store_true", help="continue the rounds in --out")
     servers(e, predictor=True)
@@ -134,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=DEMO.start, help="round r plays seed SEED + r")
     d.add_argument("--out", default="runs/demo", help="output directory (video, trajectories, rounds)")
     d.add_argument("--from-scratch", action="store_true", help="collect, train and then evaluate")
+    policy_option(d)
 
     w = sub.add_parser("watch", help="annotated rounds of a model: its probabilities, entropy against β, the teacher")
     w.add_argument("--task", default="reach_flag", help="task to watch")
@@ -148,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", help="output directory (default runs/watch-TASK): watch.webm, watch.mp4, report.html")
     w.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
     w.add_argument("--predictor", help="prediction server host:port (default: start one on --model)")
+    policy_option(w)
 
     k = sub.add_parser("soak", help="N agents for M minutes against one simulator and predictor: errors, latency, RSS")
     k.add_argument("--task", default="reach_flag", help="task the agents play")
@@ -227,7 +243,8 @@ def _evaluate(args: argparse.Namespace) -> int:
             predictor = predictor or local.predictor
         fraction = 1.0 if args.sweep else args.time_limit_fraction
         summary = evaluate(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed, agents=args.agents,
-                           time_limit_fraction=fraction, teacher=args.teacher, out=out, resume=args.resume)  # fmt: skip
+                           time_limit_fraction=fraction, teacher=args.teacher, policy=args.policy, out=out,
+                           resume=args.resume)  # fmt: skip
         model = serving(predictor)
     _print_summary(summary)
     base = os.path.splitext(out)[0]
@@ -254,10 +271,11 @@ def _print_summary(s: dict) -> None:
         mean = "-" if mean is None else f"{mean:.1f}"
         print(f"{s['task']}: success {s['success_rate'] * 100:.1f}% (95% CI {low * 100:.1f}-{high * 100:.1f}%) "
               f"over {s['rounds']} rounds; teacher {s['teacher_success_rate'] * 100:.1f}%; "
-              f"mean frames to success {mean}; collisions/round {s['collisions_per_round']:.2f}")  # fmt: skip
+              f"mean frames to success {mean}; collisions/round {s['collisions_per_round']:.2f}; "
+              f"policy {s['policy']}")  # fmt: skip
     else:
         print(f"{s['task']}: {s['disks_eaten']} disks in {s['rounds']} rounds ({s['disks_per_round']:.2f}/round); "
-              f"teacher {s['teacher_disks_eaten']}")  # fmt: skip
+              f"teacher {s['teacher_disks_eaten']}; policy {s['policy']}")  # fmt: skip
 
 
 def _active(args: argparse.Namespace) -> int:
@@ -309,7 +327,7 @@ def _demo(args: argparse.Namespace) -> int:
     from agent_client.demo import demo
 
     result = demo(model=args.model, task=args.task, out=args.out, rounds=args.rounds, agents=args.agents,
-                  seed=args.seed, from_scratch=args.from_scratch)  # fmt: skip
+                  seed=args.seed, from_scratch=args.from_scratch, policy=args.policy)  # fmt: skip
     emit(result, args.json)
     return 0
 
@@ -320,7 +338,7 @@ def _watch(args: argparse.Namespace) -> int:
     seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else None
     result = watch(task=args.task, model=args.model, seeds=seeds, rounds=args.rounds, count=args.count,
                    seed=args.seed, beta=args.beta, out=args.out or os.path.join("runs", f"watch-{args.task}"),
-                   sim=_sims(args.sim), predictor=args.predictor)  # fmt: skip
+                   sim=_sims(args.sim), predictor=args.predictor, policy=args.policy)  # fmt: skip
     emit(result, args.json)
     return 0
 

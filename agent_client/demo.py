@@ -24,6 +24,7 @@ from agent_client.launcher import LaunchError, Stack, train_model
 from agent_client.links import PredictorLink, SimLink
 from agent_client.lockstep import play_policy_round
 from agent_client.plots import save_png, tile
+from agent_client.policy import ARGMAX, Policy
 from agent_client.report import Report, evaluation_rows, model_rows, percent
 from agent_client.watch import label_panel, pick_seeds, watch_rounds, write_watch
 from protocol.cli import command_line
@@ -43,14 +44,16 @@ def shipped_model(task: str = "reach_flag") -> str:
     raise LaunchError(f"no shipped model found at {relative}; pass --model FILE or use --from-scratch")
 
 
-def trajectories(sim: str, predictor: str, task: str, seeds: list[int], path: str) -> list[dict[str, Any]]:
-    """Top-down views of several rounds, each at its end, on one sheet, each panel captioned with its seed,
-    outcome, frames and collisions (failures framed red); the rounds' final infos."""
+def trajectories(sim: str, predictor: str, task: str, seeds: list[int], path: str,
+                 policy: Policy = ARGMAX) -> list[dict[str, Any]]:  # fmt: skip
+    """Top-down views of several rounds (the network acting by `policy`), each at its end, on one sheet, each
+    panel captioned with its seed, outcome, frames and collisions (failures framed red); the rounds' final
+    infos."""
     link, pred = SimLink(sim, name="sheet"), PredictorLink(predictor, name="sheet")
     images, infos = [], []
     try:
         for seed in seeds:
-            info = play_policy_round(link, pred, task, seed, link.time_limit(task))
+            info = play_policy_round(link, pred, task, seed, link.time_limit(task), policy=policy)
             success = None if task == "eat_disks" else bool(info["success"])
             images.append(label_panel(link.render_top(200), seed, success, info["frames"], info["collisions"],
                                       info.get("score")))  # fmt: skip
@@ -63,14 +66,14 @@ def trajectories(sim: str, predictor: str, task: str, seeds: list[int], path: st
 
 
 def show(sim: str, predictor: str, task: str, video_seeds: list[int], sheet_seeds: list[int], out: str, *,
-         beta: float = ActiveConfig.beta, name: str = "demo") -> dict[str, Any]:  # fmt: skip
-    """The pictures of a run: the rounds of `video_seeds` annotated (`watch.py`) as OUT/NAME.webm and
-    OUT/NAME.mp4, and a captioned sheet of the trajectories of `sheet_seeds` (OUT/trajectories.png). Returns
-    the paths and one row per watched round."""
-    watched = watch_rounds(sim, predictor, task, video_seeds, beta)
+         beta: float = ActiveConfig.beta, name: str = "demo", policy: Policy = ARGMAX) -> dict[str, Any]:  # fmt: skip
+    """The pictures of a run, the network acting by `policy`: the rounds of `video_seeds` annotated
+    (`watch.py`) as OUT/NAME.webm and OUT/NAME.mp4, and a captioned sheet of the trajectories of `sheet_seeds`
+    (OUT/trajectories.png). Returns the paths and one row per watched round."""
+    watched = watch_rounds(sim, predictor, task, video_seeds, beta, policy=policy)
     paths = write_watch(os.path.join(out, name), watched)
     sheet_path = os.path.join(out, "trajectories.png")
-    trajectories(sim, predictor, task, sheet_seeds, sheet_path)
+    trajectories(sim, predictor, task, sheet_seeds, sheet_path, policy)
     rows = [
         {
             "seed": w.seed,
@@ -117,9 +120,10 @@ def serving(predictor: str) -> dict[str, Any]:
 
 
 def watch(*, task: str, model: str | None, seeds: list[int] | None, rounds: int, count: int, seed: int, beta: float,
-          out: str, sim: list[str] | None = None, predictor: str | None = None,
+          out: str, sim: list[str] | None = None, predictor: str | None = None, policy: Policy = ARGMAX,
           progress: bool = True) -> dict[str, Any]:  # fmt: skip
-    """`agent-client watch`: annotated rounds of any model, task and seeds, with OUT/report.html.
+    """`agent-client watch`: annotated rounds of any model, task and seeds (the network acting by `policy`),
+    with OUT/report.html.
 
     Without `seeds`, first evaluates `rounds` rounds from `seed` (the network only) and watches `count` of them,
     the first failure among them when there is one; the sheet shows every evaluated round up to 8."""
@@ -136,10 +140,10 @@ def watch(*, task: str, model: str | None, seeds: list[int] | None, rounds: int,
             if os.path.exists(rounds_file):
                 os.remove(rounds_file)  # a fresh run, like the demo
             summary = evaluate(sim, predictor, task=task, rounds=rounds, seed=seed, teacher_rounds=False,
-                               out=rounds_file, progress=progress)  # fmt: skip
+                               policy=policy, out=rounds_file, progress=progress)  # fmt: skip
             records = load_records(rounds_file)
             video_seeds, sheet_seeds = pick_seeds(records, count), pick_seeds(records, 8)
-        shown = show(sim[0], predictor, task, video_seeds, sheet_seeds, out, beta=beta, name="watch")
+        shown = show(sim[0], predictor, task, video_seeds, sheet_seeds, out, beta=beta, name="watch", policy=policy)
         model_info = serving(predictor)
     report = page(out, f"ActiveNav watch: {task}", task, summary, shown, model_info, [command_line()], rounds_file)
     for row in shown["watched"]:
@@ -167,11 +171,12 @@ def demo(
     agents: int,
     seed: int,
     from_scratch: bool,
+    policy: Policy = ARGMAX,
     scratch_frames: int = 6000,
     scratch_epochs: int = 4,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run the demo; returns its figures."""
+    """Run the demo, the network acting by `policy`; returns its figures."""
     os.makedirs(out, exist_ok=True)
     started = time.perf_counter()
     if from_scratch:
@@ -184,12 +189,13 @@ def demo(
         if os.path.exists(rounds_file):
             os.remove(rounds_file)  # a demo is a fresh run
         summary = evaluate([stack.simulator], stack.predictor, task=task, rounds=rounds, seed=seed,
-                           agents=agents, out=rounds_file, progress=progress)  # fmt: skip
+                           agents=agents, policy=policy, out=rounds_file, progress=progress)  # fmt: skip
         records = load_records(rounds_file)
-        shown = show(stack.simulator, stack.predictor, task, pick_seeds(records, 3), pick_seeds(records, 8), out)
+        shown = show(stack.simulator, stack.predictor, task, pick_seeds(records, 3), pick_seeds(records, 8), out,
+                     policy=policy)  # fmt: skip
         model_info = serving(stack.predictor)
     commands = [command_line(), f"# the same without the pictures:\nagent-client evaluate --task {task} --model "
-                f"{model} --rounds {rounds} --seed {seed} --agents {agents}"]  # fmt: skip
+                f"{model} --rounds {rounds} --seed {seed} --agents {agents} --policy {policy}"]  # fmt: skip
     report = page(out, f"ActiveNav demo: {task}", task, summary, shown, model_info, commands, rounds_file)
     if "success_rate" in summary:
         low, high = summary["success_ci95"]

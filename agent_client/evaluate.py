@@ -4,8 +4,9 @@ Round r of an evaluation with seed S is the round with seed S + r. K agents play
 per simulator (`lockstep.play_rounds`: one `step_many` and one `predict_batch` per tick), all sharing one
 predictor. Every finished round is appended to a
 JSON-lines file at once, so a killed evaluation keeps its rounds and `--resume` plays only the rest.
-Success at a shorter time limit is read off the same rounds (the policy is deterministic, and a limit
-only cuts a round short), which gives the success-versus-time-limit curve of the paper's Figure 9.
+Success at a shorter time limit is read off the same rounds (a round's actions follow from its seed, whether
+the agent takes the argmax or draws from the network's output, and a limit only cuts a round short), which
+gives the success-versus-time-limit curve of the paper's Figure 9.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from tqdm import tqdm
 
 from agent_client.links import PredictorLink, SimVecLink, require_same_world
 from agent_client.lockstep import PredictorLost, in_threads, play_rounds, spread
+from agent_client.policy import ARGMAX, Policy
 from agent_client.stats import wilson_interval
 
 
@@ -37,6 +39,7 @@ class RoundRecord:
     teacher_success: bool | None  # None: the teacher did not play (`evaluate(..., teacher_rounds=False)`)
     teacher_frames: int | None
     teacher_score: int | None
+    policy: str = "argmax"  # how the network's output became actions (`agent_client.policy`)
 
 
 def evaluate(
@@ -50,22 +53,17 @@ def evaluate(
     time_limit_fraction: float = 1.0,
     teacher: str = "memory",
     teacher_rounds: bool = True,
+    policy: Policy = ARGMAX,
     out: str | None = None,
     resume: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Play `rounds` rounds; returns the summary (and writes per-round JSON lines to `out`).
+    """Play `rounds` rounds, the network acting by `policy`; returns the summary (and writes per-round JSON
+    lines to `out`).
 
     With `teacher_rounds=False` only the network plays (half the frames; the teacher's fields are None).
-    An existing `out` without `resume` is a `ValueError`.
+    An existing `out` without `resume`, or with rounds of another policy, is a `ValueError`.
     """
-    # one lock-step vector per simulator, the agents spread over them
-    links = [SimVecLink(address, name="evaluator") for address in sims[:agents]]
-    slots = spread(agents, len(links))
-    pred_link = PredictorLink(predictor, name="evaluator")
-    require_same_world(links[0], pred_link.model_info())
-    full_limit = links[0].time_limit(task)
-    limit = max(1, int(round(full_limit * time_limit_fraction)))
     records: dict[int, RoundRecord] = {}
     if out and os.path.exists(out):
         if not resume:
@@ -74,7 +72,16 @@ def evaluate(
             for line in fh:
                 if line.strip():
                     rec = RoundRecord(**json.loads(line))
+                    if rec.policy != str(policy):
+                        raise ValueError(f"{out} has rounds of the {rec.policy} policy, not {policy}")
                     records[rec.round] = rec
+    # one lock-step vector per simulator, the agents spread over them
+    links = [SimVecLink(address, name="evaluator") for address in sims[:agents]]
+    slots = spread(agents, len(links))
+    pred_link = PredictorLink(predictor, name="evaluator")
+    require_same_world(links[0], pred_link.model_info())
+    full_limit = links[0].time_limit(task)
+    limit = max(1, int(round(full_limit * time_limit_fraction)))
     todo = [r for r in range(rounds) if r not in records]
     lock = threading.Lock()
     failed = threading.Event()  # one vector failed: the others take no new rounds
@@ -93,7 +100,7 @@ def evaluate(
         played = ref is not None
         record = RoundRecord(r, round_seed, bool(net["success"]), net["frames"], net["score"], net["collisions"],
                              bool(ref["success"]) if played else None, ref["frames"] if played else None,
-                             ref["score"] if played else None)  # fmt: skip
+                             ref["score"] if played else None, str(policy))  # fmt: skip
         with lock:
             records[r] = record
             if sink:
@@ -106,7 +113,7 @@ def evaluate(
         pred = pred_link if i == 0 else PredictorLink(predictor, name=f"evaluator{i}")
         try:
             return play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher,
-                               teacher_rounds=teacher_rounds)  # fmt: skip
+                               teacher_rounds=teacher_rounds, policy=policy)  # fmt: skip
         except BaseException:
             failed.set()
             raise
@@ -129,6 +136,7 @@ def evaluate(
             link.close()
     elapsed = time.perf_counter() - started
     summary = summarise(list(records.values()), task, links[0].has_success[task], limit)
+    summary["policy"] = str(policy)
     # simulator frames (the network's rounds and the teacher's) per second of this run
     summary["frames_per_s"] = steps / elapsed if elapsed > 0 and steps else None
     return summary

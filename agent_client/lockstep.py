@@ -11,7 +11,8 @@ A slot plays a job (a round index and its seed): first the network's round, then
 same seed (for evaluation), and takes the next job when both are done. Every tick, the frames of the slots
 in a network round go to the predictor as one `predict_batch`, every slot's action goes to the simulator as
 one `step_many`, and finished rounds restart with one `reset_many` per kind of round. The outcome of each
-round is the one the threaded path gives (the same seed, the same deterministic argmax policy).
+round is the one the threaded path gives (the same seed, the same policy: the argmax, or draws seeded by the
+round's seed alone, `agent_client.policy`).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from agent_client.links import PredictorLink, SimLink, SimVecLink
+from agent_client.policy import ARGMAX, Policy
 
 
 class PredictorLost(RuntimeError):
@@ -36,6 +38,7 @@ class _Slot:
     phase: str = "net"  # "net", then "teacher", then the slot takes the next job
     label: str | None = None  # the teacher's action for the current frame (teacher rounds)
     net_info: dict[str, Any] = field(default_factory=dict)
+    rng: np.random.Generator | None = None  # the policy's draws for the network's round (None: argmax)
 
 
 def play_rounds(
@@ -49,8 +52,10 @@ def play_rounds(
     time_limit: int,
     teacher: str = "memory",
     teacher_rounds: bool = True,
+    policy: Policy = ARGMAX,
 ) -> int:
-    """Play jobs from `take()` (None: no more) in `slots` lock-step rounds until none is left.
+    """Play jobs from `take()` (None: no more) in `slots` lock-step rounds until none is left; the network
+    acts by `policy`.
 
     For each job, `done(round, seed, net_info, teacher_info)` gets the final infos of the network's round
     and of the teacher's round on the same seed (None with `teacher_rounds=False`: only the network plays,
@@ -63,7 +68,7 @@ def play_rounds(
         job = take()
         if job is None:
             break
-        active[i] = _Slot(job)
+        active[i] = _Slot(job, rng=policy.rng(job[1]))
     if not active:
         return 0
     n = len(active)
@@ -79,7 +84,7 @@ def play_rounds(
             except ConnectionError as exc:
                 raise PredictorLost(str(exc)) from None
             for i, result in zip(nets, results, strict=True):
-                actions[i] = result["action"]
+                actions[i] = policy.act(result, active[i].rng)
         for i, slot in active.items():
             if slot.phase == "teacher":
                 actions[i] = slot.label
@@ -87,7 +92,7 @@ def play_rounds(
         retried = result is None
         if result is None:  # the rounds in flight start over
             for slot in active.values():
-                slot.phase = "net"
+                slot.phase, slot.rng = "net", policy.rng(slot.job[1])
             frames = _reset_vector(sim, task, active, n, time_limit, teacher)
             continue
         frames, _, terminated, truncated, infos = result
@@ -111,7 +116,7 @@ def play_rounds(
             if job is None:
                 del active[i]
             else:
-                active[i] = restart[i] = _Slot(job)
+                active[i] = restart[i] = _Slot(job, rng=policy.rng(job[1]))
         if restart:
             frames = frames.copy()
             for i, frame in _restart(sim, task, restart, time_limit, teacher).items():
@@ -165,19 +170,22 @@ def play_policy_round(
     time_limit: int,
     on_frame: Callable[[np.ndarray, dict[str, Any], dict[str, Any] | None], None] | None = None,
     label: bool = False,
+    policy: Policy = ARGMAX,
 ) -> dict[str, Any]:
-    """The network plays one round; its final info. `on_frame(frame, info, prediction)` sees every frame with
-    the prediction acted on, and the last frame with None (for videos); with `label` every info carries the
-    teacher's action, which is never performed."""
+    """The network plays one round by `policy`; its final info. `on_frame(frame, info, prediction)` sees every
+    frame with the prediction acted on (its `action` the one performed) and the last frame with None (for
+    videos); with `label` every info carries the teacher's action, which is never performed."""
     frame, info = sim.reset(task, seed, time_limit=time_limit, label=label)
+    rng = policy.rng(seed)
     while True:
         try:
             prediction = predictor.predict(frame)
         except ConnectionError as exc:
             raise PredictorLost(str(exc)) from None
+        action = policy.act(prediction, rng)
         if on_frame is not None:
-            on_frame(frame, info, prediction)
-        frame, _, terminated, truncated, info = sim.step(prediction["action"])
+            on_frame(frame, info, prediction if action == prediction["action"] else {**prediction, "action": action})
+        frame, _, terminated, truncated, info = sim.step(action)
         if terminated or truncated:
             if on_frame is not None:
                 on_frame(frame, info, None)

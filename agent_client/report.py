@@ -66,6 +66,7 @@ def percent(x: float | None, ci: Sequence[float] | None = None) -> str:
 def evaluation_rows(summary: dict[str, Any]) -> list[dict[str, Any]]:
     """An `evaluate` summary as (measure, value) rows."""
     rows = [("task", summary["task"]), ("rounds", summary["rounds"]), ("time limit (frames)", summary["time_limit"])]
+    rows += [("policy (network output to action)", summary.get("policy", "argmax"))]
     if "success_rate" in summary:
         rows += [
             ("success, network (95 % CI)", percent(summary["success_rate"], summary["success_ci95"])),

@@ -39,11 +39,56 @@ from agent_client.evaluate import evaluate, load_records, success_curve, summari
 from agent_client.launcher import Stack, start_predictor, stop_process, train_model
 from agent_client.links import PredictorLink
 from agent_client.plots import plot_bars, plot_lines, write_csv
+from agent_client.policy import ARGMAX, Policy
 from agent_client.report import Report, percent
 from agent_client.seeds import EVAL, TEST, TRAIN
-from agent_client.stats import wilson_interval
+from agent_client.stats import ratio_interval, wilson_interval
 from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.dataset import read_manifest
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A row of `recipes`: direct imitation of `task` as table2 (table3 for eat_disks) does it, but for the
+    fields given: the teacher that demonstrates, the training frames as a multiple of the scale's, the network,
+    the training seed, and the policy the network acts by (`agent_client.policy`)."""
+
+    task: str
+    teacher: str = "memory"
+    frames_multiple: int = 1
+    network: str = "paper_cnn"
+    seed: int = 0
+    policy: str = "argmax"
+
+    def __post_init__(self) -> None:
+        Policy.parse(self.policy)  # a ValueError naming it when it is not a policy
+
+    @property
+    def retrains(self) -> bool:
+        """Whether it trains a model of its own (else it plays the table's model)."""
+        return (self.teacher, self.frames_multiple, self.network, self.seed) != ("memory", 1, "paper_cnn", 0)
+
+    @property
+    def model_name(self) -> str:
+        """Its model's step name (the table's model, `TASK-direct`, when it does not retrain)."""
+        if not self.retrains:
+            return f"{self.task}-direct"
+        name = f"{self.task}-{self.teacher}-x{self.frames_multiple}"
+        name += "" if self.network == "paper_cnn" else f"-{self.network}"
+        return name + (f"-seed{self.seed}" if self.seed else "")
+
+    @property
+    def name(self) -> str:
+        """Its evaluation's step name."""
+        policy = Policy.parse(self.policy)
+        suffix = "" if policy.deterministic else "-" + str(policy).replace(":", "-t")
+        return self.model_name + suffix
+
+    def describe(self, train_frames: int, train_rounds: int) -> str:
+        """`paper_cnn, memory teacher, 20,007 frames (1,744 rounds), sample`, as the tables print it."""
+        text = f"{self.network}, {self.teacher} teacher, {train_frames:,} frames ({train_rounds:,} rounds)"
+        text += f", training seed {self.seed}" if self.seed else ""
+        return text + ("" if self.policy == "argmax" else f"; policy {self.policy}")
 
 
 @dataclass(frozen=True)
@@ -68,16 +113,21 @@ class Scale:
     fine_tune_args: tuple[str, ...]
     beta: float
     sweep: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
-    # `recipes`: (task, the demonstrating teacher, training frames as a multiple of train_frames, network,
-    # training seed); table2's own recipe with another seed measures how much a retraining alone moves success
-    recipes: tuple[tuple[str, str, int, str, int], ...] = (
-        ("reach_correct_object", "visual", 1, "paper_cnn", 0),
-        ("reach_correct_object", "memory", 1, "rgb_cnn", 0),
-        ("reach_correct_object", "memory", 2, "rgb_cnn", 0),  # the two changes that each helped, together
-        ("reach_flag", "memory", 2, "paper_cnn", 0),
-        ("reach_flag", "memory", 1, "rgb_cnn", 0),
-        ("reach_flag", "memory", 1, "paper_cnn", 1),
-        ("reach_correct_object", "memory", 2, "paper_cnn", 0),
+    # `recipes`: each row changes table2's (table3's) direct imitation in one or two ways (`Recipe`)
+    recipes: tuple[Recipe, ...] = (
+        Recipe("reach_correct_object", teacher="visual"),
+        Recipe("reach_correct_object", network="rgb_cnn"),
+        Recipe("reach_correct_object", frames_multiple=2, network="rgb_cnn"),  # the two that each helped, together
+        Recipe("reach_flag", frames_multiple=2),
+        Recipe("reach_flag", network="rgb_cnn"),
+        Recipe("reach_flag", seed=1),  # table2's own recipe again: how much a retraining alone moves success
+        # the network's own output drawn from instead of its argmax, on table2's (table3's) models
+        Recipe("eat_disks", policy="sample"),
+        Recipe("reach_correct_object", policy="sample"),
+        Recipe("reach_flag", policy="sample"),
+        Recipe("reach_correct_object", frames_multiple=2, network="rgb_cnn", policy="sample"),  # the shipped one
+        Recipe("reach_flag", seed=1, policy="sample"),  # does the draw's gain survive a retraining?
+        Recipe("reach_correct_object", frames_multiple=2),
     )
 
 
@@ -119,7 +169,11 @@ SCALES = {
         fine_tune_epochs=1,
         fine_tune_args=(),
         beta=0.5,
-        recipes=(("reach_correct_object", "visual", 1, "rgb_cnn", 1),),  # all changes at once: every path runs
+        # every change at once (every path runs), and a row that only changes the policy on eat_disks
+        recipes=(
+            Recipe("reach_correct_object", teacher="visual", network="rgb_cnn", seed=1, policy="sample"),
+            Recipe("eat_disks", policy="sample"),
+        ),
     ),
 }
 
@@ -293,17 +347,22 @@ class Workspace:
 
         return self.step(f"model:{name}", make, {"epochs": epochs, "network": network, "seed": seed})
 
-    def evaluation(self, name: str, task: str, model: dict, rounds: int, teacher_rounds: bool = True) -> dict:
-        """`rounds` rounds of the model step `model` on the evaluation seeds (the teacher on the same seeds)."""
+    def evaluation(self, name: str, task: str, model: dict, rounds: int, teacher_rounds: bool = True,
+                   policy: Policy = ARGMAX) -> dict:  # fmt: skip
+        """`rounds` rounds of the model step `model` on the evaluation seeds, the network acting by `policy`
+        (the teacher on the same seeds)."""
         out = self.path("evals", f"{name}.jsonl")
 
         def make() -> dict[str, Any]:
             summary = evaluate([self.sim], self.predictor(self.file(model)), task=task, rounds=rounds,
-                               seed=EVAL.start, agents=self.scale.agents, teacher_rounds=teacher_rounds, out=out,
-                               resume=True, progress=self.progress)  # fmt: skip
+                               seed=EVAL.start, agents=self.scale.agents, teacher_rounds=teacher_rounds,
+                               policy=policy, out=out, resume=True, progress=self.progress)  # fmt: skip
             return {"path": out, "model_version": model["version"], **summary}
 
-        return self.step(f"eval:{name}", make, {"rounds": rounds, "teacher_rounds": teacher_rounds})
+        settings: dict[str, Any] = {"rounds": rounds, "teacher_rounds": teacher_rounds}
+        if not policy.deterministic:  # argmax steps keep the settings they were cached with
+            settings["policy"] = str(policy)
+        return self.step(f"eval:{name}", make, settings)
 
     def active(self, name: str, task: str, model: dict, data: dict, test: dict, *, strategy: str, teacher: str,
                seed: int, budget: int, iterations: int, start: dict | None = None) -> list[dict[str, Any]]:  # fmt: skip
@@ -752,41 +811,65 @@ def search(ws: Workspace) -> dict[str, Any]:
     return {"rows": rows, "gains": gains}
 
 
+def _score(task: str, e: dict[str, Any], base: dict[str, Any]) -> tuple[float, float, float, float]:
+    """A recipe's score, its 95 % interval, and the base row's score: the success rate (Wilson), or for
+    eat_disks the disks eaten as a fraction of the teacher's on the same seeds (the base evaluation's teacher
+    rounds; a bootstrap over the paired rounds). `e` and `base` are evaluation steps, `path` absolute."""
+    if "success_rate" in e:
+        low, high = e["success_ci95"]
+        return e["success_rate"], low, high, base["success_rate"]
+    net = {r.round: r.score for r in load_records(e["path"])}
+    teacher = {r.round: r.teacher_score or 0 for r in load_records(base["path"])}
+    rounds = sorted(net)
+    if set(rounds) - set(teacher):
+        raise ValueError(f"{e['path']} has rounds the teacher did not play in {base['path']}")
+    pairs = [net[r] for r in rounds], [teacher[r] for r in rounds]
+    total = sum(pairs[1])
+    low, high = ratio_interval(*pairs)
+    ratio = sum(pairs[0]) / total if total else 0.0
+    base_ratio = base["disks_eaten"] / base["teacher_disks_eaten"] if base["teacher_disks_eaten"] else 0.0
+    return ratio, low, high, base_ratio
+
+
 def recipes(ws: Workspace) -> dict[str, Any]:
-    """Table 2's direct imitation with one change per row (`Scale.recipes`), against table2's own row: the
-    same network, epochs, test set and evaluation rounds. The visual teacher's labels follow from the frame
-    alone; twice the frames come from twice the rounds."""
+    """Table 2's (Table 3's) direct imitation with one or two changes per row (`Scale.recipes`), against the
+    table's own row: the same epochs, test set and evaluation rounds. The visual teacher's labels follow from
+    the frame alone; twice the frames come from twice the rounds; a drawing policy plays the table's model."""
     s = ws.scale
-    rows = []
-    missing = []
-    for task, teacher, times, network, seed in s.recipes:
-        name = f"{task}-{teacher}-x{times}" + ("" if network == "paper_cnn" else f"-{network}")
-        name += f"-seed{seed}" if seed else ""
+    rows, done, missing = [], [], []
+    for recipe in s.recipes:
+        task = recipe.task
+        table = "table3" if task == "eat_disks" else "table2"
         try:
             d = ws.direct(task)
             base = ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)
-            train = ws.dataset(task, "train", s.train_frames * times, s.keep, teacher)
-            model = ws.model(name, [train], [d["test"]], s.epochs, network, seed)
-            e = ws.evaluation(name, task, model, s.eval_rounds, teacher_rounds=False)
+            train = d["train"]
+            model = d["model"]
+            if recipe.retrains:
+                train = ws.dataset(task, "train", s.train_frames * recipe.frames_multiple, s.keep, recipe.teacher)
+                model = ws.model(recipe.model_name, [train], [d["test"]], s.epochs, recipe.network, recipe.seed)
+            e = ws.evaluation(recipe.name, task, model, s.eval_rounds, teacher_rounds=False,
+                              policy=Policy.parse(recipe.policy))  # fmt: skip
         except StepMissing:  # report-only: the rows finished so far
-            missing.append(name)
+            missing.append(recipe.name)
             continue
+        score, low, high, base_score = _score(task, {**e, "path": ws.file(e)}, {**base, "path": ws.file(base)})
+        done.append(recipe)
         rows.append(
             {
-                "task": task,
-                "teacher": teacher,
-                "frames_multiple": times,
-                "network": network,
-                "seed": seed,
+                **asdict(recipe),
+                "table": table,
+                "measure": "success" if "success_rate" in e else "disks / teacher's",
                 "train_frames": model["samples"],
                 "train_rounds": train["rounds"],
-                "success": e["success_rate"],
-                "ci_low": e["success_ci95"][0],
-                "ci_high": e["success_ci95"][1],
-                "table2_success": base["success_rate"],
-                "gain": e["success_rate"] - base["success_rate"],
+                "score": score,
+                "ci_low": low,
+                "ci_high": high,
+                "base_score": base_score,
+                "gain": score - base_score,
+                "disks_per_round": e.get("disks_per_round"),
                 "test_error": model["test_error"],
-                "table2_test_error": d["model"]["test_error"],
+                "base_test_error": d["model"]["test_error"],
                 "rounds": e["rounds"],
                 "goal": PAPER[task]["goal"],
                 "model_version": model["version"],
@@ -797,28 +880,31 @@ def recipes(ws: Workspace) -> dict[str, Any]:
     shown = [
         {
             **r,
-            "recipe": f"{r['network']}, {r['teacher']} teacher, {r['train_frames']:,} frames "
-            f"({r['train_rounds']:,} rounds)" + (f", training seed {r['seed']}" if r["seed"] else ""),
-            "ours": f"{percent(r['success'])} ({percent(r['ci_low'])}–{percent(r['ci_high'])})",
-            "base": percent(r["table2_success"]),
+            "recipe": recipe.describe(r["train_frames"], r["train_rounds"]),
+            "ours": f"{percent(r['score'])} ({percent(r['ci_low'])}–{percent(r['ci_high'])})",
+            "base": f"{percent(r['base_score'])} ({r['table']})",
             "g": f"{100 * r['gain']:+.1f} points",
-            "err": f"{percent(r['test_error'])} (table2 {percent(r['table2_test_error'])})",
+            "err": f"{percent(r['test_error'])} ({r['table']} {percent(r['base_test_error'])})",
             "goal_": f"≥ {percent(r['goal'])}",
         }
-        for r in rows
+        for recipe, r in zip(done, rows, strict=True)
     ]
     md = (
         "# Recipes: direct imitation with one change\n\n"
-        f"{s.epochs} epochs from scratch, the table2 row's test set (the memory teacher's labels) and its "
-        f"{s.eval_rounds} evaluation rounds; each row changes one thing of table2's paper_cnn on 1x the memory "
-        "teacher's frames and training seed 0: the teacher, the number of frames, the network, or the seed.\n\n"
+        f"{s.epochs} epochs from scratch, the table row's test set (the memory teacher's labels) and its "
+        f"{s.eval_rounds} evaluation rounds; each row changes table2's (table3's) paper_cnn on 1x the memory "
+        "teacher's frames, training seed 0, argmax policy: the teacher, the number of frames, the network, the "
+        "seed, or the policy (a row that changes only the policy plays the table's own model). The measure is "
+        "success, or for eat_disks the disks eaten as a fraction of the memory teacher's on the same seeds "
+        "(its interval a bootstrap over the paired rounds).\n\n"
         + markdown_table(
             shown,
             {
                 "task": "task",
-                "recipe": "training set",
-                "ours": "success (95 % CI)",
-                "base": "table2",
+                "recipe": "training set and policy",
+                "measure": "measure",
+                "ours": "ours (95 % CI)",
+                "base": "the table's",
                 "g": "gain",
                 "err": "test error",
                 "goal_": "goal",
@@ -827,13 +913,14 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         + (f"\nNot run yet: {', '.join(missing)}.\n" if missing else "")
     )
     directory = _write(ws, "recipes", rows, md, {"rows": rows, "missing": missing})
-    labels = [f"{r['task']}\n{r['network']}, {r['teacher']}, {r['frames_multiple']}x, seed {r['seed']}" for r in rows]
+    labels = [f"{r['task']}\n{r['network']}, {r['teacher']}, {r['frames_multiple']}x, seed {r['seed']}, {r['policy']}"
+              for r in rows]  # fmt: skip
     plot_bars(
         os.path.join(directory, "recipes.png"),
         labels,
-        {"recipe": [r["success"] for r in rows], "table2": [r["table2_success"] for r in rows]},
-        "success rate",
-        f"Recipes against table2 ({s.eval_rounds} rounds each)",
+        {"recipe": [r["score"] for r in rows], "table2 / table3": [r["base_score"] for r in rows]},
+        "success rate (eat_disks: disks / teacher's)",
+        f"Recipes against the tables' rows ({s.eval_rounds} rounds each)",
         errors={"recipe": ([r["ci_low"] for r in rows], [r["ci_high"] for r in rows])},
     )
     return {"rows": rows}

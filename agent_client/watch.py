@@ -25,6 +25,7 @@ import numpy as np
 
 from agent_client.links import PredictorLink, SimLink
 from agent_client.lockstep import play_policy_round
+from agent_client.policy import ARGMAX, Policy
 
 HEIGHT = 240  # every column of a picture is this tall
 FIRST_PERSON_WIDTH = 320  # the 120×90 frame at ×8/3
@@ -155,9 +156,9 @@ def compose(first_person: np.ndarray, top: np.ndarray, step: Step) -> np.ndarray
 
 
 def watch_round(sim: SimLink, predictor: PredictorLink, task: str, seed: int, beta: float,
-                time_limit: int | None = None) -> Watched:  # fmt: skip
-    """The network plays the round of `seed` (argmax, as in evaluation; `time_limit` default: the task's) while
-    the teacher labels each frame."""
+                time_limit: int | None = None, policy: Policy = ARGMAX) -> Watched:  # fmt: skip
+    """The network plays the round of `seed` by `policy` (as in evaluation: the same round; `time_limit`
+    default: the task's) while the teacher labels each frame."""
     limit = time_limit or sim.time_limit(task)
     watched = Watched(seed, {})
     counts = {"agree": 0, "above": 0}
@@ -178,7 +179,7 @@ def watch_round(sim: SimLink, predictor: PredictorLink, task: str, seed: int, be
         last[:] = [step]
         watched.pictures.append(compose(frame, sim.render_top(TOP_SIZE), step))
 
-    watched.info = play_policy_round(sim, predictor, task, seed, limit, on_frame=picture, label=True)
+    watched.info = play_policy_round(sim, predictor, task, seed, limit, on_frame=picture, label=True, policy=policy)
     n = len(watched.pictures) - HOLD_FRAMES
     watched.agreement, watched.above_beta = counts["agree"] / n, counts["above"] / n
     watched.outcome, watched.success = last[0].outcome or "", last[0].success
@@ -186,11 +187,11 @@ def watch_round(sim: SimLink, predictor: PredictorLink, task: str, seed: int, be
 
 
 def watch_rounds(sim: str, predictor: str, task: str, seeds: Iterable[int], beta: float,
-                 time_limit: int | None = None) -> list[Watched]:  # fmt: skip
+                 time_limit: int | None = None, policy: Policy = ARGMAX) -> list[Watched]:  # fmt: skip
     """`watch_round` for each seed on one simulator session and one predictor connection."""
     link, pred = SimLink(sim, name="watch"), PredictorLink(predictor, name="watch")
     try:
-        return [watch_round(link, pred, task, seed, beta, time_limit) for seed in seeds]
+        return [watch_round(link, pred, task, seed, beta, time_limit, policy) for seed in seeds]
     finally:
         link.close()
         pred.close()

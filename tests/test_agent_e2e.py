@@ -216,18 +216,26 @@ def test_a_model_of_another_world_is_refused_with_a_clear_error(tmp_path: Path, 
     assert len(err.strip().splitlines()) == 1
 
 
-def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path: Path) -> None:
+@pytest.mark.parametrize("policy", ["argmax", "sample"])
+def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path: Path, policy: str) -> None:
     from agent_client.links import SimLink
     from agent_client.lockstep import play_policy_round
+    from agent_client.policy import Policy
 
     model = init_model(tmp_path / "m.safetensors", seed=3)
     with Stack(str(model)) as stack:
         lock_step = evaluate([stack.simulator], stack.predictor, task="follow_line", rounds=6, seed=40, agents=3,
-                             out=str(tmp_path / "r.jsonl"), progress=False)  # fmt: skip
+                             policy=Policy.parse(policy), out=str(tmp_path / "r.jsonl"), progress=False)  # fmt: skip
         records = {r.round: r for r in load_records(str(tmp_path / "r.jsonl"))}
+        assert {r.policy for r in records.values()} == {policy}
+        other = "argmax" if policy == "sample" else "sample"  # rounds keep their policy: no mixing on resume
+        with pytest.raises(ValueError, match=f"{policy} policy, not {other}"):
+            evaluate([stack.simulator], stack.predictor, task="follow_line", rounds=7, seed=40,
+                     policy=Policy.parse(other), out=str(tmp_path / "r.jsonl"), resume=True)  # fmt: skip
         sim, pred = SimLink(stack.simulator), PredictorLink(stack.predictor)
         for r in range(6):
-            net = play_policy_round(sim, pred, "follow_line", 40 + r, sim.time_limit("follow_line"))
+            net = play_policy_round(sim, pred, "follow_line", 40 + r, sim.time_limit("follow_line"),
+                                    policy=Policy.parse(policy))  # fmt: skip
             _, info = sim.reset("follow_line", 40 + r, label=True)
             while True:
                 _, _, terminated, truncated, info = sim.step(info["teacher_action"])
@@ -238,7 +246,7 @@ def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path
             assert (got.teacher_success, got.teacher_frames) == (info["success"], info["frames"])
         sim.close()
         pred.close()
-    assert lock_step["rounds"] == 6 and lock_step["teacher_success_rate"] == 1.0
+    assert lock_step["rounds"] == 6 and lock_step["teacher_success_rate"] == 1.0 and lock_step["policy"] == policy
 
 
 def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:

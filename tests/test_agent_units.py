@@ -10,7 +10,8 @@ import pytest
 
 from agent_client.active import should_query
 from agent_client.evaluate import RoundRecord, success_curve, summarise
-from agent_client.stats import wilson_interval
+from agent_client.policy import ARGMAX, Policy
+from agent_client.stats import ratio_interval, wilson_interval
 
 
 def test_the_agent_imports_neither_server_nor_torch() -> None:
@@ -67,3 +68,47 @@ def test_summary_and_success_curve() -> None:
     curve = success_curve(records, 400, [0.125, 0.5, 1.0])
     assert [r["success_rate"] for r in curve] == pytest.approx([1 / 3, 2 / 3, 2 / 3])
     assert [r["teacher_success_rate"] for r in curve] == pytest.approx([1 / 3, 2 / 3, 1.0])
+
+
+def test_policies_parse_print_and_refuse_what_is_not_one() -> None:
+    for text in ("argmax", "sample", "sample:0.5"):
+        assert str(Policy.parse(text)) == text
+    assert Policy.parse("sample:1") == Policy("sample") and Policy.parse("argmax").deterministic
+    for bad in ("greedy", "sample:hot", "sample:0", "sample:-1", "sample:nan", "argmax:2"):
+        with pytest.raises(ValueError):
+            Policy.parse(bad)
+
+
+def test_argmax_acts_on_the_reply_and_sampling_draws_the_probabilities() -> None:
+    reply = {"action": "forward", "probs": {"turn_left": 0.6, "turn_right": 0.1, "forward": 0.3}}
+    assert ARGMAX.rng(5) is None and ARGMAX.act(reply, None) == "forward"
+    sample = Policy("sample")
+    rng = sample.rng(5)
+    draws = [sample.act(reply, rng) for _ in range(20_000)]
+    for name, p in reply["probs"].items():  # within 5 standard errors of each probability
+        assert abs(draws.count(name) / len(draws) - p) < 5 * (p * (1 - p) / len(draws)) ** 0.5
+    # the round's seed alone decides the draws, whatever the order of the reply's map
+    shuffled = {"action": "forward", "probs": dict(reversed(list(reply["probs"].items())))}
+    rng_a, rng_b = sample.rng(7), sample.rng(7)
+    assert [sample.act(reply, rng_a) for _ in range(200)] == [sample.act(shuffled, rng_b) for _ in range(200)]
+    rng_7, rng_8 = sample.rng(7), sample.rng(8)
+    assert [sample.act(reply, rng_7) for _ in range(200)] != [sample.act(reply, rng_8) for _ in range(200)]
+    # a low temperature all but picks the argmax; a high one flattens the draw
+    cold, hot = Policy("sample", 0.05), Policy("sample", 100.0)
+    rng_c, rng_h = cold.rng(1), hot.rng(1)
+    assert {cold.act(reply, rng_c) for _ in range(500)} == {"turn_left"}
+    assert abs([hot.act(reply, rng_h) for _ in range(3000)].count("turn_right") / 3000 - 1 / 3) < 0.05
+
+
+def test_the_ratio_interval_brackets_the_ratio_and_narrows() -> None:
+    rng = np.random.default_rng(0)
+    teacher = rng.poisson(3.0, size=1000).astype(float)
+    network = np.minimum(teacher, rng.poisson(2.4, size=1000))
+    ratio = network.sum() / teacher.sum()
+    low, high = ratio_interval(network, teacher)
+    small = ratio_interval(network[:100], teacher[:100])
+    assert low < ratio < high and high - low < small[1] - small[0]
+    assert ratio_interval(network, teacher) == (low, high)  # seeded
+    assert ratio_interval([], []) == (0.0, float("inf"))
+    with pytest.raises(ValueError):
+        ratio_interval([1.0, 2.0], [1.0])

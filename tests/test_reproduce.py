@@ -189,14 +189,16 @@ def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFix
 def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFixture) -> None:
     run(workspace, "recipes", capsys)
     check_outputs(workspace, "recipes", ["recipes.png"])
-    (row,) = rows(workspace / "recipes" / "recipes.csv")
-    recipe = (row["task"], row["teacher"], int(row["frames_multiple"]), row["network"], int(row["seed"]))
-    assert recipe == ("reach_correct_object", "visual", 1, "rgb_cnn", 1)
+    retrained, drawn = rows(workspace / "recipes" / "recipes.csv")
+    recipe = [retrained[k] for k in ("task", "teacher", "frames_multiple", "network", "seed", "policy")]
+    assert recipe == ["reach_correct_object", "visual", "1", "rgb_cnn", "1", "sample"]
     table = {r["task"]: r for r in rows(workspace / "table2" / "table2.csv")}
-    assert float(row["table2_success"]) == float(table["reach_correct_object"]["success"])  # the same rounds
-    assert float(row["gain"]) == pytest.approx(float(row["success"]) - float(row["table2_success"]))
-    assert rate(row["ci_low"]) <= rate(row["success"]) <= rate(row["ci_high"]) and int(row["rounds"]) == 4
-    assert int(row["train_frames"]) >= 240 and row["model_version"] != table["reach_correct_object"]["model_version"]
+    assert float(retrained["base_score"]) == float(table["reach_correct_object"]["success"])  # the same rounds
+    for row in (retrained, drawn):
+        assert float(row["gain"]) == pytest.approx(float(row["score"]) - float(row["base_score"]))
+        assert rate(row["ci_low"]) <= rate(row["score"]) <= rate(row["ci_high"]) and int(row["rounds"]) == 4
+    assert int(retrained["train_frames"]) >= 240
+    assert retrained["model_version"] != table["reach_correct_object"]["model_version"]
     steps = json.loads((workspace / "steps.json").read_text())["steps"]
     assert "data:reach_correct_object-visual-train-240-keep0.5" in steps  # the visual teacher drove it
     assert steps["model:reach_correct_object-visual-x1-rgb_cnn-seed1"]["settings"] == {
@@ -204,6 +206,17 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
         "network": "rgb_cnn",
         "seed": 1,
     }
+    # eat_disks with a drawing policy plays table3's own model, scored against table3's teacher rounds
+    (table3,) = rows(workspace / "table3" / "table3.csv")
+    assert drawn["task"] == "eat_disks" and drawn["measure"] == "disks / teacher's" and drawn["policy"] == "sample"
+    assert drawn["model_version"] == table3["model_version"] and "model:eat_disks-direct-sample" not in steps
+    assert steps["eval:eat_disks-direct-sample"]["settings"] == {"rounds": 4, "teacher_rounds": False,
+                                                                 "policy": "sample"}  # fmt: skip
+    drawn_rounds = [json.loads(line) for line in (workspace / "evals" / "eat_disks-direct-sample.jsonl").open()]
+    assert {r["policy"] for r in drawn_rounds} == {"sample"} and len(drawn_rounds) == 4
+    disks = sum(r["score"] for r in drawn_rounds)
+    assert float(drawn["score"]) == pytest.approx(disks / int(table3["teacher_disks"]))
+    assert float(drawn["base_score"]) == pytest.approx(float(table3["ratio"]))
     assert "recipes" in (workspace / "report.html").read_text()
 
 
