@@ -127,7 +127,8 @@ class Scale:
         Recipe("reach_flag", policy="sample"),
         Recipe("reach_correct_object", frames_multiple=2, network="rgb_cnn", policy="sample"),  # the shipped one
         Recipe("reach_flag", seed=1, policy="sample"),  # does the draw's gain survive a retraining?
-        Recipe("reach_correct_object", frames_multiple=2),
+        Recipe("eat_disks", frames_multiple=2, network="rgb_cnn", policy="sample"),
+        Recipe("reach_correct_object", frames_multiple=2),  # separates the data's part from the colour's
     )
 
 
