@@ -42,7 +42,7 @@ from agent_client.plots import plot_bars, plot_lines, write_csv
 from agent_client.policy import ARGMAX, Policy
 from agent_client.report import Report, percent
 from agent_client.seeds import EVAL, TEST, TRAIN
-from agent_client.stats import ratio_interval, wilson_interval
+from agent_client.stats import mcnemar_p, ratio_interval, wilson_interval
 from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.dataset import read_manifest
 
@@ -127,6 +127,7 @@ class Scale:
         Recipe("reach_flag", policy="sample"),
         Recipe("reach_correct_object", frames_multiple=2, network="rgb_cnn", policy="sample"),  # the shipped one
         Recipe("reach_flag", seed=1, policy="sample"),  # does the draw's gain survive a retraining?
+        Recipe("reach_flag", network="rgb_cnn", policy="sample"),
         Recipe("eat_disks", frames_multiple=2, network="rgb_cnn", policy="sample"),
         Recipe("reach_correct_object", frames_multiple=2),  # separates the data's part from the colour's
     )
@@ -812,6 +813,19 @@ def search(ws: Workspace) -> dict[str, Any]:
     return {"rows": rows, "gains": gains}
 
 
+def _paired(e: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
+    """Where a success task's recipe and its base row differ on the same seeds: the rounds the recipe won and
+    lost, and the exact McNemar p-value of that split (paths absolute); empty for eat_disks."""
+    if "success_rate" not in e:
+        return {"won": None, "lost": None, "p_value": None}
+    mine = {r.seed: r.success for r in load_records(e["path"])}
+    theirs = {r.seed: r.success for r in load_records(base["path"])}
+    both = mine.keys() & theirs.keys()
+    won = sum(mine[s] and not theirs[s] for s in both)
+    lost = sum(theirs[s] and not mine[s] for s in both)
+    return {"won": won, "lost": lost, "p_value": mcnemar_p(won, lost)}
+
+
 def _score(task: str, e: dict[str, Any], base: dict[str, Any]) -> tuple[float, float, float, float]:
     """A recipe's score, its 95 % interval, and the base row's score: the success rate (Wilson), or for
     eat_disks the disks eaten as a fraction of the teacher's on the same seeds (the base evaluation's teacher
@@ -854,7 +868,8 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         except StepMissing:  # report-only: the rows finished so far
             missing.append(recipe.name)
             continue
-        score, low, high, base_score = _score(task, {**e, "path": ws.file(e)}, {**base, "path": ws.file(base)})
+        e, base = {**e, "path": ws.file(e)}, {**base, "path": ws.file(base)}
+        score, low, high, base_score = _score(task, e, base)
         done.append(recipe)
         rows.append(
             {
@@ -868,6 +883,7 @@ def recipes(ws: Workspace) -> dict[str, Any]:
                 "ci_high": high,
                 "base_score": base_score,
                 "gain": score - base_score,
+                **_paired(e, base),
                 "disks_per_round": e.get("disks_per_round"),
                 "test_error": model["test_error"],
                 "base_test_error": d["model"]["test_error"],
@@ -884,7 +900,8 @@ def recipes(ws: Workspace) -> dict[str, Any]:
             "recipe": recipe.describe(r["train_frames"], r["train_rounds"]),
             "ours": f"{percent(r['score'])} ({percent(r['ci_low'])}–{percent(r['ci_high'])})",
             "base": f"{percent(r['base_score'])} ({r['table']})",
-            "g": f"{100 * r['gain']:+.1f} points",
+            "g": f"{100 * r['gain']:+.1f} points"
+            + ("" if r["won"] is None else f" (+{r['won']} −{r['lost']} rounds, p {r['p_value']:.2g})"),
             "err": f"{percent(r['test_error'])} ({r['table']} {percent(r['base_test_error'])})",
             "goal_": f"≥ {percent(r['goal'])}",
         }
@@ -897,7 +914,8 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         "teacher's frames, training seed 0, argmax policy: the teacher, the number of frames, the network, the "
         "seed, or the policy (a row that changes only the policy plays the table's own model). The measure is "
         "success, or for eat_disks the disks eaten as a fraction of the memory teacher's on the same seeds "
-        "(its interval a bootstrap over the paired rounds).\n\n"
+        "(its interval a bootstrap over the paired rounds). A success row's gain names the rounds it won and lost "
+        "against the table's on the same seeds, with the exact McNemar p-value of that split.\n\n"
         + markdown_table(
             shown,
             {

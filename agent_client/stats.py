@@ -43,3 +43,13 @@ def ratio_interval(numerators: Sequence[float], denominators: Sequence[float], *
     tail = 100 * (1 - level) / 2
     low, high = np.percentile(ratios, [tail, 100 - tail])
     return float(low), float(high)
+
+
+def mcnemar_p(won: int, lost: int) -> float:
+    """The exact two-sided McNemar p-value for paired outcomes: of the rounds where two players differ, one
+    won `won` and the other `lost`; the chance of a split at least this uneven if either were as likely."""
+    n = won + lost
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(won, lost) + 1)) / 2**n
+    return min(1.0, 2 * tail)

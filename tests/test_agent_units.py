@@ -11,7 +11,7 @@ import pytest
 from agent_client.active import should_query
 from agent_client.evaluate import RoundRecord, success_curve, summarise
 from agent_client.policy import ARGMAX, Policy
-from agent_client.stats import ratio_interval, wilson_interval
+from agent_client.stats import mcnemar_p, ratio_interval, wilson_interval
 
 
 def test_the_agent_imports_neither_server_nor_torch() -> None:
@@ -112,3 +112,9 @@ def test_the_ratio_interval_brackets_the_ratio_and_narrows() -> None:
     assert ratio_interval([], []) == (0.0, float("inf"))
     with pytest.raises(ValueError):
         ratio_interval([1.0, 2.0], [1.0])
+
+
+def test_mcnemar_p_known_values() -> None:
+    assert mcnemar_p(0, 5) == pytest.approx(2 / 32)  # five discordant rounds, all one way
+    assert mcnemar_p(3, 3) == 1.0 and mcnemar_p(0, 0) == 1.0
+    assert mcnemar_p(10, 30) == pytest.approx(mcnemar_p(30, 10)) and mcnemar_p(10, 30) < 0.005

@@ -198,6 +198,9 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
         assert float(row["gain"]) == pytest.approx(float(row["score"]) - float(row["base_score"]))
         assert rate(row["ci_low"]) <= rate(row["score"]) <= rate(row["ci_high"]) and int(row["rounds"]) == 4
     assert int(retrained["train_frames"]) >= 240
+    won, lost = int(retrained["won"]), int(retrained["lost"])  # paired with table2's rounds, seed by seed
+    assert float(retrained["gain"]) == pytest.approx((won - lost) / 4) and 0 < float(retrained["p_value"]) <= 1
+    assert drawn["won"] == drawn["lost"] == drawn["p_value"] == ""  # eat_disks has no success to pair
     assert retrained["model_version"] != table["reach_correct_object"]["model_version"]
     steps = json.loads((workspace / "steps.json").read_text())["steps"]
     assert "data:reach_correct_object-visual-train-240-keep0.5" in steps  # the visual teacher drove it
