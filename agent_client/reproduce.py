@@ -130,6 +130,8 @@ class Scale:
         Recipe("reach_flag", network="rgb_cnn", policy="sample"),
         Recipe("eat_disks", frames_multiple=2, network="rgb_cnn", policy="sample"),
         Recipe("reach_correct_object", frames_multiple=2),  # separates the data's part from the colour's
+        Recipe("reach_flag", seed=2),  # a third training of table2's recipe, acting by argmax and drawn
+        Recipe("reach_flag", seed=2, policy="sample"),
     )
 
 
