@@ -12,8 +12,9 @@ rewrites `OUT/report.html`, one page with every finished experiment):
 - `fig9`: success against the time limit for reach_flag (read off table2's rounds).
 - `search`: active learning on reach_flag and reach_correct_object, queries answered by the memory teacher
   and by the visual teacher.
-- `recipes`: direct imitation again where table2 missed its goal, with one change each (the visual teacher's
-  demonstrations, twice the demonstrations, or the RGB network), on the same evaluation rounds as table2's row.
+- `recipes`: direct imitation again where table2 (table3) missed its goal, with a change or two each (the
+  visual teacher's demonstrations, twice the demonstrations, the RGB network, another training seed, or the
+  network acting by a draw from its output), on the same evaluation rounds as the table's row.
 
 Every step (a data set, a model, an evaluation, an active-learning run) is cached in `OUT/steps.json` with
 its wall time once finished, and is itself resumable (collection and evaluation append, active learning
@@ -85,7 +86,7 @@ class Recipe:
         return self.model_name + suffix
 
     def describe(self, train_frames: int, train_rounds: int) -> str:
-        """`paper_cnn, memory teacher, 20,007 frames (1,744 rounds), sample`, as the tables print it."""
+        """`paper_cnn, memory teacher, 20,007 frames (1,744 rounds); policy sample`, as the tables print it."""
         text = f"{self.network}, {self.teacher} teacher, {train_frames:,} frames ({train_rounds:,} rounds)"
         text += f", training seed {self.seed}" if self.seed else ""
         return text + ("" if self.policy == "argmax" else f"; policy {self.policy}")
