@@ -816,37 +816,38 @@ def search(ws: Workspace) -> dict[str, Any]:
     return {"rows": rows, "gains": gains}
 
 
-def _paired(e: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
-    """Where a success task's recipe and its base row differ on the same seeds: the rounds the recipe won and
-    lost, and the exact McNemar p-value of that split (paths absolute); empty for eat_disks."""
-    if "success_rate" not in e:
-        return {"won": None, "lost": None, "p_value": None}
-    mine = {r.seed: r.success for r in load_records(e["path"])}
-    theirs = {r.seed: r.success for r in load_records(base["path"])}
-    both = mine.keys() & theirs.keys()
-    won = sum(mine[s] and not theirs[s] for s in both)
-    lost = sum(theirs[s] and not mine[s] for s in both)
-    return {"won": won, "lost": lost, "p_value": mcnemar_p(won, lost)}
+def _against_base(e: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
+    """A recipe's evaluation step `e` against its table's `base` (both with `path` absolute), each file read
+    once: `score` with its 95 % interval (`ci_low`, `ci_high`), `base_score` and `gain`, and for a success
+    task the rounds the recipe `won` and `lost` against the base on the same seeds with the exact McNemar
+    `p_value`.
 
-
-def _score(task: str, e: dict[str, Any], base: dict[str, Any]) -> tuple[float, float, float, float]:
-    """A recipe's score, its 95 % interval, and the base row's score: the success rate (Wilson), or for
-    eat_disks the disks eaten as a fraction of the teacher's on the same seeds (the base evaluation's teacher
-    rounds; a bootstrap over the paired rounds). `e` and `base` are evaluation steps, `path` absolute."""
+    The score is the success rate (Wilson), or for eat_disks the disks eaten as a fraction of the teacher's
+    on the same seeds (the base evaluation's teacher rounds; a bootstrap over the paired rounds).
+    """
+    mine, theirs = load_records(e["path"]), load_records(base["path"])
     if "success_rate" in e:
         low, high = e["success_ci95"]
-        return e["success_rate"], low, high, base["success_rate"]
-    net = {r.round: r.score for r in load_records(e["path"])}
-    teacher = {r.round: r.teacher_score or 0 for r in load_records(base["path"])}
-    rounds = sorted(net)
-    if set(rounds) - set(teacher):
-        raise ValueError(f"{e['path']} has rounds the teacher did not play in {base['path']}")
-    pairs = [net[r] for r in rounds], [teacher[r] for r in rounds]
-    total = sum(pairs[1])
-    low, high = ratio_interval(*pairs)
-    ratio = sum(pairs[0]) / total if total else 0.0
-    base_ratio = base["disks_eaten"] / base["teacher_disks_eaten"] if base["teacher_disks_eaten"] else 0.0
-    return ratio, low, high, base_ratio
+        won_by = {r.seed: r.success for r in mine}
+        base_won = {r.seed: r.success for r in theirs}
+        both = won_by.keys() & base_won.keys()
+        won = sum(won_by[s] and not base_won[s] for s in both)
+        lost = sum(base_won[s] and not won_by[s] for s in both)
+        score, base_score, paired = e["success_rate"], base["success_rate"], (won, lost, mcnemar_p(won, lost))
+    else:
+        net = {r.round: r.score for r in mine}
+        teacher = {r.round: r.teacher_score or 0 for r in theirs}
+        rounds = sorted(net)
+        if set(rounds) - set(teacher):
+            raise ValueError(f"{e['path']} has rounds the teacher did not play in {base['path']}")
+        pairs = [net[r] for r in rounds], [teacher[r] for r in rounds]
+        total = sum(pairs[1])
+        low, high = ratio_interval(*pairs)
+        score = sum(pairs[0]) / total if total else 0.0
+        base_score = base["disks_eaten"] / base["teacher_disks_eaten"] if base["teacher_disks_eaten"] else 0.0
+        paired = (None, None, None)
+    return {"score": score, "ci_low": low, "ci_high": high, "base_score": base_score, "gain": score - base_score,
+            **dict(zip(("won", "lost", "p_value"), paired, strict=True))}  # fmt: skip
 
 
 def recipes(ws: Workspace) -> dict[str, Any]:
@@ -871,8 +872,7 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         except StepMissing:  # report-only: the rows finished so far
             missing.append(recipe.name)
             continue
-        e, base = {**e, "path": ws.file(e)}, {**base, "path": ws.file(base)}
-        score, low, high, base_score = _score(task, e, base)
+        compared = _against_base({**e, "path": ws.file(e)}, {**base, "path": ws.file(base)})
         done.append(recipe)
         rows.append(
             {
@@ -881,12 +881,7 @@ def recipes(ws: Workspace) -> dict[str, Any]:
                 "measure": "success" if "success_rate" in e else "disks / teacher's",
                 "train_frames": model["samples"],
                 "train_rounds": train["rounds"],
-                "score": score,
-                "ci_low": low,
-                "ci_high": high,
-                "base_score": base_score,
-                "gain": score - base_score,
-                **_paired(e, base),
+                **compared,
                 "disks_per_round": e.get("disks_per_round"),
                 "test_error": model["test_error"],
                 "base_test_error": d["model"]["test_error"],
