@@ -110,6 +110,12 @@ class Scale:
     fig8_seeds: int
     search_budget: int
     search_iterations: int
+    # `search` again with as many labels as table2's demonstrations ((task, teacher) runs of
+    # `search_long_iterations` x `search_long_budget` labels): the last model plays the tables' rounds, against
+    # table2's model and against the same count of more demonstrations (a `Recipe` with more frames)
+    search_long: tuple[tuple[str, str], ...]
+    search_long_budget: int
+    search_long_iterations: int
     fine_tune_epochs: int
     fine_tune_args: tuple[str, ...]
     beta: float
@@ -152,6 +158,9 @@ SCALES = {
         fig8_seeds=3,
         search_budget=1_000,
         search_iterations=3,
+        search_long=(("reach_correct_object", "visual"),),
+        search_long_budget=4_000,
+        search_long_iterations=5,
         fine_tune_epochs=3,
         fine_tune_args=("--lr", "3e-4"),
         beta=0.5,
@@ -171,6 +180,9 @@ SCALES = {
         fig8_seeds=1,
         search_budget=30,
         search_iterations=1,
+        search_long=(("reach_correct_object", "visual"),),
+        search_long_budget=120,
+        search_long_iterations=2,
         fine_tune_epochs=1,
         fine_tune_args=(),
         beta=0.5,
@@ -742,21 +754,37 @@ def fig8(ws: Workspace) -> dict[str, Any]:
 
 
 def search(ws: Workspace) -> dict[str, Any]:
-    """Active learning on the search tasks, queries answered by the memory and by the visual teacher."""
+    """Active learning on the search tasks, queries answered by the memory and by the visual teacher; then
+    the `Scale.search_long` runs, with as many labels as table2's demonstrations."""
     s = ws.scale
-    rows = []
+    rows, gains = [], []
     for task in SEARCH_TASKS:
         d = ws.direct(task)
         series, bands, xs = {}, {}, {}
-        for teacher in ("memory", "visual"):
-            curve = ws.active(f"search/{task}-{teacher}", task, d["model"], d["train"], d["test"],
-                              strategy="entropy", teacher=teacher, seed=0, budget=s.search_budget,
-                              iterations=s.search_iterations)  # fmt: skip
-            mine = [{"task": task, "teacher": teacher, **r} for r in pooled([curve], s.curve_rounds)]
+        runs = [(teacher, False) for teacher in ("memory", "visual")]
+        runs += [(teacher, True) for t, teacher in s.search_long if t == task]
+        for teacher, long in runs:
+            name, budget, iterations = _search_run(ws, task, teacher, long)
+            curve = ws.active(name, task, d["model"], d["train"], d["test"], strategy="entropy", teacher=teacher,
+                              seed=0, budget=budget, iterations=iterations)  # fmt: skip
+            mine = [{"task": task, "teacher": teacher, "budget": budget, **r} for r in pooled([curve], s.curve_rounds)]
             rows += mine
-            xs[teacher] = [r["labels_queried"] for r in mine]
-            series[teacher] = [r["success"] for r in mine]
-            bands[teacher] = ([r["ci_low"] for r in mine], [r["ci_high"] for r in mine])
+            label = f"{teacher}, {budget:,} labels a step" if long else teacher
+            xs[label] = [r["labels_queried"] for r in mine]
+            series[label] = [r["success"] for r in mine]
+            bands[label] = ([r["ci_low"] for r in mine], [r["ci_high"] for r in mine])
+            gains.append(
+                {
+                    "task": task,
+                    "teacher": teacher,
+                    "budget": budget,
+                    "start": mine[0]["success"],
+                    "end": mine[-1]["success"],
+                    "gain": mine[-1]["success"] - mine[0]["success"],
+                    "labels_queried": mine[-1]["labels_queried"],
+                    "end_ci": f"{percent(mine[-1]['ci_low'])}–{percent(mine[-1]['ci_high'])}",
+                }
+            )
         directory = os.path.join(ws.root, "search")
         os.makedirs(directory, exist_ok=True)
         plot_lines(
@@ -769,41 +797,29 @@ def search(ws: Workspace) -> dict[str, Any]:
             bands=bands,
             xs=xs,
         )
-    gains = []
-    for task in SEARCH_TASKS:
-        for teacher in ("memory", "visual"):
-            mine = [r for r in rows if r["task"] == task and r["teacher"] == teacher]
-            gains.append(
-                {
-                    "task": task,
-                    "teacher": teacher,
-                    "start": mine[0]["success"],
-                    "end": mine[-1]["success"],
-                    "gain": mine[-1]["success"] - mine[0]["success"],
-                    "labels_queried": mine[-1]["labels_queried"],
-                    "end_ci": f"{percent(mine[-1]['ci_low'])}–{percent(mine[-1]['ci_high'])}",
-                }
-            )
+    long = [_search_long(ws, task, teacher) for task, teacher in s.search_long]
     shown = [
         {
             **g,
             "s": percent(g["start"]),
             "e": percent(g["end"]),
             "g": f"{100 * g['gain']:+.1f} points",
-            "lq": f"{g['labels_queried']:.0f}",
+            "lq": f"{g['labels_queried']:,.0f}",
+            "b": f"{g['budget']:,}",
         }
         for g in gains
     ]
     md = (
-        f"# Active learning on the search tasks: memory vs visual teacher\n\nEntropy queries (β = {s.beta}), "
-        f"{s.search_budget} labels per iteration, {s.search_iterations} iterations, from the table2 model; "
-        f"{s.curve_rounds} paired evaluation rounds per point. The paper: active learning failed with the memory "
-        "teacher; it proposed a visual teacher.\n\n"
+        f"# Active learning on the search tasks: memory vs visual teacher\n\nEntropy queries (β = {s.beta}) from "
+        f"the table2 model, {s.search_iterations} iterations of {s.search_budget} labels with each teacher "
+        f"answering; {s.curve_rounds} paired evaluation rounds per point. The paper: active learning failed with "
+        "the memory teacher; it proposed a visual teacher.\n\n"
         + markdown_table(
             shown,
             {
                 "task": "task",
                 "teacher": "teacher answering",
+                "b": "labels per iteration",
                 "s": "direct imitation",
                 "e": "after",
                 "end_ci": "95 % CI",
@@ -812,8 +828,107 @@ def search(ws: Workspace) -> dict[str, Any]:
             },
         )
     )
-    _write(ws, "search", rows, md, {"rows": rows, "gains": gains})
-    return {"rows": rows, "gains": gains}
+    if long:
+        md += (
+            f"\n## As many labels as table2's demonstrations\n\n{s.search_long_iterations} iterations of "
+            f"{s.search_long_budget:,} labels; the last model plays table2's {s.eval_rounds} evaluation rounds (the "
+            "network only), against table2's model and against paper_cnn trained as table2's but on more of the "
+            "memory teacher's demonstrations, as many more as active learning queried labels (the two ways to "
+            "spend the same labels). Won / lost: rounds on the same seeds; p: exact McNemar.\n\n"
+            + markdown_table(
+                [_shown_long(r) for r in long],
+                {
+                    "task": "task",
+                    "teacher": "teacher answering",
+                    "lq": "labels queried",
+                    "ours": "after (95 % CI)",
+                    "base": "table2's model",
+                    "vs_base": "gain",
+                    "more": "more demonstrations instead",
+                    "vs_more": "active learning against them",
+                    "err": "test error: ours / table2 / more",
+                },
+            )
+        )
+    _write(ws, "search", rows, md, {"rows": rows, "gains": gains, "long": long})
+    return {"rows": rows, "gains": gains, "long": long}
+
+
+def _search_run(ws: Workspace, task: str, teacher: str, long: bool) -> tuple[str, int, int]:
+    """A `search` run's name (its directory under the workspace), labels per iteration and iterations: the
+    first runs', or with `long` the `Scale.search_long` run's (named by its labels in all)."""
+    s = ws.scale
+    if not long:
+        return f"search/{task}-{teacher}", s.search_budget, s.search_iterations
+    labels = s.search_long_budget * s.search_long_iterations
+    return f"search/{task}-{teacher}-{labels}", s.search_long_budget, s.search_long_iterations
+
+
+def _search_long(ws: Workspace, task: str, teacher: str) -> dict[str, Any]:
+    """The `Scale.search_long` run of `task` answered by `teacher`: its last model on table2's evaluation
+    rounds, against table2's model and against the model trained on as many more demonstrations."""
+    s = ws.scale
+    labels = s.search_long_budget * s.search_long_iterations
+    if labels % s.train_frames:
+        raise ValueError(f"search_long's {labels} labels are not a multiple of the {s.train_frames} training frames")
+    d = ws.direct(task)
+    name, budget, iterations = _search_run(ws, task, teacher, True)
+    curve = ws.active(name, task, d["model"], d["train"], d["test"], strategy="entropy", teacher=teacher, seed=0,
+                      budget=budget, iterations=iterations)  # fmt: skip
+    last = curve[-1]
+    final = {"path": os.path.join(name, f"model-{last['iteration']:02d}.safetensors"), "step": f"active:{name}",
+             "version": last["model_version"]}  # fmt: skip
+    ours = ws.evaluation(f"{name.replace('/', '-')}-final", task, final, s.eval_rounds, teacher_rounds=False)
+    base = ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)
+    more = Recipe(task, frames_multiple=1 + labels // s.train_frames)
+    more_train = ws.dataset(task, "train", s.train_frames * more.frames_multiple, s.keep, more.teacher)
+    more_model = ws.model(more.model_name, [more_train], [d["test"]], s.epochs, more.network, more.seed)
+    theirs = ws.evaluation(more.name, task, more_model, s.eval_rounds, teacher_rounds=False)
+    ours = {**ours, "path": ws.file(ours)}
+    vs_base = _against_base(ours, {**base, "path": ws.file(base)})
+    vs_more = _against_base(ours, {**theirs, "path": ws.file(theirs)})
+    return {
+        "task": task,
+        "teacher": teacher,
+        "labels_queried": last["labels"] - curve[0]["labels"],
+        "success": vs_base["score"],
+        "ci_low": vs_base["ci_low"],
+        "ci_high": vs_base["ci_high"],
+        "base_success": vs_base["base_score"],
+        "gain": vs_base["gain"],
+        "won": vs_base["won"],
+        "lost": vs_base["lost"],
+        "p_value": vs_base["p_value"],
+        "more_frames": more_model["samples"],
+        "more_success": vs_more["base_score"],
+        "vs_more": vs_more["gain"],
+        "won_vs_more": vs_more["won"],
+        "lost_vs_more": vs_more["lost"],
+        "p_vs_more": vs_more["p_value"],
+        "test_error": last["test_error"],
+        "base_test_error": d["model"]["test_error"],
+        "more_test_error": more_model["test_error"],
+        "rounds": ours["rounds"],
+        "model_version": last["model_version"],
+    }
+
+
+def _shown_long(r: dict[str, Any]) -> dict[str, Any]:
+    """A `_search_long` row as its markdown table shows it."""
+
+    def gain(points: float, won: int, lost: int, p: float) -> str:
+        return f"{100 * points:+.1f} points (+{won} −{lost} rounds, p {p:.2g})"
+
+    return {
+        **r,
+        "lq": f"{r['labels_queried']:,}",
+        "ours": f"{percent(r['success'])} ({percent(r['ci_low'])}–{percent(r['ci_high'])})",
+        "base": percent(r["base_success"]),
+        "vs_base": gain(r["gain"], r["won"], r["lost"], r["p_value"]),
+        "more": f"{percent(r['more_success'])} ({r['more_frames']:,} frames)",
+        "vs_more": gain(r["vs_more"], r["won_vs_more"], r["lost_vs_more"], r["p_vs_more"]),
+        "err": f"{percent(r['test_error'])} / {percent(r['base_test_error'])} / {percent(r['more_test_error'])}",
+    }
 
 
 def _against_base(e: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
