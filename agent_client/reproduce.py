@@ -203,6 +203,7 @@ PAPER = {
 }
 TABLE2_TASKS = ("reach_flag", "reach_correct_object", "follow_line")
 SEARCH_TASKS = ("reach_flag", "reach_correct_object")
+DEMONSTRATIONS = "demonstrations"  # Figure 8's baseline without active learning: the labels as demonstrations
 EXPERIMENTS = ("table2", "table3", "fig8", "fig9", "search", "recipes")
 
 
@@ -674,7 +675,11 @@ def fig8(ws: Workspace) -> dict[str, Any]:
                 missing.append(str(exc.args[0]))
     if not all(curves.values()):
         raise StepMissing(f"fig8 needs at least one finished run of every strategy; missing {missing}")
-    for strategy in STRATEGIES:
+    try:
+        curves[DEMONSTRATIONS] = [_more_demonstrations(ws, task, base, start, full["test"])]
+    except StepMissing as exc:
+        missing.append(str(exc.args[0]))
+    for strategy in curves:
         for row in pooled(curves[strategy], s.curve_rounds):
             rows.append({"strategy": strategy, **row})
         mine = [r for r in rows if r["strategy"] == strategy]
@@ -703,7 +708,10 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         f"{ {k: len(v) for k, v in curves.items()} } of {s.fig8_seeds}, {s.curve_rounds} paired evaluation rounds "
         "per point. Full-data direct imitation "
         f"({full['model']['samples']} frames) on the same rounds: {percent(full_curve['success_rate'])}. "
-        "The paper: 40.7 % before active learning, higher after (a plot only).\n\n"
+        f"The paper: 40.7 % before active learning, higher after (a plot only). `{DEMONSTRATIONS}`: no active "
+        "learning, paper_cnn trained from scratch as the starting model was (one training seed) on the memory "
+        "teacher's demonstrations from the same training seeds, as many more frames as the strategies' labels "
+        "(whole rounds, so a few more).\n\n"
         + markdown_table(
             shown,
             {
@@ -751,6 +759,23 @@ def fig8(ws: Workspace) -> dict[str, Any]:
             xs=xs,
         )
     return summary
+
+
+def _more_demonstrations(ws: Workspace, task: str, base: dict, start: dict, test: dict) -> list[dict[str, Any]]:
+    """Figure 8's baseline that spends the labels on demonstrations instead: for each iteration, the model
+    trained from scratch on the starting set's frames plus as many more as the strategies queried so far,
+    on the curve's rounds; a curve as `run_active` writes one (point 0 is the starting model's)."""
+    s = ws.scale
+    curve = [{"iteration": 0, "labels": base["samples"], "success_rate": start["success_rate"],
+              "model_version": base["version"], "test_error": base["test_error"], "query_rate": ""}]  # fmt: skip
+    for k in range(1, s.fig8_iterations + 1):
+        frames = base["samples"] + k * s.fig8_budget  # at least this many more than the starting set's
+        data = ws.dataset(task, "train", frames, s.keep)
+        model = ws.model(f"{task}-base-{frames}", [data], [test], s.epochs)
+        e = ws.evaluation(f"{task}-base-{frames}", task, model, s.curve_rounds, teacher_rounds=False)
+        point = {"labels": model["samples"], "model_version": model["version"], "test_error": model["test_error"]}
+        curve.append({"iteration": k, "success_rate": e["success_rate"], "query_rate": "", **point})
+    return curve
 
 
 def search(ws: Workspace) -> dict[str, Any]:

@@ -140,10 +140,13 @@ def test_fig8_equal_budgets(workspace: Path, capsys: pytest.CaptureFixture) -> N
     by_strategy: dict[str, list[dict[str, str]]] = {}
     for r in curve:
         by_strategy.setdefault(r["strategy"], []).append(r)
-    assert sorted(by_strategy) == ["dagger", "entropy", "random"]
-    for points in by_strategy.values():
-        # every strategy queried exactly the budget each iteration: 0, 30, 60 labels
-        assert [float(p["labels_queried"]) for p in points] == [0.0, 30.0, 60.0]
+    assert sorted(by_strategy) == ["dagger", "demonstrations", "entropy", "random"]
+    for strategy, points in by_strategy.items():
+        labels = [float(p["labels_queried"]) for p in points]
+        if strategy == "demonstrations":  # whole rounds of demonstrations: at least as many frames as labels
+            assert labels[0] == 0.0 and 30.0 <= labels[1] <= labels[2] and labels[2] >= 60.0
+        else:  # every strategy queried exactly the budget each iteration: 0, 30, 60 labels
+            assert labels == [0.0, 30.0, 60.0]
         for p in points:
             assert rate(p["ci_low"]) <= rate(p["success"]) <= rate(p["ci_high"])
             rate(p["test_error"])
