@@ -214,12 +214,14 @@ class SimulatorServer(Server):
             else:
                 ids.append(ACTIONS.index(name))
         results = [None if a is None else env.step(a)[1:] for env, a in zip(vector, ids, strict=True)]
-        _render([env for env, a in zip(vector, ids, strict=True) if a is not None])
+        frames = _render([env for env, a in zip(vector, ids, strict=True) if a is not None])
+        if frames is None or len(frames) < len(vector):  # some stood still: their frames join the new ones
+            frames = np.stack([env.frame for env in vector])
         rewards = [None if r is None else r[0] for r in results]
         terminated = [None if r is None else r[1] for r in results]
         truncated = [None if r is None else r[2] for r in results]
         infos = [None if r is None else _wire_info(r[3]) for r in results]
-        return {"frames": encode_image(np.stack([env.frame for env in vector])), "rewards": rewards,
+        return {"frames": encode_image(frames), "rewards": rewards,
                 "terminated": terminated, "truncated": truncated, "infos": infos}  # fmt: skip
 
     def op_step(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
