@@ -782,7 +782,7 @@ def search(ws: Workspace) -> dict[str, Any]:
     """Active learning on the search tasks, queries answered by the memory and by the visual teacher; then
     the `Scale.search_long` runs, with as many labels as table2's demonstrations."""
     s = ws.scale
-    rows, gains = [], []
+    rows, gains, long_rows = [], [], []
     for task in SEARCH_TASKS:
         d = ws.direct(task)
         series, bands, xs = {}, {}, {}
@@ -792,6 +792,8 @@ def search(ws: Workspace) -> dict[str, Any]:
             name, budget, iterations = _search_run(ws, task, teacher, long)
             curve = ws.active(name, task, d["model"], d["train"], d["test"], strategy="entropy", teacher=teacher,
                               seed=0, budget=budget, iterations=iterations)  # fmt: skip
+            if long:
+                long_rows.append(_search_long(ws, task, teacher, d, name, curve))
             mine = [{"task": task, "teacher": teacher, "budget": budget, **r} for r in pooled([curve], s.curve_rounds)]
             rows += mine
             label = f"{teacher}, {budget:,} labels a step" if long else teacher
@@ -822,7 +824,6 @@ def search(ws: Workspace) -> dict[str, Any]:
             bands=bands,
             xs=xs,
         )
-    long = [_search_long(ws, task, teacher) for task, teacher in s.search_long]
     shown = [
         {
             **g,
@@ -853,7 +854,7 @@ def search(ws: Workspace) -> dict[str, Any]:
             },
         )
     )
-    if long:
+    if long_rows:
         md += (
             f"\n## As many labels as table2's demonstrations\n\n{s.search_long_iterations} iterations of "
             f"{s.search_long_budget:,} labels; the last model plays table2's {s.eval_rounds} evaluation rounds (the "
@@ -861,7 +862,7 @@ def search(ws: Workspace) -> dict[str, Any]:
             "memory teacher's demonstrations, as many more as active learning queried labels (the two ways to "
             "spend the same labels). Won / lost: rounds on the same seeds; p: exact McNemar.\n\n"
             + markdown_table(
-                [_shown_long(r) for r in long],
+                [_shown_long(r) for r in long_rows],
                 {
                     "task": "task",
                     "teacher": "teacher answering",
@@ -875,8 +876,8 @@ def search(ws: Workspace) -> dict[str, Any]:
                 },
             )
         )
-    _write(ws, "search", rows, md, {"rows": rows, "gains": gains, "long": long})
-    return {"rows": rows, "gains": gains, "long": long}
+    _write(ws, "search", rows, md, {"rows": rows, "gains": gains, "long": long_rows})
+    return {"rows": rows, "gains": gains, "long": long_rows}
 
 
 def _search_run(ws: Workspace, task: str, teacher: str, long: bool) -> tuple[str, int, int]:
@@ -889,17 +890,14 @@ def _search_run(ws: Workspace, task: str, teacher: str, long: bool) -> tuple[str
     return f"search/{task}-{teacher}-{labels}", s.search_long_budget, s.search_long_iterations
 
 
-def _search_long(ws: Workspace, task: str, teacher: str) -> dict[str, Any]:
-    """The `Scale.search_long` run of `task` answered by `teacher`: its last model on table2's evaluation
-    rounds, against table2's model and against the model trained on as many more demonstrations."""
+def _search_long(ws: Workspace, task: str, teacher: str, d: dict, name: str, curve: list[dict]) -> dict[str, Any]:
+    """The `Scale.search_long` run `name` of `task` answered by `teacher` (its `curve`, from the direct-imitation
+    steps `d`): its last model on table2's evaluation rounds, against table2's model and against the model
+    trained on as many more demonstrations."""
     s = ws.scale
     labels = s.search_long_budget * s.search_long_iterations
     if labels % s.train_frames:
         raise ValueError(f"search_long's {labels} labels are not a multiple of the {s.train_frames} training frames")
-    d = ws.direct(task)
-    name, budget, iterations = _search_run(ws, task, teacher, True)
-    curve = ws.active(name, task, d["model"], d["train"], d["test"], strategy="entropy", teacher=teacher, seed=0,
-                      budget=budget, iterations=iterations)  # fmt: skip
     last = curve[-1]
     final = {"path": os.path.join(name, f"model-{last['iteration']:02d}.safetensors"), "step": f"active:{name}",
              "version": last["model_version"]}  # fmt: skip
