@@ -25,6 +25,8 @@ import itertools
 import json
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import closing, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -203,36 +205,43 @@ def run_active(
     def ref(name: str) -> str:  # a model of the run, as the predictor names it
         return os.path.relpath(os.path.join(cfg.run_dir, name), models_dir or cfg.run_dir)
 
-    sim_link, pred_link = SimVecLink(sim, name="active"), PredictorLink(predictor, name="active")
-    try:
+    # connections are opened for each phase, not held across a fine-tune, which can outlast the servers' idle
+    # timeout (a dropped session would end the run at the next iteration's first message)
+    with _links(sim, predictor) as (sim_link, pred_link):
         pred_link.load_model(ref(state["model"]))  # resume from the last finished iteration's model
         require_same_world(sim_link, pred_link.model_info())
         if not state["curve"]:
             state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, 0, progress,
                                          result=start_evaluation))  # fmt: skip
             _save(state_path, state, cfg)
-        for iteration in range(len(state["curve"]), cfg.iterations + 1):
-            active_dir = os.path.join(cfg.run_dir, f"active-{iteration:02d}")
-            if os.path.exists(active_dir):
-                shutil.rmtree(active_dir)  # a half-finished iteration starts over
+    for iteration in range(len(state["curve"]), cfg.iterations + 1):
+        active_dir = os.path.join(cfg.run_dir, f"active-{iteration:02d}")
+        if os.path.exists(active_dir):
+            shutil.rmtree(active_dir)  # a half-finished iteration starts over
+        with _links(sim, predictor) as (sim_link, pred_link):
             writer = DatasetWriter(
                 active_dir, action_names=sim_link.actions, frame_shape=sim_link.frame_shape, world=sim_link.world
             )
             acted = act_and_query(sim_link, pred_link, writer, cfg, iteration, progress)
-            data_dirs = [cfg.data] + [os.path.join(cfg.run_dir, f"active-{i:02d}") for i in range(1, iteration + 1)]
-            data_dirs = [d for d in data_dirs if read_manifest(d)["samples"] > 0]
-            model_name = f"model-{iteration:02d}.safetensors"
-            fine_tune(data_dirs, os.path.join(cfg.run_dir, state["model"]), os.path.join(cfg.run_dir, model_name), cfg)
-            pred_link.load_model(ref(model_name))  # hot swap: the agents keep their connections
-            labels = base_labels + sum(read_manifest(d)["samples"] for d in data_dirs[1:])
+        data_dirs = [cfg.data] + [os.path.join(cfg.run_dir, f"active-{i:02d}") for i in range(1, iteration + 1)]
+        data_dirs = [d for d in data_dirs if read_manifest(d)["samples"] > 0]
+        model_name = f"model-{iteration:02d}.safetensors"
+        fine_tune(data_dirs, os.path.join(cfg.run_dir, state["model"]), os.path.join(cfg.run_dir, model_name), cfg)
+        labels = base_labels + sum(read_manifest(d)["samples"] for d in data_dirs[1:])
+        with closing(PredictorLink(predictor, name="active")) as pred_link:
+            pred_link.load_model(ref(model_name))  # hot swap: the server keeps serving its other connections
             state["curve"].append(_point(cfg, sim, predictor, pred_link, iteration, labels, acted["queried"],
                                          acted["visited"], progress, acted["entropy_rate"]))  # fmt: skip
-            state["model"] = model_name
-            _save(state_path, state, cfg)
-    finally:
-        sim_link.close()
-        pred_link.close()
+        state["model"] = model_name
+        _save(state_path, state, cfg)
     return state["curve"]
+
+
+@contextmanager
+def _links(sim: str, predictor: str) -> Iterator[tuple[SimVecLink, PredictorLink]]:
+    """A simulator session and a predictor connection, both closed at the end."""
+    with closing(SimVecLink(sim, name="active")) as sim_link, closing(PredictorLink(predictor, name="active")) as pred:
+        yield sim_link, pred
 
 
 def _settings(cfg: ActiveConfig) -> dict[str, Any]:
@@ -247,6 +256,7 @@ def _settings(cfg: ActiveConfig) -> dict[str, Any]:
 def _point(cfg: ActiveConfig, sim: str, predictor: str, pred_link: PredictorLink, iteration: int, labels: int,
            queried: int, visited: int, progress: bool, entropy_rate: float | None = None,
            result: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    info = pred_link.model_info()  # first: the connection is idle while the evaluation below runs on its own
     # the teacher's rounds on the same seeds are played once, with the starting model's point
     if result is None:
         result = evaluate([sim], predictor, task=cfg.task, rounds=cfg.eval_rounds, seed=EVAL.start,
@@ -254,7 +264,6 @@ def _point(cfg: ActiveConfig, sim: str, predictor: str, pred_link: PredictorLink
                           progress=progress)  # fmt: skip
     elif result["rounds"] != cfg.eval_rounds:
         raise ValueError(f"the starting evaluation has {result['rounds']} rounds, the curve {cfg.eval_rounds}")
-    info = pred_link.model_info()
     score = result.get("success_rate", result.get("disks_per_round"))
     teacher = result.get("teacher_success_rate", result.get("teacher_disks_eaten"))
     return {

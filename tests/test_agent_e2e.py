@@ -175,6 +175,33 @@ def test_active_learning_runs_and_writes_its_curve(tmp_path: Path) -> None:
     assert len(list((run / "tensorboard").glob("events.out.tfevents.*"))) == 3  # one per curve point
 
 
+def test_active_learning_outlasts_the_servers_idle_timeout(tmp_path: Path) -> None:
+    """Fine-tuning (a training process: seconds here, minutes at paper scale) outlasts both servers' idle
+    timeout, so no connection may be held across it: the run opens its connections for each phase."""
+    from agent_client.active import ActiveConfig, run_active
+    from agent_client.launcher import start_predictor, stop_process
+    from protocol.thread import ServerThread
+    from simulator_server.server import SimulatorServer
+
+    run = tmp_path / "run"
+    run.mkdir()
+    model = init_model(run / "start.safetensors")
+    sim_thread = ServerThread(SimulatorServer(idle_timeout=0.5))
+    host, port = sim_thread.start()
+    predictor = start_predictor(str(model), models_dir=str(run), extra=["--idle-timeout", "0.5"])
+    try:
+        sim = f"{host}:{port}"
+        collect([sim], task="follow_line", frames=60, seed=0, out=str(tmp_path / "demo"), progress=False)
+        cfg = ActiveConfig(task="follow_line", data=str(tmp_path / "demo"), run_dir=str(run), beta=0.5, iterations=2,
+                           labels_per_iteration=20, eval_rounds=2, agents=2, epochs=1)  # fmt: skip
+        curve = run_active(cfg, sim, predictor.address, str(model), progress=False)
+    finally:
+        stop_process(predictor.process)
+        sim_thread.stop()
+    assert [row["queried"] for row in curve] == [0, 20, 20]
+    assert len({row["model_version"] for row in curve}) == 3
+
+
 def test_a_dropped_simulator_session_is_reconnected_and_the_round_retried(tmp_path: Path) -> None:
     from protocol.thread import ServerThread
     from simulator_server.server import SimulatorServer
