@@ -25,6 +25,7 @@ steps (fig8 and fig9 use table2's models and rounds). Seeds come from `agent_cli
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import shutil
@@ -36,7 +37,7 @@ from typing import Any
 
 from agent_client.active import STRATEGIES, ActiveConfig, run_active
 from agent_client.collect import collect
-from agent_client.evaluate import evaluate, load_records, success_curve, summarise
+from agent_client.evaluate import RoundRecord, evaluate, load_records, success_curve, summarise
 from agent_client.launcher import Stack, start_predictor, stop_process, train_model
 from agent_client.links import PredictorLink
 from agent_client.plots import plot_bars, plot_lines, write_csv
@@ -988,12 +989,30 @@ def _against_base(e: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
             **dict(zip(("won", "lost", "p_value"), paired, strict=True))}  # fmt: skip
 
 
+def by_teacher_length(mine: list[RoundRecord], theirs: list[RoundRecord], time_limit: int) -> list[dict[str, Any]]:
+    """The network's successes in `mine` grouped by how long the teacher took on the same seed (its rounds in
+    `theirs`): under a third of the time limit, a third to a half, a half or more, and the seeds it failed. A
+    network that sees one frame cannot know where it has already looked, so the rounds where even the teacher
+    (which remembers) searches long are where it fails; each group's `rounds` and `successes`."""
+    cuts = [0, time_limit // 3, time_limit // 2, time_limit + 1]
+    teacher = {r.seed: r.teacher_frames if r.teacher_success else None for r in theirs}
+    names = ("under 1/3 of the limit", "1/3 to 1/2", "1/2 or more")
+    groups = [(name, lambda f, a=a, b=b: f is not None and a <= f < b)
+              for name, (a, b) in zip(names, itertools.pairwise(cuts), strict=True)]  # fmt: skip
+    groups.append(("teacher failed", lambda f: f is None))
+    out = []
+    for name, member in groups:
+        seeds = [r for r in mine if r.seed in teacher and member(teacher[r.seed])]
+        out.append({"group": name, "rounds": len(seeds), "successes": sum(r.success for r in seeds)})
+    return out
+
+
 def recipes(ws: Workspace) -> dict[str, Any]:
     """Table 2's (Table 3's) direct imitation with one or two changes per row (`Scale.recipes`), against the
     table's own row: the same epochs, test set and evaluation rounds. The visual teacher's labels follow from
     the frame alone; twice the frames come from twice the rounds; a drawing policy plays the table's model."""
     s = ws.scale
-    rows, done, missing = [], [], []
+    rows, done, missing, lengths = [], [], [], []
     for recipe in s.recipes:
         task = recipe.task
         table = "table3" if task == "eat_disks" else "table2"
@@ -1012,6 +1031,14 @@ def recipes(ws: Workspace) -> dict[str, Any]:
             continue
         compared = _against_base({**e, "path": ws.file(e)}, {**base, "path": ws.file(base)})
         done.append(recipe)
+        if "success_rate" in e:  # where its failures are, beside the table's model's (once a task)
+            theirs, limit = load_records(ws.file(base)), base["time_limit"]
+            if not any(row["task"] == task for row in lengths):
+                lengths.append({"task": task, "model": f"{table}'s model", "time_limit": limit,
+                                "groups": by_teacher_length(theirs, theirs, limit)})  # fmt: skip
+            groups = by_teacher_length(load_records(ws.file(e)), theirs, limit)
+            described = recipe.describe(model["samples"], train["rounds"])
+            lengths.append({"task": task, "model": described, "time_limit": limit, "groups": groups})
         rows.append(
             {
                 **asdict(recipe),
@@ -1067,7 +1094,24 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         )
         + (f"\nNot run yet: {', '.join(missing)}.\n" if missing else "")
     )
-    directory = _write(ws, "recipes", rows, md, {"rows": rows, "missing": missing})
+    if lengths:
+        lengths.sort(key=lambda r: r["task"])  # stable: each task's rows in the recipes' order, its table's first
+        cells = [
+            {"task": r["task"], "model": r["model"], "limit": r["time_limit"]}
+            | {g["group"]: f"{g['successes']} / {g['rounds']}" for g in r["groups"]}
+            for r in lengths
+        ]
+        columns = {"task": "task", "model": "model and policy", "limit": "time limit"}
+        for i, group in enumerate(g["group"] for g in lengths[0]["groups"]):  # groups no task has rounds in go
+            if any(r["groups"][i]["rounds"] for r in lengths):
+                columns[group] = f"teacher: {group}"
+        md += (
+            "\n## Where the failures are\n\nSuccesses / rounds, the rounds grouped by how many frames the memory "
+            "teacher took on the same seed (from the table's evaluation): a network that sees one frame cannot "
+            "know where it has already looked, and the teacher's long rounds are its long searches.\n\n"
+            + markdown_table(cells, columns)
+        )
+    directory = _write(ws, "recipes", rows, md, {"rows": rows, "missing": missing, "by_teacher_length": lengths})
     labels = [f"{r['task']}\n{r['network']}, {r['teacher']}, {r['frames_multiple']}x, seed {r['seed']}, {r['policy']}"
               for r in rows]  # fmt: skip
     plot_bars(

@@ -114,6 +114,28 @@ def test_the_ratio_interval_brackets_the_ratio_and_narrows() -> None:
         ratio_interval([1.0, 2.0], [1.0])
 
 
+def test_by_teacher_length_groups_rounds_by_the_teachers_frames_on_the_same_seed() -> None:
+    from agent_client.reproduce import by_teacher_length
+
+    def record(
+        seed: int, success: bool, teacher_frames: int | None = None, teacher_success: bool = True
+    ) -> RoundRecord:
+        return RoundRecord(seed, seed, success, 10, 0, 0, teacher_success, teacher_frames, 0)
+
+    # limit 90: under 30 frames, 30-44, 45 and more; seed 4 the teacher failed
+    table = [
+        record(0, True, 29),
+        record(1, True, 30),
+        record(2, False, 44),
+        record(3, True, 45),
+        record(4, False, 90, False),
+    ]
+    network = [record(0, False), record(1, True), record(2, True), record(3, False), record(4, True), record(9, True)]
+    groups = by_teacher_length(network, table, 90)
+    assert [(g["rounds"], g["successes"]) for g in groups] == [(1, 0), (2, 2), (1, 0), (1, 1)]  # seed 9: no teacher
+    assert [g["group"] for g in groups][-1] == "teacher failed"
+
+
 def test_mcnemar_p_known_values() -> None:
     assert mcnemar_p(0, 5) == pytest.approx(2 / 32)  # five discordant rounds, all one way
     assert mcnemar_p(3, 3) == 1.0 and mcnemar_p(0, 0) == 1.0

@@ -206,7 +206,7 @@ def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFix
 
 def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFixture) -> None:
     run(workspace, "recipes", capsys)
-    check_outputs(workspace, "recipes", ["recipes.png"])
+    summary = check_outputs(workspace, "recipes", ["recipes.png"])
     retrained, drawn = rows(workspace / "recipes" / "recipes.csv")
     recipe = [retrained[k] for k in ("task", "teacher", "frames_multiple", "network", "seed", "policy")]
     assert recipe == ["reach_correct_object", "visual", "1", "rgb_cnn", "1", "sample"]
@@ -216,6 +216,12 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
         assert float(row["gain"]) == pytest.approx(float(row["score"]) - float(row["base_score"]))
         assert rate(row["ci_low"]) <= rate(row["score"]) <= rate(row["ci_high"]) and int(row["rounds"]) == 4
     assert int(retrained["train_frames"]) >= 240
+    # where the failures are: table2's model, then the success row, each round in one group of the teacher's length
+    table_model, mine = summary["by_teacher_length"]
+    assert table_model["model"] == "table2's model" and mine["model"].startswith("rgb_cnn, visual teacher")
+    for r, score in ((table_model, retrained["base_score"]), (mine, retrained["score"])):
+        assert sum(g["rounds"] for g in r["groups"]) == 4 and r["time_limit"] > 0
+        assert sum(g["successes"] for g in r["groups"]) == round(4 * float(score))
     won, lost = int(retrained["won"]), int(retrained["lost"])  # paired with table2's rounds, seed by seed
     assert float(retrained["gain"]) == pytest.approx((won - lost) / 4) and 0 < float(retrained["p_value"]) <= 1
     assert drawn["won"] == drawn["lost"] == drawn["p_value"] == ""  # eat_disks has no success to pair
