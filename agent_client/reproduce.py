@@ -182,8 +182,8 @@ SCALES = {
         search_budget=30,
         search_iterations=1,
         search_long=(("reach_correct_object", "visual"),),
-        search_long_budget=120,
-        search_long_iterations=2,
+        search_long_budget=240,
+        search_long_iterations=1,
         fine_tune_epochs=1,
         fine_tune_args=(),
         beta=0.5,
@@ -861,7 +861,8 @@ def search(ws: Workspace) -> dict[str, Any]:
             f"{s.search_long_budget:,} labels; the last model plays table2's {s.eval_rounds} evaluation rounds (the "
             "network only), against table2's model and against paper_cnn trained as table2's but on more of the "
             "memory teacher's demonstrations, as many more as active learning queried labels (the two ways to "
-            "spend the same labels). Won / lost: rounds on the same seeds; p: exact McNemar.\n\n"
+            "spend the same labels); then both models acting by a draw from their output (`--policy sample`). "
+            "Won / lost: rounds on the same seeds; p: exact McNemar.\n\n"
             + markdown_table(
                 [_shown_long(r) for r in long_rows],
                 {
@@ -873,6 +874,7 @@ def search(ws: Workspace) -> dict[str, Any]:
                     "vs_base": "gain",
                     "more": "more demonstrations instead",
                     "vs_more": "active learning against them",
+                    "drawn": "both drawn: ours against table2's",
                     "err": "test error: ours / table2 / more",
                 },
             )
@@ -893,8 +895,9 @@ def _search_run(ws: Workspace, task: str, teacher: str, long: bool) -> tuple[str
 
 def _search_long(ws: Workspace, task: str, teacher: str, d: dict, name: str, curve: list[dict]) -> dict[str, Any]:
     """The `Scale.search_long` run `name` of `task` answered by `teacher` (its `curve`, from the direct-imitation
-    steps `d`): its last model on table2's evaluation rounds, against table2's model and against the model
-    trained on as many more demonstrations."""
+    steps `d`): its last model on table2's evaluation rounds (the network only), compared (`_against_base`)
+    with table2's model (`table2_`), with the model trained on as many more demonstrations (`more_`), and,
+    both acting by a draw from their output, with table2's model drawn (`drawn_`)."""
     s = ws.scale
     labels = s.search_long_budget * s.search_long_iterations
     if labels % s.train_frames:
@@ -902,56 +905,50 @@ def _search_long(ws: Workspace, task: str, teacher: str, d: dict, name: str, cur
     last = curve[-1]
     final = {"path": os.path.join(name, f"model-{last['iteration']:02d}.safetensors"), "step": f"active:{name}",
              "version": last["model_version"]}  # fmt: skip
-    ours = ws.evaluation(f"{name.replace('/', '-')}-final", task, final, s.eval_rounds, teacher_rounds=False)
-    base = ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)
+    evaluation = f"{name.replace('/', '-')}-final"
+    ours = ws.evaluation(evaluation, task, final, s.eval_rounds, teacher_rounds=False)
     more = Recipe(task, frames_multiple=1 + labels // s.train_frames)
     more_train = ws.dataset(task, "train", s.train_frames * more.frames_multiple, s.keep, more.teacher)
     more_model = ws.model(more.model_name, [more_train], [d["test"]], s.epochs, more.network, more.seed)
-    theirs = ws.evaluation(more.name, task, more_model, s.eval_rounds, teacher_rounds=False)
-    ours = {**ours, "path": ws.file(ours)}
-    vs_base = _against_base(ours, {**base, "path": ws.file(base)})
-    vs_more = _against_base(ours, {**theirs, "path": ws.file(theirs)})
-    return {
-        "task": task,
-        "teacher": teacher,
-        "labels_queried": last["labels"] - curve[0]["labels"],
-        "success": vs_base["score"],
-        "ci_low": vs_base["ci_low"],
-        "ci_high": vs_base["ci_high"],
-        "base_success": vs_base["base_score"],
-        "gain": vs_base["gain"],
-        "won": vs_base["won"],
-        "lost": vs_base["lost"],
-        "p_value": vs_base["p_value"],
-        "more_frames": more_model["samples"],
-        "more_success": vs_more["base_score"],
-        "vs_more": vs_more["gain"],
-        "won_vs_more": vs_more["won"],
-        "lost_vs_more": vs_more["lost"],
-        "p_vs_more": vs_more["p_value"],
-        "test_error": last["test_error"],
-        "base_test_error": d["model"]["test_error"],
-        "more_test_error": more_model["test_error"],
-        "rounds": ours["rounds"],
-        "model_version": last["model_version"],
+    drawn, table_drawn = Policy.parse("sample"), Recipe(task, policy="sample")
+    pairs = {
+        "table2_": (ours, ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)),
+        "more_": (ours, ws.evaluation(more.name, task, more_model, s.eval_rounds, teacher_rounds=False)),
+        "drawn_": (
+            ws.evaluation(f"{evaluation}-{drawn}", task, final, s.eval_rounds, teacher_rounds=False, policy=drawn),
+            ws.evaluation(table_drawn.name, task, d["model"], s.eval_rounds, teacher_rounds=False, policy=drawn),
+        ),
     }
+    row = {"task": task, "teacher": teacher, "labels_queried": last["labels"] - curve[0]["labels"],
+           "rounds": ours["rounds"], "more_frames": more_model["samples"], "test_error": last["test_error"],
+           "table2_test_error": d["model"]["test_error"], "more_test_error": more_model["test_error"],
+           "model_version": last["model_version"]}  # fmt: skip
+    for prefix, (mine, theirs) in pairs.items():
+        compared = _against_base({**mine, "path": ws.file(mine)}, {**theirs, "path": ws.file(theirs)})
+        row.update({prefix + key: value for key, value in compared.items()})
+    return row
 
 
 def _shown_long(r: dict[str, Any]) -> dict[str, Any]:
     """A `_search_long` row as its markdown table shows it."""
 
-    def gain(points: float, won: int, lost: int, p: float) -> str:
-        return f"{100 * points:+.1f} points (+{won} −{lost} rounds, p {p:.2g})"
+    def score(prefix: str) -> str:
+        return f"{percent(r[prefix + 'score'])} ({percent(r[prefix + 'ci_low'])}–{percent(r[prefix + 'ci_high'])})"
+
+    def gain(prefix: str) -> str:
+        won, lost, p = r[prefix + "won"], r[prefix + "lost"], r[prefix + "p_value"]
+        return f"{100 * r[prefix + 'gain']:+.1f} points (+{won} −{lost} rounds, p {p:.2g})"
 
     return {
         **r,
         "lq": f"{r['labels_queried']:,}",
-        "ours": f"{percent(r['success'])} ({percent(r['ci_low'])}–{percent(r['ci_high'])})",
-        "base": percent(r["base_success"]),
-        "vs_base": gain(r["gain"], r["won"], r["lost"], r["p_value"]),
-        "more": f"{percent(r['more_success'])} ({r['more_frames']:,} frames)",
-        "vs_more": gain(r["vs_more"], r["won_vs_more"], r["lost_vs_more"], r["p_vs_more"]),
-        "err": f"{percent(r['test_error'])} / {percent(r['base_test_error'])} / {percent(r['more_test_error'])}",
+        "ours": score("table2_"),
+        "base": percent(r["table2_base_score"]),
+        "vs_base": gain("table2_"),
+        "more": f"{percent(r['more_base_score'])} ({r['more_frames']:,} frames)",
+        "vs_more": gain("more_"),
+        "drawn": f"{score('drawn_')} against {percent(r['drawn_base_score'])}: {gain('drawn_')}",
+        "err": f"{percent(r['test_error'])} / {percent(r['table2_test_error'])} / {percent(r['more_test_error'])}",
     }
 
 

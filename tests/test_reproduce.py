@@ -180,7 +180,7 @@ def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFix
     assert [(g["task"], g["teacher"], g["budget"]) for g in gains] == [
         ("reach_flag", "memory", 30), ("reach_flag", "visual", 30),
         ("reach_correct_object", "memory", 30), ("reach_correct_object", "visual", 30),
-        ("reach_correct_object", "visual", 120),
+        ("reach_correct_object", "visual", 240),
     ]  # fmt: skip
     for task in ("reach_flag", "reach_correct_object"):
         memory, visual, *long = (g for g in gains if g["task"] == task)
@@ -188,19 +188,19 @@ def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFix
         assert memory["labels_queried"] == visual["labels_queried"] == 30
         for g in (memory, visual, *long):
             assert g["gain"] == pytest.approx(g["end"] - g["start"])
-    # as many labels as table2's demonstrations: the last model on table2's rounds, against table2's model and
-    # against a model trained on that many more demonstrations, round by round
+    # as many labels as table2's demonstrations: the last model on table2's rounds, against table2's model, against
+    # a model trained on that many more demonstrations, and drawn against table2's drawn; round by round
     (long,) = summary["long"]
     assert long["labels_queried"] == 240 and long["rounds"] == 4 and long["more_frames"] >= 480
     steps = json.loads((workspace / "steps.json").read_text())["steps"]
-    base = steps["eval:reach_correct_object-direct"]["result"]  # table2's row: the same rounds
-    assert long["base_success"] == base["success_rate"] and "eval:reach_correct_object-memory-x2" in steps
-    assert rate(long["ci_low"]) <= rate(long["success"]) <= rate(long["ci_high"])
-    assert long["gain"] == pytest.approx(long["success"] - long["base_success"])
-    assert long["vs_more"] == pytest.approx(long["success"] - rate(long["more_success"]))
-    for won, lost, p in ((long["won"], long["lost"], long["p_value"]),
-                         (long["won_vs_more"], long["lost_vs_more"], long["p_vs_more"])):  # fmt: skip
-        assert 0 <= won + lost <= 4 and 0 < p <= 1
+    assert long["table2_base_score"] == steps["eval:reach_correct_object-direct"]["result"]["success_rate"]
+    assert "eval:reach_correct_object-memory-x2" in steps and "eval:reach_correct_object-direct-sample" in steps
+    assert steps["eval:search-reach_correct_object-visual-240-final-sample"]["settings"]["policy"] == "sample"
+    for prefix in ("table2_", "more_", "drawn_"):
+        assert rate(long[prefix + "ci_low"]) <= rate(long[prefix + "score"]) <= rate(long[prefix + "ci_high"])
+        assert long[prefix + "gain"] == pytest.approx(long[prefix + "score"] - rate(long[prefix + "base_score"]))
+        assert 0 <= long[prefix + "won"] + long[prefix + "lost"] <= 4 and 0 < long[prefix + "p_value"] <= 1
+    assert long["table2_score"] == long["more_score"]  # the same rounds of the same model
     assert "As many labels as table2's demonstrations" in (workspace / "search" / "search.md").read_text()
 
 
