@@ -140,6 +140,7 @@ class Scale:
         Recipe("reach_correct_object", frames_multiple=2),  # separates the data's part from the colour's
         Recipe("reach_flag", seed=2),  # a third training of table2's recipe, acting by argmax and drawn
         Recipe("reach_flag", seed=2, policy="sample"),
+        Recipe("reach_correct_object", frames_multiple=2, policy="sample"),  # search's long run compares with it
     )
 
 
@@ -874,7 +875,7 @@ def search(ws: Workspace) -> dict[str, Any]:
                     "vs_base": "gain",
                     "more": "more demonstrations instead",
                     "vs_more": "active learning against them",
-                    "drawn": "both drawn: ours against table2's",
+                    "drawn": "all drawn",
                     "err": "test error: ours / table2 / more",
                 },
             )
@@ -896,8 +897,8 @@ def _search_run(ws: Workspace, task: str, teacher: str, long: bool) -> tuple[str
 def _search_long(ws: Workspace, task: str, teacher: str, d: dict, name: str, curve: list[dict]) -> dict[str, Any]:
     """The `Scale.search_long` run `name` of `task` answered by `teacher` (its `curve`, from the direct-imitation
     steps `d`): its last model on table2's evaluation rounds (the network only), compared (`_against_base`)
-    with table2's model (`table2_`), with the model trained on as many more demonstrations (`more_`), and,
-    both acting by a draw from their output, with table2's model drawn (`drawn_`)."""
+    with table2's model (`table2_`) and with the model trained on as many more demonstrations (`more_`), then
+    acting by a draw from its output against those two drawn (`drawn_`, `more_drawn_`)."""
     s = ws.scale
     labels = s.search_long_budget * s.search_long_iterations
     if labels % s.train_frames:
@@ -910,13 +911,20 @@ def _search_long(ws: Workspace, task: str, teacher: str, d: dict, name: str, cur
     more = Recipe(task, frames_multiple=1 + labels // s.train_frames)
     more_train = ws.dataset(task, "train", s.train_frames * more.frames_multiple, s.keep, more.teacher)
     more_model = ws.model(more.model_name, [more_train], [d["test"]], s.epochs, more.network, more.seed)
-    drawn, table_drawn = Policy.parse("sample"), Recipe(task, policy="sample")
+    drawn = Policy.parse("sample")
+    table_drawn, more_drawn = Recipe(task, policy="sample"), Recipe(task, frames_multiple=more.frames_multiple,
+                                                                    policy="sample")  # fmt: skip
+    ours_drawn = ws.evaluation(f"{evaluation}-{drawn}", task, final, s.eval_rounds, teacher_rounds=False, policy=drawn)
     pairs = {
         "table2_": (ours, ws.evaluation(f"{task}-direct", task, d["model"], s.eval_rounds)),
         "more_": (ours, ws.evaluation(more.name, task, more_model, s.eval_rounds, teacher_rounds=False)),
         "drawn_": (
-            ws.evaluation(f"{evaluation}-{drawn}", task, final, s.eval_rounds, teacher_rounds=False, policy=drawn),
+            ours_drawn,
             ws.evaluation(table_drawn.name, task, d["model"], s.eval_rounds, teacher_rounds=False, policy=drawn),
+        ),
+        "more_drawn_": (
+            ours_drawn,
+            ws.evaluation(more_drawn.name, task, more_model, s.eval_rounds, teacher_rounds=False, policy=drawn),
         ),
     }
     row = {"task": task, "teacher": teacher, "labels_queried": last["labels"] - curve[0]["labels"],
@@ -947,7 +955,8 @@ def _shown_long(r: dict[str, Any]) -> dict[str, Any]:
         "vs_base": gain("table2_"),
         "more": f"{percent(r['more_base_score'])} ({r['more_frames']:,} frames)",
         "vs_more": gain("more_"),
-        "drawn": f"{score('drawn_')} against {percent(r['drawn_base_score'])}: {gain('drawn_')}",
+        "drawn": f"{score('drawn_')}: {gain('drawn_')} against table2's {percent(r['drawn_base_score'])}, "
+        f"{gain('more_drawn_')} against more demonstrations' {percent(r['more_drawn_base_score'])}",
         "err": f"{percent(r['test_error'])} / {percent(r['table2_test_error'])} / {percent(r['more_test_error'])}",
     }
 

@@ -196,11 +196,11 @@ def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFix
     assert long["table2_base_score"] == steps["eval:reach_correct_object-direct"]["result"]["success_rate"]
     assert "eval:reach_correct_object-memory-x2" in steps and "eval:reach_correct_object-direct-sample" in steps
     assert steps["eval:search-reach_correct_object-visual-240-final-sample"]["settings"]["policy"] == "sample"
-    for prefix in ("table2_", "more_", "drawn_"):
+    for prefix in ("table2_", "more_", "drawn_", "more_drawn_"):
         assert rate(long[prefix + "ci_low"]) <= rate(long[prefix + "score"]) <= rate(long[prefix + "ci_high"])
         assert long[prefix + "gain"] == pytest.approx(long[prefix + "score"] - rate(long[prefix + "base_score"]))
         assert 0 <= long[prefix + "won"] + long[prefix + "lost"] <= 4 and 0 < long[prefix + "p_value"] <= 1
-    assert long["table2_score"] == long["more_score"]  # the same rounds of the same model
+    assert long["table2_score"] == long["more_score"] and long["drawn_score"] == long["more_drawn_score"]
     assert "As many labels as table2's demonstrations" in (workspace / "search" / "search.md").read_text()
 
 
