@@ -699,7 +699,7 @@ def fig8(ws: Workspace) -> dict[str, Any]:
             "ci": f"{percent(r['ci_low'])}–{percent(r['ci_high'])}",
             "rng": f"{percent(r['success_min'])}–{percent(r['success_max'])}",
             "err": percent(r["test_error"]) if r["test_error"] != "" else "—",
-            "qr": f"{r['query_rate']:.3f}",
+            "qr": "—" if r["strategy"] == DEMONSTRATIONS else f"{r['query_rate']:.3f}",
         }
         for r in rows
     ]
