@@ -745,7 +745,7 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         "success rate",
         "Figure 8: follow_line\n(run seeds "
         + ", ".join(f"{k} {len(v)}" for k, v in curves.items())
-        + f"; {s.curve_rounds} rounds a point)",
+        + f";\n{s.curve_rounds} rounds a point)",
         bands=bands,
         xs=xs,
         levels=levels,
