@@ -109,6 +109,7 @@ class Scale:
     fig8_budget: int  # labels queried per iteration
     fig8_iterations: int
     fig8_seeds: int
+    fig8_demonstration_seeds: int  # training seeds of fig8's `demonstrations` curve (the same data sets)
     search_budget: int
     search_iterations: int
     # `search` again with as many labels as table2's demonstrations ((task, teacher) runs of
@@ -158,6 +159,7 @@ SCALES = {
         fig8_budget=300,
         fig8_iterations=5,
         fig8_seeds=3,
+        fig8_demonstration_seeds=2,
         search_budget=1_000,
         search_iterations=3,
         search_long=(("reach_correct_object", "visual"),),
@@ -180,6 +182,7 @@ SCALES = {
         fig8_budget=30,
         fig8_iterations=2,
         fig8_seeds=1,
+        fig8_demonstration_seeds=1,
         search_budget=30,
         search_iterations=1,
         search_long=(("reach_correct_object", "visual"),),
@@ -678,7 +681,8 @@ def fig8(ws: Workspace) -> dict[str, Any]:
     if not all(curves.values()):
         raise StepMissing(f"fig8 needs at least one finished run of every strategy; missing {missing}")
     try:
-        curves[DEMONSTRATIONS] = [_more_demonstrations(ws, task, base, start, full["test"])]
+        curves[DEMONSTRATIONS] = [_more_demonstrations(ws, task, base, start, full["test"], seed)
+                                  for seed in range(s.fig8_demonstration_seeds)]  # fmt: skip
     except StepMissing as exc:
         missing.append(str(exc.args[0]))
     for strategy in curves:
@@ -711,9 +715,9 @@ def fig8(ws: Workspace) -> dict[str, Any]:
         "per point. Full-data direct imitation "
         f"({full['model']['samples']} frames) on the same rounds: {percent(full_curve['success_rate'])}. "
         f"The paper: 40.7 % before active learning, higher after (a plot only). `{DEMONSTRATIONS}`: no active "
-        "learning, paper_cnn trained from scratch as the starting model was (one training seed) on the memory "
+        "learning, paper_cnn trained from scratch as the starting model was on the memory "
         "teacher's demonstrations from the same training seeds, as many more frames as the strategies' labels "
-        "(whole rounds, so a few more).\n\n"
+        "(whole rounds, so a few more); its run seeds are training seeds on the same data sets.\n\n"
         + markdown_table(
             shown,
             {
@@ -763,18 +767,21 @@ def fig8(ws: Workspace) -> dict[str, Any]:
     return summary
 
 
-def _more_demonstrations(ws: Workspace, task: str, base: dict, start: dict, test: dict) -> list[dict[str, Any]]:
+def _more_demonstrations(ws: Workspace, task: str, base: dict, start: dict, test: dict,
+                         seed: int) -> list[dict[str, Any]]:  # fmt: skip
     """Figure 8's baseline that spends the labels on demonstrations instead: for each iteration, the model
-    trained from scratch on the starting set's frames plus as many more as the strategies queried so far,
-    on the curve's rounds; a curve as `run_active` writes one (point 0 is the starting model's)."""
+    trained from scratch (training seed `seed`) on the starting set's frames plus as many more as the
+    strategies queried so far, on the curve's rounds; a curve as `run_active` writes one (point 0 is the
+    starting model's)."""
     s = ws.scale
     curve = [{"iteration": 0, "labels": base["samples"], "success_rate": start["success_rate"],
               "model_version": base["version"], "test_error": base["test_error"], "query_rate": ""}]  # fmt: skip
     for k in range(1, s.fig8_iterations + 1):
         frames = base["samples"] + k * s.fig8_budget  # at least this many more than the starting set's
         data = ws.dataset(task, "train", frames, s.keep)
-        model = ws.model(f"{task}-base-{frames}", [data], [test], s.epochs)
-        e = ws.evaluation(f"{task}-base-{frames}", task, model, s.curve_rounds, teacher_rounds=False)
+        name = f"{task}-base-{frames}" + (f"-seed{seed}" if seed else "")
+        model = ws.model(name, [data], [test], s.epochs, seed=seed)
+        e = ws.evaluation(name, task, model, s.curve_rounds, teacher_rounds=False)
         point = {"labels": model["samples"], "model_version": model["version"], "test_error": model["test_error"]}
         curve.append({"iteration": k, "success_rate": e["success_rate"], "query_rate": "", **point})
     return curve
