@@ -938,8 +938,9 @@ def _search_long(ws: Workspace, task: str, teacher: str, d: dict, name: str, cur
            "rounds": ours["rounds"], "more_frames": more_model["samples"], "test_error": last["test_error"],
            "table2_test_error": d["model"]["test_error"], "more_test_error": more_model["test_error"],
            "model_version": last["model_version"]}  # fmt: skip
+    records = {ours["step"]: load_records(ws.file(ours)), ours_drawn["step"]: load_records(ws.file(ours_drawn))}
     for prefix, (mine, theirs) in pairs.items():
-        compared = _against_base({**mine, "path": ws.file(mine)}, {**theirs, "path": ws.file(theirs)})
+        compared = _against_base(mine, theirs, records[mine["step"]], load_records(ws.file(theirs)))
         row.update({prefix + key: value for key, value in compared.items()})
     return row
 
@@ -968,16 +969,16 @@ def _shown_long(r: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _against_base(e: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
-    """A recipe's evaluation step `e` against its table's `base` (both with `path` absolute), each file read
-    once: `score` with its 95 % interval (`ci_low`, `ci_high`), `base_score` and `gain`, and for a success
-    task the rounds the recipe `won` and `lost` against the base on the same seeds with the exact McNemar
-    `p_value`.
+def _against_base(e: dict[str, Any], base: dict[str, Any], mine: list[RoundRecord],
+                  theirs: list[RoundRecord]) -> dict[str, Any]:  # fmt: skip
+    """A recipe's evaluation step `e` against its table's `base` (their rounds `mine` and `theirs`, as the
+    caller read them): `score` with its 95 % interval (`ci_low`, `ci_high`), `base_score` and `gain`, and for
+    a success task the rounds the recipe `won` and `lost` against the base on the same seeds with the exact
+    McNemar `p_value`.
 
     The score is the success rate (Wilson), or for eat_disks the disks eaten as a fraction of the teacher's
     on the same seeds (the base evaluation's teacher rounds; a bootstrap over the paired rounds).
     """
-    mine, theirs = load_records(e["path"]), load_records(base["path"])
     if "success_rate" in e:
         low, high = e["success_ci95"]
         won_by = {r.seed: r.success for r in mine}
@@ -991,7 +992,7 @@ def _against_base(e: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
         teacher = {r.round: r.teacher_score or 0 for r in theirs}
         rounds = sorted(net)
         if set(rounds) - set(teacher):
-            raise ValueError(f"{e['path']} has rounds the teacher did not play in {base['path']}")
+            raise ValueError(f"{e['step']} has rounds the teacher did not play in {base['step']}")
         pairs = [net[r] for r in rounds], [teacher[r] for r in rounds]
         total = sum(pairs[1])
         low, high = ratio_interval(*pairs)
@@ -1004,9 +1005,8 @@ def _against_base(e: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
 
 def by_teacher_length(mine: list[RoundRecord], theirs: list[RoundRecord], time_limit: int) -> list[dict[str, Any]]:
     """The network's successes in `mine` grouped by how long the teacher took on the same seed (its rounds in
-    `theirs`): under a third of the time limit, a third to a half, a half or more, and the seeds it failed. A
-    network that sees one frame cannot know where it has already looked, so the rounds where even the teacher
-    (which remembers) searches long are where it fails; each group's `rounds` and `successes`."""
+    `theirs`): under a third of the time limit, a third to a half, a half or more, and the seeds it failed;
+    each group's `rounds` and `successes` (rounds of seeds the teacher did not play are left out)."""
     cuts = [0, time_limit // 3, time_limit // 2, time_limit + 1]
     teacher = {r.seed: r.teacher_frames if r.teacher_success else None for r in theirs}
     names = ("under 1/3 of the limit", "1/3 to 1/2", "1/2 or more")
@@ -1042,14 +1042,15 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         except StepMissing:  # report-only: the rows finished so far
             missing.append(recipe.name)
             continue
-        compared = _against_base({**e, "path": ws.file(e)}, {**base, "path": ws.file(base)})
+        mine, theirs = load_records(ws.file(e)), load_records(ws.file(base))
+        compared = _against_base(e, base, mine, theirs)
         done.append(recipe)
         if "success_rate" in e:  # where its failures are, beside the table's model's (once a task)
-            theirs, limit = load_records(ws.file(base)), base["time_limit"]
+            limit = base["time_limit"]
             if not any(row["task"] == task for row in lengths):
                 lengths.append({"task": task, "model": f"{table}'s model", "time_limit": limit,
                                 "groups": by_teacher_length(theirs, theirs, limit)})  # fmt: skip
-            groups = by_teacher_length(load_records(ws.file(e)), theirs, limit)
+            groups = by_teacher_length(mine, theirs, limit)
             described = recipe.describe(model["samples"], train["rounds"])
             lengths.append({"task": task, "model": described, "time_limit": limit, "groups": groups})
         rows.append(
