@@ -209,7 +209,13 @@ def run_active(
     # timeout (a dropped session would end the run at the next iteration's first message)
     with _links(sim, predictor) as (sim_link, pred_link):
         pred_link.load_model(ref(state["model"]))  # resume from the last finished iteration's model
-        require_same_world(sim_link, pred_link.model_info())
+        info = pred_link.model_info()
+        require_same_world(sim_link, info)
+        if info.get("state_size"):
+            raise ValueError(
+                f"{info['name']} is a recurrent network ({info['network']}): active learning queries "
+                "single frames and fine-tunes on them, and a recurrent network trains on whole rounds"
+            )
         if not state["curve"]:
             state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, 0, progress,
                                          result=start_evaluation))  # fmt: skip

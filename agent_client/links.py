@@ -6,6 +6,7 @@ Both talk through `protocol.Client` only; neither server package (nor torch) is 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -126,24 +127,63 @@ class SimVecLink(SimLink):
         return frames, r["rewards"], r["terminated"], r["truncated"], r["infos"]
 
 
+@dataclass(frozen=True)
+class Memory:
+    """What a recurrent model carries from one of an agent's frames to the next: its state row and the version
+    of the model that made it (a round starts with none)."""
+
+    state: np.ndarray
+    version: str
+
+
+def _with_memory(request: dict[str, Any], memory: list[Memory | None] | None) -> dict[str, Any]:
+    """`request` with the rows' state (`state`, `state_version`) when any row has one: rows without one, or
+    with one from another model than the newest, start from zeros."""
+    known = [m for m in memory or () if m is not None]
+    if not known:
+        return request
+    version, width = known[-1].version, known[-1].state.shape[0]
+    state = np.zeros((len(memory or ()), width), np.float32)
+    for i, m in enumerate(memory or ()):
+        if m is not None and m.version == version:
+            state[i] = m.state
+    return {**request, "state": encode_image(state), "state_version": version}
+
+
+def _memories(reply: dict[str, Any], n: int) -> list[Memory | None]:
+    """The state rows a reply carries (a recurrent model's), as each row's `Memory`; Nones otherwise."""
+    if reply.get("state") is None:
+        return [None] * n
+    state = decode_image(reply["state"], name="state", shape=(n, None), dtype="float32")
+    return [Memory(row, reply["model"]["version"]) for row in state]
+
+
 class PredictorLink:
-    """A connection to a prediction server."""
+    """A connection to a prediction server. A recurrent model's state travels with each frame: pass each
+    agent's last `result["memory"]` back in with its next frame (None at a round's start)."""
 
     def __init__(self, address: str, name: str = "agent", timeout: float | None = None) -> None:
         self.address = address
         self.client = Client.connect(address, name=name, expect="predictor", timeout=timeout or default_timeout())
 
-    def predict(self, frame: np.ndarray) -> dict[str, Any]:
-        """`action`, `probs`, `entropy`, `model` for one RGB frame."""
-        return self.client.request("predict", image=encode_image(frame))
+    def predict(self, frame: np.ndarray, memory: Memory | None = None) -> dict[str, Any]:
+        """`action`, `probs`, `entropy`, `model` and `memory` (None for a feed-forward model) for one RGB
+        frame, after the frames whose last `memory` is given."""
+        reply = self.client.request("predict", **_with_memory({"image": encode_image(frame)}, [memory]))
+        return {**reply, "memory": _memories(reply, 1)[0]}
 
-    def predict_batch(self, frames: np.ndarray, max_batch: int | None = None) -> list[dict[str, Any]]:
-        """`action`, `probs`, `entropy` for each frame of (N, H, W, 3), in order (in chunks of the server's
-        `max_batch`)."""
+    def predict_batch(self, frames: np.ndarray, max_batch: int | None = None,
+                      memory: list[Memory | None] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+        """`action`, `probs`, `entropy` and `memory` for each frame of (N, H, W, 3), in order (in chunks of the
+        server's `max_batch`); `memory` holds each row's last one (None: a round's first frame)."""
         step = max_batch or self.max_batch
         results: list[dict[str, Any]] = []
         for i in range(0, len(frames), step):
-            results += self.client.request("predict_batch", images=encode_image(frames[i : i + step]))["results"]
+            rows = None if memory is None else memory[i : i + step]
+            reply = self.client.request("predict_batch", **_with_memory({"images": encode_image(frames[i : i + step])},
+                                                                        rows))  # fmt: skip
+            got = reply["results"]
+            results += [{**r, "memory": m} for r, m in zip(got, _memories(reply, len(got)), strict=True)]
         return results
 
     @property

@@ -12,7 +12,8 @@ same seed (for evaluation), and takes the next job when both are done. Every tic
 in a network round go to the predictor as one `predict_batch`, every slot's action goes to the simulator as
 one `step_many`, and finished rounds restart with one `reset_many` per kind of round. The outcome of each
 round is the one the threaded path gives (the same seed, the same policy: the argmax, or draws seeded by the
-round's seed alone, `agent_client.policy`).
+round's seed alone, `agent_client.policy`). A recurrent model's memory (`links.Memory`) is each slot's own: it
+goes out with the slot's frame and comes back with its answer, and a new round starts without one.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from agent_client.links import PredictorLink, SimLink, SimVecLink
+from agent_client.links import Memory, PredictorLink, SimLink, SimVecLink
 from agent_client.policy import ARGMAX, Policy
 
 
@@ -39,6 +40,7 @@ class _Slot:
     label: str | None = None  # the teacher's action for the current frame (teacher rounds)
     net_info: dict[str, Any] = field(default_factory=dict)
     rng: np.random.Generator | None = None  # the policy's draws for the network's round (None: argmax)
+    memory: Memory | None = None  # a recurrent model's state after the round's last frame (None: none yet)
 
 
 def play_rounds(
@@ -80,11 +82,12 @@ def play_rounds(
         actions: list[str | None] = [None] * n
         if nets:
             try:
-                results = predictor.predict_batch(frames[nets])
+                results = predictor.predict_batch(frames[nets], memory=[active[i].memory for i in nets])
             except ConnectionError as exc:
                 raise PredictorLost(str(exc)) from None
             for i, result in zip(nets, results, strict=True):
                 actions[i] = policy.act(result, active[i].rng)
+                active[i].memory = result.get("memory")
         for i, slot in active.items():
             if slot.phase == "teacher":
                 actions[i] = slot.label
@@ -92,7 +95,7 @@ def play_rounds(
         retried = result is None
         if result is None:  # the rounds in flight start over
             for slot in active.values():
-                slot.phase, slot.rng = "net", policy.rng(slot.job[1])
+                slot.phase, slot.rng, slot.memory = "net", policy.rng(slot.job[1]), None
             frames = _reset_vector(sim, task, active, n, time_limit, teacher)
             continue
         frames, _, terminated, truncated, infos = result
@@ -177,11 +180,13 @@ def play_policy_round(
     videos); with `label` every info carries the teacher's action, which is never performed."""
     frame, info = sim.reset(task, seed, time_limit=time_limit, label=label)
     rng = policy.rng(seed)
+    memory = None
     while True:
         try:
-            prediction = predictor.predict(frame)
+            prediction = predictor.predict(frame, memory)
         except ConnectionError as exc:
             raise PredictorLost(str(exc)) from None
+        memory = prediction["memory"]
         action = policy.act(prediction, rng)
         if on_frame is not None:
             on_frame(frame, info, prediction if action == prediction["action"] else {**prediction, "action": action})

@@ -48,12 +48,18 @@ from agent_client.stats import mcnemar_p, ratio_interval, wilson_interval
 from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.dataset import read_manifest
 
+# The recurrent networks of `prediction_server.networks` (the agent wing does not import torch; a test checks
+# this against the registry): they train on whole rounds, their encoder the table's model's, frozen.
+RECURRENT_NETWORKS = ("paper_gru", "rgb_gru")
+
 
 @dataclass(frozen=True)
 class Recipe:
     """A row of `recipes`: direct imitation of `task` as table2 (table3 for eat_disks) does it, but for the
-    fields given: the teacher that demonstrates, the training frames as a multiple of the scale's, the network,
-    the training seed, and the policy the network acts by (`agent_client.policy`)."""
+    fields given: the teacher that demonstrates, the training frames as a multiple of the scale's, the
+    probability a frame is kept (None: the scale's), the network, the training seed, and the policy the
+    network acts by (`agent_client.policy`). A recurrent network keeps every frame of its rounds (`keep` 1)
+    and takes the table's model as its encoder (`prediction-server train --init`)."""
 
     task: str
     teacher: str = "memory"
@@ -61,14 +67,23 @@ class Recipe:
     network: str = "paper_cnn"
     seed: int = 0
     policy: str = "argmax"
+    keep: float | None = None
 
     def __post_init__(self) -> None:
         Policy.parse(self.policy)  # a ValueError naming it when it is not a policy
+        if self.recurrent and self.keep != 1.0:
+            raise ValueError(f"{self.network} trains on whole rounds: its recipe needs keep=1.0")
+
+    @property
+    def recurrent(self) -> bool:
+        """Whether its network carries a memory (and trains on whole rounds from the table's encoder)."""
+        return self.network in RECURRENT_NETWORKS
 
     @property
     def retrains(self) -> bool:
         """Whether it trains a model of its own (else it plays the table's model)."""
-        return (self.teacher, self.frames_multiple, self.network, self.seed) != ("memory", 1, "paper_cnn", 0)
+        default = ("memory", 1, "paper_cnn", 0, None)
+        return (self.teacher, self.frames_multiple, self.network, self.seed, self.keep) != default
 
     @property
     def model_name(self) -> str:
@@ -77,6 +92,7 @@ class Recipe:
             return f"{self.task}-direct"
         name = f"{self.task}-{self.teacher}-x{self.frames_multiple}"
         name += "" if self.network == "paper_cnn" else f"-{self.network}"
+        name += "" if self.keep is None else f"-keep{self.keep:g}"
         return name + (f"-seed{self.seed}" if self.seed else "")
 
     @property
@@ -88,7 +104,9 @@ class Recipe:
 
     def describe(self, train_frames: int, train_rounds: int) -> str:
         """`paper_cnn, memory teacher, 20,007 frames (1,744 rounds); policy sample`, as the tables print it."""
-        text = f"{self.network}, {self.teacher} teacher, {train_frames:,} frames ({train_rounds:,} rounds)"
+        network = f"{self.network} (the table's encoder, frozen)" if self.recurrent else self.network
+        kept = ", every frame of each round" if self.keep == 1.0 else ""
+        text = f"{network}, {self.teacher} teacher, {train_frames:,} frames ({train_rounds:,} rounds{kept})"
         text += f", training seed {self.seed}" if self.seed else ""
         return text + ("" if self.policy == "argmax" else f"; policy {self.policy}")
 
@@ -121,6 +139,8 @@ class Scale:
     fine_tune_epochs: int
     fine_tune_args: tuple[str, ...]
     beta: float
+    recurrent_epochs: int  # a recurrent recipe's training (its encoder frozen: the memory and outputs learn)
+    recurrent_args: tuple[str, ...]
     sweep: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
     # `recipes`: each row changes table2's (table3's) direct imitation in one or two ways (`Recipe`)
     recipes: tuple[Recipe, ...] = (
@@ -142,6 +162,11 @@ class Scale:
         Recipe("reach_flag", seed=2),  # a third training of table2's recipe, acting by argmax and drawn
         Recipe("reach_flag", seed=2, policy="sample"),
         Recipe("reach_correct_object", frames_multiple=2, policy="sample"),  # search's long run compares with it
+        # a memory: the table's network's encoder, frozen, and a GRU over every frame of about the same rounds
+        Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0),
+        Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0, policy="sample"),
+        Recipe("reach_flag", frames_multiple=10, network="paper_gru", keep=1.0),
+        Recipe("reach_flag", frames_multiple=10, network="paper_gru", keep=1.0, policy="sample"),
     )
 
 
@@ -168,6 +193,8 @@ SCALES = {
         fine_tune_epochs=3,
         fine_tune_args=("--lr", "3e-4"),
         beta=0.5,
+        recurrent_epochs=20,
+        recurrent_args=("--batch-size", "16"),
     ),
     "quick": Scale(
         "quick",
@@ -191,10 +218,13 @@ SCALES = {
         fine_tune_epochs=1,
         fine_tune_args=(),
         beta=0.5,
-        # every change at once (every path runs), and a row that only changes the policy on eat_disks
+        recurrent_epochs=2,
+        recurrent_args=("--batch-size", "4"),
+        # every change at once (every path runs), a row that only changes the policy on eat_disks, and a memory
         recipes=(
             Recipe("reach_correct_object", teacher="visual", network="rgb_cnn", seed=1, policy="sample"),
             Recipe("eat_disks", policy="sample"),
+            Recipe("reach_flag", frames_multiple=2, network="paper_gru", keep=1.0),
         ),
     ),
 }
@@ -358,17 +388,22 @@ class Workspace:
         return self.step(f"data:{name}", make)
 
     def model(self, name: str, data: list[dict], test: list[dict], epochs: int, network: str = "paper_cnn",
-              seed: int = 0) -> dict[str, Any]:  # fmt: skip
+              seed: int = 0, init: dict | None = None, extra: tuple[str, ...] = ()) -> dict[str, Any]:  # fmt: skip
         """`network` trained from scratch (training seed `seed`) with `prediction-server train` on the data-set
-        steps `data`."""
+        steps `data`; `init`, a model step, gives its starting weights (a recurrent network: its encoder), and
+        `extra` more flags."""
         out = self.path("models", f"{name}.safetensors")
 
         def make() -> dict[str, Any]:
             summary = train_model([self.file(d) for d in data], out, network=network, epochs=epochs, seed=seed,
-                                  test=[self.file(t) for t in test], progress=self.progress)  # fmt: skip
+                                  test=[self.file(t) for t in test], init=self.file(init) if init else None,
+                                  extra=extra, progress=self.progress)  # fmt: skip
             return {"path": out, "samples": sum(d["samples"] for d in data), **summary}
 
-        return self.step(f"model:{name}", make, {"epochs": epochs, "network": network, "seed": seed})
+        settings: dict[str, Any] = {"epochs": epochs, "network": network, "seed": seed}
+        if init is not None or extra:  # the steps made before these existed keep their settings
+            settings.update(init=None if init is None else init["version"], extra=list(extra))
+        return self.step(f"model:{name}", make, settings)
 
     def evaluation(self, name: str, task: str, model: dict, rounds: int, teacher_rounds: bool = True,
                    policy: Policy = ARGMAX) -> dict:  # fmt: skip
@@ -1035,8 +1070,13 @@ def recipes(ws: Workspace) -> dict[str, Any]:
             train = d["train"]
             model = d["model"]
             if recipe.retrains:
-                train = ws.dataset(task, "train", s.train_frames * recipe.frames_multiple, s.keep, recipe.teacher)
-                model = ws.model(recipe.model_name, [train], [d["test"]], s.epochs, recipe.network, recipe.seed)
+                keep = s.keep if recipe.keep is None else recipe.keep
+                train = ws.dataset(task, "train", s.train_frames * recipe.frames_multiple, keep, recipe.teacher)
+                if recipe.recurrent:
+                    model = ws.model(recipe.model_name, [train], [d["test"]], s.recurrent_epochs, recipe.network,
+                                     recipe.seed, init=d["model"], extra=s.recurrent_args)  # fmt: skip
+                else:
+                    model = ws.model(recipe.model_name, [train], [d["test"]], s.epochs, recipe.network, recipe.seed)
             e = ws.evaluation(recipe.name, task, model, s.eval_rounds, teacher_rounds=False,
                               policy=Policy.parse(recipe.policy))  # fmt: skip
         except StepMissing:  # report-only: the rows finished so far
@@ -1089,7 +1129,11 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         f"{s.epochs} epochs from scratch, the table row's test set (the memory teacher's labels) and its "
         f"{s.eval_rounds} evaluation rounds; each row changes table2's (table3's) paper_cnn on 1x the memory "
         "teacher's frames, training seed 0, argmax policy: the teacher, the number of frames, the network, the "
-        "seed, or the policy (a row that changes only the policy plays the table's own model). The measure is "
+        "seed, or the policy (a row that changes only the policy plays the table's own model). A recurrent "
+        f"network ({', '.join(RECURRENT_NETWORKS)}) keeps every frame of its rounds and takes the table's model "
+        f"as its encoder, frozen; its memory and outputs train {s.recurrent_epochs} epochs "
+        f"({' '.join(s.recurrent_args)}; rounds a step), its test error is per frame over whole test rounds. "
+        "The measure is "
         "success, or for eat_disks the disks eaten as a fraction of the memory teacher's on the same seeds "
         "(its interval a bootstrap over the paired rounds). A success row's gain names the rounds it won and lost "
         "against the table's on the same seeds, with the exact McNemar p-value of that split.\n\n"

@@ -1,10 +1,12 @@
 """Dynamic batching: many connections, one model, one inference thread.
 
-Requests queue up as `(frames, future)`. The batch loop takes what is queued (up to `max_batch` frames);
+Requests queue up as `(frames, state, future)`. The batch loop takes what is queued (up to `max_batch` frames);
 if fewer clients are in the batch than have been active recently, it waits up to `max_wait_ms` for the
 others — waiting only when it can help. Inference runs in a worker thread, so the event loop keeps
 reading and answering connections meanwhile. The model is read once per batch, so `swap()` takes effect
-between batches and never inside one.
+between batches and never inside one. A recurrent model's state rows travel with their frames: a request's
+state is used when it came from the model that serves its batch (`state_version`), and is zeros otherwise
+(no state sent, or a swap in between: the reply then says `state_reset`).
 
 All torch work of the server (loading, warm-up, inference) runs on that one thread: with OpenMP, every
 native thread that calls torch gets its own team of spinning workers, and two teams on two cores made
@@ -34,8 +36,16 @@ ACTIVE_WINDOW_S = 1.0  # a client that sent a request this recently counts as ac
 class _Request:
     frames: np.ndarray
     client: int
-    future: asyncio.Future[tuple[Prediction, Model]]
+    future: asyncio.Future[tuple[Prediction, Model, bool]]
+    state: np.ndarray | None = None  # (N, state_size) float32, from the model of version `state_version`
+    state_version: str | None = None
     queued_at: float = field(default_factory=time.perf_counter)
+
+    def state_for(self, model: Model) -> np.ndarray | None:
+        """This request's state rows if `model` made them, else None (start from zeros)."""
+        if self.state is None or self.state_version != model.version or self.state.shape[1:] != (model.state_size,):
+            return None
+        return self.state
 
 
 class Batcher:
@@ -80,10 +90,13 @@ class Batcher:
         """Serve `model` from the next batch on."""
         self.model = model
 
-    async def predict(self, frames: np.ndarray, client: int) -> tuple[Prediction, Model]:
-        """Queue frames (N, H, W, 3) from `client`; resolves to the prediction and the model that made it."""
-        future: asyncio.Future[tuple[Prediction, Model]] = asyncio.get_running_loop().create_future()
-        self.queue.append(_Request(frames, client, future))
+    async def predict(self, frames: np.ndarray, client: int, state: np.ndarray | None = None,
+                      state_version: str | None = None) -> tuple[Prediction, Model, bool]:  # fmt: skip
+        """Queue frames (N, H, W, 3) from `client`, with a recurrent model's state rows (N, state_size) and the
+        version of the model that made them; resolves to the prediction, the model that made it, and whether a
+        state that was sent could not be used (another model made it)."""
+        future: asyncio.Future[tuple[Prediction, Model, bool]] = asyncio.get_running_loop().create_future()
+        self.queue.append(_Request(frames, client, future, state, state_version))
         self.last_seen[client] = time.monotonic()
         assert self._wake is not None
         self._wake.set()
@@ -125,9 +138,14 @@ class Batcher:
                 count += len(request.frames)
             model = self.model
             frames = batch[0].frames if len(batch) == 1 else np.concatenate([r.frames for r in batch])
+            states = [r.state_for(model) for r in batch] if model.state_size else []
+            state = None
+            if any(s is not None for s in states):
+                state = np.concatenate([np.zeros((len(r.frames), model.state_size), np.float32) if s is None else s
+                                        for r, s in zip(batch, states, strict=True)])  # fmt: skip
             started = time.perf_counter()
             try:
-                prediction = await loop.run_in_executor(self.executor, model.predict, frames)
+                prediction = await loop.run_in_executor(self.executor, model.predict, frames, state)
             except Exception as exc:
                 for request in batch:
                     if not request.future.done():
@@ -138,17 +156,14 @@ class Batcher:
             self.batch_sizes[count] += 1
             self.compute_times.append(finished - started)
             offset = 0
-            for request in batch:
+            for j, request in enumerate(batch):
                 n = len(request.frames)
                 self.queue_times.append(started - request.queued_at)
-                part = Prediction(
-                    prediction.probs[offset : offset + n],
-                    prediction.entropy[offset : offset + n],
-                    prediction.actions[offset : offset + n],
-                )
+                part = prediction.rows(offset, offset + n)
                 offset += n
+                reset = bool(model.state_size) and request.state is not None and states[j] is None
                 if not request.future.done():
-                    request.future.set_result((part, model))
+                    request.future.set_result((part, model, reset))
 
     def _pending_frames(self) -> int:
         return sum(len(r.frames) for r in self.queue)

@@ -45,10 +45,16 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--test", action="append", default=[], help="held-out data set for the test error")
     train.add_argument("--network", help="network name (default paper_cnn, or the --init model's)")
     train.add_argument("--out", required=True, help="model file to write (atomically, best epoch)")
-    train.add_argument("--init", help="start from this model's weights (fine-tuning)")
+    train.add_argument("--init", help="start from this model's weights (fine-tuning); a recurrent network "
+                       "(paper_gru, rgb_gru) takes a trained paper_cnn's / rgb_cnn's encoder, frozen")  # fmt: skip
     d = TrainConfig(data=[], out="")
     train.add_argument("--epochs", type=int, default=d.epochs, help=f"passes over the data (default {d.epochs})")
-    train.add_argument("--batch-size", type=int, default=d.batch_size, help=f"samples a step (default {d.batch_size})")
+    train.add_argument(
+        "--batch-size",
+        type=int,
+        default=d.batch_size,
+        help=f"samples a step; rounds a step for a recurrent network (default {d.batch_size})",
+    )
     train.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr:g})")
     train.add_argument("--optimizer", choices=["adam", "sgd"], default=d.optimizer, help="optimizer (the paper: sgd)")
     train.add_argument("--momentum", type=float, default=d.momentum, help="SGD momentum (the paper: 0)")

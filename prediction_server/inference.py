@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from prediction_server.modelfile import ModelSpec, load_model
+from prediction_server.networks import state_size
 from prediction_server.preprocess import PREPROCESSING, precision_context
 
 PRECISIONS = ("bf16", "fp32")
@@ -17,11 +18,18 @@ PRECISIONS = ("bf16", "fp32")
 
 @dataclass
 class Prediction:
-    """Probabilities (N, A) over `action_names`, their natural-log entropy (N,), and the argmax actions."""
+    """Probabilities (N, A) over `action_names`, their natural-log entropy (N,), and the argmax actions; for a
+    recurrent model, the state (N, state_size) each frame leaves (None for a feed-forward one)."""
 
     probs: np.ndarray
     entropy: np.ndarray
     actions: list[str]
+    state: np.ndarray | None = None
+
+    def rows(self, start: int, stop: int) -> Prediction:
+        """Rows `start` .. `stop - 1`."""
+        state = None if self.state is None else self.state[start:stop]
+        return Prediction(self.probs[start:stop], self.entropy[start:stop], self.actions[start:stop], state)
 
 
 def entropy(probs: np.ndarray) -> np.ndarray:
@@ -60,6 +68,7 @@ class Model:
         self.precision = precision
         self.preprocess = PREPROCESSING[spec.preprocessing]
         self.frame_shape = (*spec.input_shape, 3)
+        self.state_size = state_size(module)  # 0: a feed-forward network
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str], precision: str = "bf16", device: str = "cpu") -> Model:
@@ -81,19 +90,29 @@ class Model:
             "device": str(self.device),
             "training": self.spec.training,
             "world": self.spec.world,
+            "state_size": self.state_size,
         }
 
-    def logits(self, frames: np.ndarray) -> torch.Tensor:
-        """Raw outputs for a batch of frames (N, H, W, 3) uint8."""
+    def logits(self, frames: np.ndarray, state: np.ndarray | None = None) -> tuple[torch.Tensor, np.ndarray | None]:
+        """Raw outputs for a batch of frames (N, H, W, 3) uint8, and for a recurrent model the next state
+        (N, state_size) float32 from `state` (None: every row starts a round; a feed-forward model ignores it)."""
         x = self.preprocess(frames).contiguous(memory_format=torch.channels_last).to(self.device)
-        with torch.inference_mode(), precision_context(self.precision, self.device.type):
-            return self.module(x).float()
+        with torch.inference_mode():
+            with precision_context(self.precision, self.device.type):
+                out = self.module(x) if not self.state_size else self.module.encode(x)
+            if not self.state_size:
+                return out.float(), None
+            # the memory in fp32, as it was trained (`train_recurrent`)
+            h = None if state is None else torch.as_tensor(np.asarray(state, dtype=np.float32)).to(self.device)
+            logits, h = self.module.sequence(out.float()[:, None], h)
+            return logits[:, 0], h.cpu().numpy()
 
-    def predict(self, frames: np.ndarray) -> Prediction:
-        """Probabilities, entropies and argmax actions for a batch."""
-        probs = torch.softmax(self.logits(frames), dim=1).cpu().numpy()
+    def predict(self, frames: np.ndarray, state: np.ndarray | None = None) -> Prediction:
+        """Probabilities, entropies and argmax actions for a batch (and the next state: `logits`)."""
+        logits, next_state = self.logits(frames, state)
+        probs = torch.softmax(logits, dim=1).cpu().numpy()
         names = self.spec.action_names
-        return Prediction(probs, entropy(probs), [names[i] for i in probs.argmax(axis=1)])
+        return Prediction(probs, entropy(probs), [names[i] for i in probs.argmax(axis=1)], next_state)
 
     def warm_up(self, batch: int = 1) -> None:
         """One forward pass, so the first real request does not pay for lazy initialisation."""

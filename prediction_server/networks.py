@@ -6,6 +6,14 @@
 | | | pool 2 (tanh after each pooling, as the original code), fc 500 + ReLU, 3 outputs |
 | `rgb_cnn` | 3×90×120 RGB | the same layers on colour |
 | `small_cnn` | 1×90×120 luminance | conv 16@5×5 stride 2, conv 32@3×3/2, conv 32@3×3/2 (ReLU), fc 128, 3 outputs |
+| `paper_gru` | 1×90×120 luminance + state | `paper_cnn`'s layers to fc 500 + ReLU (the encoder), fc 128 + ReLU, |
+| | | a GRU of 128 (the memory, carried from frame to frame), 3 outputs from [fc 128, GRU 128] |
+| `rgb_gru` | 3×90×120 RGB + state | the same on colour |
+
+A recurrent network (`state_size` > 0) maps a frame and the state its last frame left to logits and the
+next state: `forward(x, state)` → `(logits, state)`, state (N, state_size) float32, zeros at a round's first
+frame. Its encoder's parameters are named as `paper_cnn`'s (`features.*`, `head.1.*`), so a trained
+`paper_cnn` (or `rgb_cnn`) gives it its encoder (`prediction-server train --init`).
 """
 
 from __future__ import annotations
@@ -69,6 +77,44 @@ class SmallCNN(ConvNet):
         super().__init__(features, channels, height, width, outputs, hidden)
 
 
+class RecurrentNet(nn.Module):
+    """`PaperCNN`'s encoder (convolutions, fc `hidden` + ReLU), fc `memory` + ReLU, a one-layer GRU of `memory`
+    over the frames of a round, and `outputs` logits from the frame's code and the GRU's state together."""
+
+    def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 500,
+                 memory: int = 128):  # fmt: skip
+        super().__init__()
+        encoder = PaperCNN(channels, height, width, outputs, hidden)
+        self.features = encoder.features
+        self.head = encoder.head[:3]  # Flatten, Linear, ReLU: `paper_cnn`'s parameter names
+        self.project = nn.Sequential(nn.Linear(hidden, memory), nn.ReLU())
+        self.gru = nn.GRU(memory, memory, batch_first=True)
+        self.out = nn.Linear(2 * memory, outputs)
+        self.state_size = memory
+        self.code_size = hidden
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """Frames (N, C, H, W) → their codes (N, hidden): what the recurrent part sees of a frame."""
+        return self.head(self.features(x))
+
+    def sequence(self, codes: torch.Tensor, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Codes (B, T, hidden) of T consecutive frames → logits (B, T, outputs) and the state after them
+        (B, memory); `state` None is a round's start."""
+        z = self.project(codes)
+        memory, last = self.gru(z, None if state is None else state[None].contiguous())
+        return self.out(torch.cat([z, memory], dim=-1)), last[0]
+
+    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """One frame per row: logits (N, outputs) and the next state (N, memory)."""
+        logits, state = self.sequence(self.encode(x)[:, None], state)
+        return logits[:, 0], state
+
+
+def state_size(module: nn.Module) -> int:
+    """How many numbers of state a network carries from frame to frame (0: it sees one frame only)."""
+    return int(getattr(module, "state_size", 0))
+
+
 @dataclass(frozen=True)
 class NetworkSpec:
     """How to build a network and what it expects."""
@@ -78,12 +124,15 @@ class NetworkSpec:
     preprocessing: str
     channels: int
     defaults: dict[str, Any]
+    recurrent: bool = False  # carries a state from frame to frame (`state_size`)
 
 
 NETWORKS: dict[str, NetworkSpec] = {
     "paper_cnn": NetworkSpec("paper_cnn", PaperCNN, "luminance", 1, {"hidden": 500}),
     "rgb_cnn": NetworkSpec("rgb_cnn", PaperCNN, "rgb", 3, {"hidden": 500}),
     "small_cnn": NetworkSpec("small_cnn", SmallCNN, "luminance", 1, {"hidden": 128}),
+    "paper_gru": NetworkSpec("paper_gru", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128}, True),
+    "rgb_gru": NetworkSpec("rgb_gru", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128}, True),
 }
 
 

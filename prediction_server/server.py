@@ -13,12 +13,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from prediction_server.batcher import Batcher
 from prediction_server.inference import Model, Prediction
 from prediction_server.modelfile import ModelBytes, ModelFileError, build_model, check_model, read_model_bytes
-from protocol import ErrorCode, ProtocolError, Server, Session, decode_image
+from protocol import ErrorCode, ProtocolError, Server, Session, decode_image, encode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
 
@@ -95,21 +96,40 @@ class PredictionServer(Server):
     # --- ops --------------------------------------------------------------------------------------------
 
     async def op_predict(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
-        """One frame → action, probs, entropy, model."""
+        """One frame → action, probs, entropy, model (and a recurrent model's `state`)."""
         frame = decode_image(request.get("image"), name="image", shape=self.model.frame_shape)
-        prediction, model = await self.batcher.predict(frame[None], id(session))
-        return {**_result(prediction, 0, model), "model": {"name": model.name, "version": model.version}}
+        return await self._predict(session, request, frame[None], single=True)
 
     async def op_predict_batch(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
-        """N frames (N, H, W, 3) → one result per frame."""
+        """N frames (N, H, W, 3) → one result per frame (and a recurrent model's `state`, N rows)."""
         frames = decode_image(request.get("images"), name="images", shape=(None, *self.model.frame_shape))
         if not 1 <= len(frames) <= self.batcher.max_batch:
             raise bad_argument(f"images holds {len(frames)} frames; send 1 to {self.batcher.max_batch}")
-        prediction, model = await self.batcher.predict(frames, id(session))
-        return {
-            "results": [_result(prediction, i, model) for i in range(len(frames))],
-            "model": {"name": model.name, "version": model.version},
-        }
+        return await self._predict(session, request, frames, single=False)
+
+    async def _predict(self, session: Session, request: dict[str, Any], frames: Any, single: bool) -> dict[str, Any]:
+        """The batcher's answer for `frames`, with the state rows the request carries (`state`, and
+        `state_version`: the model that made them) checked against the serving model."""
+        state, version = None, None
+        if request.get("state") is not None:
+            version = field(request, "state_version", str)
+            state = decode_image(request["state"], name="state", shape=(len(frames), None), dtype="float32")
+            if not np.isfinite(state).all():
+                raise bad_argument("state holds NaN or infinite values")
+            serving = self.model
+            if version == serving.version and state.shape[1] != serving.state_size:
+                raise bad_argument(f"state has {state.shape[1]} columns; model {serving.name} {serving.version} "
+                                   f"carries {serving.state_size}")  # fmt: skip
+        prediction, model, reset = await self.batcher.predict(frames, id(session), state, version)
+        reply: dict[str, Any] = (
+            _result(prediction, 0, model) if single else {"results": [_result(prediction, i, model)
+                                                                      for i in range(len(frames))]}
+        )  # fmt: skip
+        reply["model"] = {"name": model.name, "version": model.version}
+        if prediction.state is not None:
+            reply["state"] = encode_image(np.ascontiguousarray(prediction.state, dtype=np.float32))
+            reply["state_reset"] = reset
+        return reply
 
     def op_model_info(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
         """The serving model's name, version, network, actions, input, training metadata."""

@@ -25,7 +25,9 @@ from tqdm import tqdm
 from prediction_server.config import TrainConfig
 from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS
+from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context
+from prediction_server.train_recurrent import recurrent, train_recurrent
 from protocol.cli import command_line
 from protocol.dataset import DatasetError, Samples, load_dataset, read_manifest, same_world
 
@@ -62,8 +64,13 @@ def error_rate(module: nn.Module, preprocess: Any, frames: np.ndarray, labels: n
 def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module, ModelSpec, str | None, Any]:
     """The network to train: the `--init` model's (its weights, version and world), or a new one of
     `cfg.network` taking frames of `input_shape` (the data's)."""
+    if recurrent(cfg.network):  # its encoder (or all of it) is read from --init by `train_recurrent`
+        spec = ModelSpec(cfg.network, {}, input_shape, DEFAULT_ACTIONS)  # type: ignore[arg-type]
+        return spec.build(), spec, None, None
     if cfg.init:
         module, spec, init_version = load_model(cfg.init)
+        if recurrent(spec.network) and not cfg.network:
+            return _network(TrainConfig(**{**asdict(cfg), "network": spec.network}), input_shape)
         if cfg.network and cfg.network != spec.network:
             raise ValueError(f"--init {cfg.init} is a {spec.network}, not the --network {cfg.network} asked for")
         if tuple(spec.input_shape) != tuple(input_shape):
@@ -85,21 +92,6 @@ def _split(samples: Samples, val_split: float, rng: np.random.Generator) -> tupl
     n_val = int(round(len(episodes) * val_split)) if val_split > 0 and len(episodes) > 1 else 0
     val_mask = np.isin(key, episodes[:n_val])
     return np.nonzero(~val_mask)[0], np.nonzero(val_mask)[0]
-
-
-def _optimizer(cfg: TrainConfig, module: nn.Module, steps: int) -> tuple[torch.optim.Optimizer, Any]:
-    """The optimizer and its learning-rate schedule over `steps` steps."""
-    if cfg.optimizer == "sgd":
-        optimizer: torch.optim.Optimizer = torch.optim.SGD(module.parameters(), lr=cfg.lr, momentum=cfg.momentum)
-    elif cfg.optimizer == "adam":
-        optimizer = torch.optim.Adam(module.parameters(), lr=cfg.lr)
-    else:
-        raise ValueError(f"optimizer {cfg.optimizer!r} is not sgd or adam")
-    if cfg.schedule == "cosine":
-        return optimizer, torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps)
-    if cfg.schedule == "constant":
-        return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
-    raise ValueError(f"schedule {cfg.schedule!r} is not cosine or constant")
 
 
 @dataclass(frozen=True)
@@ -205,6 +197,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.init and init_world is not None and init_world != world:
         raise DatasetError(f"--init {cfg.init} was trained on world {init_world}; the data is world {world}")
     spec.world = world
+    if recurrent(spec.network):
+        return train_recurrent(cfg, module, spec, dist.device, dist.world)
     module = module.to(dist.device, memory_format=torch.channels_last)
     trained: nn.Module = module
     if dist.world > 1:
@@ -223,7 +217,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         test_frames = test.frames
     steps_per_epoch = max(1, sum(1 for i in range(0, len(train_idx), cfg.batch_size)
                                  if len(train_idx) - i >= dist.world))  # fmt: skip
-    optimizer, scheduler = _optimizer(cfg, module, cfg.epochs * steps_per_epoch)
+    optimizer, scheduler = make_optimizer(cfg, module.parameters(), cfg.epochs * steps_per_epoch)
     frames_t = torch.from_numpy(samples.frames)
     labels_t = torch.from_numpy(labels.astype(np.int64))
     history, best, best_epoch = [], float("inf"), -1

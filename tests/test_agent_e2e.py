@@ -243,13 +243,16 @@ def test_a_model_of_another_world_is_refused_with_a_clear_error(tmp_path: Path, 
     assert len(err.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("policy", ["argmax", "sample"])
-def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path: Path, policy: str) -> None:
+@pytest.mark.parametrize(("policy", "network"), [("argmax", "small_cnn"), ("sample", "small_cnn"),
+                                                 ("argmax", "paper_gru")])  # fmt: skip
+def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path: Path, policy: str,
+                                                                        network: str) -> None:  # fmt: skip
+    """A recurrent model's memory is each slot's own in lock-step: the same outcomes as rounds played alone."""
     from agent_client.links import SimLink
     from agent_client.lockstep import play_policy_round
     from agent_client.policy import Policy
 
-    model = init_model(tmp_path / "m.safetensors", seed=3)
+    model = init_model(tmp_path / "m.safetensors", network=network, seed=3)
     with Stack(str(model)) as stack:
         lock_step = evaluate([stack.simulator], stack.predictor, task="follow_line", rounds=6, seed=40, agents=3,
                              policy=Policy.parse(policy), out=str(tmp_path / "r.jsonl"), progress=False)  # fmt: skip

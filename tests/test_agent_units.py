@@ -140,3 +140,14 @@ def test_mcnemar_p_known_values() -> None:
     assert mcnemar_p(0, 5) == pytest.approx(2 / 32)  # five discordant rounds, all one way
     assert mcnemar_p(3, 3) == 1.0 and mcnemar_p(0, 0) == 1.0
     assert mcnemar_p(10, 30) == pytest.approx(mcnemar_p(30, 10)) and mcnemar_p(10, 30) < 0.005
+
+
+def test_the_recipes_know_the_registrys_recurrent_networks() -> None:
+    from agent_client.reproduce import RECURRENT_NETWORKS, Recipe
+    from prediction_server.networks import NETWORKS
+
+    assert set(RECURRENT_NETWORKS) == {name for name, spec in NETWORKS.items() if spec.recurrent}
+    with pytest.raises(ValueError, match="whole rounds"):
+        Recipe("eat_disks", network="paper_gru")
+    recipe = Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0)
+    assert recipe.retrains and recipe.model_name == "eat_disks-memory-x10-paper_gru-keep1"

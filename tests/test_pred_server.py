@@ -150,3 +150,50 @@ def test_bad_input_is_typed_and_the_connection_goes_on(
             client.request(op, **fields)
         assert info.value.code == code
         assert client.request("predict", image=encode_image(frames(1, 0)[0]))["model"]["name"] == "first"
+
+
+def test_a_recurrent_models_state_travels_with_its_frames(tmp_path: Path) -> None:
+    """Served over TCP, each row's state comes back and goes out with its next frame; the answers are those of
+    the whole rounds run in process; a state another model made starts over; a bad state is refused."""
+    from agent_client.links import PredictorLink
+
+    path = make_model(tmp_path, "memory", network="paper_gru", seed=2)
+    make_model(tmp_path, "other", network="paper_gru", seed=3)
+    local = Model.from_file(path, "fp32")
+    rounds = [frames(6, seed) for seed in (10, 11, 12)]  # three agents, six frames each
+    with torch.inference_mode():  # the reference: every round's frames through the memory at once
+        codes = torch.stack([local.module.encode(local.preprocess(r)) for r in rounds])
+        expected = torch.softmax(local.module.sequence(codes)[0], dim=-1).numpy()
+    server = PredictionServer(local, models_dir=tmp_path, max_batch=16, max_wait_ms=2, model_control=True)
+    thread = ServerThread(server)
+    address = thread.start()
+    try:
+        link = PredictorLink(f"{address[0]}:{address[1]}")
+        memory: list = [None, None, None]
+        for t in range(6):
+            results = link.predict_batch(np.stack([r[t] for r in rounds]), memory=memory)
+            memory = [r["memory"] for r in results]
+            got = np.array([list(r["probs"].values()) for r in results])
+            np.testing.assert_allclose(got, expected[:, t], rtol=1e-4, atol=1e-5)
+        zero_state = link.predict(rounds[0][0])
+        assert zero_state["memory"].version == local.version
+        np.testing.assert_allclose(list(zero_state["probs"].values()), expected[0, 0], rtol=1e-4, atol=1e-5)
+        with Client(*address) as client:
+            state = encode_image(np.zeros((1, 7), np.float32))
+            for fields, match in (({"state": state, "state_version": local.version}, "7 columns"),
+                                  ({"state": encode_image(np.full((1, 128), np.nan, np.float32)),
+                                    "state_version": local.version}, "NaN"),
+                                  ({"state": encode_image(np.zeros((1, 128)))}, "state_version"),
+                                  ({"state": encode_image(np.zeros((1, 128))), "state_version": local.version},
+                                   "float32")):  # fmt: skip
+                with pytest.raises(ProtocolError, match=match) as info:
+                    client.request("predict", image=encode_image(rounds[0][0]), **fields)
+                assert info.value.code == "bad_argument"
+            client.request("load_model", path="other.safetensors")
+            reply = client.request("predict_batch", images=encode_image(np.stack([r[0] for r in rounds])),
+                                   state=encode_image(np.stack([m.state for m in memory])),
+                                   state_version=local.version)  # fmt: skip
+            assert reply["state_reset"] is True and reply["model"]["name"] == "other"
+        link.close()
+    finally:
+        thread.stop()

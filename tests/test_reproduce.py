@@ -207,7 +207,7 @@ def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFix
 def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFixture) -> None:
     run(workspace, "recipes", capsys)
     summary = check_outputs(workspace, "recipes", ["recipes.png"])
-    retrained, drawn = rows(workspace / "recipes" / "recipes.csv")
+    retrained, drawn, memory = rows(workspace / "recipes" / "recipes.csv")
     recipe = [retrained[k] for k in ("task", "teacher", "frames_multiple", "network", "seed", "policy")]
     assert recipe == ["reach_correct_object", "visual", "1", "rgb_cnn", "1", "sample"]
     table = {r["task"]: r for r in rows(workspace / "table2" / "table2.csv")}
@@ -217,7 +217,7 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
         assert rate(row["ci_low"]) <= rate(row["score"]) <= rate(row["ci_high"]) and int(row["rounds"]) == 4
     assert int(retrained["train_frames"]) >= 240
     # where the failures are: table2's model, then the success row, each round in one group of the teacher's length
-    table_model, mine = summary["by_teacher_length"]
+    table_model, mine = summary["by_teacher_length"][:2]  # reach_correct_object's (then reach_flag's)
     assert table_model["model"] == "table2's model" and mine["model"].startswith("rgb_cnn, visual teacher")
     for r, score in ((table_model, retrained["base_score"]), (mine, retrained["score"])):
         assert sum(g["rounds"] for g in r["groups"]) == 4 and r["time_limit"] > 0
@@ -245,6 +245,22 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
     assert float(drawn["score"]) == pytest.approx(disks / int(table3["teacher_disks"]))
     assert float(drawn["base_score"]) == pytest.approx(float(table3["ratio"]))
     assert "recipes" in (workspace / "report.html").read_text()
+    # a memory: paper_gru on every frame of whole rounds, its encoder table2's model's
+    assert (memory["task"], memory["network"], memory["keep"]) == ("reach_flag", "paper_gru", "1.0")
+    gru_model = steps["model:reach_flag-memory-x2-paper_gru-keep1"]
+    assert gru_model["settings"] == {
+        "epochs": 2,
+        "network": "paper_gru",
+        "seed": 0,
+        "init": table["reach_flag"]["model_version"],
+        "extra": ["--batch-size", "4"],
+    }
+    assert "data:reach_flag-memory-train-480" in steps and int(memory["train_frames"]) >= 480
+    assert rate(memory["ci_low"]) <= rate(memory["score"]) <= rate(memory["ci_high"])
+    from prediction_server.modelfile import load_model
+
+    _, spec, _ = load_model(workspace / "models" / "reach_flag-memory-x2-paper_gru-keep1.safetensors")
+    assert spec.network == "paper_gru" and spec.training["init"]["taken"] == "encoder"
 
 
 def test_recipes_report_only_needs_a_finished_row(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -157,3 +157,87 @@ def test_two_processes_under_torchrun_train_the_model_one_process_trains(
     assert spec.training["processes"] == 2
     for (name, a), b in zip(single.state_dict().items(), double.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-3, msg=f"{name} differs between 1 and 2 processes")
+
+
+def cue_dataset(directory: Path, episodes: int, seed: int, steps: int = 12, every: int = 1) -> None:
+    """Only a round's first frame shows the action (toy_dataset's bright region); the later frames are noise
+    with the same label: a frame network can only guess them, a network with a memory can know them. `every`
+    > 1 stores only every so many steps (not whole rounds)."""
+    rng = np.random.default_rng(seed)
+    with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64) as writer:
+        for episode in range(episodes):
+            action = int(rng.choice([0, 2, 3]))
+            for step in range(0, steps, every):
+                frame = rng.integers(0, 60, (90, 120, 3), dtype=np.uint8)
+                if step == 0:
+                    frame[{2: np.s_[:, :50], 3: np.s_[:, 70:], 0: np.s_[:, 50:70]}[action]] += 150
+                writer.add(frame, action, task="toy", source="demo", seed=seed, episode=episode, step=step)
+            writer.maybe_flush()
+
+
+@pytest.fixture(scope="module")
+def cue(toy: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """An encoder (paper_cnn trained on the toy problem), and cue training and test sets."""
+    root = tmp_path_factory.mktemp("cue")
+    encoder = root / "encoder.safetensors"
+    train(TrainConfig(data=[str(toy[0])], network="paper_cnn", out=str(encoder), epochs=3, batch_size=32, seed=0,
+                      quiet=True))  # fmt: skip
+    cue_dataset(root / "train", 60, seed=3)
+    cue_dataset(root / "test", 20, seed=4)
+    return encoder, root / "train", root / "test"
+
+
+def test_a_recurrent_network_learns_what_only_an_earlier_frame_showed(cue: tuple[Path, Path, Path],
+                                                                      tmp_path: Path) -> None:  # fmt: skip
+    encoder, data, test = cue
+    out = tmp_path / "gru.safetensors"
+    summary = train(TrainConfig(data=[str(data)], test=[str(test)], network="paper_gru", init=str(encoder),
+                                out=str(out), epochs=12, batch_size=8, lr=3e-3, seed=0, quiet=True))  # fmt: skip
+    assert summary["test_error"] <= 0.05 and summary["rounds"] == 54 and summary["init"]["frozen"] == "encoder"
+    frame_net = train(TrainConfig(data=[str(data)], test=[str(test)], init=str(encoder), out=str(tmp_path / "ff.st"),
+                                  epochs=3, batch_size=32, seed=0, quiet=True))  # fmt: skip
+    assert frame_net["test_error"] >= 0.4  # 11 of 12 frames say nothing: a frame network guesses them
+    gru, spec, _ = load_model(out)
+    source, _, _ = load_model(encoder)
+    for key, value in source.state_dict().items():  # the encoder stayed as --init gave it
+        if key.startswith(("features.", "head.1.")):
+            torch.testing.assert_close(gru.state_dict()[key], value, rtol=0, atol=0)
+    assert spec.network == "paper_gru" and spec.training["test_error"] == summary["test_error"]
+    # served one frame at a time with its state, the model answers as it did over the whole rounds in training
+    from prediction_server.inference import Model
+
+    model = Model.from_file(out, "fp32")
+    samples = sorted(zip(*load_frames(test), strict=True), key=lambda s: (s[2], s[3]))[:12]  # round 0, in order
+    state, wrong = None, 0
+    for frame, label, _, _ in samples:
+        prediction = model.predict(frame[None], state)
+        state = prediction.state
+        wrong += prediction.actions[0] != ACTIONS[label]
+    assert state is not None and state.shape == (1, 128) and wrong <= 1
+
+
+def load_frames(directory: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Frames, actions, episodes and steps of a data set."""
+    from protocol.dataset import load_dataset
+
+    samples, _ = load_dataset(directory)
+    return samples.frames, samples.actions, samples.episode, samples.step
+
+
+def test_a_recurrent_network_wants_whole_rounds_and_an_encoder(cue: tuple[Path, Path, Path], toy: tuple[Path, Path],
+                                                               tmp_path: Path) -> None:  # fmt: skip
+    encoder, data, _ = cue
+    cue_dataset(tmp_path / "sparse", 4, seed=5, every=3)
+    out = str(tmp_path / "gru.safetensors")
+    with pytest.raises(DatasetError, match=r"not steps 0\.\.3: a recurrent network trains on whole rounds"):
+        train(TrainConfig(data=[str(tmp_path / "sparse")], network="paper_gru", init=str(encoder), out=out,
+                          epochs=1, quiet=True))  # fmt: skip
+    with pytest.raises(ValueError, match="takes its encoder from --init"):
+        train(TrainConfig(data=[str(data)], network="paper_gru", out=out, epochs=1, quiet=True))
+    small = tmp_path / "small.safetensors"
+    train(TrainConfig(data=[str(toy[0])], network="small_cnn", out=str(small), epochs=1, quiet=True))
+    with pytest.raises(ValueError, match="has no encoder of paper_gru's layers"):
+        train(TrainConfig(data=[str(data)], network="paper_gru", init=str(small), out=out, epochs=1, quiet=True))
+    with pytest.raises(ValueError, match="wants an encoder on rgb frames"):
+        train(TrainConfig(data=[str(data)], network="rgb_gru", init=str(encoder), out=out, epochs=1, quiet=True))
+    assert not Path(out).exists()
