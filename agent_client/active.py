@@ -11,7 +11,8 @@ Every strategy gets the same label budget per iteration: the agents act until `l
 frames were queried (or `max_frames_per_iteration` frames were visited, for a network that is never unsure).
 Baselines, chosen with `strategy`: `random` queries with the probability entropy would have queried at (the
 running fraction of visited frames above beta in this iteration), and `dagger` labels every visited state
-while the agent keeps acting with its own argmax. K agents act in lock-step (one `step_many` and one
+while the agent keeps acting with its own argmax (the one strategy for a recurrent model: its rounds' every
+frame, in order, is what it trains on). K agents act in lock-step (one `step_many` and one
 `predict_batch` per tick); their rounds' seeds come from the active-learning range of `agent_client.seeds`,
 and the curve's evaluation rounds are the evaluation range's first `eval_rounds` seeds, the same for every
 strategy, run seed and iteration (paired). Training runs as a `prediction-server train --init` process;
@@ -36,7 +37,7 @@ from tqdm import tqdm
 
 from agent_client.evaluate import evaluate
 from agent_client.launcher import train_model
-from agent_client.links import PredictorLink, SimVecLink, require_same_world
+from agent_client.links import Memory, PredictorLink, SimVecLink, require_same_world
 from agent_client.lockstep import PredictorLost, step_or_reconnect
 from agent_client.plots import plot_lines, write_csv
 from agent_client.report import Report, percent
@@ -90,7 +91,9 @@ def act_and_query(
     sim: SimVecLink, predictor: PredictorLink, writer: DatasetWriter, cfg: ActiveConfig, iteration: int, progress: bool
 ) -> dict[str, float]:
     """`cfg.agents` agents act in lock-step until the label budget (or the frame cap) is reached; queried
-    frames go into `writer`. Returns frames visited, labels queried and entropy's rate above beta."""
+    frames go into `writer`. Returns frames visited, labels queried and entropy's rate above beta. A recurrent
+    model's memory is each agent's own and starts empty with each round (with `dagger`, every frame of a round
+    is written in order: whole rounds, the last ones cut where the budget ends)."""
     rng = np.random.default_rng([cfg.seed, iteration])
     n = cfg.agents
     episodes = itertools.count()
@@ -110,16 +113,18 @@ def act_and_query(
         return frames.copy(), [info["teacher_action"] for info in infos], [0] * n
 
     frames, labels, steps = start_all()
+    memory: list[Memory | None] = [None] * n  # a recurrent model's state, each agent's own
     retried = False
     while queried < budget and visited < cap:
         try:
-            predictions = predictor.predict_batch(frames)
+            predictions = predictor.predict_batch(frames, memory=memory)
         except ConnectionError as exc:
             raise PredictorLost(str(exc)) from None
         actions: list[str | None] = [None] * n
         for i, prediction in enumerate(predictions):
             if queried >= budget or visited >= cap:
                 break  # the budget is spent part-way through a tick: the other agents wait
+            memory[i] = prediction["memory"]
             visited += 1
             above_beta += prediction["entropy"] > cfg.beta
             action = prediction["action"]
@@ -135,8 +140,10 @@ def act_and_query(
             break
         result = step_or_reconnect(sim, actions, retried)
         retried = result is None
-        if result is None:  # the rounds in flight start over (what was queried stays)
+        if result is None:  # new rounds start (what was queried stays: the rounds in flight end there)
+            seeds = [active_seed(cfg.seed, iteration, next(episodes)) for _ in range(n)]
             frames, labels, steps = start_all()
+            memory = [None] * n
             continue
         frames, _, terminated, truncated, infos = result
         frames = frames.copy()
@@ -144,7 +151,7 @@ def act_and_query(
         for i in range(n):
             steps[i] += 1
             if terminated[i] or truncated[i]:
-                seeds[i], steps[i] = active_seed(cfg.seed, iteration, next(episodes)), 0
+                seeds[i], steps[i], memory[i] = active_seed(cfg.seed, iteration, next(episodes)), 0, None
                 restart.append(i)
             else:
                 labels[i] = infos[i]["teacher_action"]
@@ -211,10 +218,10 @@ def run_active(
         pred_link.load_model(ref(state["model"]))  # resume from the last finished iteration's model
         info = pred_link.model_info()
         require_same_world(sim_link, info)
-        if info.get("state_size"):
+        if info.get("state_size") and cfg.strategy != "dagger":
             raise ValueError(
-                f"{info['name']} is a recurrent network ({info['network']}): active learning queries "
-                "single frames and fine-tunes on them, and a recurrent network trains on whole rounds"
+                f"{info['name']} is a recurrent network ({info['network']}), which trains on whole rounds: "
+                f"{cfg.strategy} queries single frames; dagger labels every frame of the rounds it plays"
             )
         if not state["curve"]:
             state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, 0, progress,

@@ -32,7 +32,7 @@ import shutil
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 from agent_client.active import STRATEGIES, ActiveConfig, run_active
@@ -68,11 +68,19 @@ class Recipe:
     seed: int = 0
     policy: str = "argmax"
     keep: float | None = None
+    dagger: int = 0  # then DAgger iterations of `Scale.recurrent_dagger_budget` labels (a recurrent network)
 
     def __post_init__(self) -> None:
         Policy.parse(self.policy)  # a ValueError naming it when it is not a policy
         if self.recurrent and self.keep != 1.0:
             raise ValueError(f"{self.network} trains on whole rounds: its recipe needs keep=1.0")
+        if self.dagger and not self.recurrent:
+            raise ValueError("a recipe's dagger iterations are for a recurrent network")
+
+    @property
+    def trained(self) -> Recipe:
+        """The recipe whose model this one starts from (itself, without DAgger and with the argmax)."""
+        return replace(self, dagger=0, policy="argmax")
 
     @property
     def recurrent(self) -> bool:
@@ -93,7 +101,8 @@ class Recipe:
         name = f"{self.task}-{self.teacher}-x{self.frames_multiple}"
         name += "" if self.network == "paper_cnn" else f"-{self.network}"
         name += "" if self.keep is None else f"-keep{self.keep:g}"
-        return name + (f"-seed{self.seed}" if self.seed else "")
+        name += f"-seed{self.seed}" if self.seed else ""
+        return name + (f"-dagger{self.dagger}" if self.dagger else "")
 
     @property
     def name(self) -> str:
@@ -108,6 +117,7 @@ class Recipe:
         kept = ", every frame of each round" if self.keep == 1.0 else ""
         text = f"{network}, {self.teacher} teacher, {train_frames:,} frames ({train_rounds:,} rounds{kept})"
         text += f", training seed {self.seed}" if self.seed else ""
+        text += f", then {self.dagger} DAgger iterations (frames counted with its labels)" if self.dagger else ""
         return text + ("" if self.policy == "argmax" else f"; policy {self.policy}")
 
 
@@ -141,6 +151,8 @@ class Scale:
     beta: float
     recurrent_epochs: int  # a recurrent recipe's training (its encoder frozen: the memory and outputs learn)
     recurrent_args: tuple[str, ...]
+    recurrent_dagger_budget: int  # labels per DAgger iteration of a recurrent recipe (`Recipe.dagger`)
+    recurrent_fine_tune_epochs: int
     sweep: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
     # `recipes`: each row changes table2's (table3's) direct imitation in one or two ways (`Recipe`)
     recipes: tuple[Recipe, ...] = (
@@ -167,6 +179,8 @@ class Scale:
         Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0, policy="sample"),
         Recipe("reach_flag", frames_multiple=10, network="paper_gru", keep=1.0),
         Recipe("reach_flag", frames_multiple=10, network="paper_gru", keep=1.0, policy="sample"),
+        # and its own rounds, every frame labelled by the teacher (DAgger, the aggregated set), from that model
+        Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0, dagger=3),
     )
 
 
@@ -195,6 +209,8 @@ SCALES = {
         beta=0.5,
         recurrent_epochs=20,
         recurrent_args=("--batch-size", "16"),
+        recurrent_dagger_budget=20_000,
+        recurrent_fine_tune_epochs=5,
     ),
     "quick": Scale(
         "quick",
@@ -220,11 +236,13 @@ SCALES = {
         beta=0.5,
         recurrent_epochs=2,
         recurrent_args=("--batch-size", "4"),
+        recurrent_dagger_budget=120,
+        recurrent_fine_tune_epochs=1,
         # every change at once (every path runs), a row that only changes the policy on eat_disks, and a memory
         recipes=(
             Recipe("reach_correct_object", teacher="visual", network="rgb_cnn", seed=1, policy="sample"),
             Recipe("eat_disks", policy="sample"),
-            Recipe("reach_flag", frames_multiple=2, network="paper_gru", keep=1.0),
+            Recipe("reach_flag", frames_multiple=2, network="paper_gru", keep=1.0, dagger=1),
         ),
     ),
 }
@@ -423,11 +441,14 @@ class Workspace:
         return self.step(f"eval:{name}", make, settings)
 
     def active(self, name: str, task: str, model: dict, data: dict, test: dict, *, strategy: str, teacher: str,
-               seed: int, budget: int, iterations: int, start: dict | None = None) -> list[dict[str, Any]]:  # fmt: skip
+               seed: int, budget: int, iterations: int, start: dict | None = None, epochs: int | None = None,
+               train_args: tuple[str, ...] | None = None) -> list[dict[str, Any]]:  # fmt: skip
         """An active-learning run from the model step `model` and the data-set step `data` (its directory
         `OUT/NAME`), resumable by iteration within a workspace; one whose models are gone starts over.
         `start`: the evaluation step of `model` on the curve's seeds, shared by runs from the same model."""
         run_dir = os.path.join(self.root, name)
+        fine_tune_epochs = self.scale.fine_tune_epochs if epochs is None else epochs
+        fine_tune_args = self.scale.fine_tune_args if train_args is None else train_args
 
         def make() -> dict[str, Any]:
             s = self.scale
@@ -435,8 +456,8 @@ class Workspace:
                 shutil.rmtree(run_dir, ignore_errors=True)  # a copied workspace without its models: start over
             cfg = ActiveConfig(task=task, data=self.file(data), run_dir=run_dir, beta=s.beta, iterations=iterations,
                                labels_per_iteration=budget, strategy=strategy, teacher=teacher, seed=seed,
-                               eval_rounds=s.curve_rounds, agents=s.agents, epochs=s.fine_tune_epochs,
-                               test=self.file(test), train_args=s.fine_tune_args)  # fmt: skip
+                               eval_rounds=s.curve_rounds, agents=s.agents, epochs=fine_tune_epochs,
+                               test=self.file(test), train_args=fine_tune_args)  # fmt: skip
             first = self.file(model)
             predictor = self.predictor(first)
             self._serving = None  # the run swaps its own models in
@@ -448,8 +469,8 @@ class Workspace:
 
         s = self.scale
         settings = {"beta": s.beta, "budget": budget, "strategy": strategy, "teacher": teacher, "seed": seed,
-                    "eval_rounds": s.curve_rounds, "epochs": s.fine_tune_epochs,
-                    "train_args": s.fine_tune_args}  # fmt: skip
+                    "eval_rounds": s.curve_rounds, "epochs": fine_tune_epochs,
+                    "train_args": fine_tune_args}  # fmt: skip
         return self.step(f"active:{name}", make, settings, done=lambda r: len(r["curve"]) > iterations)["curve"]
 
     def direct(self, task: str) -> dict[str, Any]:
@@ -1055,6 +1076,21 @@ def by_teacher_length(mine: list[RoundRecord], theirs: list[RoundRecord], time_l
     return out
 
 
+def _dagger(ws: Workspace, recipe: Recipe, model: dict, train: dict, test: dict) -> dict[str, Any]:
+    """`recipe.dagger` DAgger iterations from the model step `model` (its data-set step `train`): the network
+    plays rounds of its own, the teacher labels every frame, and the model is fine-tuned on the aggregated set
+    (`Scale.recurrent_fine_tune_epochs`, `Scale.recurrent_args`). The last model, as a model step's fields."""
+    s = ws.scale
+    name = f"recipes/{recipe.model_name}"
+    curve = ws.active(name, recipe.task, model, train, test, strategy="dagger", teacher=recipe.teacher,
+                      seed=recipe.seed, budget=s.recurrent_dagger_budget, iterations=recipe.dagger,
+                      epochs=s.recurrent_fine_tune_epochs, train_args=s.recurrent_args)  # fmt: skip
+    last = curve[-1]
+    return {"path": os.path.join(name, f"model-{last['iteration']:02d}.safetensors"), "step": f"active:{name}",
+            "version": last["model_version"], "samples": last["labels"], "test_error": last["test_error"],
+            "curve": curve}  # fmt: skip
+
+
 def recipes(ws: Workspace) -> dict[str, Any]:
     """Table 2's (Table 3's) direct imitation with one or two changes per row (`Scale.recipes`), against the
     table's own row: the same epochs, test set and evaluation rounds. The visual teacher's labels follow from
@@ -1072,11 +1108,14 @@ def recipes(ws: Workspace) -> dict[str, Any]:
             if recipe.retrains:
                 keep = s.keep if recipe.keep is None else recipe.keep
                 train = ws.dataset(task, "train", s.train_frames * recipe.frames_multiple, keep, recipe.teacher)
+                trained = recipe.trained.model_name
                 if recipe.recurrent:
-                    model = ws.model(recipe.model_name, [train], [d["test"]], s.recurrent_epochs, recipe.network,
+                    model = ws.model(trained, [train], [d["test"]], s.recurrent_epochs, recipe.network,
                                      recipe.seed, init=d["model"], extra=s.recurrent_args)  # fmt: skip
                 else:
-                    model = ws.model(recipe.model_name, [train], [d["test"]], s.epochs, recipe.network, recipe.seed)
+                    model = ws.model(trained, [train], [d["test"]], s.epochs, recipe.network, recipe.seed)
+                if recipe.dagger:
+                    model = _dagger(ws, recipe, model, train, d["test"])
             e = ws.evaluation(recipe.name, task, model, s.eval_rounds, teacher_rounds=False,
                               policy=Policy.parse(recipe.policy))  # fmt: skip
         except StepMissing:  # report-only: the rows finished so far

@@ -14,6 +14,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from agent_client.cli import main
@@ -261,6 +262,18 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
 
     _, spec, _ = load_model(workspace / "models" / "reach_flag-memory-x2-paper_gru-keep1.safetensors")
     assert spec.network == "paper_gru" and spec.training["init"]["taken"] == "encoder"
+    # then DAgger from it: its own rounds, every frame labelled in order, and the fine-tuned model is the row's
+    run_dir = workspace / "recipes" / "reach_flag-memory-x2-paper_gru-keep1-dagger1"
+    curve = steps["active:recipes/reach_flag-memory-x2-paper_gru-keep1-dagger1"]["result"]["curve"]
+    assert [p["iteration"] for p in curve] == [0, 1] and curve[1]["queried"] == 120
+    assert memory["model_version"] == curve[1]["model_version"] != gru_model["result"]["version"]
+    from protocol.dataset import load_dataset
+
+    queried, _ = load_dataset(run_dir / "active-01")
+    for episode in np.unique(queried.episode):  # whole rounds from their first frame (the last one cut)
+        assert sorted(queried.step[queried.episode == episode]) == list(range((queried.episode == episode).sum()))
+    _, tuned, _ = load_model(run_dir / "model-01.safetensors")
+    assert tuned.network == "paper_gru" and tuned.training["init"]["taken"] == "all"
 
 
 def test_recipes_report_only_needs_a_finished_row(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
