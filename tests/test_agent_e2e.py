@@ -175,6 +175,20 @@ def test_active_learning_runs_and_writes_its_curve(tmp_path: Path) -> None:
     assert len(list((run / "tensorboard").glob("events.out.tfevents.*"))) == 3  # one per curve point
 
 
+def test_active_learning_refuses_single_frame_queries_for_a_recurrent_model(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    model = init_model(tmp_path / "start.safetensors", network="paper_gru")
+    with Stack(None) as stack:
+        collect([stack.simulator], task="follow_line", frames=60, seed=0, out=str(tmp_path / "demo"),
+                progress=False)  # fmt: skip
+    code = agent_main(["active", "--task", "follow_line", "--model", str(model), "--data", str(tmp_path / "demo"),
+                       "--iterations", "1", "--labels-per-iteration", "10", "--eval-rounds", "1", "--epochs", "1",
+                       "--out", str(tmp_path / "run")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 1 and "is a recurrent network (paper_gru)" in err and "dagger labels every frame" in err
+
+
 def test_active_learning_outlasts_the_servers_idle_timeout(tmp_path: Path) -> None:
     """Fine-tuning (a training process: seconds here, minutes at paper scale) outlasts both servers' idle
     timeout, so no connection may be held across it: the run opens its connections for each phase."""
