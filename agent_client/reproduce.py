@@ -1108,12 +1108,11 @@ def recipes(ws: Workspace) -> dict[str, Any]:
             if recipe.retrains:
                 keep = s.keep if recipe.keep is None else recipe.keep
                 train = ws.dataset(task, "train", s.train_frames * recipe.frames_multiple, keep, recipe.teacher)
-                trained = recipe.trained.model_name
-                if recipe.recurrent:
-                    model = ws.model(trained, [train], [d["test"]], s.recurrent_epochs, recipe.network,
-                                     recipe.seed, init=d["model"], extra=s.recurrent_args)  # fmt: skip
-                else:
-                    model = ws.model(trained, [train], [d["test"]], s.epochs, recipe.network, recipe.seed)
+                epochs, init, extra = s.epochs, None, ()
+                if recipe.recurrent:  # its encoder is the table's model's
+                    epochs, init, extra = s.recurrent_epochs, d["model"], s.recurrent_args
+                model = ws.model(recipe.trained.model_name, [train], [d["test"]], epochs, recipe.network, recipe.seed,
+                                 init=init, extra=extra)  # fmt: skip
                 if recipe.dagger:
                     model = _dagger(ws, recipe, model, train, d["test"])
             e = ws.evaluation(recipe.name, task, model, s.eval_rounds, teacher_rounds=False,

@@ -14,7 +14,7 @@ __all__ = ["TrainConfig", "error_rate", "train"]
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -23,12 +23,12 @@ from torch import nn
 from tqdm import tqdm
 
 from prediction_server.config import TrainConfig
-from prediction_server.modelfile import ModelSpec, load_model, save_model
+from prediction_server.epochs import epoch_row, save_best
+from prediction_server.modelfile import ModelSpec, load_model
 from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS
 from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context
 from prediction_server.train_recurrent import recurrent, train_recurrent
-from protocol.cli import command_line
 from protocol.dataset import DatasetError, Samples, load_dataset, read_manifest, same_world
 
 
@@ -69,8 +69,9 @@ def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module,
         return spec.build(), spec, None, None
     if cfg.init:
         module, spec, init_version = load_model(cfg.init)
-        if recurrent(spec.network) and not cfg.network:
-            return _network(TrainConfig(**{**asdict(cfg), "network": spec.network}), input_shape)
+        if recurrent(spec.network) and not cfg.network:  # going on from a recurrent model: `train_recurrent`
+            spec = ModelSpec(spec.network, {}, input_shape, DEFAULT_ACTIONS)
+            return spec.build(), spec, None, None
         if cfg.network and cfg.network != spec.network:
             raise ValueError(f"--init {cfg.init} is a {spec.network}, not the --network {cfg.network} asked for")
         if tuple(spec.input_shape) != tuple(input_shape):
@@ -235,37 +236,17 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             if test_frames is not None
             else None
         )
-        row = {
-            "epoch": epoch,
-            "train_loss": round(loss, 5),
-            "val_error": None if np.isnan(val_error) else round(val_error, 5),
-            "test_error": None if test_error is None else round(test_error, 5),
-            "samples_per_s": round(seen / seconds, 1),
-        }
+        row = epoch_row(epoch, loss, val_error, test_error, seen, seconds)
         history.append(row)
         if board is not None:
             _log_epoch(board, epoch * steps_per_epoch, row, scheduler.get_last_lr()[0])
         score = val_error if not np.isnan(val_error) else loss
         if score <= best:
             best, best_epoch = score, epoch
-            summary = {
-                "command": command_line(),
-                "config": asdict(cfg),
-                "data": cfg.data,
-                "test_data": cfg.test,
-                "samples": int(len(train_idx)),
-                "processes": dist.world,
-                "val_samples": int(len(val_idx)),
-                "dropped_samples": dropped,
-                "init": {"path": cfg.init, "version": init_version} if cfg.init else None,
-                "epochs": epoch,
-                "best_epoch": best_epoch,
-                "val_error": row["val_error"],
-                "test_error": row["test_error"],
-                "history": history,
-            }
-            spec.training = summary
-            summary["version"] = save_model(cfg.out, module, spec, cfg.weights_dtype)
+            fields = {"samples": int(len(train_idx)), "processes": dist.world, "val_samples": int(len(val_idx)),
+                      "dropped_samples": dropped,
+                      "init": {"path": cfg.init, "version": init_version} if cfg.init else None}  # fmt: skip
+            summary = save_best(cfg, module, spec, fields, row, history)
         row["saved"] = best_epoch == epoch
         if not cfg.quiet:
             print(json.dumps(row), flush=True)  # after the save: a printed epoch is on disk if it was best

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -32,11 +32,11 @@ from torch import nn
 from tqdm import tqdm
 
 from prediction_server.config import TrainConfig
-from prediction_server.modelfile import ModelSpec, load_model, save_model
+from prediction_server.epochs import epoch_row, save_best
+from prediction_server.modelfile import ModelSpec, load_model
 from prediction_server.networks import NETWORKS
 from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context
-from protocol.cli import command_line
 from protocol.dataset import DatasetError, iter_shards, read_manifest
 
 ENCODER_KEYS = ("features.", "head.1.")  # a frame network's encoder, by parameter name
@@ -199,36 +199,20 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         seconds = time.perf_counter() - started
         val_error = sequence_error(module, val_set)
         test_error = sequence_error(module, test)
-        row = {
-            "epoch": epoch,
-            "train_loss": round(total / max(seen, 1), 5),
-            "val_error": None if val_error is None else round(val_error, 5),
-            "test_error": None if test_error is None else round(test_error, 5),
-            "samples_per_s": round(seen / seconds, 1),
-        }
+        row = epoch_row(epoch, total / max(seen, 1), val_error, test_error, seen, seconds)
         history.append(row)
         score = val_error if val_error is not None else row["train_loss"]
         if score <= best:
             best, best_epoch = score, epoch
-            summary = {
-                "command": command_line(),
-                "config": asdict(cfg),
-                "data": cfg.data,
-                "test_data": cfg.test,
+            fields = {
                 "samples": train_set.frames,
                 "rounds": len(train_set.codes),
                 "processes": 1,
                 "val_samples": val_set.frames,
                 "dropped_samples": rounds.dropped,
                 "init": {"path": cfg.init, "version": init_version, "taken": taken, "frozen": "encoder"},
-                "epochs": epoch,
-                "best_epoch": best_epoch,
-                "val_error": row["val_error"],
-                "test_error": row["test_error"],
-                "history": history,
             }
-            spec.training = summary
-            summary["version"] = save_model(cfg.out, module, spec, cfg.weights_dtype)
+            summary = save_best(cfg, module, spec, fields, row, history)
         row["saved"] = best_epoch == epoch
         if not cfg.quiet:
             print(json.dumps(row), flush=True)
