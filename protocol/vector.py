@@ -28,27 +28,33 @@ def merge_infos(infos: list[dict[str, Any]], num_envs: int) -> dict[str, Any]:
     (numbers and bools by their type, arrays stacked, anything else an object array), a boolean mask `_key`
     of the environments that have it, dictionaries merged recursively. One array and one assignment per key
     instead of one per key and environment: several times faster at 16 environments."""
-    where: dict[str, list[int]] = {}
-    for i, info in enumerate(infos):
-        for key in info:
-            where.setdefault(key, []).append(i)
+    keys = infos[0].keys() if infos else {}.keys()
+    if len(infos) == num_envs and all(info.keys() == keys for info in infos):  # the usual case: one set of keys
+        where: dict[str, list[int]] = dict.fromkeys(keys, list(range(num_envs)))
+    else:
+        where = {}
+        for i, info in enumerate(infos):
+            for key in info:
+                where.setdefault(key, []).append(i)
     merged: dict[str, Any] = {}
     for key, envs in where.items():
-        first = infos[envs[0]][key]
+        rows: Any = slice(None) if len(envs) == num_envs else envs  # a slice assigns faster than an index list
+        values = [infos[i][key] for i in envs]
+        first = values[0]
         if key != "final_obs" and isinstance(first, dict):
             having = set(envs)
             array: Any = merge_infos([infos[i][key] if i in having else {} for i in range(len(infos))], num_envs)
         elif key != "final_obs" and (type(first) in (int, float, bool) or issubclass(type(first), np.number)):
             array = np.zeros(num_envs, dtype=type(first))
-            array[envs] = [infos[i][key] for i in envs]
+            array[rows] = values
         elif key != "final_obs" and isinstance(first, np.ndarray):
             array = np.zeros((num_envs, *first.shape), dtype=first.dtype)
-            array[envs] = [infos[i][key] for i in envs]
+            array[rows] = values
         else:
             array = np.full(num_envs, fill_value=None, dtype=object)
-            for i in envs:  # one by one: a list value is one object, not a row
-                array[i] = infos[i][key]
+            for i, value in zip(envs, values, strict=True):  # one by one: a list value is one object, not a row
+                array[i] = value
         mask = np.zeros(num_envs, dtype=np.bool_)
-        mask[envs] = True
+        mask[rows] = True
         merged[key], merged[f"_{key}"] = array, mask
     return merged

@@ -176,9 +176,56 @@ def over_tcp(task: str, seconds: float, clients: int, workers: int, vector_envs:
     return float(sum(rates))
 
 
+def vizdoom(seconds: float, width: int = 160, height: int = 120) -> float | None:
+    """The baseline: ViZDoom's `basic` scenario at `width` x `height` RGB, one random button a step, the frame
+    fetched every step and new episodes counted (as our "with resets" figure). None without `vizdoom`
+    (`pip install vizdoom`; not a dependency of the project)."""
+    try:
+        import vizdoom as vzd
+    except ImportError:
+        return None
+    import os
+    import tempfile
+
+    # ViZDoom writes its .ini and a _vizdoom/ folder into the working directory, at init and at close
+    with tempfile.TemporaryDirectory() as scratch, contextlib.chdir(scratch):
+        game = vzd.DoomGame()
+        game.load_config(os.path.join(vzd.scenarios_path, "basic.cfg"))
+        game.set_window_visible(False)
+        game.set_screen_resolution(getattr(vzd.ScreenResolution, f"RES_{width}X{height}"))
+        game.set_screen_format(vzd.ScreenFormat.RGB24)
+        game.init()
+        buttons = [list(b) for b in np.eye(game.get_available_buttons_size(), dtype=int)]
+        rng = np.random.default_rng(0)
+        game.new_episode()
+
+        def step() -> tuple[int, float]:
+            for b in rng.integers(len(buttons), size=64):
+                if game.is_episode_finished():
+                    game.new_episode()
+                game.make_action(buttons[b])
+                state = game.get_state()
+                if state is not None:
+                    state.screen_buffer.shape  # noqa: B018 - the frame is fetched, as an agent would
+            return 64, 0.0
+
+        try:
+            rate, _ = _windows(step, seconds, count_resets=True)
+        finally:
+            game.close()
+    return rate
+
+
 def main(args: argparse.Namespace) -> dict[str, Any]:
     """Run the benchmark, print a line per task, and return the figures."""
     results: dict[str, Any] = {"tasks": {}}
+    doom = vizdoom(args.seconds)
+    results["vizdoom_160x120"] = doom
+    print(
+        "ViZDoom basic, 160x120, with resets: "
+        + ("not installed (pip install vizdoom)" if doom is None else f"{doom:6.0f} steps/s"),
+        flush=True,
+    )
     base = WorldConfig()
     big = replace_nested(base, camera={"width": 160, "height": 120})
     for task in args.tasks.split(","):
@@ -188,12 +235,20 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         row["steps_per_s_with_resets_160x120"] = large["steps_per_s_with_resets"]
         row["vector16_steps_per_s"] = vector(task, args.seconds, base)
         row["vector16_vs_single"] = row["vector16_steps_per_s"] / row["steps_per_s_with_resets"]
+        if doom:
+            row["vs_vizdoom_160x120"] = row["steps_per_s_with_resets"] / doom
+            row["vs_vizdoom_160x120_at_160x120"] = row["steps_per_s_with_resets_160x120"] / doom
         line = (
             f"{task:22s} 120x90: {row['steps_per_s_with_resets']:6.0f} steps/s with resets,"
             f" {row['steps_per_s']:6.0f} without | 160x120: {row['steps_per_s_with_resets_160x120']:6.0f},"
             f" {row['steps_per_s_160x120']:6.0f} | render {row['render_us']:4.0f} us  reset {row['reset_ms']:5.2f} ms"
             f" | vector of 16: {row['vector16_steps_per_s']:6.0f} ({row['vector16_vs_single']:.2f}x)"
         )
+        if doom:
+            line += (
+                f" | with resets / ViZDoom 160x120: {row['vs_vizdoom_160x120']:.2f}x,"
+                f" at 160x120 {row['vs_vizdoom_160x120_at_160x120']:.2f}x"
+            )
         if not args.no_tcp:
             row["tcp_1_client"] = over_tcp(task, args.seconds, 1, 1)
             row["tcp_4_clients"] = over_tcp(task, args.seconds, 4, 1)

@@ -1,8 +1,10 @@
 """The first-person renderer: walls by ray casting, floor and ceiling by floor casting, sprites by depth test.
 
-Every pixel becomes one integer index into the round's `TextureStore`, and one `np.take` builds the frame;
-the packed uint32 texels then become (H, W, 3) bytes through overlapping 4-byte stores. No per-column
-Python: a frame is a few dozen numpy calls whatever its size.
+Every pixel becomes one integer index into the round's `TextureStore` (`kernels.index_image`: the cast of
+every column, then walls, floor, paint and ceiling per pixel; `kernels.draw_sprite` per sprite in view), and
+`kernels.gather_rgb` turns the indices into RGB bytes. The per-pixel loops are compiled (numba) and compute
+exactly the float32 operations of `raycast_reference`, the numpy formulation the golden frames were made
+with. Python here only prepares per-scene tables and places the sprites: ~20-30 µs a 120×90 frame.
 
 Conventions: heading θ is counter-clockwise from +x; the camera looks along (cos θ, sin θ); screen
 column 0 is the left edge; the ray of each column has forward component 1, so ray parameters are
@@ -15,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from simulator_server import kernels
 from simulator_server.config import CameraConfig
 from simulator_server.textures import Texture, TextureStore
 
@@ -90,6 +93,7 @@ class Renderer:
         self.centres_x = np.arange(self.width, dtype=np.float32) + np.float32(0.5)
         self.centres_y = np.arange(self.height, dtype=np.float32) + np.float32(0.5)
         self.scene: Scene | None = None
+        self.pose = np.zeros(8, dtype=np.float32)  # kernels.index_image's pose vector, filled per frame
 
     def set_scene(self, scene: Scene) -> None:
         """Use `scene` for the following frames; precomputes what depends on the scene but not the pose."""
@@ -115,115 +119,68 @@ class Renderer:
         row_base = np.concatenate(
             [scene.ceiling.offset + ceiling_level * scene.ceiling.size, floor_base + floor_level * scene.floor.size]
         ).astype(np.int32)
-        # a full image, not an (H, 1) column: a broadcast add costs twice a plain one
-        self.row_base_image = np.ascontiguousarray(np.broadcast_to(row_base[:, None], (self.height, self.width)))
+        self.row_base = row_base
         size = scene.wall_texture_size
         self.rows_by_size = self.rows * np.float32(size / (float(self.focal) * float(self.wall_height)))
         self.wall_row_offset = np.float32((float(self.wall_height) - float(self.eye)) * size / float(self.wall_height))
-        self.wall_size_bits = np.float32(size).view(np.uint32)
         walls = scene.walls.astype(np.float32)
-        a, e = walls[:, :2], walls[:, 2:] - walls[:, :2]
-        self.wall_a, self.wall_e = a, e
-        nw = len(e)
-        self.wall_length = np.linalg.norm(e, axis=1).astype(np.float32)
+        self.wall_a = np.ascontiguousarray(walls[:, :2])
+        self.wall_e = np.ascontiguousarray(walls[:, 2:] - walls[:, :2])
+        self.wall_length = np.linalg.norm(self.wall_e, axis=1).astype(np.float32)
         self.wall_texels_per_m = np.float32(scene.wall_texture_size / float(self.wall_height))
-        # cast()'s (2, 2S) matrix: [e_y; -e_x] for cross(d, e), then [-(a - p)_y; (a - p)_x] for cross(a - p, d),
-        # the latter written per pose as [-a_y; a_x] - [-p_y; p_x] (negation and subtraction commute exactly).
-        self.cross_matrix = np.empty((2, 2 * nw), dtype=np.float32)
-        self.cross_matrix[0, :nw], self.cross_matrix[1, :nw] = e[:, 1], -e[:, 0]
-        self.wall_a_turned = np.stack([-a[:, 1], a[:, 0]])
-        self.wall_e_rows = np.ascontiguousarray(e.T)
-        self.hit_rows = np.arange(self.width) * nw  # flat offset of each column's row in (W, S) arrays
-
-    def cast(self, x: float, y: float, heading: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Ray directions (W, 2) and, per column, the depth, wall index and distance along that wall."""
-        c, s = np.cos(heading), np.sin(heading)
-        # direction of column i: forward + offset_i * right, right = (sin, -cos)
-        dirs = self.column_offsets[:, None] * np.array([s, -c], dtype=np.float32)
-        dirs += np.array([c, s], dtype=np.float32)
-        nw = len(self.wall_e)
-        m = self.cross_matrix
-        pose = np.array([[-y], [x]], dtype=np.float32)
-        np.subtract(self.wall_a_turned, pose, out=m[:, nw:])
-        # cross(d, e) and cross(a - p, d) for all rays and walls at once, as one (W, 2) @ (2, 2S) product.
-        prod = dirs @ m
-        denom = prod[:, :nw]
-        inv = np.float32(1.0) / np.where(denom == 0, np.float32(1e-30), denom)
-        # cross(a - p, e) per wall: (a - p)_x e_y + (-(a - p)_y) e_x
-        terms = m[:, nw:] * self.wall_e_rows
-        t = (terms[1] + terms[0])[None, :] * inv
-        u = prod[:, nw:] * inv
-        miss = t <= 1e-4
-        miss |= u < 0
-        miss |= u > 1
-        np.copyto(t, np.float32(np.inf), where=miss)
-        seg = t.argmin(axis=1)
-        hit = self.hit_rows + seg
-        depth = t.take(hit)
-        along = u.take(hit)
-        along *= self.wall_length.take(seg)
-        return dirs, depth, seg, along
+        paint = scene.paint if scene.paint is not None else np.zeros((0, 1), dtype=np.uint8)
+        paint_offsets = scene.paint_offsets if scene.paint_offsets is not None else np.zeros(256, dtype=np.int32)
+        params = (scene.attenuation, store.levels, self.wall_texels_per_m, self.wall_row_offset, size)
+        # the arguments of kernels.index_image after the pose and column offsets, in its order
+        self.kernel_tables = (
+            self.wall_a,
+            self.wall_e,
+            self.wall_length,
+            np.ascontiguousarray(scene.wall_offsets, dtype=np.int32),
+            np.ascontiguousarray(scene.wall_brightness, dtype=np.float32),
+            self.rows_by_size,
+            self.row_texels,
+            self.row_base,
+            np.ascontiguousarray(paint, dtype=np.uint8).reshape(-1),
+            int(paint.shape[1]),
+            np.ascontiguousarray(paint_offsets, dtype=np.int32),
+            np.array(params, dtype=np.float32),
+            self.split,
+            int(self.tile_mask),
+            int(self.tile_shift),
+        )
 
     def index_image(self, x: float, y: float, heading: float, sprites: list[Sprite]) -> tuple[np.ndarray, np.ndarray]:
-        """The (H, W) store indices of a frame, and the per-column wall depth."""
+        """The (H, W) int32 store indices of a frame, and the (W,) float32 per-column wall depth (≤ 1e4 m)."""
         scene = self.scene
         assert scene is not None, "set_scene first"
-        dirs, depth, seg, along = self.cast(x, y, heading)
-        np.minimum(depth, np.float32(1e4), out=depth)
-
-        # walls: light level and texel column per column, texel row per pixel
-        size = scene.wall_texture_size
-        brightness = scene.wall_brightness.take(seg)
-        brightness /= 1 + np.float32(scene.attenuation) * depth
-        col_base = scene.store.level(brightness)
-        col_base *= size * size
-        col_base += scene.wall_offsets.take(seg)
-        texel_column = (along * self.wall_texels_per_m).astype(np.int32)
-        texel_column &= size - 1
-        col_base += texel_column
-        # The texel row as a float: rows with 0 <= t < size are the wall, the rest floor or ceiling.
-        # outer products by einsum: the same float32 products as broadcasting, in about two thirds of the time
-        t = np.einsum("h,w->hw", self.rows_by_size, depth)
-        t += self.wall_row_offset
-        # 0 <= t < size in one pass: t is never NaN or -0.0 (depths are finite, wall_row_offset > 0), and the
-        # bits of non-negative floats order as the floats do, while a negative float's sign bit makes it huge
-        is_wall = t.view(np.uint32) < self.wall_size_bits
-        wall_index = t.astype(np.int32)
-        wall_index *= size
-        wall_index += col_base[None, :]
-
-        # floor and ceiling: the world point of each pixel as a texel (x, y) of the row's grid, in one (2, H, W)
-        # array; the floor rows also look up the round's paint there
+        c, s = np.cos(heading), np.sin(heading)
         fo_x, fo_y = scene.floor_origin
-        camera = np.array([[[(x - fo_x) * self.floor_scale]], [[(y - fo_y) * self.floor_scale]]], dtype=np.float32)
-        texel = np.einsum("h,kw->khw", self.row_texels, np.ascontiguousarray(dirs.T))  # C order: the rest runs fast
-        split = self.split
-        texel[:, :split] += camera * np.float32(0.5)
-        texel[:, split:] += camera
-        texel = texel.astype(np.int32)
-        tiled = texel & self.tile_mask
-        index = tiled[1] << self.tile_shift
-        index += tiled[0]
-        index += self.row_base_image
-        if scene.paint is not None:
-            paint = scene.paint
-            cell = texel[1, split:] * np.int32(paint.shape[1])
-            cell += texel[0, split:]
-            index[split:] += scene.paint_offsets.take(paint.take(cell, mode="clip"))
-        np.copyto(index, wall_index, where=is_wall)
+        pose = self.pose
+        # the floor camera as numpy rounds it: the offset to float32 first, then the float32 product
+        pose[:] = (c, s, -c, x, y, np.float32(x - fo_x) * self.floor_scale, np.float32(y - fo_y) * self.floor_scale, 0)
+        index = np.empty((self.height, self.width), dtype=np.int32)
+        depth = np.empty(self.width, dtype=np.float32)
+        kernels.index_image(index, depth, pose, self.column_offsets, *self.kernel_tables)
         if sprites:
             self._draw_sprites(index, depth, x, y, heading, sprites)
         return index, depth
 
-    def _draw_sprites(
-        self, index: np.ndarray, depth: np.ndarray, x: float, y: float, heading: float, sprites: list[Sprite]
-    ) -> None:
+    def place_sprites(
+        self, x: float, y: float, heading: float, sprites: list[Sprite]
+    ) -> list[tuple[Texture, np.ndarray, np.ndarray, int]]:
+        """Where each sprite in view lands on screen, far to near: (texture, box, placement, store base).
+
+        box: first column, end column, first row, end row (int64, clipped to the frame); placement: left
+        edge, texels per column, top edge, texels per row and depth (float64); base: the store offset of the
+        texture at the sprite's light level. What `kernels.draw_sprite` takes.
+        """
         scene = self.scene
         assert scene is not None
         c, s = np.cos(heading), np.sin(heading)
         f = float(self.focal)
         w, h = self.width, self.height
-        placed = []
+        near = []
         for sp in sprites:
             vx, vy = sp.x - x, sp.y - y
             z = vx * c + vy * s
@@ -234,12 +191,13 @@ class Renderer:
             half = f * sp.half_width / z
             if centre + half < 0 or centre - half > w:
                 continue
-            placed.append((z, centre, half, sp))
-        placed.sort(key=lambda item: -item[0])  # far to near
+            near.append((z, centre, half, sp))
+        near.sort(key=lambda item: -item[0])  # far to near
         eye = float(self.eye)
         horizon = self.horizon
         store = scene.store
-        for z, centre, half, sp in placed:
+        placed = []
+        for z, centre, half, sp in near:
             tex = sp.texture
             left = centre - half
             c0, c1 = max(0, int(np.ceil(left - 0.5))), min(w, int(np.ceil(centre + half - 0.5)))
@@ -248,22 +206,31 @@ class Renderer:
             r0, r1 = max(0, int(np.ceil(top - 0.5))), min(h, int(np.ceil(bottom - 0.5)))
             if c0 >= c1 or r0 >= r1:
                 continue
-            tc = ((self.centres_x[c0:c1] - left) * (tex.width / (2 * half))).astype(np.int32)
-            tr = ((self.centres_y[r0:r1] - top) * (tex.height / (bottom - top))).astype(np.int32)
-            np.minimum(tc, tex.width - 1, out=tc)
-            np.minimum(tr, tex.height - 1, out=tr)
-            assert tex.alpha is not None
-            mask = tex.alpha[tr[:, None], tc[None, :]]
-            mask &= (depth[c0:c1] > z)[None, :]
+            assert tex.alpha is not None, "a sprite's texture has an alpha mask"
             level = store.level_of(sp.brightness / (1 + scene.attenuation * z))
-            texels = (tr * tex.width + (tex.offset + level * tex.size))[:, None] + tc[None, :]
-            np.copyto(index[r0:r1, c0:c1], texels, where=mask)
+            box = np.array((c0, c1, r0, r1), dtype=np.int64)
+            place = np.array((left, tex.width / (2 * half), top, tex.height / (bottom - top), z), dtype=np.float64)
+            placed.append((tex, box, place, tex.offset + level * tex.size))
+        return placed
 
-    def render(self, x: float, y: float, heading: float, sprites: list[Sprite]) -> np.ndarray:
-        """A new (H, W, 3) uint8 frame."""
+    def _draw_sprites(
+        self, index: np.ndarray, depth: np.ndarray, x: float, y: float, heading: float, sprites: list[Sprite]
+    ) -> None:
+        for tex, box, place, base in self.place_sprites(x, y, heading, sprites):
+            kernels.draw_sprite(index, depth, tex.alpha, box, place, base)
+
+    def render(
+        self, x: float, y: float, heading: float, sprites: list[Sprite], out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The (H, W, 3) uint8 frame, written into `out` when given (C-contiguous, that shape), else a new array."""
         assert self.scene is not None
+        if out is None:
+            out = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        elif out.shape != (self.height, self.width, 3) or out.dtype != np.uint8 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous ({self.height}, {self.width}, 3) uint8 array")
         index, _ = self.index_image(x, y, heading, sprites)
-        return packed_to_rgb(self.scene.store.data.take(index, mode="clip"))
+        kernels.gather_rgb(self.scene.store.data, index, out)
+        return out
 
 
 def packed_to_rgb(packed: np.ndarray) -> np.ndarray:

@@ -221,11 +221,11 @@ class World:
             self.renderer.set_scene(self.scene)
             self._scene_ready = True
 
-    def render(self) -> np.ndarray:
-        """The agent's first-person frame, (H, W, 3) uint8."""
+    def render(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The agent's first-person frame, (H, W, 3) uint8; written into `out` when given (see `Renderer.render`)."""
         self.prepare()
         x, y = self.position
-        return self.renderer.render(float(x), float(y), self.heading, self.sprites)
+        return self.renderer.render(float(x), float(y), self.heading, self.sprites, out=out)
 
     def visible(self, point: np.ndarray, half_width: float, on_floor: bool = False) -> bool:
         """Whether something of this half width at `point` shows in the current frame (walls occlude it).
