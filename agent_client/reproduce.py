@@ -59,7 +59,8 @@ class Recipe:
     fields given: the teacher that demonstrates, the training frames as a multiple of the scale's, the
     probability a frame is kept (None: the scale's), the network, the training seed, and the policy the
     network acts by (`agent_client.policy`). A recurrent network keeps every frame of its rounds (`keep` 1)
-    and takes the table's model as its encoder (`prediction-server train --init`)."""
+    and takes the table's model as its encoder (`prediction-server train --init`), or the model of the
+    frame recipe `encoder` (e.g. `rgb_gru` on an `rgb_cnn` row's model)."""
 
     task: str
     teacher: str = "memory"
@@ -69,9 +70,17 @@ class Recipe:
     policy: str = "argmax"
     keep: float | None = None
     dagger: int = 0  # then DAgger iterations of `Scale.recurrent_dagger_budget` labels (a recurrent network)
+    encoder: Recipe | None = None  # a recurrent network's encoder: this frame recipe's model (None: the table's)
 
     def __post_init__(self) -> None:
         Policy.parse(self.policy)  # a ValueError naming it when it is not a policy
+        if self.encoder is not None:
+            if not self.recurrent:
+                raise ValueError("a recipe's encoder is for a recurrent network")
+            if self.encoder.recurrent or self.encoder.task != self.task or self.encoder != self.encoder.trained:
+                raise ValueError(
+                    f"the encoder of a {self.task} recipe is a frame recipe of that task, argmax, no DAgger"
+                )
         if self.recurrent and self.keep != 1.0:
             raise ValueError(f"{self.network} trains on whole rounds: its recipe needs keep=1.0")
         if self.dagger and not self.recurrent:
@@ -102,6 +111,7 @@ class Recipe:
         name += "" if self.network == "paper_cnn" else f"-{self.network}"
         name += "" if self.keep is None else f"-keep{self.keep:g}"
         name += f"-seed{self.seed}" if self.seed else ""
+        name += f"-on-{self.encoder.model_name.removeprefix(self.task + '-')}" if self.encoder else ""
         return name + (f"-dagger{self.dagger}" if self.dagger else "")
 
     @property
@@ -113,12 +123,21 @@ class Recipe:
 
     def describe(self, train_frames: int, train_rounds: int) -> str:
         """`paper_cnn, memory teacher, 20,007 frames (1,744 rounds); policy sample`, as the tables print it."""
-        network = f"{self.network} (the table's encoder, frozen)" if self.recurrent else self.network
+        frozen = (
+            f"the encoder of {self.encoder.network} x{self.encoder.frames_multiple}"
+            if self.encoder
+            else "the table's encoder"
+        )
+        network = f"{self.network} ({frozen}, frozen)" if self.recurrent else self.network
         kept = ", every frame of each round" if self.keep == 1.0 else ""
         text = f"{network}, {self.teacher} teacher, {train_frames:,} frames ({train_rounds:,} rounds{kept})"
         text += f", training seed {self.seed}" if self.seed else ""
         text += f", then {self.dagger} DAgger iterations (frames counted with its labels)" if self.dagger else ""
         return text + ("" if self.policy == "argmax" else f"; policy {self.policy}")
+
+
+RCO_VISUAL_RGB = Recipe("reach_correct_object", teacher="visual", network="rgb_cnn", seed=1)  # quick's first row
+RCO_RGB_X2 = Recipe("reach_correct_object", frames_multiple=2, network="rgb_cnn")  # the shipped model's recipe
 
 
 @dataclass(frozen=True)
@@ -181,6 +200,11 @@ class Scale:
         Recipe("reach_flag", frames_multiple=10, network="paper_gru", keep=1.0, policy="sample"),
         # and its own rounds, every frame labelled by the teacher (DAgger, the aggregated set), from that model
         Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0, dagger=3),
+        # reach_correct_object's search with a memory, on the encoder of its best frame network (the shipped one)
+        Recipe("reach_correct_object", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RCO_RGB_X2),
+        Recipe(
+            "reach_correct_object", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RCO_RGB_X2, policy="sample"
+        ),
     )
 
 
@@ -238,11 +262,13 @@ SCALES = {
         recurrent_args=("--batch-size", "4"),
         recurrent_dagger_budget=120,
         recurrent_fine_tune_epochs=1,
-        # every change at once (every path runs), a row that only changes the policy on eat_disks, and a memory
+        # every change at once (every path runs), a row that only changes the policy on eat_disks, and memories
         recipes=(
-            Recipe("reach_correct_object", teacher="visual", network="rgb_cnn", seed=1, policy="sample"),
+            replace(RCO_VISUAL_RGB, policy="sample"),
             Recipe("eat_disks", policy="sample"),
             Recipe("reach_flag", frames_multiple=2, network="paper_gru", keep=1.0, dagger=1),
+            # a memory on another row's encoder: the first row's model (its trained recipe)
+            Recipe("reach_correct_object", network="rgb_gru", keep=1.0, encoder=RCO_VISUAL_RGB),
         ),
     ),
 }
@@ -1091,6 +1117,20 @@ def _dagger(ws: Workspace, recipe: Recipe, model: dict, train: dict, test: dict)
             "curve": curve}  # fmt: skip
 
 
+def _recipe_model(ws: Workspace, recipe: Recipe, direct: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The training set and trained model of a recipe that retrains (DAgger apart); `direct` is the table's."""
+    s = ws.scale
+    keep = s.keep if recipe.keep is None else recipe.keep
+    train = ws.dataset(recipe.task, "train", s.train_frames * recipe.frames_multiple, keep, recipe.teacher)
+    epochs, init, extra = s.epochs, None, ()
+    if recipe.recurrent:  # its encoder is the table's model's, or its encoder recipe's
+        encoder = direct["model"] if recipe.encoder is None else _recipe_model(ws, recipe.encoder, direct)[1]
+        epochs, init, extra = s.recurrent_epochs, encoder, s.recurrent_args
+    model = ws.model(recipe.trained.model_name, [train], [direct["test"]], epochs, recipe.network, recipe.seed,
+                     init=init, extra=extra)  # fmt: skip
+    return train, model
+
+
 def recipes(ws: Workspace) -> dict[str, Any]:
     """Table 2's (Table 3's) direct imitation with one or two changes per row (`Scale.recipes`), against the
     table's own row: the same epochs, test set and evaluation rounds. The visual teacher's labels follow from
@@ -1106,13 +1146,7 @@ def recipes(ws: Workspace) -> dict[str, Any]:
             train = d["train"]
             model = d["model"]
             if recipe.retrains:
-                keep = s.keep if recipe.keep is None else recipe.keep
-                train = ws.dataset(task, "train", s.train_frames * recipe.frames_multiple, keep, recipe.teacher)
-                epochs, init, extra = s.epochs, None, ()
-                if recipe.recurrent:  # its encoder is the table's model's
-                    epochs, init, extra = s.recurrent_epochs, d["model"], s.recurrent_args
-                model = ws.model(recipe.trained.model_name, [train], [d["test"]], epochs, recipe.network, recipe.seed,
-                                 init=init, extra=extra)  # fmt: skip
+                train, model = _recipe_model(ws, recipe, d)
                 if recipe.dagger:
                     model = _dagger(ws, recipe, model, train, d["test"])
             e = ws.evaluation(recipe.name, task, model, s.eval_rounds, teacher_rounds=False,

@@ -30,7 +30,8 @@ def merge_infos(infos: list[dict[str, Any]], num_envs: int) -> dict[str, Any]:
     instead of one per key and environment: several times faster at 16 environments."""
     keys = infos[0].keys() if infos else {}.keys()
     if len(infos) == num_envs and all(info.keys() == keys for info in infos):  # the usual case: one set of keys
-        where: dict[str, list[int]] = dict.fromkeys(keys, list(range(num_envs)))
+        every = list(range(num_envs))
+        where: dict[str, list[int]] = {key: every for key in keys}
     else:
         where = {}
         for i, info in enumerate(infos):

@@ -208,7 +208,7 @@ def test_search_memory_against_visual(workspace: Path, capsys: pytest.CaptureFix
 def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFixture) -> None:
     run(workspace, "recipes", capsys)
     summary = check_outputs(workspace, "recipes", ["recipes.png"])
-    retrained, drawn, memory = rows(workspace / "recipes" / "recipes.csv")
+    retrained, drawn, memory, on_encoder = rows(workspace / "recipes" / "recipes.csv")
     recipe = [retrained[k] for k in ("task", "teacher", "frames_multiple", "network", "seed", "policy")]
     assert recipe == ["reach_correct_object", "visual", "1", "rgb_cnn", "1", "sample"]
     table = {r["task"]: r for r in rows(workspace / "table2" / "table2.csv")}
@@ -274,6 +274,12 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
         assert sorted(queried.step[queried.episode == episode]) == list(range((queried.episode == episode).sum()))
     _, tuned, _ = load_model(run_dir / "model-01.safetensors")
     assert tuned.network == "paper_gru" and tuned.training["init"]["taken"] == "all"
+    # rgb_gru on the encoder of the first row's model (an rgb_cnn), not table2's
+    assert (on_encoder["task"], on_encoder["network"]) == ("reach_correct_object", "rgb_gru")
+    name = "reach_correct_object-memory-x1-rgb_gru-keep1-on-visual-x1-rgb_cnn-seed1"
+    assert steps[f"model:{name}"]["settings"]["init"] == retrained["model_version"]
+    _, spec, _ = load_model(workspace / "models" / f"{name}.safetensors")
+    assert spec.network == "rgb_gru" and spec.training["init"]["taken"] == "encoder"
 
 
 def test_recipes_report_only_needs_a_finished_row(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
