@@ -20,6 +20,7 @@ import hashlib
 import io
 import json
 import os
+import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -153,9 +154,7 @@ class DatasetWriter:
         }
         index = len(self.manifest["shards"])
         name = f"shard-{index:06d}.npz"
-        buffer = io.BytesIO()
-        np.savez_compressed(buffer, **arrays)
-        data = buffer.getvalue()
+        data = npz_bytes(arrays)
         atomic_write(self.directory / name, data)
         self.manifest["shards"].append(
             {
@@ -249,3 +248,17 @@ def load_dataset(directory: str | os.PathLike[str]) -> tuple[Samples, dict[str, 
     if not parts:
         raise DatasetError(f"data set {directory} is empty")
     return Samples.concatenate(parts), manifest
+
+
+def npz_bytes(arrays: dict[str, np.ndarray], level: int = 1) -> bytes:
+    """`arrays` as the bytes of an `.npz` file (what `np.load` reads; no pickles), deflated at zlib `level`.
+
+    `np.savez_compressed` deflates at level 6: ~33 MB/s of frames here, which made compression the collector's
+    bottleneck (~1,000 frames/s at most). Level 1 runs ~110 MB/s for shards ~25 % larger (3.5x smaller than
+    the raw frames instead of 4.4x)."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=level, allowZip64=True) as z:
+        for name, array in arrays.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as entry:
+                np.lib.format.write_array(entry, np.asanyarray(array), allow_pickle=False)
+    return buffer.getvalue()

@@ -89,3 +89,30 @@ def test_a_data_set_records_its_world_and_refuses_another_on_resume(tmp_path: Pa
     DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True, world=world).close()
     with pytest.raises(DatasetError, match="holds frames of world"):
         DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True, world={"version": 3})
+
+
+def test_shards_are_npz_files_deflated_at_level_one(tmp_path: Path) -> None:
+    import io
+    import zipfile
+
+    from protocol.dataset import npz_bytes
+
+    rng = np.random.default_rng(0)
+    arrays = {"frames": rng.integers(0, 8, (6, 9, 12, 3), dtype=np.uint8), "task": np.asarray(["a", "bc"])}
+    data = npz_bytes(arrays)
+    with np.load(io.BytesIO(data), allow_pickle=False) as loaded:
+        assert set(loaded.files) == {"frames", "task"}
+        for name, array in arrays.items():
+            np.testing.assert_array_equal(loaded[name], array)
+            assert loaded[name].dtype == array.dtype
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
+    assert len(data) < arrays["frames"].nbytes  # compressed
+    assert npz_bytes(arrays, level=9) != data  # the level is the one asked for
+    with pytest.raises(ValueError, match="pickle"):
+        npz_bytes({"objects": np.asarray([{}, []], dtype=object)})
+    # and a writer's shard is one
+    write(tmp_path, range(2))
+    shard = read_manifest(tmp_path)["shards"][0]["file"]
+    with zipfile.ZipFile(tmp_path / shard) as z:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
