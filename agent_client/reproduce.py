@@ -49,8 +49,9 @@ from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.dataset import read_manifest
 
 # The recurrent networks of `prediction_server.networks` (the agent wing does not import torch; a test checks
-# this against the registry): they train on whole rounds, their encoder the table's model's, frozen.
-RECURRENT_NETWORKS = ("paper_gru", "rgb_gru")
+# this against the registry): they train on whole rounds, their encoder the table's model's, frozen
+# (`paper_gru_nomemory` too: paper_gru's layers without the memory, the control for what it adds).
+RECURRENT_NETWORKS = ("paper_gru", "rgb_gru", "paper_gru_nomemory")
 
 
 @dataclass(frozen=True)
@@ -200,6 +201,8 @@ class Scale:
         Recipe("reach_flag", frames_multiple=10, network="paper_gru", keep=1.0, policy="sample"),
         # and its own rounds, every frame labelled by the teacher (DAgger, the aggregated set), from that model
         Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0, dagger=3),
+        # the control: paper_gru's layers, data and training without the memory (the GRU from zeros each frame)
+        Recipe("eat_disks", frames_multiple=10, network="paper_gru_nomemory", keep=1.0),
         # reach_correct_object's search with a memory, on the encoder of its best frame network (the shipped one)
         Recipe("reach_correct_object", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RCO_RGB_X2),
         Recipe(

@@ -79,10 +79,14 @@ class SmallCNN(ConvNet):
 
 class RecurrentNet(nn.Module):
     """`PaperCNN`'s encoder (convolutions, fc `hidden` + ReLU), fc `memory` + ReLU, a one-layer GRU of `memory`
-    over the frames of a round, and `outputs` logits from the frame's code and the GRU's state together."""
+    over the frames of a round, and `outputs` logits from the frame's code and the GRU's state together.
+
+    With `remember=False` the GRU starts from zeros at every frame: the same layers and training, each frame
+    on its own (a feed-forward network, `state_size` 0; `forward` returns the logits alone). It is the control
+    that separates what the memory adds from what the frozen codes and the data give."""
 
     def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 500,
-                 memory: int = 128):  # fmt: skip
+                 memory: int = 128, remember: bool = True):  # fmt: skip
         super().__init__()
         encoder = PaperCNN(channels, height, width, outputs, hidden)
         self.features = encoder.features
@@ -90,7 +94,8 @@ class RecurrentNet(nn.Module):
         self.project = nn.Sequential(nn.Linear(hidden, memory), nn.ReLU())
         self.gru = nn.GRU(memory, memory, batch_first=True)
         self.out = nn.Linear(2 * memory, outputs)
-        self.state_size = memory
+        self.remember = remember
+        self.state_size = memory if remember else 0
         self.code_size = hidden
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
@@ -101,13 +106,21 @@ class RecurrentNet(nn.Module):
         """Codes (B, T, hidden) of T consecutive frames → logits (B, T, outputs) and the state after them
         (B, memory); `state` None is a round's start."""
         z = self.project(codes)
+        if not self.remember:  # every frame from zeros: T sequences of one frame
+            memory = self.gru(z.reshape(-1, 1, z.shape[-1]))[0].reshape(z.shape)
+            return self.out(torch.cat([z, memory], dim=-1)), torch.zeros_like(memory[:, -1])
         memory, last = self.gru(z, None if state is None else state[None].contiguous())
         return self.out(torch.cat([z, memory], dim=-1)), last[0]
 
-    def forward(self, x: torch.Tensor, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """One frame per row: logits (N, outputs) and the next state (N, memory)."""
-        logits, state = self.sequence(self.encode(x)[:, None], state)
-        return logits[:, 0], state
+    def forward(
+        self, x: torch.Tensor, state: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor] | torch.Tensor:
+        """One frame per row: logits (N, outputs) and the next state (N, memory); the logits alone without a
+        memory. The encoder runs in the caller's precision, the rest in fp32 (as `train_recurrent` trains it)."""
+        code = self.encode(x)
+        with torch.autocast(x.device.type, enabled=False):
+            logits, state = self.sequence(code.float()[:, None], None if state is None else state.float())
+        return logits[:, 0] if not self.remember else (logits[:, 0], state)
 
 
 def state_size(module: nn.Module) -> int:
@@ -124,7 +137,7 @@ class NetworkSpec:
     preprocessing: str
     channels: int
     defaults: dict[str, Any]
-    recurrent: bool = False  # carries a state from frame to frame (`state_size`)
+    recurrent: bool = False  # trains on whole rounds from a frozen encoder (`train_recurrent`); see `state_size`
 
 
 NETWORKS: dict[str, NetworkSpec] = {
@@ -133,6 +146,10 @@ NETWORKS: dict[str, NetworkSpec] = {
     "small_cnn": NetworkSpec("small_cnn", SmallCNN, "luminance", 1, {"hidden": 128}),
     "paper_gru": NetworkSpec("paper_gru", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128}, True),
     "rgb_gru": NetworkSpec("rgb_gru", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128}, True),
+    # paper_gru without its memory (the GRU from zeros at every frame): the control for what the memory adds
+    "paper_gru_nomemory": NetworkSpec(
+        "paper_gru_nomemory", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128, "remember": False}, True
+    ),
 }
 
 

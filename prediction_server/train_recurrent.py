@@ -221,5 +221,6 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
 
 
 def recurrent(name: str | None) -> bool:
-    """Whether the network `name` carries a state from frame to frame."""
+    """Whether the network `name` trains here: on whole rounds, its encoder frozen (the networks with a memory,
+    and `paper_gru_nomemory`, which has their layers without it)."""
     return name in NETWORKS and NETWORKS[name].recurrent

@@ -216,6 +216,29 @@ def test_a_recurrent_network_learns_what_only_an_earlier_frame_showed(cue: tuple
     assert state is not None and state.shape == (1, 128) and wrong <= 1
 
 
+def test_without_its_memory_the_same_network_guesses(cue: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    # paper_gru's layers and training, the GRU from zeros at every frame: what the memory adds, separated
+    encoder, data, test = cue
+    blank = tmp_path / "nomemory.safetensors"
+    control = train(TrainConfig(data=[str(data)], test=[str(test)], network="paper_gru_nomemory", init=str(encoder),
+                                out=str(blank), epochs=12, batch_size=8, lr=3e-3, seed=0, quiet=True))  # fmt: skip
+    assert control["test_error"] >= 0.4 and control["rounds"] == 54 and control["init"]["taken"] == "encoder"
+    # served as a frame network: no state in or out, the answers of the layers it trained
+    from prediction_server.inference import Model
+
+    samples = sorted(zip(*load_frames(test), strict=True), key=lambda s: (s[2], s[3]))[:12]  # round 0, in order
+    stateless = Model.from_file(blank, "fp32")
+    assert stateless.state_size == 0 and stateless.info()["state_size"] == 0
+    frames = np.stack([frame for frame, *_ in samples])
+    prediction = stateless.predict(frames)
+    assert prediction.state is None and len(prediction.actions) == 12
+    net, _, _ = load_model(blank)
+    with torch.no_grad():
+        codes = net.encode(stateless.preprocess(frames))
+        want = net.sequence(codes[None])[0][0]  # the 12 frames as one round: each from zeros all the same
+    torch.testing.assert_close(stateless.logits(frames)[0], want, rtol=1e-4, atol=1e-5)
+
+
 def load_frames(directory: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Frames, actions, episodes and steps of a data set."""
     from protocol.dataset import load_dataset
