@@ -169,6 +169,7 @@ def train_model(
     test: Sequence[str] = (),
     extra: Sequence[str] = (),
     progress: bool = False,
+    code_cache: str | None = None,
 ) -> dict[str, Any]:
     """Train with `prediction-server train` as a separate process (the agent wing never imports torch).
 
@@ -186,6 +187,8 @@ def train_model(
         argv += ["--init", init]
     if network:
         argv += ["--network", network]
+    if code_cache:  # a recurrent network's encoder codes (`prediction-server train --code-cache`)
+        argv += ["--code-cache", code_cache]
     argv += [*extra] if progress else [*extra, "--quiet"]
     result = subprocess.run(argv, stdout=subprocess.PIPE, stderr=None if progress else subprocess.PIPE, text=True)
     lines = result.stdout.strip().splitlines()

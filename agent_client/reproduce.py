@@ -442,9 +442,11 @@ class Workspace:
         out = self.path("models", f"{name}.safetensors")
 
         def make() -> dict[str, Any]:
+            # a recurrent network's frozen-encoder codes are kept in the workspace (not a setting: the same model)
+            cache = self.path("cache", "codes") if network in RECURRENT_NETWORKS else None
             summary = train_model([self.file(d) for d in data], out, network=network, epochs=epochs, seed=seed,
                                   test=[self.file(t) for t in test], init=self.file(init) if init else None,
-                                  extra=extra, progress=self.progress)  # fmt: skip
+                                  extra=extra, progress=self.progress, code_cache=cache)  # fmt: skip
             return {"path": out, "samples": sum(d["samples"] for d in data), **summary}
 
         settings: dict[str, Any] = {"epochs": epochs, "network": network, "seed": seed}
@@ -1328,7 +1330,7 @@ def results_page(ws: Workspace) -> str:
     return report.write(os.path.join(ws.root, "report.html"))
 
 
-BULKY = ("data", "models")  # top-level directories re-made from their seeds and commands
+BULKY = ("data", "models", "cache")  # top-level directories re-made from their seeds and commands
 
 
 def export_workspace(root: str, dest: str) -> list[str]:

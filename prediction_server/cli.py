@@ -77,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files to DIR (train loss, "
                        "validation and test error, samples/s, learning rate); needs the tensorboard extra")  # fmt: skip
+    train.add_argument("--code-cache", metavar="DIR", help="a recurrent network: keep the frozen encoder's codes of "
+                       "each data-set shard in DIR and reuse them (keyed by shard, encoder weights, precision, "
+                       "threads and torch version)")  # fmt: skip
     add_json_flag(train)
 
     init = sub.add_parser("init", help="write an untrained model file (a starting point, or a test double)")

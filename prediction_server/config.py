@@ -28,3 +28,4 @@ class TrainConfig:
     quiet: bool = False
     tensorboard: str | None = None  # directory for TensorBoard event files (needs the `tensorboard` extra)
     device: str = "auto"  # "cpu", "cuda", or "auto" (CUDA where present); under torchrun, one device per rank
+    code_cache: str | None = None  # a recurrent network's frozen-encoder codes per shard, kept and reused here

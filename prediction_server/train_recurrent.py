@@ -21,7 +21,10 @@ loss and the errors (counted as dropped). The same seed gives the same model.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
+import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +40,7 @@ from prediction_server.modelfile import ModelSpec, load_model
 from prediction_server.networks import NETWORKS
 from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context
+from protocol.atomicfile import atomic_write
 from protocol.dataset import DatasetError, iter_shards, read_manifest
 
 ENCODER_KEYS = ("features.", "head.1.")  # a frame network's encoder, by parameter name
@@ -84,26 +88,61 @@ def encoder_from(init: str, module: nn.Module, spec: ModelSpec) -> tuple[str, di
     return version, source_spec.world, "encoder"
 
 
-def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision: str,
-                  device: torch.device) -> Rounds:  # fmt: skip
-    """Every frame of the data sets `dirs` through `module.encode`, grouped into rounds in step order; a
-    `DatasetError` names a data set that holds only some frames of a round."""
+def encoder_digest(module: nn.Module, spec: ModelSpec, precision: str, device: torch.device) -> str:
+    """What a frame's code depends on besides the frame: the encoder's weights, the preprocessing, the
+    precision, the device, torch's threads and version (the last bit of a bf16 convolution may follow them)."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(module.state_dict().items()):
+        if name.startswith(ENCODER_KEYS):
+            h.update(name.encode())
+            h.update(tensor.detach().float().cpu().numpy().tobytes())
+    context = (spec.preprocessing, precision, device.type, torch.get_num_threads(), torch.__version__)
+    h.update(repr(context).encode())
+    return h.hexdigest()
+
+
+def _shard_codes(frames: np.ndarray, module: nn.Module, spec: ModelSpec, precision: str,
+                 device: torch.device) -> np.ndarray:  # fmt: skip
+    """The frames' codes (N, code) float16 through `module.encode`."""
     preprocess = PREPROCESSING[spec.preprocessing]
+    parts = []
+    with torch.inference_mode(), precision_context(precision, device.type):
+        for i in range(0, len(frames), ENCODE_BATCH):
+            x = preprocess(frames[i : i + ENCODE_BATCH]).contiguous(memory_format=torch.channels_last)
+            parts.append(module.encode(x.to(device)).float().cpu().numpy().astype(np.float16))
+    return np.concatenate(parts)
+
+
+def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision: str,
+                  device: torch.device, cache: str | None = None) -> Rounds:  # fmt: skip
+    """Every frame of the data sets `dirs` through `module.encode`, grouped into rounds in step order; a
+    `DatasetError` names a data set that holds only some frames of a round. With `cache`, each shard's codes
+    are read from there when an earlier run with the same encoder (`encoder_digest`) stored them, and stored
+    there otherwise (atomically; a file of the wrong shape is made again)."""
     codes: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     dropped = 0
     module.eval()
+    digest = encoder_digest(module, spec, precision, device) if cache else ""
+    if cache:
+        os.makedirs(cache, exist_ok=True)
     for directory in dirs:
-        names = read_manifest(directory)["action_names"]
+        manifest = read_manifest(directory)
+        names = manifest["action_names"]
         mapping = np.array([spec.action_names.index(a) if a in spec.action_names else -100 for a in names])
-        for shard in iter_shards(directory):
+        for entry, shard in zip(manifest["shards"], iter_shards(directory), strict=True):
             y = mapping[shard.actions].astype(np.int64)
             dropped += int((y < 0).sum())
-            parts = []
-            with torch.inference_mode(), precision_context(precision, device.type):
-                for i in range(0, len(y), ENCODE_BATCH):
-                    x = preprocess(shard.frames[i : i + ENCODE_BATCH]).contiguous(memory_format=torch.channels_last)
-                    parts.append(module.encode(x.to(device)).float().cpu().numpy().astype(np.float16))
-            z = np.concatenate(parts)
+            path = ""
+            if cache:
+                name = hashlib.sha256(f"{entry['sha256']}:{digest}".encode()).hexdigest()[:40]
+                path = os.path.join(cache, f"codes-{name}.npy")
+            z = _cached(path, len(y), getattr(module, "code_size", 0))
+            if z is None:
+                z = _shard_codes(shard.frames, module, spec, precision, device)
+                if path:
+                    buffer = io.BytesIO()
+                    np.save(buffer, z, allow_pickle=False)
+                    atomic_write(path, buffer.getvalue())
             for key in sorted(set(zip(shard.seed.tolist(), shard.episode.tolist(), strict=True))):
                 rows = (shard.seed == key[0]) & (shard.episode == key[1])
                 codes.setdefault((directory, *key), []).append((shard.step[rows], z[rows], y[rows]))  # type: ignore[arg-type]
@@ -121,6 +160,17 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
     if not rounds.codes:
         raise DatasetError(f"the data sets {dirs} hold no frames")
     return rounds
+
+
+def _cached(path: str, frames: int, code_size: int) -> np.ndarray | None:
+    """The codes stored at `path` if they are there and of the right shape, else None."""
+    if not path or not os.path.exists(path):
+        return None
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError):
+        return None
+    return z if z.shape == (frames, code_size) and z.dtype == np.float16 else None
 
 
 def _padded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -164,8 +214,8 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         raise DatasetError(f"--init {cfg.init} was trained on world {init_world}; the data is world {spec.world}")
     module.to(device)
     rng = np.random.default_rng(cfg.seed)
-    rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device)
-    test = encode_rounds(cfg.test, module, spec, cfg.precision, device) if cfg.test else None
+    rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache)
+    test = encode_rounds(cfg.test, module, spec, cfg.precision, device, cfg.code_cache) if cfg.test else None
     order = rng.permutation(len(rounds.codes))
     n_val = int(round(len(order) * cfg.val_split)) if cfg.val_split > 0 and len(order) > 1 else 0
     train_set, val_set = rounds.take(np.sort(order[n_val:])), rounds.take(np.sort(order[:n_val]))

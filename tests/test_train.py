@@ -264,3 +264,43 @@ def test_a_recurrent_network_wants_whole_rounds_and_an_encoder(cue: tuple[Path, 
     with pytest.raises(ValueError, match="wants an encoder on rgb frames"):
         train(TrainConfig(data=[str(data)], network="rgb_gru", init=str(encoder), out=out, epochs=1, quiet=True))
     assert not Path(out).exists()
+
+
+def test_a_recurrent_training_reuses_the_codes_it_kept(cue: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    from protocol.dataset import read_manifest
+
+    encoder, data, test = cue
+    cache = tmp_path / "codes"
+
+    def run(name: str, **kw: object) -> tuple[dict, dict]:
+        out = tmp_path / f"{name}.safetensors"
+        summary = train(TrainConfig(data=[str(data)], test=[str(test)], network="paper_gru", init=str(encoder),
+                                    out=str(out), epochs=2, batch_size=8, seed=0, quiet=True, **kw))  # fmt: skip
+        return summary, load_model(out)[0].state_dict()
+
+    plain, plain_weights = run("plain")
+    first, _ = run("first", code_cache=str(cache))
+    shards = len(read_manifest(data)["shards"]) + len(read_manifest(test)["shards"])
+    kept = sorted(cache.glob("codes-*.npy"))
+    assert len(kept) == shards and {np.load(f).dtype for f in kept} == {np.dtype(np.float16)}
+    stamps = {f: f.stat().st_mtime_ns for f in kept}
+    second, second_weights = run("second", code_cache=str(cache))
+    assert {f: f.stat().st_mtime_ns for f in kept} == stamps  # read, not made again
+    for s in (first, second):
+        assert (s["val_error"], s["test_error"]) == (plain["val_error"], plain["test_error"])
+    for key, value in plain_weights.items():  # the same model as without a cache
+        torch.testing.assert_close(second_weights[key], value, rtol=0, atol=0)
+    # a damaged entry is made again
+    np.save(kept[0], np.zeros((3, 500), np.float16))
+    run("third", code_cache=str(cache))
+    assert np.load(kept[0]).shape[0] > 3
+    # the key follows the encoder's weights and the precision of its codes
+    from prediction_server.train_recurrent import encoder_digest
+
+    net, spec, _ = load_model(tmp_path / "second.safetensors")
+    cpu = torch.device("cpu")
+    digest = encoder_digest(net, spec, "bf16", cpu)
+    assert digest == encoder_digest(net, spec, "bf16", cpu) != encoder_digest(net, spec, "fp32", cpu)
+    with torch.no_grad():
+        net.features[0].weight[0, 0, 0, 0] += 1e-3
+    assert encoder_digest(net, spec, "bf16", cpu) != digest
