@@ -138,6 +138,7 @@ class Recipe:
 
 
 RCO_VISUAL_RGB = Recipe("reach_correct_object", teacher="visual", network="rgb_cnn", seed=1)  # quick's first row
+RF_RGB = Recipe("reach_flag", network="rgb_cnn")  # reach_flag's colour network (96.4 % by argmax)
 RCO_RGB_X2 = Recipe("reach_correct_object", frames_multiple=2, network="rgb_cnn")  # the shipped model's recipe
 
 
@@ -208,6 +209,8 @@ class Scale:
         Recipe(
             "reach_correct_object", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RCO_RGB_X2, policy="sample"
         ),
+        # and reach_flag's: a memory on its colour network's encoder
+        Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB),
     )
 
 
