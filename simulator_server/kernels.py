@@ -1,15 +1,18 @@
 """The renderer's per-pixel work as compiled loops (numba): one pass over the columns, one over the pixels.
 
 `index_image` casts the W rays against the walls and writes every pixel's store index (walls, floor with its
-paint, ceiling); `gather_rgb` turns store indices into RGB bytes. They compute exactly the float32 operations
+paint, ceiling); `draw_sprite` overwrites a sprite's opaque texels nearer than the wall; `gather_rgb` turns
+store indices into RGB bytes. They compute exactly the float32 operations
 of the numpy formulation they replaced, in the same order, so frames are bit-identical to it
 (`tests/test_sim_kernels.py` compares them with `simulator_server.raycast_reference` on thousands of poses):
 
 - every product and sum is a float32 operation (no float64 intermediate, no fast-math reassociation, no
   contraction into fused multiply-adds except where written);
 - the two cross products of the cast are written as one fused multiply-add, `fma(d_y, m_y, d_x * m_x)`:
-  what the BLAS kernel of a (W, 2) @ (2, 2S) float32 product computes, so the last bit of a depth, which
-  decides a pixel at a wall's edge now and then, is the same;
+  what the BLAS kernel of a (W, 2) @ (2, 2S) float32 product computes (measured on this project's machines'
+  OpenBLAS at every shape), so the last bit of a depth, which decides a pixel at a wall's edge now and then,
+  is the same. Where a BLAS multiplies without fused multiply-adds the numpy formulation would differ, not the
+  kernels: they are the same on every machine;
 - float → int32 conversions truncate towards zero, as numpy's `astype`; store and paint lookups clip their
   index, as `take(mode="clip")`.
 
