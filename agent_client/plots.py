@@ -74,23 +74,38 @@ def plot_bars(
     errors: dict[str, tuple[Sequence[float], Sequence[float]]] | None = None,
 ) -> None:
     """Grouped bars (one group per entry of `groups`, one bar per series; None leaves a gap); `errors[name]`
-    gives (low, high) whiskers."""
+    gives (low, high) whiskers. More than 8 groups lie as rows of horizontal bars, the first on top, the figure
+    as tall as they need, so that every group's label stays readable."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=100)
+    horizontal = len(groups) > 8
+    size = (9.0, 1.6 + 0.42 * len(groups)) if horizontal else (6.4, 4.2)
+    fig, ax = plt.subplots(figsize=size, dpi=100)
     width = 0.8 / max(len(series), 1)
     for k, (label, values) in enumerate(series.items()):
         at = [g + (k - (len(series) - 1) / 2) * width for g in range(len(groups))]
-        heights = [float("nan") if v is None else v for v in values]
-        yerr = None
+        lengths = [float("nan") if v is None else v for v in values]
+        whiskers = None
         if errors and label in errors:
             low, high = errors[label]
-            yerr = [[h - lo for h, lo in zip(heights, low, strict=True)],
-                    [hi - h for h, hi in zip(heights, high, strict=True)]]  # fmt: skip
-        ax.bar(at, heights, width, label=label, yerr=yerr, capsize=3)
-    ax.set_xticks(range(len(groups)), groups)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(alpha=0.3, axis="y")
+            whiskers = [[h - lo for h, lo in zip(lengths, low, strict=True)],
+                        [hi - h for h, hi in zip(lengths, high, strict=True)]]  # fmt: skip
+        if horizontal:
+            ax.barh(at, lengths, width, label=label, xerr=whiskers, capsize=2)
+        else:
+            ax.bar(at, lengths, width, label=label, yerr=whiskers, capsize=3)
+    if horizontal:
+        ax.set_yticks(range(len(groups)), groups, fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlabel(ylabel)
+        ax.grid(alpha=0.3, axis="x")
+    else:
+        ax.set_xticks(range(len(groups)), groups)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3, axis="y")
+    if horizontal:  # over the whole figure: the labels leave the axes too narrow for it
+        fig.suptitle(title)
+    else:
+        ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)

@@ -1176,6 +1176,8 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         rows.append(
             {
                 **asdict(recipe),
+                # the encoder recipe by its model's name, as the model's step is called (empty: the table's)
+                "encoder": recipe.encoder.model_name if recipe.encoder else "",
                 "table": table,
                 "measure": "success" if "success_rate" in e else "disks / teacher's",
                 "train_frames": model["samples"],
@@ -1210,8 +1212,9 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         f"{s.eval_rounds} evaluation rounds; each row changes table2's (table3's) paper_cnn on 1x the memory "
         "teacher's frames, training seed 0, argmax policy: the teacher, the number of frames, the network, the "
         "seed, or the policy (a row that changes only the policy plays the table's own model). A recurrent "
-        f"network ({', '.join(RECURRENT_NETWORKS)}) keeps every frame of its rounds and takes the table's model "
-        f"as its encoder, frozen; its memory and outputs train {s.recurrent_epochs} epochs "
+        f"network ({', '.join(RECURRENT_NETWORKS)}; the last has no memory, a control) keeps every frame of its "
+        "rounds and takes the table's model as its encoder (or the row's named encoder recipe's model), frozen; "
+        f"its memory and outputs train {s.recurrent_epochs} epochs "
         f"({' '.join(s.recurrent_args)}; rounds a step), its test error is per frame over whole test rounds. "
         "The measure is "
         "success, or for eat_disks the disks eaten as a fraction of the memory teacher's on the same seeds "
@@ -1250,8 +1253,14 @@ def recipes(ws: Workspace) -> dict[str, Any]:
             + markdown_table(cells, columns)
         )
     directory = _write(ws, "recipes", rows, md, {"rows": rows, "missing": missing, "by_teacher_length": lengths})
-    labels = [f"{r['task']}\n{r['network']}, {r['teacher']}, {r['frames_multiple']}x, seed {r['seed']}, {r['policy']}"
-              for r in rows]  # fmt: skip
+
+    def label(r: dict[str, Any]) -> str:
+        encoder = f" on {r['encoder'].removeprefix(r['task'] + '-')}" if r["encoder"] else ""
+        dagger = f", DAgger {r['dagger']}" if r["dagger"] else ""
+        return (f"{r['task']}: {r['network']}{encoder}, {r['teacher']}, {r['frames_multiple']}x, seed {r['seed']}, "
+                f"{r['policy']}{dagger}")  # fmt: skip
+
+    labels = [label(r) for r in rows]
     plot_bars(
         os.path.join(directory, "recipes.png"),
         labels,
