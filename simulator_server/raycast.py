@@ -130,6 +130,11 @@ class Renderer:
         self.wall_texels_per_m = np.float32(scene.wall_texture_size / float(self.wall_height))
         paint = scene.paint if scene.paint is not None else np.zeros((0, 1), dtype=np.uint8)
         paint_offsets = scene.paint_offsets if scene.paint_offsets is not None else np.zeros(256, dtype=np.int32)
+        # the kernel reads these arrays themselves (views, no copies), so paint laid during a round shows
+        if paint.dtype != np.uint8 or not paint.flags.c_contiguous:
+            raise ValueError("a scene's paint map must be a C-contiguous uint8 array")
+        if paint_offsets.dtype != np.int32 or not paint_offsets.flags.c_contiguous:
+            raise ValueError("a scene's paint offsets must be a C-contiguous int32 array")
         params = (scene.attenuation, store.levels, self.wall_texels_per_m, self.wall_row_offset, size)
         # the arguments of kernels.index_image after the pose and column offsets, in its order
         self.kernel_tables = (
@@ -141,9 +146,9 @@ class Renderer:
             self.rows_by_size,
             self.row_texels,
             self.row_base,
-            np.ascontiguousarray(paint, dtype=np.uint8).reshape(-1),
+            paint.reshape(-1),
             int(paint.shape[1]),
-            np.ascontiguousarray(paint_offsets, dtype=np.int32),
+            paint_offsets,
             np.array(params, dtype=np.float32),
             self.split,
             int(self.tile_mask),

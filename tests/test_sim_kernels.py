@@ -76,3 +76,23 @@ def test_render_into_a_given_array_and_refuse_a_wrong_one() -> None:
                 np.zeros((90, 240, 3), np.uint8)[:, ::2]):  # fmt: skip
         with pytest.raises(ValueError, match="C-contiguous"):
             env.world.render(out=bad)
+
+
+def test_paint_laid_during_a_round_shows_in_the_next_frame() -> None:
+    # the kernel reads the scene's paint map and offsets in place: a new colour and a region erased mid-round
+    env = NavigationEnv("eat_disks")
+    env.reset(seed=4)
+    world = env.world
+    x, y = (float(v) for v in world.position)
+    c, s = np.cos(world.heading), np.sin(world.heading)
+    before = world.render()
+    near, far = (x + 0.3 * c, y + 0.3 * s), (x + 1.5 * c, y + 1.5 * s)  # the floor 0.3-1.5 m ahead
+    ahead = (min(near[0], far[0]) - 0.4, min(near[1], far[1]) - 0.4, max(near[0], far[0]) + 0.4,
+             max(near[1], far[1]) + 0.4)  # fmt: skip
+    world.paint_floor(ahead, lambda xs, ys: np.ones(np.broadcast_shapes(xs.shape, ys.shape), bool), (200, 30, 30))
+    painted = world.render()
+    assert not np.array_equal(before, painted)
+    assert_same_image(env, x, y, world.heading)
+    world.paint_floor((x - 3, y - 3, x + 3, y + 3), lambda xs, ys: np.ones(np.broadcast_shapes(xs.shape, ys.shape),
+                      bool), None)  # fmt: skip
+    assert_same_image(env, x, y, world.heading)
