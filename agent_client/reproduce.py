@@ -211,6 +211,8 @@ class Scale:
         ),
         # and reach_flag's: a memory on its colour network's encoder
         Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB),
+        # how much a retraining moves the shipped reach_correct_object recipe (the same data, training seed 1)
+        Recipe("reach_correct_object", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RCO_RGB_X2, seed=1),
     )
 
 
