@@ -236,17 +236,3 @@ class Renderer:
         index, _ = self.index_image(x, y, heading, sprites)
         kernels.gather_rgb(self.scene.store.data, index, out)
         return out
-
-
-def packed_to_rgb(packed: np.ndarray) -> np.ndarray:
-    """(H, W) uint32 texels → a new (H, W, 3) uint8 array.
-
-    Each texel is written as 4 bytes at a 3-byte stride, in order, so every store's 4th byte (zero) is
-    overwritten by the next texel's red; one spare byte at the end takes the last one. ~10x faster than
-    slicing channels off a (H, W, 4) view.
-    """
-    h, w = packed.shape
-    n = h * w
-    buf = np.empty(n * 3 + 1, dtype=np.uint8)
-    np.ndarray(shape=(n,), dtype=np.uint32, buffer=buf, strides=(3,))[...] = packed.reshape(n)
-    return buf[: n * 3].reshape(h, w, 3)

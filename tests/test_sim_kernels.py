@@ -10,8 +10,8 @@ import pytest
 from simulator_server import raycast_reference
 from simulator_server.config import WorldConfig, replace_nested
 from simulator_server.env import NavigationEnv
-from simulator_server.raycast import packed_to_rgb
 from simulator_server.tasks import TASKS
+from simulator_server.textures import unpack_rgb
 
 CAMERAS = [{}, {"width": 160, "height": 120}, {"eye_height": 0.8, "pitch_deg": -4}, {"width": 33, "height": 17}]
 
@@ -60,7 +60,7 @@ def test_kernels_match_the_numpy_renderer_along_rounds(task: str) -> None:
         if step % 50 == 0:
             index, _ = raycast_reference.index_image(env.world.renderer, float(x), float(y), env.world.heading,
                                                      env.world.sprites)  # fmt: skip
-            np.testing.assert_array_equal(frame, packed_to_rgb(env.world.store.data.take(index, mode="clip")))
+            np.testing.assert_array_equal(frame, unpack_rgb(env.world.store.data.take(index, mode="clip")))
         if terminated or truncated:
             seed += 1
             env.reset(seed=seed)

@@ -9,16 +9,18 @@ import pytest
 
 from simulator_server.config import CameraConfig, WorldConfig, replace_nested
 from simulator_server.env import NavigationEnv
-from simulator_server.raycast import Sprite, packed_to_rgb
+from simulator_server.kernels import gather_rgb
+from simulator_server.raycast import Sprite
 from simulator_server.rooms import room_from_polygon
 from simulator_server.textures import pack_rgb, unpack_rgb
 from simulator_server.world import World
 
 
 @pytest.mark.parametrize("shape", [(90, 120), (120, 160), (1, 1), (3, 7)])
-def test_overlapping_store_conversion_is_bit_exact(shape: tuple[int, int]) -> None:
+def test_the_gather_of_packed_texels_is_bit_exact(shape: tuple[int, int]) -> None:
     packed = np.random.default_rng(0).integers(0, 2**24, size=shape, dtype=np.uint32)
-    rgb = packed_to_rgb(packed)
+    rgb = np.empty((*shape, 3), dtype=np.uint8)
+    gather_rgb(packed.reshape(-1), np.arange(packed.size, dtype=np.int32).reshape(shape), rgb)
     assert rgb.shape == (*shape, 3) and rgb.dtype == np.uint8
     np.testing.assert_array_equal(rgb, unpack_rgb(packed))
     np.testing.assert_array_equal(pack_rgb(rgb), packed)
