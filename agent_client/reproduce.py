@@ -140,6 +140,7 @@ class Recipe:
 RCO_VISUAL_RGB = Recipe("reach_correct_object", teacher="visual", network="rgb_cnn", seed=1)  # quick's first row
 RF_RGB = Recipe("reach_flag", network="rgb_cnn")  # reach_flag's colour network (96.4 % by argmax)
 RCO_RGB_X2 = Recipe("reach_correct_object", frames_multiple=2, network="rgb_cnn")  # the shipped model's recipe
+ED_RGB_X2 = Recipe("eat_disks", frames_multiple=2, network="rgb_cnn")  # eat_disks' colour network (74.1 % drawn)
 
 
 @dataclass(frozen=True)
@@ -213,6 +214,11 @@ class Scale:
         Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB),
         # how much a retraining moves the shipped reach_correct_object recipe (the same data, training seed 1)
         Recipe("reach_correct_object", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RCO_RGB_X2, seed=1),
+        # reach_flag's memory drawn from, and trained again (seed 1): is 97.7 % one lucky training?
+        Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, policy="sample"),
+        Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, seed=1),
+        # eat_disks' memory on its colour network's encoder (twice the frames), as reach_correct_object's
+        Recipe("eat_disks", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2),
     )
 
 
