@@ -181,9 +181,13 @@ class Connection {
 // ---- one round, the network driving ------------------------------------------------------------------
 async function playRound(sim, predictor, task, seed) {
   let reply = await sim.request("reset", { task, seed });
+  // a recurrent model's state (PROTOCOL.md, "A recurrent model's state"): none at a round's start, then the
+  // row each answer leaves goes out with the next frame, with the version of the model that made it
+  let memory = {};
   for (;;) {
-    const { action } = await predictor.request("predict", { image: reply.frame });
-    reply = await sim.request("step", { action });
+    const answer = await predictor.request("predict", { image: reply.frame, ...memory });
+    if (answer.state) memory = { state: answer.state, state_version: answer.model.version };
+    reply = await sim.request("step", { action: answer.action });
     if (reply.terminated || reply.truncated) return reply.info;
   }
 }

@@ -1,5 +1,6 @@
 """The Node.js client in `examples/`, written from PROTOCOL.md alone, plays the same rounds as the Python
-agent: same seeds and model, same outcomes (the policy is a deterministic argmax). Skipped without `node`."""
+agent: same seeds and model, same outcomes (the policy is a deterministic argmax), with a feed-forward model and
+with a recurrent one whose state the client carries from frame to frame. Skipped without `node`."""
 
 from __future__ import annotations
 
@@ -20,16 +21,17 @@ CLIENT = Path(__file__).resolve().parent.parent / "examples" / "node_client.js"
 
 
 @pytest.mark.skipif(NODE is None, reason="node is not installed")
-def test_the_node_client_plays_the_rounds_the_python_agent_plays() -> None:
+@pytest.mark.parametrize("task", ["reach_flag", "reach_correct_object"])
+def test_the_node_client_plays_the_rounds_the_python_agent_plays(task: str) -> None:
     seeds = [1_000_000, 1_000_001]
-    with Stack(shipped_model()) as stack:
-        done = subprocess.run([NODE, str(CLIENT), stack.simulator, stack.predictor, "--seed", str(seeds[0]),
-                               "--rounds", "2"], capture_output=True, text=True, timeout=50)  # fmt: skip
+    with Stack(shipped_model(task)) as stack:
+        command = [NODE, str(CLIENT), stack.simulator, stack.predictor, "--task", task, "--seed", str(seeds[0])]
+        done = subprocess.run([*command, "--rounds", "2"], capture_output=True, text=True, timeout=50)
         assert done.returncode == 0, done.stderr
         rounds = json.loads(done.stdout.strip().splitlines()[-1])["rounds"]
         sim, predictor = SimLink(stack.simulator), PredictorLink(stack.predictor)
         try:
-            expected = [play_policy_round(sim, predictor, "reach_flag", s, sim.time_limit("reach_flag")) for s in seeds]
+            expected = [play_policy_round(sim, predictor, task, s, sim.time_limit(task)) for s in seeds]
         finally:
             sim.close()
             predictor.close()
