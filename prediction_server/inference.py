@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from prediction_server.modelfile import ModelSpec, load_model
-from prediction_server.networks import state_size
+from prediction_server.networks import autocast_parts, state_size
 from prediction_server.preprocess import PREPROCESSING, precision_context
 
 PRECISIONS = ("bf16", "fp32")
@@ -53,6 +53,17 @@ def resolve_device(device: str | torch.device) -> torch.device:
         raise ValueError(f"device {device!r} is not auto, cpu, cuda or cuda:N") from None
 
 
+def _store_bf16(module: torch.nn.Module) -> None:
+    """Keep the convolutions' and linear layers' weights of the autocast parts in bfloat16, so that a forward
+    pass does not cast every weight again (autocast casts them to bfloat16 anyway: the outputs are the same,
+    bit for bit; a test checks every registered network). Normalisations and a recurrent model's memory stay
+    in fp32."""
+    for part in autocast_parts(module):
+        for layer in part.modules():
+            if isinstance(layer, torch.nn.Conv2d | torch.nn.Linear):
+                layer.to(torch.bfloat16)
+
+
 class Model:
     """A network and everything about it; `predict()` takes raw RGB uint8 frames."""
 
@@ -62,6 +73,8 @@ class Model:
             raise ValueError(f"precision {precision!r} is not one of {PRECISIONS}")
         self.device = resolve_device(device)
         self.module = module.to(self.device, memory_format=torch.channels_last)
+        if precision == "bf16":
+            _store_bf16(self.module)
         self.spec = spec
         self.version = version
         self.name = name

@@ -123,6 +123,12 @@ class RecurrentNet(nn.Module):
         return logits[:, 0] if not self.remember else (logits[:, 0], state)
 
 
+def autocast_parts(module: nn.Module) -> list[nn.Module]:
+    """The parts of `module` that inference runs under autocast: a recurrent network's encoder (its memory and
+    outputs run in fp32), all of any other network."""
+    return [module.features, module.head] if isinstance(module, RecurrentNet) else [module]
+
+
 def state_size(module: nn.Module) -> int:
     """How many numbers of state a network carries from frame to frame (0: it sees one frame only)."""
     return int(getattr(module, "state_size", 0))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,33 @@ def test_half_precision_weights_load_and_predict_alike(tmp_path: Path) -> None:
     full = Model.from_file(tmp_path / "full.safetensors", "fp32").predict(frames).probs
     half = Model.from_file(tmp_path / "half.safetensors", "fp32").predict(frames).probs
     np.testing.assert_allclose(full, half, atol=2e-3)
+
+
+@pytest.mark.parametrize("network", sorted(NETWORKS))
+def test_bf16_inference_keeps_its_weights_in_bf16_and_answers_as_autocast_does(network: str) -> None:
+    """A bf16 `Model` stores its convolutions' and linear layers' weights in bfloat16 (a recurrent network's
+    memory stays fp32), and its logits and state are bit for bit those of autocast over the fp32 weights."""
+    torch.manual_seed(0)
+    spec = ModelSpec(network)
+    module = spec.build().eval()
+    reference = copy.deepcopy(module).to(memory_format=torch.channels_last)
+    model = Model(module, spec, "v", network, "bf16")
+    dtypes = {name: p.dtype for name, p in model.module.named_parameters()}
+    assert torch.bfloat16 in dtypes.values()
+    if model.state_size:
+        assert all(dtype == torch.float32 for name, dtype in dtypes.items() if name.split(".")[0] in ("gru", "out"))
+    frames = np.random.default_rng(1).integers(0, 256, (5, 90, 120, 3), dtype=np.uint8)
+    state = np.random.default_rng(2).normal(size=(5, model.state_size)).astype(np.float32)
+    logits, next_state = model.logits(frames, state if model.state_size else None)
+    x = model.preprocess(frames).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = reference(x) if not model.state_size else reference.encode(x)
+        if model.state_size:
+            out, expected_state = reference.sequence(out.float()[:, None], torch.from_numpy(state))
+            out = out[:, 0]
+            assert torch.equal(torch.from_numpy(next_state), expected_state)
+    assert torch.equal(logits, out.float())
 
 
 def test_bad_files_are_clear_errors(tmp_path: Path) -> None:
