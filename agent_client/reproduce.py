@@ -214,11 +214,12 @@ class Scale:
         Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB),
         # how much a retraining moves the shipped reach_correct_object recipe (the same data, training seed 1)
         Recipe("reach_correct_object", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RCO_RGB_X2, seed=1),
-        # reach_flag's memory drawn from, and trained again (seed 1): is 97.7 % one lucky training?
-        Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, policy="sample"),
-        Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, seed=1),
         # eat_disks' memory on its colour network's encoder (twice the frames), as reach_correct_object's
         Recipe("eat_disks", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2),
+        # reach_flag's memory drawn from, and trained again (seeds 1, 2): is 97.7 % one lucky training?
+        Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, policy="sample"),
+        Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, seed=1),
+        Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, seed=2),
     )
 
 
