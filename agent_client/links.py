@@ -109,22 +109,59 @@ class SimVecLink(SimLink):
     ) -> tuple[np.ndarray, list[dict[str, Any]]]:
         """Start rounds: without `indices` the vector becomes `len(seeds)` environments; with them, only those
         restart. The new frames (len(seeds), H, W, 3) and their infos."""
+        return self.reset_many_reply(self.send_reset_many(task, seeds, indices=indices, teacher=teacher, label=label,
+                                                          time_limit=time_limit))  # fmt: skip
+
+    def send_reset_many(
+        self,
+        task: str,
+        seeds: list[int | None],
+        *,
+        indices: list[int] | None = None,
+        teacher: str = "memory",
+        label: bool = False,
+        time_limit: int | None = None,
+    ) -> Pending:
+        """`reset_many`'s request, sent without waiting: `reset_many_reply` waits for its answer (several
+        sessions then work at once)."""
         fields: dict[str, Any] = {"task": task, "seeds": list(seeds), "teacher": teacher, "label": label}
         if indices is not None:
             fields["indices"] = list(indices)
         if time_limit is not None:
             fields["time_limit"] = time_limit
-        reply = self.client.request("reset_many", **fields)
-        return decode_image(reply["frames"], shape=(len(seeds), *self.frame_shape)), reply["infos"]
+        return Pending(self.client.send("reset_many", **fields), len(seeds))
+
+    def reset_many_reply(self, pending: Pending) -> tuple[np.ndarray, list[dict[str, Any]]]:
+        """The frames and infos of a `send_reset_many`."""
+        reply = self.client.receive(pending.request_id)
+        return decode_image(reply["frames"], shape=(pending.count, *self.frame_shape)), reply["infos"]
 
     def step_many(
         self, actions: list[str | None]
     ) -> tuple[np.ndarray, list[Any], list[Any], list[Any], list[dict[str, Any] | None]]:
         """One action name per environment (None: leave it). Every frame, and rewards, terminated, truncated,
         infos (None where no action was given)."""
-        r = self.client.request("step_many", actions=list(actions))
-        frames = decode_image(r["frames"], shape=(len(actions), *self.frame_shape))
+        return self.step_many_reply(self.send_step_many(actions))
+
+    def send_step_many(self, actions: list[str | None]) -> Pending:
+        """`step_many`'s request, sent without waiting: `step_many_reply` waits for its answer."""
+        return Pending(self.client.send("step_many", actions=list(actions)), len(actions))
+
+    def step_many_reply(
+        self, pending: Pending
+    ) -> tuple[np.ndarray, list[Any], list[Any], list[Any], list[dict[str, Any] | None]]:
+        """What `step_many` returns, for a `send_step_many`."""
+        r = self.client.receive(pending.request_id)
+        frames = decode_image(r["frames"], shape=(pending.count, *self.frame_shape))
         return frames, r["rewards"], r["terminated"], r["truncated"], r["infos"]
+
+
+@dataclass(frozen=True)
+class Pending:
+    """A request sent and not yet answered: its id, and how many environments it is about."""
+
+    request_id: int
+    count: int
 
 
 @dataclass(frozen=True)

@@ -139,11 +139,11 @@ def _vector_rate(envs: Any, seconds: float) -> float:
     return rate
 
 
-def _remote_vector_client(args: tuple[int, str, float, int]) -> float:
-    port, task, seconds, num_envs = args
+def _remote_vector_client(args: tuple[list[int], str, float, int]) -> float:
+    ports, task, seconds, num_envs = args
     from agent_client.remote_vec_env import RemoteVecEnv
 
-    envs = RemoteVecEnv(f"127.0.0.1:{port}", task, num_envs)
+    envs = RemoteVecEnv([f"127.0.0.1:{port}" for port in ports], task, num_envs)
     try:
         return _vector_rate(envs, seconds)
     finally:
@@ -170,10 +170,18 @@ def over_tcp(task: str, seconds: float, clients: int, workers: int, vector_envs:
     each client a `RemoteVecEnv` of `vector_envs` environments (auto-resets counted) if given."""
     with served(workers) as (_, port), mp.get_context("spawn").Pool(clients) as pool:
         if vector_envs:
-            rates = pool.map(_remote_vector_client, [(port, task, seconds, vector_envs)] * clients)
+            rates = pool.map(_remote_vector_client, [([port], task, seconds, vector_envs)] * clients)
         else:
             rates = pool.map(_tcp_client, [(port, task, seconds, 17 + i) for i in range(clients)])
     return float(sum(rates))
+
+
+def over_tcp_spread(task: str, seconds: float, servers: int, vector_envs: int = 16) -> float:
+    """Steps/s of one `RemoteVecEnv` of `vector_envs` environments spread over `servers` simulator processes
+    (one session each, stepped at the same time), auto-resets counted, the client in its own process."""
+    with contextlib.ExitStack() as stack, mp.get_context("spawn").Pool(1) as pool:
+        ports = [stack.enter_context(served(1))[1] for _ in range(servers)]
+        return float(pool.apply(_remote_vector_client, ((ports, task, seconds, vector_envs),)))
 
 
 def vizdoom(seconds: float, width: int = 160, height: int = 120) -> float | None:
@@ -256,11 +264,15 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             row["tcp_1_vs_in_process"] = row["tcp_1_client"] / row["steps_per_s"]
             row["tcp_vector16"] = over_tcp(task, args.seconds, 1, 1, vector_envs=16)
             row["tcp_vector16_vs_in_process"] = row["tcp_vector16"] / row["vector16_steps_per_s"]
+            row["tcp_vector16_2_servers"] = over_tcp_spread(task, args.seconds, 2)
+            row["tcp_vector16_2_servers_vs_in_process"] = row["tcp_vector16_2_servers"] / row["vector16_steps_per_s"]
             line += (
                 f" | TCP 1 client {row['tcp_1_client']:6.0f} ({row['tcp_1_vs_in_process'] * 100:3.0f}%)"
                 f"  4 clients {row['tcp_4_clients']:6.0f}  4 clients/2 workers {row['tcp_4_clients_2_workers']:6.0f}"
                 f"  RemoteVecEnv of 16: {row['tcp_vector16']:6.0f} ({row['tcp_vector16_vs_in_process'] * 100:3.0f}%"
                 " of in-process)"
+                f"  over 2 servers {row['tcp_vector16_2_servers']:6.0f}"
+                f" ({row['tcp_vector16_2_servers_vs_in_process'] * 100:3.0f}%)"
             )
         results["tasks"][task] = row
         print(line, flush=True)

@@ -83,11 +83,15 @@ def test_remote_env_returns_exactly_what_the_local_env_returns() -> None:
             remote.close()
 
 
-def test_remote_vector_env_returns_what_the_local_sync_vector_env_returns() -> None:
+@pytest.mark.parametrize("sessions", ["one", "two servers", "one server twice"])
+def test_remote_vector_env_returns_what_the_local_sync_vector_env_returns(sessions: str) -> None:
+    """One session, or the vector spread over two servers (or two sessions of one): the same as in process."""
     from agent_client.remote_vec_env import RemoteVecEnv
 
-    with ServerThread(SimulatorServer()) as (host, port):
-        remote = RemoteVecEnv(f"{host}:{port}", "follow_line", num_envs=3, label=True)
+    with ServerThread(SimulatorServer()) as (host, port), ServerThread(SimulatorServer()) as (host2, port2):
+        addresses = {"one": f"{host}:{port}", "two servers": [f"{host}:{port}", f"{host2}:{port2}"],
+                     "one server twice": [f"{host}:{port}"] * 2}[sessions]  # fmt: skip
+        remote = RemoteVecEnv(addresses, "follow_line", num_envs=3, label=True)
         local = gym.make_vec("simulator_server:ActiveNav/FollowLine-v1", num_envs=3, vectorization_mode="sync",
                              label=True)  # fmt: skip
         try:
