@@ -58,10 +58,10 @@ RECURRENT_NETWORKS = ("paper_gru", "rgb_gru", "paper_gru_nomemory")
 class Recipe:
     """A row of `recipes`: direct imitation of `task` as table2 (table3 for eat_disks) does it, but for the
     fields given: the teacher that demonstrates, the training frames as a multiple of the scale's, the
-    probability a frame is kept (None: the scale's), the network, the training seed, and the policy the
-    network acts by (`agent_client.policy`). A recurrent network keeps every frame of its rounds (`keep` 1)
-    and takes the table's model as its encoder (`prediction-server train --init`), or the model of the
-    frame recipe `encoder` (e.g. `rgb_gru` on an `rgb_cnn` row's model)."""
+    probability a frame is kept (None: the scale's), the network, the training seed, the epochs as a multiple
+    of the scale's, and the policy the network acts by (`agent_client.policy`). A recurrent network keeps every
+    frame of its rounds (`keep` 1) and takes the table's model as its encoder (`prediction-server train
+    --init`), or the model of the frame recipe `encoder` (e.g. `rgb_gru` on an `rgb_cnn` row's model)."""
 
     task: str
     teacher: str = "memory"
@@ -72,9 +72,12 @@ class Recipe:
     keep: float | None = None
     dagger: int = 0  # then DAgger iterations of `Scale.recurrent_dagger_budget` labels (a recurrent network)
     encoder: Recipe | None = None  # a recurrent network's encoder: this frame recipe's model (None: the table's)
+    epochs_multiple: int = 1  # its training's epochs as a multiple of the scale's
 
     def __post_init__(self) -> None:
         Policy.parse(self.policy)  # a ValueError naming it when it is not a policy
+        if self.epochs_multiple < 1:
+            raise ValueError(f"a recipe's epochs_multiple is at least 1, got {self.epochs_multiple}")
         if self.encoder is not None:
             if not self.recurrent:
                 raise ValueError("a recipe's encoder is for a recurrent network")
@@ -100,8 +103,8 @@ class Recipe:
     @property
     def retrains(self) -> bool:
         """Whether it trains a model of its own (else it plays the table's model)."""
-        default = ("memory", 1, "paper_cnn", 0, None)
-        return (self.teacher, self.frames_multiple, self.network, self.seed, self.keep) != default
+        default = ("memory", 1, "paper_cnn", 0, None, 1)
+        return (self.teacher, self.frames_multiple, self.network, self.seed, self.keep, self.epochs_multiple) != default
 
     @property
     def model_name(self) -> str:
@@ -112,6 +115,7 @@ class Recipe:
         name += "" if self.network == "paper_cnn" else f"-{self.network}"
         name += "" if self.keep is None else f"-keep{self.keep:g}"
         name += f"-seed{self.seed}" if self.seed else ""
+        name += f"-epochs-x{self.epochs_multiple}" if self.epochs_multiple != 1 else ""
         name += f"-on-{self.encoder.model_name.removeprefix(self.task + '-')}" if self.encoder else ""
         return name + (f"-dagger{self.dagger}" if self.dagger else "")
 
@@ -133,6 +137,7 @@ class Recipe:
         kept = ", every frame of each round" if self.keep == 1.0 else ""
         text = f"{network}, {self.teacher} teacher, {train_frames:,} frames ({train_rounds:,} rounds{kept})"
         text += f", training seed {self.seed}" if self.seed else ""
+        text += f", {self.epochs_multiple}x the epochs" if self.epochs_multiple != 1 else ""
         text += f", then {self.dagger} DAgger iterations (frames counted with its labels)" if self.dagger else ""
         return text + ("" if self.policy == "argmax" else f"; policy {self.policy}")
 
@@ -1139,10 +1144,10 @@ def _recipe_model(ws: Workspace, recipe: Recipe, direct: dict[str, Any]) -> tupl
     s = ws.scale
     keep = s.keep if recipe.keep is None else recipe.keep
     train = ws.dataset(recipe.task, "train", s.train_frames * recipe.frames_multiple, keep, recipe.teacher)
-    epochs, init, extra = s.epochs, None, ()
+    epochs, init, extra = s.epochs * recipe.epochs_multiple, None, ()
     if recipe.recurrent:  # its encoder is the table's model's, or its encoder recipe's
         encoder = direct["model"] if recipe.encoder is None else _recipe_model(ws, recipe.encoder, direct)[1]
-        epochs, init, extra = s.recurrent_epochs, encoder, s.recurrent_args
+        epochs, init, extra = s.recurrent_epochs * recipe.epochs_multiple, encoder, s.recurrent_args
     model = ws.model(recipe.trained.model_name, [train], [direct["test"]], epochs, recipe.network, recipe.seed,
                      init=init, extra=extra)  # fmt: skip
     return train, model

@@ -151,3 +151,9 @@ def test_the_recipes_know_the_registrys_recurrent_networks() -> None:
         Recipe("eat_disks", network="paper_gru")
     recipe = Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0)
     assert recipe.retrains and recipe.model_name == "eat_disks-memory-x10-paper_gru-keep1"
+    longer = Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0, epochs_multiple=3)
+    assert longer.retrains and longer.model_name == "eat_disks-memory-x10-paper_gru-keep1-epochs-x3"
+    assert "3x the epochs" in longer.describe(100, 2)
+    assert Recipe("reach_flag", epochs_multiple=2).retrains  # a frame network trained longer retrains too
+    with pytest.raises(ValueError, match="epochs_multiple"):
+        Recipe("eat_disks", epochs_multiple=0)
