@@ -225,6 +225,8 @@ class Scale:
         Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, policy="sample"),
         Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, seed=1),
         Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, seed=2),
+        # eat_disks' memory kept its best epoch at the last of 20 (still learning): three times the epochs
+        Recipe("eat_disks", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
     )
 
 
