@@ -227,8 +227,9 @@ class Scale:
         Recipe("reach_flag", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=RF_RGB, seed=2),
         # eat_disks' memory kept its best epoch at the last of 20 (still learning): three times the epochs
         Recipe("eat_disks", frames_multiple=10, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
-        # and on twice the rounds (800, every frame)
+        # and on twice (800) and three times (1,200) the rounds, every frame
         Recipe("eat_disks", frames_multiple=20, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
+        Recipe("eat_disks", frames_multiple=30, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
     )
 
 
