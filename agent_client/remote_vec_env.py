@@ -45,9 +45,9 @@ class RemoteVecEnv(VectorEnv):
         try:
             for a in addresses:
                 self.links.append(SimVecLink(a, name="remote-vec-env"))
+            first = self.links[0]
             for link in self.links:
                 check_task_and_teacher(link, task, teacher)
-                first = self.links[0]
                 if (link.actions, link.frame_shape, link.world) != (first.actions, first.frame_shape, first.world):
                     raise ValueError(f"the simulators at {first.address} and {link.address} serve different worlds, "
                                      "frames or actions: one vector needs the same world in every session")  # fmt: skip

@@ -108,3 +108,12 @@ def test_remote_vector_env_returns_what_the_local_sync_vector_env_returns(sessio
         finally:
             remote.close()
             local.close()
+
+
+def test_a_remote_vector_needs_an_address_and_an_environment_per_session() -> None:
+    from agent_client.remote_vec_env import RemoteVecEnv
+
+    with pytest.raises(ValueError, match="at least one simulator address"):
+        RemoteVecEnv([], "reach_flag", num_envs=2)
+    with pytest.raises(ValueError, match="cannot fill 3 sessions"):
+        RemoteVecEnv(["127.0.0.1:1"] * 3, "reach_flag", num_envs=2)
