@@ -97,20 +97,11 @@ class SimLink:
 class SimVecLink(SimLink):
     """A simulator session holding a vector of K environments, reset and stepped with one message each."""
 
-    def reset_many(
-        self,
-        task: str,
-        seeds: list[int | None],
-        *,
-        indices: list[int] | None = None,
-        teacher: str = "memory",
-        label: bool = False,
-        time_limit: int | None = None,
-    ) -> tuple[np.ndarray, list[dict[str, Any]]]:
-        """Start rounds: without `indices` the vector becomes `len(seeds)` environments; with them, only those
-        restart. The new frames (len(seeds), H, W, 3) and their infos."""
-        return self.reset_many_reply(self.send_reset_many(task, seeds, indices=indices, teacher=teacher, label=label,
-                                                          time_limit=time_limit))  # fmt: skip
+    def reset_many(self, task: str, seeds: list[int | None], **options: Any) -> tuple[np.ndarray, list[dict[str, Any]]]:
+        """Start rounds (`options`: `send_reset_many`'s `indices`, `teacher`, `label`, `time_limit`): without
+        `indices` the vector becomes `len(seeds)` environments; with them, only those restart. The new frames
+        (len(seeds), H, W, 3) and their infos."""
+        return self.reset_many_reply(self.send_reset_many(task, seeds, **options))
 
     def send_reset_many(
         self,

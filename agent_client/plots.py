@@ -98,13 +98,11 @@ def plot_bars(
         ax.invert_yaxis()
         ax.set_xlabel(ylabel)
         ax.grid(alpha=0.3, axis="x")
+        fig.suptitle(title)  # over the whole figure: the labels leave the axes too narrow for it
     else:
         ax.set_xticks(range(len(groups)), groups)
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3, axis="y")
-    if horizontal:  # over the whole figure: the labels leave the axes too narrow for it
-        fig.suptitle(title)
-    else:
         ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
