@@ -146,6 +146,8 @@ RCO_VISUAL_RGB = Recipe("reach_correct_object", teacher="visual", network="rgb_c
 RF_RGB = Recipe("reach_flag", network="rgb_cnn")  # reach_flag's colour network (96.4 % by argmax)
 RCO_RGB_X2 = Recipe("reach_correct_object", frames_multiple=2, network="rgb_cnn")  # the shipped model's recipe
 ED_RGB_X2 = Recipe("eat_disks", frames_multiple=2, network="rgb_cnn")  # eat_disks' colour network (74.1 % drawn)
+# the same network on the visual teacher's labels, which follow from the frame: an encoder taught what it sees
+ED_VISUAL_RGB_X2 = Recipe("eat_disks", teacher="visual", frames_multiple=2, network="rgb_cnn")
 
 
 @dataclass(frozen=True)
@@ -230,6 +232,11 @@ class Scale:
         # and on twice (800) and three times (1,200) the rounds, every frame
         Recipe("eat_disks", frames_multiple=20, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
         Recipe("eat_disks", frames_multiple=30, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
+        # the 800-round memory on an encoder trained on the visual teacher's labels (the memory still the memory
+        # teacher's): what a frame shows taught by labels that follow from it, what it does not by the memory
+        Recipe(
+            "eat_disks", frames_multiple=20, network="rgb_gru", keep=1.0, encoder=ED_VISUAL_RGB_X2, epochs_multiple=3
+        ),
     )
 
 
