@@ -5,8 +5,9 @@ Starts the simulator and prediction servers locally on a model (the task's shipp
 - **ours**: `evaluate` with K lock-step agents, the network only (every frame needs a prediction), R rounds:
   simulator frames/s of the whole loop (resets, encoding, both servers, the client), and the same with the
   teacher's rounds on the same seeds (what `agent-client evaluate` runs by default);
-- **baseline**: the same model file in-process (`prediction_server.inference.Model`, bf16, batch K, random
-  frames), measured in a separate process (the agent never imports torch) while nothing else runs.
+- **baseline**: the same model file in-process (`prediction_server.inference.Model` in the precision the
+  server runs by default: bf16 where the CPU has it natively, else fp32; batch K, random frames), measured in
+  a separate process (the agent never imports torch) while nothing else runs.
 
 It prints both and their ratio (issue goal: evaluation ≥ 60 % of the CNN's batch-K rate).
 """
@@ -27,7 +28,7 @@ _BASELINE = """
 import json, sys, time
 import numpy as np
 from prediction_server.inference import Model
-model = Model.from_file(sys.argv[1], "bf16")
+model = Model.from_file(sys.argv[1], "auto")
 batch, seconds = int(sys.argv[2]), float(sys.argv[3])
 frames = np.random.default_rng(0).integers(0, 256, (batch, *model.frame_shape), dtype=np.uint8)
 for _ in range(3):
@@ -36,12 +37,13 @@ times, end = [], time.perf_counter() + seconds
 while time.perf_counter() < end:
     t0 = time.perf_counter(); model.predict(frames); times.append(time.perf_counter() - t0)
 times.sort()
-print(json.dumps({"frames_per_s": batch / times[len(times) // 2], "calls": len(times)}))
+print(json.dumps({"frames_per_s": batch / times[len(times) // 2], "calls": len(times), "precision": model.precision}))
 """
 
 
 def cnn_rate(model: str, batch: int, seconds: float) -> dict[str, Any]:
-    """The model's in-process bf16 frames/s at `batch` (median call), measured in a fresh process."""
+    """The model's in-process frames/s at `batch` (median call) and its `precision` (the default's, as the
+    server runs it), measured in a fresh process."""
     out = subprocess.run([sys.executable, "-c", _BASELINE, model, str(batch), str(seconds)], capture_output=True,
                          text=True, check=True).stdout  # fmt: skip
     return json.loads(out.strip().splitlines()[-1])
@@ -70,6 +72,7 @@ def bench(*, task: str, model: str, agents: int, rounds: int, seconds: float, pr
         "evaluation_seconds": round(net_s, 1),
         "evaluation_with_teacher_frames_per_s": round(both["frames_per_s"], 1),
         "cnn_in_process_frames_per_s": round(baseline["frames_per_s"], 1),
+        "cnn_precision": baseline["precision"],
         "ratio": round(ratio, 2),
         "goal": 0.6,
     }

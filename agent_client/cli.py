@@ -366,7 +366,8 @@ def _bench(args: argparse.Namespace) -> int:
               seconds=args.seconds)  # fmt: skip
     print(f"evaluation, {r['agents']} lock-step agents, network only: {r['evaluation_frames_per_s']:.0f} frames/s "
           f"({r['rounds']} rounds in {r['evaluation_seconds']} s; with the teacher's rounds "
-          f"{r['evaluation_with_teacher_frames_per_s']:.0f}/s)\nthe CNN alone, in-process bf16 batch {r['agents']}: "
+          f"{r['evaluation_with_teacher_frames_per_s']:.0f}/s)\nthe CNN alone, in-process {r['cnn_precision']} "
+          f"batch {r['agents']}: "
           f"{r['cnn_in_process_frames_per_s']:.0f} frames/s\nratio {r['ratio']:.2f} (goal >= {r['goal']})")  # fmt: skip
     emit(r, args.json)
     return 0

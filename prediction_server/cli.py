@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from prediction_server.config import TrainConfig
+from prediction_server.config import PRECISIONS, TrainConfig
 from protocol.cli import add_json_flag, emit, run_command
 from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 
@@ -29,7 +29,12 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--max-batch", type=int, default=64, help="most frames in one forward pass")
     serve.add_argument("--max-wait-ms", type=float, default=2.0, help="longest wait for a fuller batch")
     serve.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
-    serve.add_argument("--precision", choices=["bf16", "fp32"], default="bf16", help="inference precision")
+    serve.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="inference precision (default auto: bf16 where the CPU or GPU runs it natively, else fp32)",
+    )
     serve.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N, or auto (CUDA where present)")
     serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
                        help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
@@ -63,8 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int, default=d.seed, help="seed of weights, split and order")
     train.add_argument("--val-split", type=float, default=d.val_split,
                        help=f"fraction of episodes held out for validation (default {d.val_split:g})")  # fmt: skip
-    train.add_argument("--precision", choices=["bf16", "fp32"], default=d.precision,
-                       help="autocast precision of the forward pass (default bf16)")  # fmt: skip
+    train.add_argument("--precision", choices=PRECISIONS, default=d.precision,
+                       help="autocast precision (default auto: bf16 where native, else fp32)")  # fmt: skip
     train.add_argument("--threads", type=int, default=d.threads, help="torch threads (default: all cores)")
     train.add_argument("--weights-dtype", choices=["float32", "float16", "bfloat16"], default=d.weights_dtype,
                        help="dtype of the saved weights (default float32)")  # fmt: skip

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+PRECISIONS = ("auto", "bf16", "fp32")  # what a user may ask for; `auto` resolves to one of the other two
+
 
 @dataclass
 class TrainConfig:
@@ -22,7 +24,7 @@ class TrainConfig:
     momentum: float = 0.0
     seed: int = 0
     val_split: float = 0.1
-    precision: str = "bf16"
+    precision: str = "auto"  # bf16 where the device runs it natively, else fp32 (`preprocess.resolve_precision`)
     threads: int | None = None
     weights_dtype: str = "float32"
     quiet: bool = False

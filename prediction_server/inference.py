@@ -9,11 +9,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from prediction_server.config import PRECISIONS
 from prediction_server.modelfile import ModelSpec, load_model
 from prediction_server.networks import autocast_parts, state_size
-from prediction_server.preprocess import PREPROCESSING, precision_context
-
-PRECISIONS = ("bf16", "fp32")
+from prediction_server.preprocess import PREPROCESSING, precision_context, resolve_precision
 
 
 @dataclass
@@ -67,11 +66,12 @@ def _store_bf16(module: torch.nn.Module) -> None:
 class Model:
     """A network and everything about it; `predict()` takes raw RGB uint8 frames."""
 
-    def __init__(self, module: torch.nn.Module, spec: ModelSpec, version: str, name: str, precision: str = "bf16",
+    def __init__(self, module: torch.nn.Module, spec: ModelSpec, version: str, name: str, precision: str = "auto",
                  device: str | torch.device = "cpu"):  # fmt: skip
         if precision not in PRECISIONS:
             raise ValueError(f"precision {precision!r} is not one of {PRECISIONS}")
         self.device = resolve_device(device)
+        precision = resolve_precision(precision, self.device.type)  # `auto`: bf16 where it is native
         self.module = module.to(self.device, memory_format=torch.channels_last)
         if precision == "bf16":
             _store_bf16(self.module)
@@ -84,7 +84,7 @@ class Model:
         self.state_size = state_size(module)  # 0: a feed-forward network
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike[str], precision: str = "bf16", device: str = "cpu") -> Model:
+    def from_file(cls, path: str | os.PathLike[str], precision: str = "auto", device: str = "cpu") -> Model:
         """Load a model file (see `modelfile.load_model` for its errors)."""
         module, spec, version = load_model(path)
         name = os.path.splitext(os.path.basename(os.fspath(path)))[0]

@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from prediction_server.config import PRECISIONS
+
 LUMINANCE = torch.tensor([0.2126, 0.7152, 0.0722], dtype=torch.float32) / 255.0
 
 
@@ -33,10 +35,33 @@ def rgb(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
 PREPROCESSING = {"luminance": luminance, "rgb": rgb}
 
 
+def native_bf16(device_type: str) -> bool:
+    """Whether `device_type` computes in bfloat16 natively: a CUDA device that supports it, or a CPU with AMX
+    or AVX-512 BF16. Elsewhere (AVX2 CPUs) bf16 is emulated: about 8x slower than fp32 in inference and 11x in
+    training on an AVX2 EPYC (BENCHMARKS.md), where an AMX CPU runs it about twice as fast as fp32."""
+    if device_type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device_type == "cpu":  # torch.cpu's probes are private: a torch without them gets fp32
+        probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+        return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
+    return False
+
+
+def resolve_precision(precision: str, device_type: str = "cpu") -> str:
+    """`bf16` or `fp32` as asked, or for `auto` bf16 where `device_type` runs it natively (`native_bf16`),
+    else fp32; a `ValueError` names anything else."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r} is not one of {PRECISIONS}")
+    if precision == "auto":
+        return "bf16" if native_bf16(device_type) else "fp32"
+    return precision
+
+
 def precision_context(precision: str, device_type: str = "cpu") -> contextlib.AbstractContextManager[Any]:
-    """The one place precision is spelt: `bf16` is autocast to bfloat16 on `device_type` (AMX/AVX-512 CPUs run
-    it about twice as fast here), `fp32` leaves the forward pass as it is. Used by inference, training and the
-    bench."""
+    """The one place precision is spelt: `bf16` is autocast to bfloat16 on `device_type` (AMX CPUs run it about
+    twice as fast as fp32; CPUs without native bf16 many times slower: see `resolve_precision`), `fp32` leaves
+    the forward pass as it is, `auto` is resolved first. Used by inference, training and the bench."""
+    precision = resolve_precision(precision, device_type)
     if precision == "bf16":
         return torch.autocast(device_type, dtype=torch.bfloat16)
     if precision == "fp32":

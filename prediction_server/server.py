@@ -38,7 +38,7 @@ class PredictionServer(Server):
         models_dir: str | os.PathLike[str],
         max_batch: int = 64,
         max_wait_ms: float = 2.0,
-        precision: str = "bf16",
+        precision: str = "auto",
         threads: int | None = None,
         model_control: bool = False,
         control_token: str | None = None,

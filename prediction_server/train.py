@@ -14,7 +14,7 @@ __all__ = ["TrainConfig", "error_rate", "train"]
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -27,7 +27,7 @@ from prediction_server.epochs import epoch_row, save_best
 from prediction_server.modelfile import ModelSpec, load_model
 from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS
 from prediction_server.optim import make_optimizer
-from prediction_server.preprocess import PREPROCESSING, precision_context
+from prediction_server.preprocess import PREPROCESSING, precision_context, resolve_precision
 from prediction_server.train_recurrent import recurrent, train_recurrent
 from protocol.dataset import DatasetError, Samples, load_dataset, read_manifest, same_world
 
@@ -187,6 +187,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     dist = _dist(cfg)
+    cfg = replace(cfg, precision=resolve_precision(cfg.precision, dist.device.type))  # recorded as it ran
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     manifests = [(d, read_manifest(d)) for d in [*cfg.data, *(cfg.test or [])]]

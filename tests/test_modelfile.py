@@ -43,6 +43,27 @@ def test_half_precision_weights_load_and_predict_alike(tmp_path: Path) -> None:
     np.testing.assert_allclose(full, half, atol=2e-3)
 
 
+@pytest.mark.parametrize("native", [False, True])
+def test_auto_precision_is_bf16_only_where_the_cpu_has_it(monkeypatch: pytest.MonkeyPatch, native: bool) -> None:
+    """`auto` (every default) is bf16 on a CPU with AMX or AVX-512 BF16 and fp32 elsewhere, where bf16 is
+    emulated and many times slower; an explicit precision is kept, an unknown one refused by name."""
+    from prediction_server.preprocess import resolve_precision
+
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        monkeypatch.setattr(torch.cpu, probe, lambda: False, raising=False)
+    if native:
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True, raising=False)
+    want = "bf16" if native else "fp32"
+    assert resolve_precision("auto", "cpu") == want
+    assert [resolve_precision(p, "cpu") for p in ("bf16", "fp32")] == ["bf16", "fp32"]
+    with pytest.raises(ValueError, match=r"precision 'fp16' is not one of \('auto', 'bf16', 'fp32'\)"):
+        resolve_precision("fp16", "cpu")
+    spec = ModelSpec("small_cnn")
+    model = Model(spec.build(), spec, "v", "small")  # the default precision
+    weights = {p.dtype for p in model.module.parameters()}
+    assert model.precision == want and weights == {torch.bfloat16 if native else torch.float32}
+
+
 @pytest.mark.parametrize("network", sorted(NETWORKS))
 def test_bf16_inference_keeps_its_weights_in_bf16_and_answers_as_autocast_does(network: str) -> None:
     """A bf16 `Model` stores its convolutions' and linear layers' weights in bfloat16 (a recurrent network's
@@ -55,7 +76,8 @@ def test_bf16_inference_keeps_its_weights_in_bf16_and_answers_as_autocast_does(n
     dtypes = {name: p.dtype for name, p in model.module.named_parameters()}
     assert torch.bfloat16 in dtypes.values()
     if model.state_size:
-        assert all(dtype == torch.float32 for name, dtype in dtypes.items() if name.split(".")[0] in ("gru", "out"))
+        memory = [dtype for name, dtype in dtypes.items() if not name.startswith(("features.", "head."))]
+        assert memory and all(dtype == torch.float32 for dtype in memory)
     frames = np.random.default_rng(1).integers(0, 256, (5, 90, 120, 3), dtype=np.uint8)
     state = np.random.default_rng(2).normal(size=(5, model.state_size)).astype(np.float32)
     logits, next_state = model.logits(frames, state if model.state_size else None)
