@@ -51,7 +51,7 @@ from protocol.dataset import read_manifest
 # The recurrent networks of `prediction_server.networks` (the agent wing does not import torch; a test checks
 # this against the registry): they train on whole rounds, their encoder the table's model's, frozen
 # (`paper_gru_nomemory` too: paper_gru's layers without the memory, the control for what it adds).
-RECURRENT_NETWORKS = ("paper_gru", "rgb_gru", "paper_gru_nomemory")
+RECURRENT_NETWORKS = ("paper_gru", "rgb_gru", "rgb_gru_x3", "paper_gru_nomemory")
 
 
 @dataclass(frozen=True)
@@ -232,6 +232,8 @@ class Scale:
         # and on twice (800) and three times (1,200) the rounds, every frame
         Recipe("eat_disks", frames_multiple=20, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
         Recipe("eat_disks", frames_multiple=30, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
+        # the 800-round memory three times over on one encoder, each trained on its own loss, acting by their mean
+        Recipe("eat_disks", frames_multiple=20, network="rgb_gru_x3", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
         # the 800-round memory on an encoder trained on the visual teacher's labels (the memory still the memory
         # teacher's): what a frame shows taught by labels that follow from it, what it does not by the memory
         Recipe(

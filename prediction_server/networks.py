@@ -9,6 +9,8 @@
 | `paper_gru` | 1×90×120 luminance + state | `paper_cnn`'s layers to fc 500 + ReLU (the encoder), fc 128 + ReLU, |
 | | | a GRU of 128 (the memory, carried from frame to frame), 3 outputs from [fc 128, GRU 128] |
 | `rgb_gru` | 3×90×120 RGB + state | the same on colour |
+| `rgb_gru_x3` | 3×90×120 RGB + state | `rgb_gru`'s encoder and three memories (fc, GRU, outputs each), trained |
+| | | each on its own loss; the output is their mean policy, the state theirs side by side |
 
 A recurrent network (`state_size` > 0) maps a frame and the state its last frame left to logits and the
 next state: `forward(x, state)` → `(logits, state)`, state (N, state_size) float32, zeros at a round's first
@@ -18,6 +20,7 @@ frame. Its encoder's parameters are named as `paper_cnn`'s (`features.*`, `head.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -83,40 +86,80 @@ class RecurrentNet(nn.Module):
 
     With `remember=False` the GRU starts from zeros at every frame: the same layers and training, each frame
     on its own (a feed-forward network, `state_size` 0; `forward` returns the logits alone). It is the control
-    that separates what the memory adds from what the frozen codes and the data give."""
+    that separates what the memory adds from what the frozen codes and the data give.
+
+    With `heads` > 1 the encoder feeds that many memories (fc, GRU, outputs each, `members.K.*`), each
+    initialised on its own and trained on its own loss (`member_logits`); the network's output is their
+    average policy, log(mean of their softmaxes), and its state theirs side by side (`heads` × `memory`).
+    One member is the plain network, its parameters named `project.*`, `gru.*`, `out.*`."""
 
     def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 500,
-                 memory: int = 128, remember: bool = True):  # fmt: skip
+                 memory: int = 128, remember: bool = True, heads: int = 1):  # fmt: skip
         super().__init__()
+        if heads < 1 or (heads > 1 and not remember):
+            raise ValueError(f"a recurrent network has one or more remembering heads, got {heads}, {remember=}")
         encoder = PaperCNN(channels, height, width, outputs, hidden)
         self.features = encoder.features
         self.head = encoder.head[:3]  # Flatten, Linear, ReLU: `paper_cnn`'s parameter names
-        self.project = nn.Sequential(nn.Linear(hidden, memory), nn.ReLU())
-        self.gru = nn.GRU(memory, memory, batch_first=True)
-        self.out = nn.Linear(2 * memory, outputs)
+
+        def member() -> dict[str, nn.Module]:
+            return {"project": nn.Sequential(nn.Linear(hidden, memory), nn.ReLU()),
+                    "gru": nn.GRU(memory, memory, batch_first=True), "out": nn.Linear(2 * memory, outputs)}  # fmt: skip
+
+        if heads == 1:
+            for name, layer in member().items():
+                self.add_module(name, layer)
+        else:
+            self.members = nn.ModuleList(nn.ModuleDict(member()) for _ in range(heads))
         self.remember = remember
-        self.state_size = memory if remember else 0
+        self.heads = heads
+        self.memory = memory
+        self.state_size = memory * heads if remember else 0
         self.code_size = hidden
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """Frames (N, C, H, W) → their codes (N, hidden): what the recurrent part sees of a frame."""
         return self.head(self.features(x))
 
+    def _members(self) -> list[tuple[nn.Module, nn.Module, nn.Module]]:
+        if self.heads == 1:
+            return [(self.project, self.gru, self.out)]
+        return [(m["project"], m["gru"], m["out"]) for m in self.members]
+
+    def member_logits(
+        self, codes: torch.Tensor, state: torch.Tensor | None = None
+    ) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """Codes (B, T, hidden) → each member's logits (B, T, outputs) and the state after them (B,
+        state_size); `state` None is a round's start. What training fits, one loss per member."""
+        logits, states = [], []
+        chunks = [None] * self.heads if state is None else state.split(self.memory, dim=-1)
+        for (project, gru, out), h in zip(self._members(), chunks, strict=True):
+            z = project(codes)
+            if not self.remember:  # every frame from zeros: T sequences of one frame
+                memory = gru(z.reshape(-1, 1, z.shape[-1]))[0].reshape(z.shape)
+                logits.append(out(torch.cat([z, memory], dim=-1)))
+                states.append(torch.zeros_like(memory[:, -1]))
+                continue
+            memory, last = gru(z, None if h is None else h[None].contiguous())
+            logits.append(out(torch.cat([z, memory], dim=-1)))
+            states.append(last[0])
+        return logits, states[0] if self.heads == 1 else torch.cat(states, dim=-1)
+
     def sequence(self, codes: torch.Tensor, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Codes (B, T, hidden) of T consecutive frames → logits (B, T, outputs) and the state after them
-        (B, memory); `state` None is a round's start."""
-        z = self.project(codes)
-        if not self.remember:  # every frame from zeros: T sequences of one frame
-            memory = self.gru(z.reshape(-1, 1, z.shape[-1]))[0].reshape(z.shape)
-            return self.out(torch.cat([z, memory], dim=-1)), torch.zeros_like(memory[:, -1])
-        memory, last = self.gru(z, None if state is None else state[None].contiguous())
-        return self.out(torch.cat([z, memory], dim=-1)), last[0]
+        (B, state_size); `state` None is a round's start. Several heads: the log of their mean softmax."""
+        logits, state = self.member_logits(codes, state)
+        if self.heads == 1:
+            return logits[0], state
+        log_p = torch.stack([torch.log_softmax(x, dim=-1) for x in logits])
+        return torch.logsumexp(log_p, dim=0) - math.log(self.heads), state
 
     def forward(
         self, x: torch.Tensor, state: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor] | torch.Tensor:
-        """One frame per row: logits (N, outputs) and the next state (N, memory); the logits alone without a
-        memory. The encoder runs in the caller's precision, the rest in fp32 (as `train_recurrent` trains it)."""
+        """One frame per row: logits (N, outputs) and the next state (N, state_size); the logits alone without
+        a memory. The encoder runs in the caller's precision, the rest in fp32 (as `train_recurrent` trains
+        it)."""
         code = self.encode(x)
         with torch.autocast(x.device.type, enabled=False):
             logits, state = self.sequence(code.float()[:, None], None if state is None else state.float())
@@ -152,6 +195,8 @@ NETWORKS: dict[str, NetworkSpec] = {
     "small_cnn": NetworkSpec("small_cnn", SmallCNN, "luminance", 1, {"hidden": 128}),
     "paper_gru": NetworkSpec("paper_gru", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128}, True),
     "rgb_gru": NetworkSpec("rgb_gru", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128}, True),
+    # three memories on one encoder, each trained on its own, acting by their average policy
+    "rgb_gru_x3": NetworkSpec("rgb_gru_x3", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 3}, True),
     # paper_gru without its memory (the GRU from zeros at every frame): the control for what the memory adds
     "paper_gru_nomemory": NetworkSpec(
         "paper_gru_nomemory", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128, "remember": False}, True

@@ -10,8 +10,9 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   frames in order;
 - the memory and output layers learn over whole rounds (backpropagation through each round's frames, in fp32:
   bf16 rounding of a state would accumulate over hundreds of frames), `--batch-size` rounds a step, Adam or
-  SGD with the `--schedule`; whole rounds are held out for validation, and the best epoch by validation error
-  (per frame, each round played from a zero state) is saved atomically as soon as it is reached.
+  SGD with the `--schedule`; several memories on one encoder (`rgb_gru_x3`) each learn on their own loss;
+  whole rounds are held out for validation, and the best epoch by validation error (per frame, each round
+  played from a zero state; of an ensemble's mean policy) is saved atomically as soon as it is reached.
 
 Why frozen: backpropagating through the convolutions of 500-frame rounds costs about ten times a frame
 network's epoch on this CPU; the frozen encoder is the frame network's, trained on the same teacher.
@@ -199,6 +200,14 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32) ->
     return wrong / labelled if labelled else None
 
 
+def member_losses(module: nn.Module, x: torch.Tensor, y: torch.Tensor) -> list[torch.Tensor]:
+    """The cross-entropy of each member's logits over rounds `x` (B, T, code) with labels `y` (B, T; -100 left
+    out): one loss for a plain network, one per member for an ensemble, which learns on its members' own losses
+    and never on its mean policy's (that would train the members together, as one wider network)."""
+    members = module.member_logits(x)[0]
+    return [nn.functional.cross_entropy(z.reshape(-1, z.shape[-1]), y.reshape(-1), ignore_index=-100) for z in members]
+
+
 def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device: torch.device,
                     processes: int = 1) -> dict[str, Any]:  # fmt: skip
     """Train `module` (a fresh recurrent network of `spec`, on `device`) as the module docstring says; returns
@@ -224,7 +233,6 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     trainable = [p for p in module.parameters() if p.requires_grad]
     steps_per_epoch = -(-len(train_set.codes) // cfg.batch_size)
     optimizer, scheduler = make_optimizer(cfg, trainable, cfg.epochs * steps_per_epoch)
-    loss_fn = nn.CrossEntropyLoss(ignore_index=-100)
     history: list[dict[str, Any]] = []
     best, best_epoch, summary = float("inf"), -1, {}
     for epoch in range(1, cfg.epochs + 1):
@@ -236,10 +244,10 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                    leave=False, disable=cfg.quiet)  # fmt: skip
         for i in bar:
             x, y = _padded(train_set, perm[i : i + cfg.batch_size])
-            logits = module.sequence(x.to(device))[0]
-            loss = loss_fn(logits.reshape(-1, logits.shape[-1]), y.to(device).reshape(-1))
+            losses = member_losses(module, x.to(device), y.to(device))
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            sum(losses).backward()  # the members' parameters are disjoint: each gets its own loss's gradient
+            loss = sum(loss.detach() for loss in losses) / len(losses)  # a member's mean, as one network's
             optimizer.step()
             scheduler.step()
             frames = int((y >= 0).sum())

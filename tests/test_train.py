@@ -239,6 +239,62 @@ def test_without_its_memory_the_same_network_guesses(cue: tuple[Path, Path, Path
     torch.testing.assert_close(stateless.logits(frames)[0], want, rtol=1e-4, atol=1e-5)
 
 
+def test_an_ensemble_of_memories_learns_each_on_its_own_loss_and_acts_by_their_mean(
+    cue: tuple[Path, Path, Path], toy: tuple[Path, Path], tmp_path: Path
+) -> None:
+    from prediction_server.inference import Model
+    from prediction_server.networks import build_network
+    from prediction_server.train_recurrent import member_losses
+
+    _, data, test = cue
+    encoder = tmp_path / "rgb.safetensors"
+    train(TrainConfig(data=[str(toy[0])], network="rgb_cnn", out=str(encoder), epochs=2, batch_size=32, seed=0,
+                      quiet=True))  # fmt: skip
+    out = tmp_path / "x3.safetensors"
+    summary = train(TrainConfig(data=[str(data)], test=[str(test)], network="rgb_gru_x3", init=str(encoder),
+                                out=str(out), epochs=12, batch_size=8, lr=3e-3, seed=0, quiet=True))  # fmt: skip
+    assert summary["test_error"] <= 0.05 and summary["init"]["taken"] == "encoder"
+    net, spec, _ = load_model(out)
+    assert spec.network == "rgb_gru_x3" and net.state_size == 3 * 128
+    weights = net.state_dict()
+    assert not torch.equal(weights["members.0.gru.weight_hh_l0"], weights["members.1.gru.weight_hh_l0"])
+    # each member is an rgb_gru of the same encoder; the ensemble's policy is their mean, its state theirs
+    members = []
+    for k in range(3):
+        single = build_network("rgb_gru")
+        own = {name.removeprefix(f"members.{k}."): w for name, w in weights.items() if name.startswith(f"members.{k}.")}
+        single.load_state_dict({**{n: w for n, w in weights.items() if n.startswith(("features.", "head."))}, **own})
+        members.append(single.eval())
+    round_0 = sorted(zip(*load_frames(test), strict=True), key=lambda s: (s[2], s[3]))[:12]
+    frames, labels = np.stack([s[0] for s in round_0]), np.array([s[1] for s in round_0])
+    model = Model.from_file(out, "fp32")
+    with torch.no_grad():
+        codes = net.encode(model.preprocess(frames))[None]
+        logits, state = net.sequence(codes)
+        alone = [m.sequence(codes) for m in members]
+    mean = torch.stack([torch.softmax(z, dim=-1) for z, _ in alone]).mean(0)
+    torch.testing.assert_close(torch.softmax(logits, dim=-1), mean, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(state, torch.cat([h for _, h in alone], dim=-1), rtol=0, atol=0)
+    # served one frame at a time, its state carried, it answers as over the whole round
+    h, served = None, []
+    for frame in frames:
+        prediction = model.predict(frame[None], h)
+        h = prediction.state
+        served.append(prediction.actions[0])
+    assert h is not None and h.shape == (1, 384)
+    assert served == [spec.action_names[i] for i in logits[0].argmax(-1).tolist()]
+    # each member learns on its own loss: member 1's gradient is its own cross-entropy's, not the mean policy's
+    x, y = codes, torch.tensor([[spec.action_names.index(ACTIONS[a]) for a in labels]])
+    net.train()
+    net.zero_grad()
+    sum(member_losses(net, x, y)).backward()
+    got = net.members[1].out.weight.grad.clone()
+    net.zero_grad()
+    own = net.member_logits(x)[0][1]
+    torch.nn.functional.cross_entropy(own.reshape(-1, 3), y.reshape(-1)).backward()
+    torch.testing.assert_close(got, net.members[1].out.weight.grad, rtol=0, atol=0)
+
+
 def load_frames(directory: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Frames, actions, episodes and steps of a data set."""
     from protocol.dataset import load_dataset
