@@ -232,8 +232,8 @@ class Scale:
         # and on twice (800) and three times (1,200) the rounds, every frame
         Recipe("eat_disks", frames_multiple=20, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
         Recipe("eat_disks", frames_multiple=30, network="rgb_gru", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
-        # the 800-round memory three times over on one encoder, each trained on its own loss, acting by their mean
-        Recipe("eat_disks", frames_multiple=20, network="rgb_gru_x3", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
+        # the 400-round memory three times over on one encoder, each trained on its own loss, acting by their mean
+        Recipe("eat_disks", frames_multiple=10, network="rgb_gru_x3", keep=1.0, encoder=ED_RGB_X2, epochs_multiple=3),
         # the 800-round memory on an encoder trained on the visual teacher's labels (the memory still the memory
         # teacher's): what a frame shows taught by labels that follow from it, what it does not by the memory
         Recipe(
