@@ -21,7 +21,9 @@ from agent_client.cli import main
 from agent_client.reproduce import SCALES, Workspace, export_workspace
 from agent_client.seeds import ACTIVE, TABLE, active_seed
 
-pytestmark = pytest.mark.timeout(240)  # a quick experiment starts servers and several training processes
+# a quick experiment starts servers and several training processes: up to 250 s on a 2-core AVX2 EPYC, where
+# each training process spends ~7 s importing torch and its optimizer's dynamo before its first step
+pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.fixture(scope="module")
