@@ -1,11 +1,12 @@
-"""Training a recurrent network (`paper_gru`, `rgb_gru`) on whole rounds, its encoder frozen.
+"""Training a recurrent network (`paper_gru`, `rgb_gru`, `rgb_gru_x3`) on whole rounds, its encoder frozen.
 
 `prediction-server train --network paper_gru --init ENCODER.safetensors --data DIR --test DIR` (the `train`
 command; `train.train` hands a recurrent network to `train_recurrent`):
 
 - the encoder (convolutions and fc + ReLU) comes from `--init`, a trained `paper_cnn` / `rgb_cnn` of the
-  same preprocessing (or a recurrent model of the same network, to go on from), and stays as it is;
-- every frame of the data sets is encoded once (bf16 where asked, as in training the encoder); the data sets
+  same preprocessing or another recurrent model's (or a recurrent model of the same network, to go on
+  from), and stays as it is;
+- every frame of the data sets is encoded once (in the training's precision); the data sets
   must hold whole rounds (`collect --keep 1`), every step of every episode, since the memory learns from
   frames in order;
 - the memory and output layers learn over whole rounds (backpropagation through each round's frames, in fp32:
@@ -70,7 +71,8 @@ class Rounds:
 
 def encoder_from(init: str, module: nn.Module, spec: ModelSpec) -> tuple[str, dict[str, Any] | None, str]:
     """Load `init`'s weights into `module`: all of them from a model of the same recurrent network, else the
-    encoder's from a frame network of the same preprocessing and sizes. Returns the file's version, world, and
+    encoder's from a model of the same preprocessing and encoder layers (a frame network, or a recurrent
+    network of another memory: `rgb_gru_x3` on a trained `rgb_gru`'s encoder). Returns the file's version, world, and
     what was taken (`all` or `encoder`); a `ValueError` names what does not fit."""
     source, source_spec, version = load_model(init)
     if source_spec.network == spec.network:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from prediction_server.modelfile import load_model
+from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.train import TrainConfig, train
 from protocol.dataset import DatasetError, DatasetWriter
 
@@ -293,6 +293,15 @@ def test_an_ensemble_of_memories_learns_each_on_its_own_loss_and_acts_by_their_m
     own = net.member_logits(x)[0][1]
     torch.nn.functional.cross_entropy(own.reshape(-1, 3), y.reshape(-1)).backward()
     torch.testing.assert_close(got, net.members[1].out.weight.grad, rtol=0, atol=0)
+    # another recurrent model of the same encoder gives it its encoder (a trained rgb_gru: member 0 alone)
+    one = tmp_path / "one.safetensors"
+    save_model(one, members[0], ModelSpec("rgb_gru", world=spec.world))
+    again = train(TrainConfig(data=[str(data)], network="rgb_gru_x3", init=str(one), out=str(tmp_path / "y.st"),
+                              epochs=1, batch_size=8, seed=1, quiet=True))  # fmt: skip
+    assert again["init"]["taken"] == "encoder"
+    for key, value in load_model(tmp_path / "y.st")[0].state_dict().items():
+        if key.startswith(("features.", "head.")):
+            torch.testing.assert_close(value, weights[key], rtol=0, atol=0)
 
 
 def load_frames(directory: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
