@@ -3,7 +3,9 @@
 All in one run on this machine: an untrained model of `--network` is written to a temporary directory,
 measured in-process at batch 1, 8, 16 and 32 in fp32 and bf16, then served by a `prediction-server serve`
 subprocess and driven by 1, 4, 16 and 64 concurrent asyncio clients (one process, one connection each,
-one frame per request). Training speed is measured on random frames for fp32 and bf16 (batch 64).
+one frame per request), in the server's default precision (`auto`: bf16 where the CPU runs it natively, else
+fp32), which the served figures are compared with. Training speed is measured on random frames for fp32 and
+bf16 (batch 64).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import torch
 
 from prediction_server.inference import Model
 from prediction_server.modelfile import ModelSpec, save_model
-from prediction_server.preprocess import PREPROCESSING, precision_context
+from prediction_server.preprocess import PREPROCESSING, precision_context, resolve_precision
 from protocol import AsyncClient, encode_image
 
 
@@ -143,12 +145,13 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         print(f"training samples/s (batch 64): fp32 {results['training']['fp32']:.0f}, "
               f"bf16 {results['training']['bf16']:.0f}", flush=True)  # fmt: skip
     ip = results["in_process"]
+    served_as = results["served_precision"] = resolve_precision("auto", "cpu")  # what `serve` ran in
     if 16 in results["served"]:
-        ratio = results["served"][16]["frames_per_s"] / ip["bf16_b16"]["frames_per_s"]
+        ratio = results["served"][16]["frames_per_s"] / ip[f"{served_as}_b16"]["frames_per_s"]
         results["served16_vs_in_process_b16"] = ratio
-        print(f"served at 16 clients / in-process batch 16 (bf16) = {ratio:.2f} (goal >= 0.90)")
+        print(f"served at 16 clients / in-process batch 16 ({served_as}) = {ratio:.2f} (goal >= 0.90)")
     if 1 in results["served"]:
-        extra = results["served"][1]["p50_ms"] - ip["bf16_b1"]["ms_per_call"]
+        extra = results["served"][1]["p50_ms"] - ip[f"{served_as}_b1"]["ms_per_call"]
         results["served1_p50_minus_in_process_b1_ms"] = extra
         print(f"served p50 at 1 client - in-process batch-1 latency = {extra:.2f} ms (goal <= 0.5 ms)")
     print(f"training bf16 / fp32 = {results['training']['bf16'] / results['training']['fp32']:.2f} (goal >= 2)")
