@@ -37,7 +37,7 @@ PREPROCESSING = {"luminance": luminance, "rgb": rgb}
 
 def native_bf16(device_type: str) -> bool:
     """Whether `device_type` computes in bfloat16 natively: a CUDA device that supports it, or a CPU with AMX
-    or AVX-512 BF16. Elsewhere (AVX2 CPUs) bf16 is emulated: about 8x slower than fp32 in inference and 11x in
+    or AVX-512 BF16. Elsewhere (AVX2 CPUs) bf16 is emulated: 5-10x slower than fp32 in inference and 10-14x in
     training on an AVX2 EPYC (BENCHMARKS.md), where an AMX CPU runs it about twice as fast as fp32."""
     if device_type == "cuda":
         return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
