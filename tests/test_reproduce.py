@@ -21,8 +21,9 @@ from agent_client.cli import main
 from agent_client.reproduce import SCALES, Workspace, export_workspace
 from agent_client.seeds import ACTIVE, TABLE, active_seed
 
-# a quick experiment starts servers and several training processes: up to 250 s on a 2-core AVX2 EPYC, where
-# each training process spends ~7 s importing torch and its optimizer's dynamo before its first step
+# a quick experiment starts servers and several training processes: `search` takes 146 s on a quiet 2-core AVX2
+# EPYC (each training process spends ~7 s importing torch and its optimizer's dynamo before its first step) and
+# timed out at 240 s there while other work shared the cores
 pytestmark = pytest.mark.timeout(600)
 
 
