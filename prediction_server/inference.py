@@ -9,7 +9,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from prediction_server.config import PRECISIONS
 from prediction_server.modelfile import ModelSpec, load_model
 from prediction_server.networks import autocast_parts, state_size
 from prediction_server.preprocess import PREPROCESSING, precision_context, resolve_precision
@@ -68,10 +67,8 @@ class Model:
 
     def __init__(self, module: torch.nn.Module, spec: ModelSpec, version: str, name: str, precision: str = "auto",
                  device: str | torch.device = "cpu"):  # fmt: skip
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision {precision!r} is not one of {PRECISIONS}")
         self.device = resolve_device(device)
-        precision = resolve_precision(precision, self.device.type)  # `auto`: bf16 where it is native
+        precision = resolve_precision(precision, self.device.type)  # `auto`: bf16 where native; refuses others
         self.module = module.to(self.device, memory_format=torch.channels_last)
         if precision == "bf16":
             _store_bf16(self.module)

@@ -61,9 +61,6 @@ def precision_context(precision: str, device_type: str = "cpu") -> contextlib.Ab
     """The one place precision is spelt: `bf16` is autocast to bfloat16 on `device_type` (AMX CPUs run it about
     twice as fast as fp32; CPUs without native bf16 many times slower: see `resolve_precision`), `fp32` leaves
     the forward pass as it is, `auto` is resolved first. Used by inference, training and the bench."""
-    precision = resolve_precision(precision, device_type)
-    if precision == "bf16":
+    if resolve_precision(precision, device_type) == "bf16":  # it refuses anything but auto, bf16 and fp32
         return torch.autocast(device_type, dtype=torch.bfloat16)
-    if precision == "fp32":
-        return contextlib.nullcontext()
-    raise ValueError(f"precision {precision!r} is not bf16 or fp32")
+    return contextlib.nullcontext()
