@@ -1,4 +1,5 @@
-"""`simulator-server`: serve sessions over TCP, benchmark, measure time limits, save example frames."""
+"""`simulator-server`: serve sessions over TCP, benchmark, measure time limits and flawed teachers, save example
+frames."""
 
 from __future__ import annotations
 
@@ -96,6 +97,23 @@ def build_parser() -> argparse.ArgumentParser:
     vis.add_argument("--modes", default="memory", help="comma-separated teacher modes")
     vis.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     add_json_flag(vis)
+
+    abl = sub.add_parser(
+        "teacher-ablations",
+        help="the memory teacher with chosen flaws (other search luck, slips, a short memory, an oracle's "
+        "knowledge) on seeded rounds, each against the flawless teacher on the same seeds",
+    )
+    abl.add_argument("--task", default="eat_disks", help="the task (default eat_disks)")
+    abl.add_argument("--rounds", type=int, default=1000, help="rounds per variant")
+    abl.add_argument("--first-seed", type=int, default=1_000_000,
+                     help="round r plays seed FIRST_SEED + r (default 1000000: the evaluations' rounds)")  # fmt: skip
+    abl.add_argument("--variants", default=None,
+                     help="comma-separated flaws, each search:K, slip:E, forget:K, oracle, joined by + "
+                     "(default: a sweep of each)")  # fmt: skip
+    abl.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    abl.add_argument("--out", default=None, help="append every round to this JSON-lines file")
+    abl.add_argument("--resume", action="store_true", help="continue --out, playing only the rounds it lacks")
+    add_json_flag(abl)
 
     frames = sub.add_parser(
         "frames",
@@ -227,6 +245,17 @@ def _visibility(args: argparse.Namespace) -> int:
     return 0
 
 
+def _teacher_ablations(args: argparse.Namespace) -> int:
+    from simulator_server.ablations import DEFAULT_VARIANTS, markdown, run
+
+    variants = (args.variants or DEFAULT_VARIANTS).split(",")
+    summary = run(args.task, variants, rounds=args.rounds, first_seed=args.first_seed, workers=args.workers,
+                  out=args.out, resume=args.resume)  # fmt: skip
+    print(markdown(summary), flush=True)
+    emit(summary, args.json)
+    return 0
+
+
 def _names(value: str, known: Any, what: str) -> list[str]:
     """A comma-separated list of names, each one of `known` (a clear `ValueError` otherwise)."""
     names = [n.strip() for n in value.split(",") if n.strip()]
@@ -267,7 +296,7 @@ def _fairness(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"serve": _serve, "bench": _bench, "fairness": _fairness, "time-limits": _time_limits,
-            "visibility": _visibility, "frames": _frames}  # fmt: skip
+            "visibility": _visibility, "teacher-ablations": _teacher_ablations, "frames": _frames}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -46,6 +46,7 @@ CUDA = torch.cuda.is_available()
         ("prediction-server", ["train", "--data", "/nonexistent", "--out", "/tmp/never.safetensors"], "no manifest"),
         ("simulator-server", ["time-limits", "--tasks", "fly", "--rounds", "1"], "unknown task"),
         ("simulator-server", ["frames", "--width", "8"], "at least 16x16"),
+        ("simulator-server", ["teacher-ablations", "--variants", "slip:2", "--rounds", "1"], "teacher flaw 'slip:2'"),
         (
             "agent-client",
             ["collect", "--task", "reach_flag", "--frames", "1", "--out", "/tmp/x", "--sim", "127.0.0.1:1"],

@@ -1,0 +1,237 @@
+"""`simulator-server teacher-ablations`: what each kind of flaw in a copy of the teacher costs.
+
+A network that imitates the memory teacher is a flawed copy of it. Playing the teacher itself with chosen
+flaws, on the same seeds as an evaluation, prices each flaw in the evaluation's own unit — the score (disks)
+or the success rate, against the flawless teacher on the same seeds:
+
+- `search:K` — the teacher's own random choices (the spots it walks to when it searches) drawn from another
+  generator (salt K): an equally good teacher with other luck. The noise floor of a paired ratio: a copy
+  that makes every decision the teacher's way except where the teacher draws.
+- `slip:E` — each frame, with probability E, one of the teacher's two other actions (of forward, turn left,
+  turn right) instead of its own: errors spread evenly over the frames, at a rate like a test error.
+- `forget:K` — a target out of view for more than K frames is forgotten (seen again, it is known again): a
+  memory K frames long. `forget:0` knows only what it sees (the visual teacher, less its rule for walking
+  away after a full turn in place).
+- `oracle` — every target known from the first frame: what searching costs the teacher itself.
+
+Flaws combine with `+` (`forget:50+slip:0.05`). Rounds are seeded as an evaluation's (round r plays seed
+FIRST_SEED + r) and need no pixels. `--out FILE` appends each round as a JSON line as it finishes, and
+`--resume` plays only the rounds that file lacks.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from simulator_server.config import FORWARD, TURN_LEFT, TURN_RIGHT
+from simulator_server.env import NavigationEnv
+from simulator_server.tasks import TASKS
+from simulator_server.tasks.base import Task
+from simulator_server.teacher import Teacher
+
+DEFAULT_VARIANTS = (
+    "search:1,search:2,slip:0.02,slip:0.05,slip:0.1,slip:0.2,forget:0,forget:10,forget:25,forget:50,forget:100,"
+    "forget:200,forget:50+slip:0.05,oracle"
+)
+STEERING = (FORWARD, TURN_LEFT, TURN_RIGHT)  # the teacher's actions (it never goes backward)
+
+
+@dataclass(frozen=True)
+class Flaws:
+    """One variant of the teacher: `None`/0 for a flaw it does not have."""
+
+    search: int | None = None
+    slip: float = 0.0
+    forget: int | None = None
+    oracle: bool = False
+
+    @classmethod
+    def parse(cls, spec: str) -> Flaws:
+        """`"none"`, or flaws joined by `+`: `search:K`, `slip:E`, `forget:K`, `oracle` (a `ValueError`
+        that names the bad part otherwise)."""
+        if spec.strip() == "none":
+            return cls()
+        fields: dict[str, Any] = {}
+        for part in spec.strip().split("+"):
+            name, _, value = part.strip().partition(":")
+            try:
+                if name == "oracle" and not value:
+                    fields["oracle"] = True
+                elif name == "search" and int(value) >= 0:
+                    fields["search"] = int(value)
+                elif name == "slip" and 0.0 <= float(value) <= 1.0:
+                    fields["slip"] = float(value)
+                elif name == "forget" and int(value) >= 0:
+                    fields["forget"] = int(value)
+                else:
+                    raise ValueError
+            except ValueError:
+                raise ValueError(
+                    f"teacher flaw {part.strip()!r} in {spec!r} is not one of search:K (K >= 0), slip:E (0 <= E "
+                    "<= 1), forget:K (K >= 0 frames), oracle, none"
+                ) from None
+        if fields.get("oracle") and fields.get("forget") is not None:
+            raise ValueError(f"{spec!r}: an oracle cannot forget (it knows every target at every frame)")
+        return cls(**fields)
+
+
+class FlawedTeacher(Teacher):
+    """The memory teacher with a memory of `forget` frames, or an oracle's; the rest is `Teacher`'s."""
+
+    def __init__(self, task: Task, rng: np.random.Generator, *, forget: int | None, oracle: bool) -> None:
+        self.forget = forget
+        self.oracle = oracle
+        self.clock = 0
+        self.last_seen: dict[int, int] = {}
+        super().__init__(task, "memory", rng)  # its constructor observes the first frame
+
+    def observe(self) -> None:
+        """Forget what has been out of view too long (or know everything), then observe as the teacher."""
+        if self.oracle:
+            self.known = {t.key: t.position for t in self.task.targets()}
+        elif self.forget is not None and not self.task.follows_path:
+            self.clock += 1
+            for target in self.task.targets():
+                if self._visible(target):
+                    self.last_seen[target.key] = self.clock
+            self.known = {k: v for k, v in self.known.items() if self.clock - self.last_seen[k] <= self.forget}
+        super().observe()
+
+
+@dataclass
+class AblationRound:
+    """One round of one variant."""
+
+    variant: str
+    seed: int
+    score: int
+    success: bool
+    frames: int
+    collisions: int
+    slips: int
+
+
+def play_round(task: str, variant: str, seed: int) -> AblationRound:
+    """The (flawed) memory teacher plays the round of `seed`; the world is the evaluation's round of `seed`."""
+    flaws = Flaws.parse(variant)
+    env = NavigationEnv(task, teacher="memory", render=False)
+    env.reset(seed=seed)
+    assert env.teacher is not None and env.task is not None
+    rng = env.teacher.rng
+    if flaws.search is not None:
+        rng = np.random.default_rng((seed, 1, flaws.search))
+    if flaws.forget is not None or flaws.oracle:
+        env.teacher = FlawedTeacher(env.task, rng, forget=flaws.forget, oracle=flaws.oracle)
+    env.teacher.rng = rng
+    slip_rng = np.random.default_rng((seed, 2, round(flaws.slip * 1e9)))
+    slips = 0
+    while True:
+        action = env.teacher_action()
+        if flaws.slip and slip_rng.random() < flaws.slip:
+            action = int(slip_rng.choice([a for a in STEERING if a != action]))
+            slips += 1
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return AblationRound(variant, seed, info["score"], bool(info["success"]), info["frames"],
+                                 info["collisions"], slips)  # fmt: skip
+
+
+def _play(job: tuple[str, str, int]) -> AblationRound:
+    return play_round(*job)
+
+
+def run(task: str, variants: Iterable[str], *, rounds: int, first_seed: int, workers: int,
+        out: str | None = None, resume: bool = False, progress: bool = True) -> dict[str, Any]:  # fmt: skip
+    """Play the flawless teacher (`none`) and every variant on seeds FIRST_SEED..+ROUNDS; summarise each
+    against `none` on the same seeds. With `out`, rounds are appended to that JSON-lines file as they end."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; tasks are {sorted(TASKS)}")
+    if rounds < 1:
+        raise ValueError("rounds must be at least 1")
+    names = ["none", *(v.strip() for v in variants if v.strip() and v.strip() != "none")]
+    for name in names:
+        Flaws.parse(name)
+    done: dict[tuple[str, int], AblationRound] = {}
+    if out and resume and os.path.exists(out):
+        with open(out) as f:
+            for line in f:
+                if line.strip():
+                    r = AblationRound(**json.loads(line))
+                    done[(r.variant, r.seed)] = r
+    elif out and os.path.exists(out):
+        raise FileExistsError(f"{out} exists: pass resume=True (--resume) to continue it, or choose another file")
+    seeds = range(first_seed, first_seed + rounds)
+    jobs = [(task, v, s) for v in names for s in seeds if (v, s) not in done]
+    sink = open(out, "a") if out else None  # noqa: SIM115 - closed below, after the pool
+    try:
+        with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+            bar = tqdm(total=len(jobs), desc=f"{task} teacher ablations", unit="round", disable=not progress)
+            for r in pool.map(_play, jobs, chunksize=4):
+                done[(r.variant, r.seed)] = r
+                if sink:
+                    sink.write(json.dumps(asdict(r)) + "\n")
+                    sink.flush()
+                bar.update()
+            bar.close()
+    finally:
+        if sink:
+            sink.close()
+    return summarise(task, names, [done[(v, s)] for v in names for s in seeds], first_seed, rounds)
+
+
+def summarise(task: str, names: list[str], results: list[AblationRound], first_seed: int,
+              rounds: int) -> dict[str, Any]:  # fmt: skip
+    """Each variant against `none` on the same seeds: score (and success) totals, their ratio with a paired
+    bootstrap interval, and how many rounds it scored more / fewer."""
+    from agent_client.stats import ratio_interval, wilson_interval  # the evaluations' own intervals
+
+    by = {(r.variant, r.seed): r for r in results}
+    seeds = range(first_seed, first_seed + rounds)
+    base = [by[("none", s)] for s in seeds]
+    rows = []
+    for name in names:
+        mine = [by[(name, s)] for s in seeds]
+        score, base_score = [r.score for r in mine], [r.score for r in base]
+        low, high = ratio_interval(score, base_score)
+        wins = sum(r.success for r in mine)
+        rows.append({
+            "variant": name,
+            "rounds": rounds,
+            "score": sum(score),
+            "score_per_round": sum(score) / rounds,
+            "score_ratio": sum(score) / max(1, sum(base_score)),
+            "score_ratio_ci95": [low, high],
+            "more": sum(a > b for a, b in zip(score, base_score, strict=True)),
+            "fewer": sum(a < b for a, b in zip(score, base_score, strict=True)),
+            "success_rate": wins / rounds,
+            "success_ci95": list(wilson_interval(wins, rounds)),
+            "slip_rate": sum(r.slips for r in mine) / max(1, sum(r.frames for r in mine)),
+            "collisions_per_round": sum(r.collisions for r in mine) / rounds,
+        })  # fmt: skip
+    return {"task": task, "first_seed": first_seed, "rounds": rounds, "has_success": TASKS[task].has_success,
+            "variants": rows}  # fmt: skip
+
+
+def markdown(summary: dict[str, Any]) -> str:
+    """The summary as a markdown table (the ratio and its interval in percent of the flawless teacher)."""
+    success = summary["has_success"]
+    head = "| variant | score a round | score / teacher's (95 % CI) | more / fewer rounds |"
+    head += " success (95 % CI) |" if success else ""
+    lines = [head, "|---" * (5 if success else 4) + "|"]
+    for r in summary["variants"]:
+        low, high = r["score_ratio_ci95"]
+        line = (f"| {r['variant']} | {r['score_per_round']:.3f} | {r['score_ratio'] * 100:.1f} % "
+                f"({low * 100:.1f}–{high * 100:.1f}) | {r['more']} / {r['fewer']} |")  # fmt: skip
+        if success:
+            s_low, s_high = r["success_ci95"]
+            line += f" {r['success_rate'] * 100:.1f} % ({s_low * 100:.1f}–{s_high * 100:.1f}) |"
+        lines.append(line)
+    return "\n".join(lines)
