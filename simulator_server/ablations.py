@@ -16,7 +16,7 @@ or the success rate, against the flawless teacher on the same seeds:
 
 Flaws combine with `+` (`forget:50+slip:0.05`). Rounds are seeded as an evaluation's (round r plays seed
 FIRST_SEED + r) and need no pixels. `--out FILE` appends each round as a JSON line as it finishes, and
-`--resume` plays only the rounds that file lacks.
+`--resume` plays only the rounds that file lacks; `--png FILE` draws the ratios.
 """
 
 from __future__ import annotations
@@ -235,3 +235,17 @@ def markdown(summary: dict[str, Any]) -> str:
             line += f" {r['success_rate'] * 100:.1f} % ({s_low * 100:.1f}–{s_high * 100:.1f}) |"
         lines.append(line)
     return "\n".join(lines)
+
+
+def plot(summary: dict[str, Any], path: str) -> None:
+    """The variants' score ratios, with their intervals, as horizontal bars (a PNG)."""
+    from agent_client.plots import plot_bars
+
+    rows = summary["variants"]
+    ratios = [r["score_ratio"] * 100 for r in rows]
+    low = [r["score_ratio_ci95"][0] * 100 for r in rows]
+    high = [r["score_ratio_ci95"][1] * 100 for r in rows]
+    plot_bars(path, [r["variant"] for r in rows], {"score, % of the flawless teacher's": ratios},
+              "% of the flawless memory teacher's score, same seeds (95 % CI)",
+              f"{summary['task']}: flawed copies of the memory teacher, {summary['rounds']} rounds",
+              errors={"score, % of the flawless teacher's": (low, high)})  # fmt: skip

@@ -113,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     abl.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     abl.add_argument("--out", default=None, help="append every round to this JSON-lines file")
     abl.add_argument("--resume", action="store_true", help="continue --out, playing only the rounds it lacks")
+    abl.add_argument("--png", default=None, help="draw each variant's score ratio and interval to this PNG")
     add_json_flag(abl)
 
     frames = sub.add_parser(
@@ -246,12 +247,14 @@ def _visibility(args: argparse.Namespace) -> int:
 
 
 def _teacher_ablations(args: argparse.Namespace) -> int:
-    from simulator_server.ablations import DEFAULT_VARIANTS, markdown, run
+    from simulator_server.ablations import DEFAULT_VARIANTS, markdown, plot, run
 
     variants = (args.variants or DEFAULT_VARIANTS).split(",")
     summary = run(args.task, variants, rounds=args.rounds, first_seed=args.first_seed, workers=args.workers,
                   out=args.out, resume=args.resume)  # fmt: skip
     print(markdown(summary), flush=True)
+    if args.png:
+        plot(summary, args.png)
     emit(summary, args.json)
     return 0
 

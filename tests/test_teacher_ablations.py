@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simulator_server.ablations import STEERING, FlawedTeacher, Flaws, markdown, play_round, run
+from simulator_server.ablations import STEERING, FlawedTeacher, Flaws, markdown, play_round, plot, run
 from simulator_server.env import NavigationEnv
 
 SEEDS = range(1_000_000, 1_000_004)
@@ -96,6 +96,8 @@ def test_run_summarises_against_the_flawless_teacher_and_resumes(tmp_path: Path)
     assert again["variants"][:2] == first["variants"]
     table = markdown(again)
     assert table.count("\n") == 4 and "| slip:0.1 |" in table
+    plot(again, str(tmp_path / "ratios.png"))
+    assert (tmp_path / "ratios.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.parametrize("spec", ["slip:2", "forget:-1", "fly", "search:x", "oracle+forget:5", "none+slip:0.1"])
