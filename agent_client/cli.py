@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--teacher", choices=["memory", "visual"], default="memory",
                    help="the teacher that plays the same seeds for comparison")  # fmt: skip
     policy_option(e)
+    e.add_argument("--shadow", action="store_true",
+                   help="the teacher also labels the network's own frames (never acting there): how often the "
+                   "network acts as the teacher would, while it heads for a target and while it searches")  # fmt: skip
     e.add_argument("--out", default=None, help="per-round JSON lines (default runs/eval-TASK.jsonl)")
     e.add_argument("--resume", action="store_true", help="continue the rounds in --out")
     servers(e, predictor=True)
@@ -243,8 +246,8 @@ def _evaluate(args: argparse.Namespace) -> int:
             predictor = predictor or local.predictor
         fraction = 1.0 if args.sweep else args.time_limit_fraction
         summary = evaluate(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed, agents=args.agents,
-                           time_limit_fraction=fraction, teacher=args.teacher, policy=args.policy, out=out,
-                           resume=args.resume)  # fmt: skip
+                           time_limit_fraction=fraction, teacher=args.teacher, policy=args.policy,
+                           shadow=args.shadow, out=out, resume=args.resume)  # fmt: skip
         model = serving(predictor)
     _print_summary(summary)
     base = os.path.splitext(out)[0]
@@ -276,6 +279,13 @@ def _print_summary(s: dict) -> None:
     else:
         print(f"{s['task']}: {s['disks_eaten']} disks in {s['rounds']} rounds ({s['disks_per_round']:.2f}/round); "
               f"teacher {s['teacher_disks_eaten']}; policy {s['policy']}")  # fmt: skip
+    if "shadow" in s:
+        sh = s["shadow"]
+        parts = [f"the teacher's action in {sh['agreement'] * 100:.1f}% of its {sh['frames']} frames"]
+        for key, what in (("agreement_heading", "heading for a target"), ("agreement_searching", "searching")):
+            if sh[key] is not None:
+                parts.append(f"{sh[key] * 100:.1f}% while the teacher was {what}")
+        print(f"shadow: the network took {'; '.join(parts)} (searching: {sh['search_fraction'] * 100:.1f}% of frames)")
 
 
 def _active(args: argparse.Namespace) -> int:

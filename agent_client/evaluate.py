@@ -40,6 +40,8 @@ class RoundRecord:
     teacher_frames: int | None
     teacher_score: int | None
     policy: str = "argmax"  # how the network's output became actions (`agent_client.policy`)
+    # `shadow=True`: the teacher labelled the network's own frames (`lockstep.play_rounds`' counts), else None
+    shadow: dict[str, int] | None = None
 
 
 def evaluate(
@@ -54,6 +56,7 @@ def evaluate(
     teacher: str = "memory",
     teacher_rounds: bool = True,
     policy: Policy = ARGMAX,
+    shadow: bool = False,
     out: str | None = None,
     resume: bool = False,
     progress: bool = True,
@@ -62,6 +65,8 @@ def evaluate(
     lines to `out`).
 
     With `teacher_rounds=False` only the network plays (half the frames; the teacher's fields are None).
+    With `shadow` the teacher also labels the network's own frames, without acting, and the summary says how
+    often the network acted as the teacher would have (`shadow`: over all frames and while it searched).
     An existing `out` without `resume`, or with rounds of another policy, is a `ValueError`.
     """
     records: dict[int, RoundRecord] = {}
@@ -100,7 +105,7 @@ def evaluate(
         played = ref is not None
         record = RoundRecord(r, round_seed, bool(net["success"]), net["frames"], net["score"], net["collisions"],
                              bool(ref["success"]) if played else None, ref["frames"] if played else None,
-                             ref["score"] if played else None, str(policy))  # fmt: skip
+                             ref["score"] if played else None, str(policy), net.get("shadow"))  # fmt: skip
         with lock:
             records[r] = record
             if sink:
@@ -113,7 +118,7 @@ def evaluate(
         pred = pred_link if i == 0 else PredictorLink(predictor, name=f"evaluator{i}")
         try:
             return play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher,
-                               teacher_rounds=teacher_rounds, policy=policy)  # fmt: skip
+                               teacher_rounds=teacher_rounds, policy=policy, shadow=shadow)  # fmt: skip
         except BaseException:
             failed.set()
             raise
@@ -168,6 +173,20 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
             disks_per_round=sum(r.score for r in records) / max(n, 1),
             teacher_disks_eaten=sum(r.teacher_score or 0 for r in records) if taught else None,
         )
+    shadowed = [r.shadow for r in records if r.shadow]
+    if shadowed:
+        total = {key: sum(c[key] for c in shadowed) for key in shadowed[0]}
+        searching = total["search_frames"]
+        summary["shadow"] = {
+            "rounds": len(shadowed),
+            "frames": total["frames"],
+            "agreement": total["agree"] / max(1, total["frames"]),
+            "search_fraction": searching / max(1, total["frames"]),
+            "agreement_searching": total["search_agree"] / searching if searching else None,
+            "agreement_heading": (total["agree"] - total["search_agree"]) / (total["frames"] - searching)
+            if total["frames"] > searching
+            else None,
+        }
     return summary
 
 

@@ -28,6 +28,8 @@ import numpy as np
 from agent_client.links import Memory, PredictorLink, SimLink, SimVecLink
 from agent_client.policy import ARGMAX, Policy
 
+SHADOW_COUNTS = ("frames", "agree", "search_frames", "search_agree")
+
 
 class PredictorLost(RuntimeError):
     """The prediction server went away during the run."""
@@ -41,6 +43,8 @@ class _Slot:
     net_info: dict[str, Any] = field(default_factory=dict)
     rng: np.random.Generator | None = None  # the policy's draws for the network's round (None: argmax)
     memory: Memory | None = None  # a recurrent model's state after the round's last frame (None: none yet)
+    searching: bool = False  # the teacher knows no target for the current frame (labelled rounds)
+    shadow: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SHADOW_COUNTS, 0))  # `play_rounds`' shadow
 
 
 def play_rounds(
@@ -55,13 +59,17 @@ def play_rounds(
     teacher: str = "memory",
     teacher_rounds: bool = True,
     policy: Policy = ARGMAX,
+    shadow: bool = False,
 ) -> int:
     """Play jobs from `take()` (None: no more) in `slots` lock-step rounds until none is left; the network
     acts by `policy`.
 
     For each job, `done(round, seed, net_info, teacher_info)` gets the final infos of the network's round
     and of the teacher's round on the same seed (None with `teacher_rounds=False`: only the network plays,
-    for curve points whose teacher figures are known). Returns the simulator frames played. A dropped simulator
+    for curve points whose teacher figures are known). With `shadow` the teacher labels the network's own
+    frames too (it never acts there) and `net_info["shadow"]` counts them: `frames`, `agree` (the network
+    took the teacher's action), and the same two over the frames where the teacher was `searching`
+    (`search_frames`, `search_agree`). Returns the simulator frames played. A dropped simulator
     session is reconnected and the rounds in flight start over (a second drop before the next successful step
     is raised); a lost predictor raises `PredictorLost`.
     """
@@ -75,7 +83,7 @@ def play_rounds(
         return 0
     n = len(active)
     frames_played = 0
-    frames = _reset_vector(sim, task, active, n, time_limit, teacher)
+    frames = _reset_vector(sim, task, active, n, time_limit, teacher, shadow)
     retried = False
     while active:
         nets = [i for i, s in active.items() if s.phase == "net"]
@@ -88,6 +96,8 @@ def play_rounds(
             for i, result in zip(nets, results, strict=True):
                 actions[i] = policy.act(result, active[i].rng)
                 active[i].memory = result.get("memory")
+                if shadow:
+                    _tally(active[i], actions[i])
         for i, slot in active.items():
             if slot.phase == "teacher":
                 actions[i] = slot.label
@@ -96,7 +106,8 @@ def play_rounds(
         if result is None:  # the rounds in flight start over
             for slot in active.values():
                 slot.phase, slot.rng, slot.memory = "net", policy.rng(slot.job[1]), None
-            frames = _reset_vector(sim, task, active, n, time_limit, teacher)
+                slot.shadow = dict.fromkeys(SHADOW_COUNTS, 0)
+            frames = _reset_vector(sim, task, active, n, time_limit, teacher, shadow)
             continue
         frames, _, terminated, truncated, infos = result
         frames_played += len(active)
@@ -105,8 +116,10 @@ def play_rounds(
             info = infos[i]
             assert info is not None
             if not (terminated[i] or truncated[i]):
-                slot.label = info.get("teacher_action")
+                slot.label, slot.searching = info.get("teacher_action"), bool(info.get("teacher_searching"))
                 continue
+            if slot.phase == "net" and shadow:
+                info = {**info, "shadow": slot.shadow}
             if slot.phase == "net" and teacher_rounds:
                 slot.net_info, slot.phase = info, "teacher"
                 restart[i] = slot
@@ -122,7 +135,7 @@ def play_rounds(
                 active[i] = restart[i] = _Slot(job, rng=policy.rng(job[1]))
         if restart:
             frames = frames.copy()
-            for i, frame in _restart(sim, task, restart, time_limit, teacher).items():
+            for i, frame in _restart(sim, task, restart, time_limit, teacher, shadow).items():
                 frames[i] = frame
     return frames_played
 
@@ -139,28 +152,42 @@ def step_or_reconnect(sim: SimVecLink, actions: list[str | None], retried: bool)
         return None
 
 
+def _tally(slot: _Slot, action: str) -> None:
+    """Count the network's `action` against the teacher's label for the same frame (`shadow`)."""
+    agree = int(action == slot.label)
+    slot.shadow["frames"] += 1
+    slot.shadow["agree"] += agree
+    if slot.searching:
+        slot.shadow["search_frames"] += 1
+        slot.shadow["search_agree"] += agree
+
+
 def _reset_vector(
-    sim: SimVecLink, task: str, active: dict[int, _Slot], n: int, time_limit: int, teacher: str
+    sim: SimVecLink, task: str, active: dict[int, _Slot], n: int, time_limit: int, teacher: str, shadow: bool
 ) -> np.ndarray:
-    """Make the session's vector of `n` environments, every active slot's network round starting; a retired
-    slot's environment is a placeholder that is never stepped."""
+    """Make the session's vector of `n` environments, every active slot's network round starting (labelled
+    with `shadow`); a retired slot's environment is a placeholder that is never stepped."""
     seeds = [active[i].job[1] if i in active else 0 for i in range(n)]
-    frames, _ = sim.reset_many(task, seeds, teacher=teacher, time_limit=time_limit)
+    frames, infos = sim.reset_many(task, seeds, teacher=teacher, time_limit=time_limit, label=shadow)
+    for i, slot in active.items():
+        slot.label, slot.searching = infos[i].get("teacher_action"), bool(infos[i].get("teacher_searching"))
     return frames.copy()  # decoded frames are read-only views of the reply
 
 
-def _restart(sim: SimVecLink, task: str, slots: dict[int, _Slot], time_limit: int, teacher: str) -> dict[int, Any]:
-    """Start the rounds of `slots` (network rounds unlabelled, teacher rounds labelled), one `reset_many` per
-    kind; the new frame of each slot."""
+def _restart(sim: SimVecLink, task: str, slots: dict[int, _Slot], time_limit: int, teacher: str,
+             shadow: bool) -> dict[int, Any]:  # fmt: skip
+    """Start the rounds of `slots` (teacher rounds labelled, network rounds with `shadow`), one `reset_many`
+    per kind; the new frame of each slot."""
     out: dict[int, Any] = {}
     for phase in ("net", "teacher"):
         group = sorted(i for i, s in slots.items() if s.phase == phase)
         if not group:
             continue
         frames, infos = sim.reset_many(task, [slots[i].job[1] for i in group], indices=group, teacher=teacher,
-                                       label=phase == "teacher", time_limit=time_limit)  # fmt: skip
+                                       label=phase == "teacher" or shadow, time_limit=time_limit)  # fmt: skip
         for j, i in enumerate(group):
             slots[i].label = infos[j].get("teacher_action")
+            slots[i].searching = bool(infos[j].get("teacher_searching"))
             out[i] = frames[j]
     return out
 

@@ -196,6 +196,7 @@ def summarise(task: str, names: list[str], results: list[AblationRound], first_s
     by = {(r.variant, r.seed): r for r in results}
     seeds = range(first_seed, first_seed + rounds)
     base = [by[("none", s)] for s in seeds]
+    has_success = TASKS[task].has_success
     rows = []
     for name in names:
         mine = [by[(name, s)] for s in seeds]
@@ -211,13 +212,12 @@ def summarise(task: str, names: list[str], results: list[AblationRound], first_s
             "score_ratio_ci95": [low, high],
             "more": sum(a > b for a, b in zip(score, base_score, strict=True)),
             "fewer": sum(a < b for a, b in zip(score, base_score, strict=True)),
-            "success_rate": wins / rounds,
-            "success_ci95": list(wilson_interval(wins, rounds)),
+            "success_rate": wins / rounds if has_success else None,  # None: a task without success
+            "success_ci95": list(wilson_interval(wins, rounds)) if has_success else None,
             "slip_rate": sum(r.slips for r in mine) / max(1, sum(r.frames for r in mine)),
             "collisions_per_round": sum(r.collisions for r in mine) / rounds,
         })  # fmt: skip
-    return {"task": task, "first_seed": first_seed, "rounds": rounds, "has_success": TASKS[task].has_success,
-            "variants": rows}  # fmt: skip
+    return {"task": task, "first_seed": first_seed, "rounds": rounds, "has_success": has_success, "variants": rows}
 
 
 def markdown(summary: dict[str, Any]) -> str:

@@ -8,7 +8,8 @@
 | terminated | success or failure |
 | truncated | the task's time limit in frames (`options={"time_limit": n}` overrides it for a round) |
 | info | `task`, `success`, `score`, `collisions`, `frames`, `pose` {x, y, heading_deg}, `events`; |
-| | `teacher_action` (the teacher's action id for the new state) with `label=True`; |
+| | `teacher_action` (the teacher's action id for the new state) and `teacher_searching` (it knows no target |
+| | to head for) with `label=True`; |
 | | `is_success` in the final step's info of tasks that have success (Stable-Baselines3 reads it) |
 | make | `gymnasium.make("simulator_server:ActiveNav/ReachFlag-v1", label=True, teacher="visual")`; `FollowLine`, |
 | | `ReachCorrectObject`, `EatDisks`; each task's rules are the docstring of its env class |
@@ -172,6 +173,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
             info["is_success"] = self.success
         if self.label and not self.over:
             info["teacher_action"] = self.teacher_action()
+            info["teacher_searching"] = self.teacher.searching
         return info
 
 

@@ -83,6 +83,11 @@ class Teacher:
         if self.explore_point is None and self.search_frames >= self.config.explore_after_turns:
             self.explore_point = self._pick_explore_point(p)
 
+    @property
+    def searching(self) -> bool:
+        """True while the teacher has no target to head for (it turns in place or walks somewhere to look)."""
+        return not self.task.follows_path and (self.unstick or not self._pool())
+
     def _visible(self, target: Target) -> bool:
         return self.world.visible(target.position, target.half_width, target.on_floor)
 

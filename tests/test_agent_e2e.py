@@ -293,6 +293,48 @@ def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path
     assert lock_step["rounds"] == 6 and lock_step["teacher_success_rate"] == 1.0 and lock_step["policy"] == policy
 
 
+def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: Path) -> None:
+    """`evaluate --shadow`'s lock-step counts equal the labels of the same rounds played one by one."""
+    from agent_client.links import SimLink
+    from agent_client.lockstep import play_policy_round
+
+    model = init_model(tmp_path / "m.safetensors", network="paper_gru", seed=3)
+    with Stack(str(model)) as stack:
+        short = {
+            "task": "eat_disks",
+            "rounds": 3,
+            "seed": 70,
+            "agents": 2,
+            "time_limit_fraction": 0.3,
+            "teacher_rounds": False,
+            "progress": False,
+        }  # 150 frames a round
+        plain = evaluate([stack.simulator], stack.predictor, **short)
+        summary = evaluate([stack.simulator], stack.predictor, shadow=True, out=str(tmp_path / "r.jsonl"), **short)
+        records = {r.round: r for r in load_records(str(tmp_path / "r.jsonl"))}
+        sim, pred = SimLink(stack.simulator), PredictorLink(stack.predictor)
+        for r in range(3):
+            counts = dict.fromkeys(("frames", "agree", "search_frames", "search_agree"), 0)
+
+            def count(frame: np.ndarray, info: dict, prediction: dict | None, counts: dict = counts) -> None:
+                if prediction is not None:
+                    agree = int(prediction["action"] == info["teacher_action"])
+                    counts["frames"] += 1
+                    counts["agree"] += agree
+                    counts["search_frames"] += int(info["teacher_searching"])
+                    counts["search_agree"] += agree * int(info["teacher_searching"])
+
+            play_policy_round(sim, pred, "eat_disks", 70 + r, 150, on_frame=count, label=True)
+            assert records[r].shadow == counts and counts["frames"] == 150
+        sim.close()
+        pred.close()
+    assert summary["disks_eaten"] == plain["disks_eaten"]  # the labels change nothing the network does
+    sh = summary["shadow"]
+    assert sh["rounds"] == 3 and sh["frames"] == 450 and 0 < sh["agreement"] < 1 and 0 < sh["search_fraction"] < 1
+    total = sum(r.shadow["agree"] for r in records.values())
+    assert sh["agreement"] == total / 450 and "shadow" not in plain
+
+
 def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:
     from agent_client.links import SimLink
     from agent_client.lockstep import play_teacher_round
