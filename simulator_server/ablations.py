@@ -16,11 +16,14 @@ or the success rate, against the flawless teacher on the same seeds:
 
 Flaws combine with `+` (`forget:50+slip:0.05`). Rounds are seeded as an evaluation's (round r plays seed
 FIRST_SEED + r) and need no pixels. `--out FILE` appends each round as a JSON line as it finishes, and
-`--resume` plays only the rounds that file lacks; `--png FILE` draws the ratios.
+`--resume` plays only the rounds that file lacks; `--png FILE` draws the ratios. `--agreement` also has the
+flawless teacher shadow every round and counts the frames where the variant took its action: the figure
+`agent-client evaluate --shadow` gives for a network, calibrated on copies whose flaws are known.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from collections.abc import Iterable
@@ -117,14 +120,22 @@ class AblationRound:
     frames: int
     collisions: int
     slips: int
+    agree: int | None = None  # with `agreement`: frames whose action is the flawless teacher's for that state
 
 
-def play_round(task: str, variant: str, seed: int) -> AblationRound:
-    """The (flawed) memory teacher plays the round of `seed`; the world is the evaluation's round of `seed`."""
+def play_round(task: str, variant: str, seed: int, agreement: bool = False) -> AblationRound:
+    """The (flawed) memory teacher plays the round of `seed`; the world is the evaluation's round of `seed`.
+
+    With `agreement` the flawless teacher shadows the round (it sees every frame, draws from its own copy of
+    the round's generator, never acts) and `agree` counts the frames where the action taken was its action:
+    `agree / frames` is what `agent-client evaluate --shadow` reports for a network.
+    """
     flaws = Flaws.parse(variant)
     env = NavigationEnv(task, teacher="memory", render=False)
     env.reset(seed=seed)
     assert env.teacher is not None and env.task is not None
+    shadow = Teacher(env.task, "memory", copy.deepcopy(env.teacher.rng)) if agreement else None
+    agree = 0
     rng = env.teacher.rng
     if flaws.search is not None:
         rng = np.random.default_rng((seed, 1, flaws.search))
@@ -138,20 +149,27 @@ def play_round(task: str, variant: str, seed: int) -> AblationRound:
         if flaws.slip and slip_rng.random() < flaws.slip:
             action = int(slip_rng.choice([a for a in STEERING if a != action]))
             slips += 1
+        if shadow is not None:
+            agree += action == shadow.action()
         _, _, terminated, truncated, info = env.step(action)
+        if shadow is not None:
+            shadow.observe()
         if terminated or truncated:
             return AblationRound(variant, seed, info["score"], bool(info["success"]), info["frames"],
-                                 info["collisions"], slips)  # fmt: skip
+                                 info["collisions"], slips, agree if shadow is not None else None)  # fmt: skip
 
 
-def _play(job: tuple[str, str, int]) -> AblationRound:
+def _play(job: tuple[str, str, int, bool]) -> AblationRound:
     return play_round(*job)
 
 
 def run(task: str, variants: Iterable[str], *, rounds: int, first_seed: int, workers: int,
-        out: str | None = None, resume: bool = False, progress: bool = True) -> dict[str, Any]:  # fmt: skip
+        out: str | None = None, resume: bool = False, agreement: bool = False,
+        progress: bool = True) -> dict[str, Any]:  # fmt: skip
     """Play the flawless teacher (`none`) and every variant on seeds FIRST_SEED..+ROUNDS; summarise each
-    against `none` on the same seeds. With `out`, rounds are appended to that JSON-lines file as they end."""
+    against `none` on the same seeds. With `out`, rounds are appended to that JSON-lines file as they end;
+    with `agreement` each round is shadowed by the flawless teacher (`play_round`; about twice the time), and
+    a resumed round without that count is played again."""
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; tasks are {sorted(TASKS)}")
     if rounds < 1:
@@ -165,11 +183,12 @@ def run(task: str, variants: Iterable[str], *, rounds: int, first_seed: int, wor
             for line in f:
                 if line.strip():
                     r = AblationRound(**json.loads(line))
-                    done[(r.variant, r.seed)] = r
+                    if r.agree is not None or not agreement:
+                        done[(r.variant, r.seed)] = r
     elif out and os.path.exists(out):
         raise FileExistsError(f"{out} exists: pass resume=True (--resume) to continue it, or choose another file")
     seeds = range(first_seed, first_seed + rounds)
-    jobs = [(task, v, s) for v in names for s in seeds if (v, s) not in done]
+    jobs = [(task, v, s, agreement) for v in names for s in seeds if (v, s) not in done]
     sink = open(out, "a") if out else None  # noqa: SIM115 - closed below, after the pool
     try:
         with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
@@ -215,17 +234,24 @@ def summarise(task: str, names: list[str], results: list[AblationRound], first_s
             "success_rate": wins / rounds if has_success else None,  # None: a task without success
             "success_ci95": list(wilson_interval(wins, rounds)) if has_success else None,
             "slip_rate": sum(r.slips for r in mine) / max(1, sum(r.frames for r in mine)),
+            # the flawless teacher's action taken, over the variant's own frames (None: not measured)
+            "agreement": sum(r.agree for r in mine) / sum(r.frames for r in mine)
+            if all(r.agree is not None for r in mine)
+            else None,
             "collisions_per_round": sum(r.collisions for r in mine) / rounds,
         })  # fmt: skip
     return {"task": task, "first_seed": first_seed, "rounds": rounds, "has_success": has_success, "variants": rows}
 
 
 def markdown(summary: dict[str, Any]) -> str:
-    """The summary as a markdown table (the ratio and its interval in percent of the flawless teacher)."""
+    """The summary as a markdown table (the ratio and its interval in percent of the flawless teacher; the
+    agreement column where it was measured)."""
     success = summary["has_success"]
+    agreement = any(r.get("agreement") is not None for r in summary["variants"])
     head = "| variant | score a round | score / teacher's (95 % CI) | more / fewer rounds |"
     head += " success (95 % CI) |" if success else ""
-    lines = [head, "|---" * (5 if success else 4) + "|"]
+    head += " the teacher's action |" if agreement else ""
+    lines = [head, "|---" * (4 + success + agreement) + "|"]
     for r in summary["variants"]:
         low, high = r["score_ratio_ci95"]
         line = (f"| {r['variant']} | {r['score_per_round']:.3f} | {r['score_ratio'] * 100:.1f} % "
@@ -233,6 +259,8 @@ def markdown(summary: dict[str, Any]) -> str:
         if success:
             s_low, s_high = r["success_ci95"]
             line += f" {r['success_rate'] * 100:.1f} % ({s_low * 100:.1f}–{s_high * 100:.1f}) |"
+        if agreement:
+            line += " — |" if r.get("agreement") is None else f" {r['agreement'] * 100:.1f} % |"
         lines.append(line)
     return "\n".join(lines)
 

@@ -114,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     abl.add_argument("--out", default=None, help="append every round to this JSON-lines file")
     abl.add_argument("--resume", action="store_true", help="continue --out, playing only the rounds it lacks")
     abl.add_argument("--png", default=None, help="draw each variant's score ratio and interval to this PNG")
+    abl.add_argument("--agreement", action="store_true",
+                     help="the flawless teacher shadows each round: how often the variant took its action "
+                     "(about twice the time)")  # fmt: skip
     add_json_flag(abl)
 
     frames = sub.add_parser(
@@ -251,7 +254,7 @@ def _teacher_ablations(args: argparse.Namespace) -> int:
 
     variants = (args.variants or DEFAULT_VARIANTS).split(",")
     summary = run(args.task, variants, rounds=args.rounds, first_seed=args.first_seed, workers=args.workers,
-                  out=args.out, resume=args.resume)  # fmt: skip
+                  out=args.out, resume=args.resume, agreement=args.agreement)  # fmt: skip
     print(markdown(summary), flush=True)
     if args.png:
         plot(summary, args.png)

@@ -96,6 +96,11 @@ def test_run_summarises_against_the_flawless_teacher_and_resumes(tmp_path: Path)
     assert again["variants"][:2] == first["variants"]
     table = markdown(again)
     assert table.count("\n") == 4 and "| slip:0.1 |" in table
+    shadowed = run("eat_disks", ["forget:0"], rounds=3, first_seed=1_000_000, workers=1, out=str(out), resume=True,
+                   agreement=True, progress=False)  # fmt: skip
+    assert len(out.read_text().splitlines()) == 15  # rounds without the count are played again, with it
+    assert shadowed["variants"][0]["agreement"] == 1.0 and 0 < shadowed["variants"][1]["agreement"] < 1
+    assert again["variants"][1]["agreement"] is None and "the teacher's action" in markdown(shadowed)
     plot(again, str(tmp_path / "ratios.png"))
     assert (tmp_path / "ratios.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -111,3 +116,14 @@ def test_flaws_parse_and_combine() -> None:
     assert Flaws.parse("forget:50+slip:0.05") == Flaws(slip=0.05, forget=50)
     assert Flaws.parse(" search:3 ") == Flaws(search=3)
     assert np.isclose(Flaws.parse("slip:1").slip, 1.0)
+
+
+def test_agreement_counts_the_frames_that_took_the_flawless_teachers_action() -> None:
+    for seed in SEEDS[:2]:
+        flawless = play_round("eat_disks", "none", seed, agreement=True)
+        assert flawless.agree == flawless.frames  # its own shadow, drawing the same, agrees on every frame
+        slipping = play_round("eat_disks", "slip:0.1", seed, agreement=True)
+        assert slipping.agree == slipping.frames - slipping.slips > 0  # every frame but its slips
+        assert play_round("eat_disks", "slip:0.1", seed) == slipping.__class__(**{**slipping.__dict__, "agree": None})
+    lucky = [play_round("eat_disks", "search:1", s, agreement=True) for s in SEEDS]
+    assert 0 < sum(r.agree for r in lucky) < sum(r.frames for r in lucky)  # other draws: other searches
