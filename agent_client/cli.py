@@ -286,6 +286,9 @@ def _print_summary(s: dict) -> None:
             if sh[key] is not None:
                 parts.append(f"{sh[key] * 100:.1f}% while the teacher was {what}")
         print(f"shadow: the network took {'; '.join(parts)} (searching: {sh['search_fraction'] * 100:.1f}% of frames)")
+        for phase, kinds in sh["disagreements"].items():
+            top = ", ".join(f"{k} {v * 100:.1f}%" for k, v in list(kinds.items())[:4])
+            print(f"  disagreements while {phase} (teacher>network, of those frames): {top}")
 
 
 def _active(args: argparse.Namespace) -> int:

@@ -40,7 +40,8 @@ class RoundRecord:
     teacher_frames: int | None
     teacher_score: int | None
     policy: str = "argmax"  # how the network's output became actions (`agent_client.policy`)
-    # `shadow=True`: the teacher labelled the network's own frames (`lockstep.play_rounds`' counts), else None
+    # `shadow=True`: the teacher labelled the network's own frames (`lockstep.play_rounds`' counts, each kind of
+    # disagreement among them), else None
     shadow: dict[str, int] | None = None
 
 
@@ -175,8 +176,12 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
         )
     shadowed = [r.shadow for r in records if r.shadow]
     if shadowed:
-        total = {key: sum(c[key] for c in shadowed) for key in shadowed[0]}
+        total: dict[str, int] = {}
+        for counts in shadowed:
+            for key, value in counts.items():
+                total[key] = total.get(key, 0) + value
         searching = total["search_frames"]
+        phase_frames = {"heading": total["frames"] - searching, "searching": searching}
         summary["shadow"] = {
             "rounds": len(shadowed),
             "frames": total["frames"],
@@ -186,8 +191,16 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
             "agreement_heading": (total["agree"] - total["search_agree"]) / (total["frames"] - searching)
             if total["frames"] > searching
             else None,
+            "disagreements": {phase: _kinds(total, phase, frames) for phase, frames in phase_frames.items() if frames},
         }
     return summary
+
+
+def _kinds(total: dict[str, int], phase: str, frames: int) -> dict[str, float]:
+    """Each kind of disagreement of `phase` ("heading:forward>turn_left" → "forward>turn_left") as a fraction
+    of that phase's frames, the commonest first."""
+    kinds = {key.split(":", 1)[1]: count / frames for key, count in total.items() if key.startswith(phase + ":")}
+    return dict(sorted(kinds.items(), key=lambda kv: -kv[1]))
 
 
 def success_curve(records: list[RoundRecord], limit: int, fractions: list[float]) -> list[dict[str, float]]:

@@ -68,10 +68,12 @@ def play_rounds(
     and of the teacher's round on the same seed (None with `teacher_rounds=False`: only the network plays,
     for curve points whose teacher figures are known). With `shadow` the teacher labels the network's own
     frames too (it never acts there) and `net_info["shadow"]` counts them: `frames`, `agree` (the network
-    took the teacher's action), and the same two over the frames where the teacher was `searching`
-    (`search_frames`, `search_agree`). Returns the simulator frames played. A dropped simulator
-    session is reconnected and the rounds in flight start over (a second drop before the next successful step
-    is raised); a lost predictor raises `PredictorLost`.
+    took the teacher's action), the same two over the frames where the teacher was `searching`
+    (`search_frames`, `search_agree`), and each kind of disagreement (`heading:forward>turn_left`: the
+    teacher, heading for a target, would have gone forward where the network turned left; `searching:...`).
+    Returns the simulator frames played. A dropped simulator session is reconnected and the rounds in flight
+    start over (a second drop before the next successful step is raised); a lost predictor raises
+    `PredictorLost`.
     """
     active: dict[int, _Slot] = {}
     for i in range(slots):
@@ -160,6 +162,9 @@ def _tally(slot: _Slot, action: str) -> None:
     if slot.searching:
         slot.shadow["search_frames"] += 1
         slot.shadow["search_agree"] += agree
+    if not agree:  # which disagreement: "heading:forward>turn_left" is the teacher's forward, the network's left
+        key = f"{'searching' if slot.searching else 'heading'}:{slot.label}>{action}"
+        slot.shadow[key] = slot.shadow.get(key, 0) + 1
 
 
 def _reset_vector(

@@ -323,6 +323,10 @@ def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: 
                     counts["agree"] += agree
                     counts["search_frames"] += int(info["teacher_searching"])
                     counts["search_agree"] += agree * int(info["teacher_searching"])
+                    if not agree:
+                        phase = "searching" if info["teacher_searching"] else "heading"
+                        key = f"{phase}:{info['teacher_action']}>{prediction['action']}"
+                        counts[key] = counts.get(key, 0) + 1
 
             play_policy_round(sim, pred, "eat_disks", 70 + r, 150, on_frame=count, label=True)
             assert records[r].shadow == counts and counts["frames"] == 150
@@ -333,6 +337,10 @@ def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: 
     assert sh["rounds"] == 3 and sh["frames"] == 450 and 0 < sh["agreement"] < 1 and 0 < sh["search_fraction"] < 1
     total = sum(r.shadow["agree"] for r in records.values())
     assert sh["agreement"] == total / 450 and "shadow" not in plain
+    heading = sh["disagreements"]["heading"]
+    assert abs(sum(heading.values()) - (1 - sh["agreement_heading"])) < 1e-9 and list(heading.values()) == sorted(
+        heading.values(), reverse=True
+    )
 
 
 def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:
