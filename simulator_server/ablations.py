@@ -12,6 +12,8 @@ or the success rate, against the flawless teacher on the same seeds:
 - `forget:K` — a target out of view for more than K frames is forgotten (seen again, it is known again): a
   memory K frames long. `forget:0` knows only what it sees (the visual teacher, less its rule for walking
   away after a full turn in place).
+- `rows:N` — a floor mark (a disk) counts as seen only once it spans N pixel rows of the frame (the
+  teacher's rule: one): a teacher with worse eyes, which misses far, thin disks a network may not resolve.
 - `oracle` — every target known from the first frame: what searching costs the teacher itself.
 
 Flaws combine with `+` (`forget:50+slip:0.05`). Rounds are seeded as an evaluation's (round r plays seed
@@ -37,7 +39,7 @@ from tqdm import tqdm
 from simulator_server.config import FORWARD, TURN_LEFT, TURN_RIGHT
 from simulator_server.env import NavigationEnv
 from simulator_server.tasks import TASKS
-from simulator_server.tasks.base import Task
+from simulator_server.tasks.base import Target, Task
 from simulator_server.teacher import Teacher
 
 DEFAULT_VARIANTS = (
@@ -54,6 +56,7 @@ class Flaws:
     search: int | None = None
     slip: float = 0.0
     forget: int | None = None
+    rows: float | None = None
     oracle: bool = False
 
     @classmethod
@@ -74,12 +77,14 @@ class Flaws:
                     fields["slip"] = float(value)
                 elif name == "forget" and int(value) >= 0:
                     fields["forget"] = int(value)
+                elif name == "rows" and float(value) >= 1.0:
+                    fields["rows"] = float(value)
                 else:
                     raise ValueError
             except ValueError:
                 raise ValueError(
                     f"teacher flaw {part.strip()!r} in {spec!r} is not one of search:K (K >= 0), slip:E (0 <= E "
-                    "<= 1), forget:K (K >= 0 frames), oracle, none"
+                    "<= 1), forget:K (K >= 0 frames), rows:N (N >= 1 pixel rows), oracle, none"
                 ) from None
         if fields.get("oracle") and fields.get("forget") is not None:
             raise ValueError(f"{spec!r}: an oracle cannot forget (it knows every target at every frame)")
@@ -87,11 +92,14 @@ class Flaws:
 
 
 class FlawedTeacher(Teacher):
-    """The memory teacher with a memory of `forget` frames, or an oracle's; the rest is `Teacher`'s."""
+    """The memory teacher with a memory of `forget` frames, eyes that need `rows` pixel rows of a floor mark,
+    or an oracle's knowledge; the rest is `Teacher`'s."""
 
-    def __init__(self, task: Task, rng: np.random.Generator, *, forget: int | None, oracle: bool) -> None:
+    def __init__(self, task: Task, rng: np.random.Generator, *, forget: int | None, oracle: bool,
+                 rows: float | None = None) -> None:  # fmt: skip
         self.forget = forget
         self.oracle = oracle
+        self.rows = 1.0 if rows is None else rows
         self.clock = 0
         self.last_seen: dict[int, int] = {}
         super().__init__(task, "memory", rng)  # its constructor observes the first frame
@@ -107,6 +115,9 @@ class FlawedTeacher(Teacher):
                     self.last_seen[target.key] = self.clock
             self.known = {k: v for k, v in self.known.items() if self.clock - self.last_seen[k] <= self.forget}
         super().observe()
+
+    def _visible(self, target: Target) -> bool:
+        return self.world.visible(target.position, target.half_width, target.on_floor, min_rows=self.rows)
 
 
 @dataclass
@@ -139,8 +150,8 @@ def play_round(task: str, variant: str, seed: int, agreement: bool = False) -> A
     rng = env.teacher.rng
     if flaws.search is not None:
         rng = np.random.default_rng((seed, 1, flaws.search))
-    if flaws.forget is not None or flaws.oracle:
-        env.teacher = FlawedTeacher(env.task, rng, forget=flaws.forget, oracle=flaws.oracle)
+    if flaws.forget is not None or flaws.oracle or flaws.rows is not None:
+        env.teacher = FlawedTeacher(env.task, rng, forget=flaws.forget, oracle=flaws.oracle, rows=flaws.rows)
     env.teacher.rng = rng
     slip_rng = np.random.default_rng((seed, 2, round(flaws.slip * 1e9)))
     slips = 0

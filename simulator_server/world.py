@@ -227,12 +227,12 @@ class World:
         x, y = self.position
         return self.renderer.render(float(x), float(y), self.heading, self.sprites, out=out)
 
-    def visible(self, point: np.ndarray, half_width: float, on_floor: bool = False) -> bool:
+    def visible(self, point: np.ndarray, half_width: float, on_floor: bool = False, min_rows: float = 1.0) -> bool:
         """Whether something of this half width at `point` shows in the current frame (walls occlude it).
 
-        Floor marks must also span at least one pixel row of the frame: that limits how far away a disk can
-        be seen, and a mark wholly nearer than the camera's nearest visible floor (under the frame's bottom
-        edge) is not seen at all.
+        Floor marks must also span at least `min_rows` pixel rows of the frame (one: the teachers' rule):
+        that limits how far away a disk can be seen, and a mark wholly nearer than the camera's nearest
+        visible floor (under the frame's bottom edge) is not seen at all.
         """
         p = self.position
         v = np.asarray(point, dtype=np.float64) - p
@@ -249,7 +249,7 @@ class World:
             bottom = renderer.height - renderer.horizon  # rows from the horizon to the frame's bottom edge
             far_row = eye_f / (z + half_width)
             near_row = bottom if z <= half_width else min(bottom, eye_f / (z - half_width))
-            if near_row - far_row < 1.0:
+            if near_row - far_row < min_rows:
                 return False
         return not bool(segments_cross(p, point, self.room.walls).any())
 

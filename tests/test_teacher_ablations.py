@@ -14,10 +14,13 @@ from simulator_server.env import NavigationEnv
 SEEDS = range(1_000_000, 1_000_004)
 
 
-@pytest.mark.parametrize("task", ["eat_disks", "reach_correct_object"])
-def test_a_memory_longer_than_the_round_plays_the_teachers_own_rounds(task: str) -> None:
+NEUTRAL = [("eat_disks", "forget:100000"), ("reach_correct_object", "forget:100000"), ("eat_disks", "rows:1")]
+
+
+@pytest.mark.parametrize(("task", "variant"), NEUTRAL)
+def test_a_flaw_at_its_neutral_setting_plays_the_teachers_own_rounds(task: str, variant: str) -> None:
     for seed in SEEDS:
-        teacher, copy = play_round(task, "none", seed), play_round(task, "forget:100000", seed)
+        teacher, copy = play_round(task, "none", seed), play_round(task, variant, seed)
         assert (copy.score, copy.frames, copy.collisions, copy.success) == (
             teacher.score,
             teacher.frames,
@@ -54,6 +57,25 @@ def test_an_oracle_knows_every_target_and_eats_more() -> None:
         env.step(env.teacher_action())
         assert set(teacher.known) == {t.key for t in env.task.targets()}
     assert sum(play_round("eat_disks", "oracle", s).score for s in SEEDS) > sum(
+        play_round("eat_disks", "none", s).score for s in SEEDS
+    )
+
+
+def test_worse_eyes_see_fewer_disks_and_eat_fewer() -> None:
+    env = NavigationEnv("eat_disks", render=False)
+    env.reset(seed=1_000_003)
+    sharp = FlawedTeacher(env.task, env.teacher.rng, forget=None, oracle=False)
+    dim = FlawedTeacher(env.task, env.teacher.rng, forget=None, oracle=False, rows=4)
+    seen = {"sharp": 0, "dim": 0}
+    for _ in range(300):
+        env.step(env.teacher_action())
+        for name, teacher in (("sharp", sharp), ("dim", dim)):
+            visible = {t.key for t in env.task.targets() if teacher._visible(t)}
+            seen[name] += len(visible)
+            if name == "dim":
+                assert visible <= {t.key for t in env.task.targets() if sharp._visible(t)}
+    assert seen["dim"] < seen["sharp"]
+    assert sum(play_round("eat_disks", "rows:4", s).score for s in SEEDS) < sum(
         play_round("eat_disks", "none", s).score for s in SEEDS
     )
 
@@ -105,7 +127,9 @@ def test_run_summarises_against_the_flawless_teacher_and_resumes(tmp_path: Path)
     assert (tmp_path / "ratios.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.parametrize("spec", ["slip:2", "forget:-1", "fly", "search:x", "oracle+forget:5", "none+slip:0.1"])
+@pytest.mark.parametrize(
+    "spec", ["slip:2", "forget:-1", "fly", "search:x", "oracle+forget:5", "none+slip:0.1", "rows:0.5"]
+)
 def test_a_bad_flaw_is_refused_by_name(spec: str) -> None:
     with pytest.raises(ValueError, match=r"teacher flaw|oracle cannot"):
         Flaws.parse(spec)
@@ -115,6 +139,7 @@ def test_flaws_parse_and_combine() -> None:
     assert Flaws.parse("none") == Flaws()
     assert Flaws.parse("forget:50+slip:0.05") == Flaws(slip=0.05, forget=50)
     assert Flaws.parse(" search:3 ") == Flaws(search=3)
+    assert Flaws.parse("rows:2+forget:50") == Flaws(forget=50, rows=2.0)
     assert np.isclose(Flaws.parse("slip:1").slip, 1.0)
 
 
