@@ -61,8 +61,8 @@ class Flaws:
 
     @classmethod
     def parse(cls, spec: str) -> Flaws:
-        """`"none"`, or flaws joined by `+`: `search:K`, `slip:E`, `forget:K`, `oracle` (a `ValueError`
-        that names the bad part otherwise)."""
+        """`"none"`, or flaws joined by `+`: `search:K`, `slip:E`, `forget:K`, `rows:N`, `oracle` (a
+        `ValueError` that names the bad part otherwise)."""
         if spec.strip() == "none":
             return cls()
         fields: dict[str, Any] = {}
