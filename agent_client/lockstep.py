@@ -46,6 +46,10 @@ class _Slot:
     searching: bool = False  # the teacher knows no target for the current frame (labelled rounds)
     shadow: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SHADOW_COUNTS, 0))  # `play_rounds`' shadow
 
+    def read_label(self, info: dict[str, Any]) -> None:
+        """Take the teacher's label for the slot's current frame from its info (None in unlabelled rounds)."""
+        self.label, self.searching = info.get("teacher_action"), bool(info.get("teacher_searching"))
+
 
 def play_rounds(
     sim: SimVecLink,
@@ -118,7 +122,7 @@ def play_rounds(
             info = infos[i]
             assert info is not None
             if not (terminated[i] or truncated[i]):
-                slot.label, slot.searching = info.get("teacher_action"), bool(info.get("teacher_searching"))
+                slot.read_label(info)
                 continue
             if slot.phase == "net" and shadow:
                 info = {**info, "shadow": slot.shadow}
@@ -175,7 +179,7 @@ def _reset_vector(
     seeds = [active[i].job[1] if i in active else 0 for i in range(n)]
     frames, infos = sim.reset_many(task, seeds, teacher=teacher, time_limit=time_limit, label=shadow)
     for i, slot in active.items():
-        slot.label, slot.searching = infos[i].get("teacher_action"), bool(infos[i].get("teacher_searching"))
+        slot.read_label(infos[i])
     return frames.copy()  # decoded frames are read-only views of the reply
 
 
@@ -191,8 +195,7 @@ def _restart(sim: SimVecLink, task: str, slots: dict[int, _Slot], time_limit: in
         frames, infos = sim.reset_many(task, [slots[i].job[1] for i in group], indices=group, teacher=teacher,
                                        label=phase == "teacher" or shadow, time_limit=time_limit)  # fmt: skip
         for j, i in enumerate(group):
-            slots[i].label = infos[j].get("teacher_action")
-            slots[i].searching = bool(infos[j].get("teacher_searching"))
+            slots[i].read_label(infos[j])
             out[i] = frames[j]
     return out
 

@@ -100,15 +100,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     abl = sub.add_parser(
         "teacher-ablations",
-        help="the memory teacher with chosen flaws (other search luck, slips, a short memory, an oracle's "
-        "knowledge) on seeded rounds, each against the flawless teacher on the same seeds",
+        help="the memory teacher with chosen flaws (other search luck, slips, a short memory, worse eyes, an "
+        "oracle's knowledge) on seeded rounds, each against the flawless teacher on the same seeds",
     )
     abl.add_argument("--task", default="eat_disks", help="the task (default eat_disks)")
     abl.add_argument("--rounds", type=int, default=1000, help="rounds per variant")
     abl.add_argument("--first-seed", type=int, default=1_000_000,
                      help="round r plays seed FIRST_SEED + r (default 1000000: the evaluations' rounds)")  # fmt: skip
     abl.add_argument("--variants", default=None,
-                     help="comma-separated flaws, each search:K, slip:E, forget:K, oracle, joined by + "
+                     help="comma-separated flaws, each search:K, slip:E, forget:K, rows:N, oracle, joined by + "
                      "(default: a sweep of each)")  # fmt: skip
     abl.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     abl.add_argument("--out", default=None, help="append every round to this JSON-lines file")
