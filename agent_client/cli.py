@@ -289,6 +289,18 @@ def _print_summary(s: dict) -> None:
         for phase, kinds in sh["disagreements"].items():
             top = ", ".join(f"{k} {v * 100:.1f}%" for k, v in list(kinds.items())[:4])
             print(f"  disagreements while {phase} (teacher>network, of those frames): {top}")
+        if sh.get("by_view"):
+            print("  heading, by the teacher's target in view or frames unseen (share of heading frames, agreement, "
+                  "share of the heading disagreements):")  # fmt: skip
+            for row in sh["by_view"]:
+                print(f"    {row['view']:<14} {row['share'] * 100:5.1f}%  {row['agreement'] * 100:5.1f}%  "
+                      f"{row['of_disagreements'] * 100:5.1f}%")  # fmt: skip
+        if sh.get("by_goal"):
+            print("  heading, by the teacher's target (distance, in view or frames unseen: share of heading frames, "
+                  "agreement):")  # fmt: skip
+            for row in sh["by_goal"]:
+                share, agree = row["share"] * 100, row["agreement"] * 100
+                print(f"    {row['distance_m']:>4} m, {row['view']:<14} {share:5.1f}%  {agree:5.1f}%")
 
 
 def _active(args: argparse.Namespace) -> int:

@@ -12,6 +12,7 @@ gives the success-versus-time-limit curve of the paper's Figure 9.
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 import time
@@ -192,8 +193,49 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
             if total["frames"] > searching
             else None,
             "disagreements": {phase: _kinds(total, phase, frames) for phase, frames in phase_frames.items() if frames},
+            "by_goal": by_goal(total, phase_frames["heading"]),
         }
+        summary["shadow"]["by_view"] = by_view(summary["shadow"]["by_goal"])
     return summary
+
+
+def by_goal(total: dict[str, int], heading: int) -> list[dict[str, Any]]:
+    """The heading frames by the teacher's target (`lockstep.goal_key` counts): for each distance bin and view
+    (`in_view`, `unseen_1-10`, …), its `frames`, their `share` of the heading frames and the network's
+    `agreement` there; nearest first, in view before out of view."""
+    rows = []
+    for key, frames in total.items():
+        parts = key.split(":")
+        if parts[0] != "goal" or len(parts) != 3:
+            continue
+        rows.append({"distance_m": parts[1], "view": parts[2], "frames": frames, "share": frames / max(1, heading),
+                     "agreement": total.get(key + ":agree", 0) / frames})  # fmt: skip
+
+    return sorted(rows, key=lambda row: (_low(row["distance_m"]), _view_order(row["view"])))
+
+
+def _low(name: str) -> float:
+    """A bin's lower end: "2-4" → 2, "8+" → 8, "unseen_11-25" → 11."""
+    return float(name.removeprefix("unseen_").split("-")[0].rstrip("+"))
+
+
+def _view_order(view: str) -> float:
+    """In view first, then by frames unseen, never seen last."""
+    return -1.0 if view == "in_view" else math.inf if view == "unseen_never" else _low(view)
+
+
+def by_view(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """`by_goal`'s rows summed over distance: for each view (`in_view`, `unseen_1-10`, …) its share of the
+    heading frames, the agreement there, and its share of the heading frames where the network disagreed."""
+    views: dict[str, list[float]] = {}
+    for row in rows:
+        n, a = views.setdefault(row["view"], [0, 0.0])
+        views[row["view"]] = [n + row["frames"], a + row["frames"] * row["agreement"]]
+    frames = sum(n for n, _ in views.values())
+    wrong = sum(n - a for n, a in views.values())
+    return [{"view": view, "frames": int(n), "share": n / max(1, frames), "agreement": a / n,
+             "of_disagreements": (n - a) / wrong if wrong else 0.0}
+            for view, (n, a) in sorted(views.items(), key=lambda kv: _view_order(kv[0]))]  # fmt: skip
 
 
 def _kinds(total: dict[str, int], phase: str, frames: int) -> dict[str, float]:

@@ -29,6 +29,30 @@ from agent_client.links import Memory, PredictorLink, SimLink, SimVecLink
 from agent_client.policy import ARGMAX, Policy
 
 SHADOW_COUNTS = ("frames", "agree", "search_frames", "search_agree")
+GOAL_BINS_M = (2.0, 4.0, 6.0, 8.0)  # `shadow`'s distance bins of the teacher's target: 0-2, 2-4, 4-6, 6-8, 8+ m
+UNSEEN_BINS = (11, 26, 51)  # and of the frames it has been out of view: 1-10, 11-25, 26-50, 51+
+
+
+def _bin(value: float, edges: tuple[float, ...], low: float, last: float = 0) -> str:
+    """The bin of `value` between `edges`, from `low`: "0-2" (0 ≤ value < 2), …, "8+"; a bin's name ends
+    at `edge - last` (1 for counts: "1-10" is 1 ≤ value < 11)."""
+    for edge in edges:
+        if value < edge:
+            return f"{low:g}-{edge - last:g}"
+        low = edge
+    return f"{low:g}+"
+
+
+def goal_key(goal: dict[str, Any]) -> str:
+    """The `shadow` count of a teacher's target (`teacher_goal`): "goal:6-8:in_view", or with the frames
+    since it showed "goal:2-4:unseen_11-25" ("unseen_never": it never showed in this round)."""
+    where = _bin(goal["distance"], GOAL_BINS_M, 0.0)
+    unseen = goal.get("unseen_frames")
+    if goal["in_view"]:
+        view = "in_view"
+    else:
+        view = "unseen_never" if unseen is None else f"unseen_{_bin(unseen, UNSEEN_BINS, 1, last=1)}"
+    return f"goal:{where}:{view}"
 
 
 class PredictorLost(RuntimeError):
@@ -44,11 +68,13 @@ class _Slot:
     rng: np.random.Generator | None = None  # the policy's draws for the network's round (None: argmax)
     memory: Memory | None = None  # a recurrent model's state after the round's last frame (None: none yet)
     searching: bool = False  # the teacher knows no target for the current frame (labelled rounds)
+    goal: dict[str, Any] | None = None  # the target the teacher heads for (`teacher_goal`; labelled rounds)
     shadow: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SHADOW_COUNTS, 0))  # `play_rounds`' shadow
 
     def read_label(self, info: dict[str, Any]) -> None:
         """Take the teacher's label for the slot's current frame from its info (None in unlabelled rounds)."""
         self.label, self.searching = info.get("teacher_action"), bool(info.get("teacher_searching"))
+        self.goal = info.get("teacher_goal")
 
 
 def play_rounds(
@@ -73,8 +99,11 @@ def play_rounds(
     for curve points whose teacher figures are known). With `shadow` the teacher labels the network's own
     frames too (it never acts there) and `net_info["shadow"]` counts them: `frames`, `agree` (the network
     took the teacher's action), the same two over the frames where the teacher was `searching`
-    (`search_frames`, `search_agree`), and each kind of disagreement (`heading:forward>turn_left`: the
-    teacher, heading for a target, would have gone forward where the network turned left; `searching:...`).
+    (`search_frames`, `search_agree`), each kind of disagreement (`heading:forward>turn_left`: the
+    teacher, heading for a target, would have gone forward where the network turned left; `searching:...`),
+    and the frames where the teacher heads for a target by its distance and view (`goal_key`:
+    `goal:6-8:in_view`, 6 to 8 m away and in the frame; `goal:6-8:unseen_1-10`, out of view for 1 to 10
+    frames; with `:agree` those where the network agreed).
     Returns the simulator frames played. A dropped simulator session is reconnected and the rounds in flight
     start over (a second drop before the next successful step is raised); a lost predictor raises
     `PredictorLost`.
@@ -166,6 +195,10 @@ def _tally(slot: _Slot, action: str) -> None:
     if slot.searching:
         slot.shadow["search_frames"] += 1
         slot.shadow["search_agree"] += agree
+    elif slot.goal is not None:  # heading: by how far the target is and how long since the frame showed it
+        key = goal_key(slot.goal)
+        slot.shadow[key] = slot.shadow.get(key, 0) + 1
+        slot.shadow[key + ":agree"] = slot.shadow.get(key + ":agree", 0) + agree
     if not agree:  # which disagreement: "heading:forward>turn_left" is the teacher's forward, the network's left
         key = f"{'searching' if slot.searching else 'heading'}:{slot.label}>{action}"
         slot.shadow[key] = slot.shadow.get(key, 0) + 1

@@ -132,6 +132,9 @@ class AblationRound:
     collisions: int
     slips: int
     agree: int | None = None  # with `agreement`: frames whose action is the flawless teacher's for that state
+    # with `agreement`: the frames where the flawless teacher heads for a target, by that target
+    # (`agent_client.lockstep.goal_key`, the counts `evaluate --shadow` keeps for a network)
+    goals: dict[str, int] | None = None
 
 
 def play_round(task: str, variant: str, seed: int, agreement: bool = False) -> AblationRound:
@@ -141,12 +144,15 @@ def play_round(task: str, variant: str, seed: int, agreement: bool = False) -> A
     the round's generator, never acts) and `agree` counts the frames where the action taken was its action:
     `agree / frames` is what `agent-client evaluate --shadow` reports for a network.
     """
+    from agent_client.lockstep import goal_key  # the shadow's own bins
+
     flaws = Flaws.parse(variant)
     env = NavigationEnv(task, teacher="memory", render=False)
     env.reset(seed=seed)
     assert env.teacher is not None and env.task is not None
     shadow = Teacher(env.task, "memory", copy.deepcopy(env.teacher.rng)) if agreement else None
     agree = 0
+    goals: dict[str, int] = {}
     rng = env.teacher.rng
     if flaws.search is not None:
         rng = np.random.default_rng((seed, 1, flaws.search))
@@ -161,13 +167,22 @@ def play_round(task: str, variant: str, seed: int, agreement: bool = False) -> A
             action = int(slip_rng.choice([a for a in STEERING if a != action]))
             slips += 1
         if shadow is not None:
-            agree += action == shadow.action()
+            shadow_action, goal = shadow.plan()
+            same = int(action == shadow_action)
+            agree += same
+            target = shadow.goal_info(goal, env.frames)
+            if target is not None:
+                key = goal_key(target)
+                goals[key] = goals.get(key, 0) + 1
+                goals[key + ":agree"] = goals.get(key + ":agree", 0) + same
         _, _, terminated, truncated, info = env.step(action)
         if shadow is not None:
             shadow.observe()
         if terminated or truncated:
+            measured = shadow is not None
             return AblationRound(variant, seed, info["score"], bool(info["success"]), info["frames"],
-                                 info["collisions"], slips, agree if shadow is not None else None)  # fmt: skip
+                                 info["collisions"], slips, agree if measured else None,
+                                 goals if measured else None)  # fmt: skip
 
 
 def _play(job: tuple[str, str, int, bool]) -> AblationRound:
@@ -180,7 +195,7 @@ def run(task: str, variants: Iterable[str], *, rounds: int, first_seed: int, wor
     """Play the flawless teacher (`none`) and every variant on seeds FIRST_SEED..+ROUNDS; summarise each
     against `none` on the same seeds. With `out`, rounds are appended to that JSON-lines file as they end;
     with `agreement` each round is shadowed by the flawless teacher (`play_round`; about twice the time), and
-    a resumed round without that count is played again."""
+    a resumed round without those counts is played again."""
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; tasks are {sorted(TASKS)}")
     if rounds < 1:
@@ -194,7 +209,7 @@ def run(task: str, variants: Iterable[str], *, rounds: int, first_seed: int, wor
             for line in f:
                 if line.strip():
                     r = AblationRound(**json.loads(line))
-                    if r.agree is not None or not agreement:
+                    if r.goals is not None or not agreement:
                         done[(r.variant, r.seed)] = r
     elif out and os.path.exists(out):
         raise FileExistsError(f"{out} exists: pass resume=True (--resume) to continue it, or choose another file")
@@ -250,8 +265,24 @@ def summarise(task: str, names: list[str], results: list[AblationRound], first_s
             if all(r.agree is not None for r in mine)
             else None,
             "collisions_per_round": sum(r.collisions for r in mine) / rounds,
+            # the flawless teacher's heading frames by its target, as `evaluate --shadow` splits a network's
+            "by_goal": _by_goal(mine) if all(r.goals is not None for r in mine) else None,
         })  # fmt: skip
+        if rows[-1]["by_goal"] is not None:
+            from agent_client.evaluate import by_view
+
+            rows[-1]["by_view"] = by_view(rows[-1]["by_goal"])
     return {"task": task, "first_seed": first_seed, "rounds": rounds, "has_success": has_success, "variants": rows}
+
+
+def _by_goal(rounds: list[AblationRound]) -> list[dict[str, Any]]:
+    from agent_client.evaluate import by_goal
+
+    total: dict[str, int] = {}
+    for r in rounds:
+        for key, count in (r.goals or {}).items():
+            total[key] = total.get(key, 0) + count
+    return by_goal(total, sum(count for key, count in total.items() if not key.endswith(":agree")))
 
 
 def markdown(summary: dict[str, Any]) -> str:

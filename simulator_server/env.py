@@ -8,8 +8,9 @@
 | terminated | success or failure |
 | truncated | the task's time limit in frames (`options={"time_limit": n}` overrides it for a round) |
 | info | `task`, `success`, `score`, `collisions`, `frames`, `pose` {x, y, heading_deg}, `events`; |
-| | `teacher_action` (the teacher's action id for the new state) and `teacher_searching` (it knows no target |
-| | to head for) with `label=True`; |
+| | with `label=True`: `teacher_action` (the teacher's action id for the new state), `teacher_searching` (it |
+| | knows no target to head for) and `teacher_goal` (its target: {`distance` m, `in_view`, `unseen_frames`}; |
+| | absent while it searches); |
 | | `is_success` in the final step's info of tasks that have success (Stable-Baselines3 reads it) |
 | make | `gymnasium.make("simulator_server:ActiveNav/ReachFlag-v1", label=True, teacher="visual")`; `FollowLine`, |
 | | `ReachCorrectObject`, `EatDisks`; each task's rules are the docstring of its env class |
@@ -172,8 +173,13 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         if self.over and self.task_class.has_success:
             info["is_success"] = self.success
         if self.label and not self.over:
-            info["teacher_action"] = self.teacher_action()
+            assert self.teacher is not None
+            action, goal = self.teacher.plan()
+            info["teacher_action"] = action
             info["teacher_searching"] = self.teacher.searching
+            goal_info = self.teacher.goal_info(goal, self.frames)
+            if goal_info is not None:
+                info["teacher_goal"] = goal_info
         return info
 
 

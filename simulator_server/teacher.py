@@ -40,6 +40,7 @@ class Teacher:
         self.planner = Planner(self.world.room, task.obstacles(), self.margin)
         self.tolerance = math.radians(cfg.teacher.angle_tolerance_deg)
         self.known: dict[int, np.ndarray] = {}  # memory mode: every target seen so far
+        self.last_in_view: dict[int, int] = {}  # `goal_info`: the last frame each target showed in
         self.search_frames = 0
         self.explore_point: np.ndarray | None = None
         self.still_frames = 0  # frames since the agent last moved
@@ -99,18 +100,40 @@ class Teacher:
     def action(self) -> int:
         """The teacher's action for the current state (an id into `ACTIONS`). A pure query: any number of
         calls between two `observe()`s give the same action."""
+        return self.plan()[0]
+
+    def plan(self) -> tuple[int, np.ndarray | None]:
+        """`action()` and the position of the target it heads for: the one with the shortest route of those
+        it knows (memory) or sees (visual); None while it searches, and on tasks that follow a path."""
         p = self.world.position
         if self.task.follows_path:
-            return self.steer(self.task.path_waypoint())
+            return self.steer(self.task.path_waypoint()), None
         if self.unstick:
-            return self.steer(self.planner.route(p, self.explore_point)[0])
+            return self.steer(self.planner.route(p, self.explore_point)[0]), None
         pool = self._pool()
         if pool:
             routes = [self.planner.route(p, goal) for goal in pool]
-            return self.steer(min(routes, key=lambda r: r[1])[0])
+            best = min(range(len(pool)), key=lambda i: routes[i][1])
+            return self.steer(routes[best][0]), pool[best]
         if self.explore_point is None:
-            return TURN_LEFT
-        return self.steer(self.planner.route(p, self.explore_point)[0])
+            return TURN_LEFT, None
+        return self.steer(self.planner.route(p, self.explore_point)[0]), None
+
+    def goal_info(self, goal: np.ndarray | None, frame: int) -> dict[str, float | int | bool] | None:
+        """What labelled infos say of `plan()`'s target at the round's `frame`: its straight-line `distance`
+        (m) from the agent, whether it shows in the frame (`in_view`, the teachers' one-row rule) and for how
+        many frames it has not (`unseen_frames`: 0 in view, None if never; counted over the frames this was
+        called for, so call it every frame of a labelled round); None for no target."""
+        targets = self.task.targets()
+        for target in targets:
+            if self._visible(target):
+                self.last_in_view[target.key] = frame
+        if goal is None:
+            return None
+        target = next((t for t in targets if np.array_equal(t.position, goal)), None)
+        seen = self.last_in_view.get(target.key) if target is not None else None
+        return {"distance": distance(goal, self.world.position), "in_view": seen == frame,
+                "unseen_frames": None if seen is None else frame - seen}  # fmt: skip
 
     def steer(self, waypoint: np.ndarray) -> int:
         """The original steering rule towards `waypoint`."""

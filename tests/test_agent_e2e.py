@@ -296,7 +296,7 @@ def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path
 def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: Path) -> None:
     """`evaluate --shadow`'s lock-step counts equal the labels of the same rounds played one by one."""
     from agent_client.links import SimLink
-    from agent_client.lockstep import play_policy_round
+    from agent_client.lockstep import goal_key, play_policy_round
 
     model = init_model(tmp_path / "m.safetensors", network="paper_gru", seed=3)
     with Stack(str(model)) as stack:
@@ -323,6 +323,10 @@ def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: 
                     counts["agree"] += agree
                     counts["search_frames"] += int(info["teacher_searching"])
                     counts["search_agree"] += agree * int(info["teacher_searching"])
+                    if "teacher_goal" in info:
+                        key = goal_key(info["teacher_goal"])
+                        counts[key] = counts.get(key, 0) + 1
+                        counts[key + ":agree"] = counts.get(key + ":agree", 0) + agree
                     if not agree:
                         phase = "searching" if info["teacher_searching"] else "heading"
                         key = f"{phase}:{info['teacher_action']}>{prediction['action']}"
@@ -341,6 +345,10 @@ def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: 
     assert abs(sum(heading.values()) - (1 - sh["agreement_heading"])) < 1e-9 and list(heading.values()) == sorted(
         heading.values(), reverse=True
     )
+    by_goal = sh["by_goal"]  # every heading frame has a target on eat_disks: the rows split them all
+    assert abs(sum(row["share"] for row in by_goal) - 1) < 1e-9
+    assert abs(sum(row["share"] * row["agreement"] for row in by_goal) - sh["agreement_heading"]) < 1e-9
+    assert any(row["view"] == "in_view" for row in by_goal) and any(row["view"] != "in_view" for row in by_goal)
 
 
 def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:

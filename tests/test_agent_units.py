@@ -157,3 +157,30 @@ def test_the_recipes_know_the_registrys_recurrent_networks() -> None:
     assert Recipe("reach_flag", epochs_multiple=2).retrains  # a frame network trained longer retrains too
     with pytest.raises(ValueError, match="epochs_multiple"):
         Recipe("eat_disks", epochs_multiple=0)
+
+
+def test_the_shadows_target_bins_name_distance_and_frames_unseen() -> None:
+    from agent_client.lockstep import goal_key
+
+    def key(distance: float, unseen: int | None) -> str:
+        return goal_key({"distance": distance, "in_view": unseen == 0, "unseen_frames": unseen})
+
+    assert (
+        key(0.0, 0) == "goal:0-2:in_view" and key(1.99, 0) == "goal:0-2:in_view" and key(2.0, 0) == "goal:2-4:in_view"
+    )
+    assert key(7.9, 1) == "goal:6-8:unseen_1-10" and key(8.0, 10) == "goal:8+:unseen_1-10"
+    assert key(3, 11) == "goal:2-4:unseen_11-25" and key(3, 25) == "goal:2-4:unseen_11-25"
+    assert key(3, 50) == "goal:2-4:unseen_26-50" and key(3, 51) == "goal:2-4:unseen_51+"
+    assert key(30.0, None) == "goal:8+:unseen_never"
+
+
+def test_the_shadow_summary_splits_heading_frames_by_target() -> None:
+    shadow = {"frames": 10, "agree": 6, "search_frames": 2, "search_agree": 1, "goal:2-4:in_view": 4,
+              "goal:2-4:in_view:agree": 3, "goal:0-2:unseen_11-25": 1, "goal:0-2:unseen_11-25:agree": 0,
+              "goal:2-4:unseen_51+": 2, "goal:2-4:unseen_51+:agree": 2, "goal:2-4:unseen_1-10": 1}  # fmt: skip
+    record = RoundRecord(0, 1, False, 500, 2, 0, False, 500, 3, "argmax", shadow)
+    rows = summarise([record], "eat_disks", False, 500)["shadow"]["by_goal"]
+    assert [(r["distance_m"], r["view"]) for r in rows] == [
+        ("0-2", "unseen_11-25"), ("2-4", "in_view"), ("2-4", "unseen_1-10"), ("2-4", "unseen_51+")]  # fmt: skip
+    assert [r["frames"] for r in rows] == [1, 4, 1, 2] and [r["share"] for r in rows] == [1 / 8, 4 / 8, 1 / 8, 2 / 8]
+    assert [r["agreement"] for r in rows] == [0.0, 0.75, 0.0, 1.0]

@@ -163,6 +163,40 @@ def test_bad_reset_options_and_actions_are_clear_errors() -> None:
         env.step(7)
 
 
+@pytest.mark.parametrize("mode", ["memory", "visual"])
+def test_labels_say_which_target_the_teacher_heads_for_and_since_when_it_is_out_of_view(mode: str) -> None:
+    """`teacher_goal` is the known (memory) or visible (visual) target the teacher's action heads for, its
+    distance, whether the frame shows it and the frames since it last did, counted here independently."""
+    env = NavigationEnv("eat_disks", teacher=mode, label=True)
+    _, info = env.reset(seed=11)
+    rng = np.random.default_rng(0)
+    last_seen: dict[int, int] = {}
+    views: dict[str, int] = {"in_view": 0, "unseen": 0}
+    while True:
+        assert env.teacher is not None and env.task is not None
+        targets = env.task.targets()
+        for t in targets:
+            if env.world.visible(t.position, t.half_width, t.on_floor):
+                last_seen[t.key] = info["frames"]
+        goal = info.get("teacher_goal")
+        assert (goal is None) == info["teacher_searching"]
+        if goal is not None:
+            p = env.world.position
+            (target,) = [t for t in targets if abs(float(np.linalg.norm(t.position - p)) - goal["distance"]) < 1e-9]
+            pool = env.teacher.known if mode == "memory" else {t.key for t in targets if t.key in last_seen}
+            assert target.key in pool
+            assert goal["in_view"] == (last_seen.get(target.key) == info["frames"])
+            assert goal["unseen_frames"] == info["frames"] - last_seen[target.key]
+            views["in_view" if goal["in_view"] else "unseen"] += 1
+        # the teacher's action, but a third of the time a turn: targets leave the view and are remembered
+        action = info["teacher_action"] if rng.random() > 0.33 else TURN_LEFT
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    assert views["in_view"] > 20
+    assert (views["unseen"] > 20) if mode == "memory" else views["unseen"] == 0  # the visual teacher sees its goal
+
+
 # --- an environment libraries can use unchanged ----------------------------------------------------------
 
 

@@ -149,6 +149,25 @@ def test_agreement_counts_the_frames_that_took_the_flawless_teachers_action() ->
         assert flawless.agree == flawless.frames  # its own shadow, drawing the same, agrees on every frame
         slipping = play_round("eat_disks", "slip:0.1", seed, agreement=True)
         assert slipping.agree == slipping.frames - slipping.slips > 0  # every frame but its slips
-        assert play_round("eat_disks", "slip:0.1", seed) == slipping.__class__(**{**slipping.__dict__, "agree": None})
+        assert play_round("eat_disks", "slip:0.1", seed) == slipping.__class__(
+            **{**slipping.__dict__, "agree": None, "goals": None}
+        )
     lucky = [play_round("eat_disks", "search:1", s, agreement=True) for s in SEEDS]
     assert 0 < sum(r.agree for r in lucky) < sum(r.frames for r in lucky)  # other draws: other searches
+
+
+def test_a_short_memory_agrees_wherever_its_target_was_seen_within_its_length() -> None:
+    """The shadow's target bins line up with the memory's length: a 10-frame memory takes the flawless
+    teacher's action whenever the target is in view or unseen for 1-10 frames, and not always beyond."""
+    rounds = [play_round("eat_disks", "forget:10", s, agreement=True) for s in SEEDS]
+    total: dict[str, int] = {}
+    for r in rounds:
+        assert r.goals is not None
+        for key, count in r.goals.items():
+            total[key] = total.get(key, 0) + count
+    kept = [k for k in total if not k.endswith(":agree") and (k.endswith(":in_view") or k.endswith(":unseen_1-10"))]
+    beyond = [k for k in total if not k.endswith(":agree") and k not in kept]
+    assert kept and beyond and all(total[k + ":agree"] == total[k] for k in kept)
+    assert sum(total.get(k + ":agree", 0) for k in beyond) < sum(total[k] for k in beyond)
+    flawless = play_round("eat_disks", "none", SEEDS[0], agreement=True).goals
+    assert flawless and all(flawless[k + ":agree"] == flawless[k] for k in flawless if not k.endswith(":agree"))
