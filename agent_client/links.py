@@ -67,10 +67,19 @@ class SimLink:
         self.client = Client.connect(self.address, name=self.name, expect="simulator", timeout=self.timeout)
 
     def reset(
-        self, task: str, seed: int, *, teacher: str = "memory", label: bool = False, time_limit: int | None = None
+        self,
+        task: str,
+        seed: int,
+        *,
+        teacher: str = "memory",
+        label: bool = False,
+        time_limit: int | None = None,
+        goal: bool = False,
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start a round; the first frame and info."""
+        """Start a round; the first frame and info (with `label` and `goal`, infos carry `teacher_goal`)."""
         fields: dict[str, Any] = {"task": task, "seed": seed, "teacher": teacher, "label": label}
+        if goal:
+            fields["goal"] = True
         if time_limit is not None:
             fields["time_limit"] = time_limit
         reply = self.client.request("reset", **fields)
@@ -98,7 +107,7 @@ class SimVecLink(SimLink):
     """A simulator session holding a vector of K environments, reset and stepped with one message each."""
 
     def reset_many(self, task: str, seeds: list[int | None], **options: Any) -> tuple[np.ndarray, list[dict[str, Any]]]:
-        """Start rounds (`options`: `send_reset_many`'s `indices`, `teacher`, `label`, `time_limit`): without
+        """Start rounds (`options`: `send_reset_many`'s `indices`, `teacher`, `label`, `time_limit`, `goal`): without
         `indices` the vector becomes `len(seeds)` environments; with them, only those restart. The new frames
         (len(seeds), H, W, 3) and their infos."""
         return self.reset_many_reply(self.send_reset_many(task, seeds, **options))
@@ -112,10 +121,13 @@ class SimVecLink(SimLink):
         teacher: str = "memory",
         label: bool = False,
         time_limit: int | None = None,
+        goal: bool = False,
     ) -> Pending:
         """`reset_many`'s request, sent without waiting: `reset_many_reply` waits for its answer (several
         sessions then work at once)."""
         fields: dict[str, Any] = {"task": task, "seeds": list(seeds), "teacher": teacher, "label": label}
+        if goal:
+            fields["goal"] = True
         if indices is not None:
             fields["indices"] = list(indices)
         if time_limit is not None:

@@ -210,7 +210,7 @@ def _reset_vector(
     """Make the session's vector of `n` environments, every active slot's network round starting (labelled
     with `shadow`); a retired slot's environment is a placeholder that is never stepped."""
     seeds = [active[i].job[1] if i in active else 0 for i in range(n)]
-    frames, infos = sim.reset_many(task, seeds, teacher=teacher, time_limit=time_limit, label=shadow)
+    frames, infos = sim.reset_many(task, seeds, teacher=teacher, time_limit=time_limit, label=shadow, goal=shadow)
     for i, slot in active.items():
         slot.read_label(infos[i])
     return frames.copy()  # decoded frames are read-only views of the reply
@@ -226,7 +226,8 @@ def _restart(sim: SimVecLink, task: str, slots: dict[int, _Slot], time_limit: in
         if not group:
             continue
         frames, infos = sim.reset_many(task, [slots[i].job[1] for i in group], indices=group, teacher=teacher,
-                                       label=phase == "teacher" or shadow, time_limit=time_limit)  # fmt: skip
+                                       label=phase == "teacher" or shadow, goal=phase == "net" and shadow,
+                                       time_limit=time_limit)  # fmt: skip
         for j, i in enumerate(group):
             slots[i].read_label(infos[j])
             out[i] = frames[j]
@@ -242,11 +243,13 @@ def play_policy_round(
     on_frame: Callable[[np.ndarray, dict[str, Any], dict[str, Any] | None], None] | None = None,
     label: bool = False,
     policy: Policy = ARGMAX,
+    goal: bool = False,
 ) -> dict[str, Any]:
     """The network plays one round by `policy`; its final info. `on_frame(frame, info, prediction)` sees every
     frame with the prediction acted on (its `action` the one performed) and the last frame with None (for
-    videos); with `label` every info carries the teacher's action, which is never performed."""
-    frame, info = sim.reset(task, seed, time_limit=time_limit, label=label)
+    videos); with `label` every info carries the teacher's action, which is never performed (and with `goal`
+    its target, `teacher_goal`)."""
+    frame, info = sim.reset(task, seed, time_limit=time_limit, label=label, goal=goal)
     rng = policy.rng(seed)
     memory = None
     while True:

@@ -95,6 +95,27 @@ def in_process(task: str, seconds: float, config: WorldConfig) -> dict[str, floa
     }
 
 
+def labelled(task: str, seconds: float, config: WorldConfig, goal: bool) -> float:
+    """Steps/s of labelled rounds the teacher plays (`label=True`, its action taken each frame: what
+    collection steps), with `goal` its target's `teacher_goal` too; resets taken out."""
+    env = NavigationEnv(task, config=config, label=True)
+    seed = [0]
+    _, info = env.reset(seed=0, options={"goal": goal})
+
+    def step() -> tuple[int, float]:
+        nonlocal info
+        for done in range(1, 65):
+            _, _, terminated, truncated, info = env.step(info["teacher_action"])
+            if terminated or truncated:
+                seed[0] += 1
+                t0 = time.perf_counter()
+                _, info = env.reset(seed=seed[0], options={"goal": goal})
+                return done, time.perf_counter() - t0
+        return 64, 0.0
+
+    return _windows(step, seconds)[0]
+
+
 def _tcp_client(args: tuple[int, str, float, int]) -> float:
     port, task, seconds, seed = args
     from protocol import Client
@@ -243,6 +264,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         row["steps_per_s_with_resets_160x120"] = large["steps_per_s_with_resets"]
         row["vector16_steps_per_s"] = vector(task, args.seconds, base)
         row["vector16_vs_single"] = row["vector16_steps_per_s"] / row["steps_per_s_with_resets"]
+        row["labelled_steps_per_s"] = labelled(task, args.seconds, base, goal=False)
+        row["labelled_goal_steps_per_s"] = labelled(task, args.seconds, base, goal=True)
         if doom:
             row["vs_vizdoom_160x120"] = row["steps_per_s_with_resets"] / doom
             row["vs_vizdoom_160x120_at_160x120"] = row["steps_per_s_with_resets_160x120"] / doom
@@ -251,6 +274,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             f" {row['steps_per_s']:6.0f} without | 160x120: {row['steps_per_s_with_resets_160x120']:6.0f},"
             f" {row['steps_per_s_160x120']:6.0f} | render {row['render_us']:4.0f} us  reset {row['reset_ms']:5.2f} ms"
             f" | vector of 16: {row['vector16_steps_per_s']:6.0f} ({row['vector16_vs_single']:.2f}x)"
+            f" | the teacher labelling: {row['labelled_steps_per_s']:6.0f}, with its goal"
+            f" {row['labelled_goal_steps_per_s']:6.0f}"
         )
         if doom:
             line += (

@@ -8,9 +8,9 @@
 | terminated | success or failure |
 | truncated | the task's time limit in frames (`options={"time_limit": n}` overrides it for a round) |
 | info | `task`, `success`, `score`, `collisions`, `frames`, `pose` {x, y, heading_deg}, `events`; |
-| | with `label=True`: `teacher_action` (the teacher's action id for the new state), `teacher_searching` (it |
-| | knows no target to head for) and `teacher_goal` (its target: {`distance` m, `in_view`, `unseen_frames`}; |
-| | absent while it searches); |
+| | with `label=True`: `teacher_action` (the teacher's action id for the new state) and `teacher_searching` |
+| | (it knows no target to head for); with `options={"goal": True}` too, `teacher_goal` (its target: |
+| | {`distance` m, `in_view`, `unseen_frames`}; absent while it searches); |
 | | `is_success` in the final step's info of tasks that have success (Stable-Baselines3 reads it) |
 | make | `gymnasium.make("simulator_server:ActiveNav/ReachFlag-v1", label=True, teacher="visual")`; `FollowLine`, |
 | | `ReachCorrectObject`, `EatDisks`; each task's rules are the docstring of its env class |
@@ -18,7 +18,8 @@
 
 `reset(seed=s)` decides everything about the round: same seed and actions, same pixels. The constructor's
 `label` and `teacher` hold for every reset, auto-resets of vector envs included; `options={"label": …,
-"teacher": …}` overrides them for one round.
+"teacher": …}` overrides them for one round; `options={"goal": True}` adds `teacher_goal` to a labelled round's
+infos (for that round).
 """
 
 from __future__ import annotations
@@ -92,8 +93,9 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         if self.time_limit < 1:
             raise ValueError("time_limit must be at least 1 frame")
         self.label = bool(options.pop("label", self.label_default))
+        self.goal = bool(options.pop("goal", False))
         if options:
-            raise ValueError(f"unknown reset options {sorted(options)}; known: teacher, time_limit, label")
+            raise ValueError(f"unknown reset options {sorted(options)}; known: teacher, time_limit, label, goal")
         rng = self.np_random
         self.task = self.task_class(self.world)
         self.task.generate(rng)
@@ -177,9 +179,10 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
             action, goal = self.teacher.plan()
             info["teacher_action"] = action
             info["teacher_searching"] = self.teacher.searching
-            goal_info = self.teacher.goal_info(goal, self.frames)
-            if goal_info is not None:
-                info["teacher_goal"] = goal_info
+            if self.goal:  # opt-in: it checks every known target's view each frame (BENCHMARKS.md)
+                goal_info = self.teacher.goal_info(goal, self.frames)
+                if goal_info is not None:
+                    info["teacher_goal"] = goal_info
         return info
 
 

@@ -140,7 +140,7 @@ class SimulatorServer(Server):
         }
 
     def op_reset(self, session: SimSession, request: dict[str, Any]) -> dict[str, Any]:
-        """Start a round: `task`, `seed`, optional `teacher` mode, `label`, `time_limit`."""
+        """Start a round: `task`, `seed`, optional `teacher` mode, `label`, `goal`, `time_limit`."""
         task = _task(request)
         seed = _seed(field(request, "seed", int))
         options = _reset_options(request)
@@ -298,6 +298,7 @@ def _reset_options(request: dict[str, Any]) -> dict[str, Any]:
     if options["teacher"] not in TEACHER_MODES:
         raise bad_argument(f"teacher mode {options['teacher']!r} is not one of {list(TEACHER_MODES)}")
     options["label"] = field(request, "label", bool, False)
+    options["goal"] = field(request, "goal", bool, False)
     time_limit = field(request, "time_limit", int, None)
     if time_limit is not None:
         if time_limit < 1:

@@ -123,15 +123,20 @@ class Teacher:
         """What labelled infos say of `plan()`'s target at the round's `frame`: its straight-line `distance`
         (m) from the agent, whether it shows in the frame (`in_view`, the teachers' one-row rule) and for how
         many frames it has not (`unseen_frames`: 0 in view, None if never; counted over the frames this was
-        called for, so call it every frame of a labelled round); None for no target."""
-        targets = self.task.targets()
-        for target in targets:
-            if self._visible(target):
-                self.last_in_view[target.key] = frame
+        called for, so call it every frame of a labelled round); None for no target.
+
+        Only the memory mode's known targets are checked each frame (a target is known from a frame that
+        shows it); a visual teacher's target is in view by definition."""
+        if self.mode == "memory":
+            for target in self.task.targets():
+                if target.key in self.known and self._visible(target):
+                    self.last_in_view[target.key] = frame
         if goal is None:
             return None
-        target = next((t for t in targets if np.array_equal(t.position, goal)), None)
-        seen = self.last_in_view.get(target.key) if target is not None else None
+        if self.mode != "memory":
+            return {"distance": distance(goal, self.world.position), "in_view": True, "unseen_frames": 0}
+        key = next((k for k, v in self.known.items() if v is goal or np.array_equal(v, goal)), None)
+        seen = self.last_in_view.get(key) if key is not None else None
         return {"distance": distance(goal, self.world.position), "in_view": seen == frame,
                 "unseen_frames": None if seen is None else frame - seen}  # fmt: skip
 

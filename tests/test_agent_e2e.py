@@ -332,7 +332,7 @@ def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: 
                         key = f"{phase}:{info['teacher_action']}>{prediction['action']}"
                         counts[key] = counts.get(key, 0) + 1
 
-            play_policy_round(sim, pred, "eat_disks", 70 + r, 150, on_frame=count, label=True)
+            play_policy_round(sim, pred, "eat_disks", 70 + r, 150, on_frame=count, label=True, goal=True)
             assert records[r].shadow == counts and counts["frames"] == 150
         sim.close()
         pred.close()

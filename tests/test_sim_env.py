@@ -169,6 +169,13 @@ def test_labels_say_which_target_the_teacher_heads_for_and_since_when_it_is_out_
     distance, whether the frame shows it and the frames since it last did, counted here independently."""
     env = NavigationEnv("eat_disks", teacher=mode, label=True)
     _, info = env.reset(seed=11)
+    heading = 0
+    for _ in range(60):  # only with the `goal` option
+        _, _, _, _, info = env.step(info["teacher_action"])
+        assert "teacher_goal" not in info
+        heading += not info["teacher_searching"]
+    assert heading > 0
+    _, info = env.reset(seed=11, options={"goal": True})
     rng = np.random.default_rng(0)
     last_seen: dict[int, int] = {}
     views: dict[str, int] = {"in_view": 0, "unseen": 0}
@@ -423,3 +430,12 @@ def test_marks_in_view_are_counted_from_the_renderer() -> None:
     assert frames > 0 and shown == 0  # no floor marks in reach_flag
     summary = measure("follow_line", "memory", 2, 0, 400, workers=1)
     assert summary["success_rate"] == 1.0 and 0 < summary["longest_success_frames"] <= 250
+
+
+@pytest.mark.parametrize("goal", [False, True])
+def test_the_labelled_bench_plays_the_teachers_rounds(goal: bool) -> None:
+    """`simulator-server bench`'s labelled figure runs (the teacher acting on its own labels, resets inside)."""
+    from simulator_server.bench import labelled
+    from simulator_server.config import WorldConfig
+
+    assert labelled("eat_disks", 0.3, WorldConfig(), goal=goal) > 0

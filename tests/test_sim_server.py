@@ -59,6 +59,7 @@ def test_frames_over_tcp_equal_in_process_frames(sim: tuple[str, int]) -> None:
         ("reset", {"task": "reach_flag", "seed": "one"}, ErrorCode.BAD_ARGUMENT),
         ("reset", {"task": "reach_flag", "seed": 1, "teacher": "psychic"}, ErrorCode.BAD_ARGUMENT),
         ("reset", {"task": "reach_flag", "seed": 1, "time_limit": 0}, ErrorCode.BAD_ARGUMENT),
+        ("reset", {"task": "reach_flag", "seed": 1, "label": True, "goal": "yes"}, ErrorCode.BAD_ARGUMENT),
         ("reset", {"seed": 1}, ErrorCode.BAD_ARGUMENT),
         ("step", {"action": "forward"}, ErrorCode.NOT_READY),
         ("teacher", {}, ErrorCode.NOT_READY),
