@@ -4,7 +4,7 @@ It behaves exactly like the in-process `NavigationEnv` of the simulator (a test 
 against both and compares every return value): the same spaces (`Box(0, 255, (90, 120, 3), uint8)`,
 `Discrete(4)` over the server's action names), integer `teacher_action` in info and a `teacher_action()`
 method, `is_success` in the final info, the same constructor arguments (`teacher`, `label`) and reset
-options (`teacher`, `label`, `time_limit`), and the same exceptions (`ValueError`, `EpisodeOver`).
+options (`teacher`, `label`, `time_limit`, `goal`), and the same exceptions (`ValueError`, `EpisodeOver`).
 `reset(seed=s)` sends seed s; without a seed, one is drawn from the environment's own seeded generator,
 so a seeded first reset makes the whole run reproducible.
 """
@@ -20,7 +20,7 @@ from agent_client.links import SimLink
 from protocol import ErrorCode, ProtocolError
 from protocol.errors import EpisodeOver
 
-RESET_OPTIONS = ("teacher", "time_limit", "label")
+RESET_OPTIONS = ("teacher", "time_limit", "label", "goal")
 
 
 def check_task_and_teacher(link: SimLink, task: str, teacher: str) -> None:
@@ -37,8 +37,8 @@ def check_teacher(link: SimLink, teacher: str) -> None:
 
 
 def reset_options(link: SimLink, options: dict[str, Any] | None, teacher: str, label: bool) -> dict[str, Any]:
-    """`teacher`, `label` and `time_limit` of a reset: `options` over the constructor's defaults, checked
-    with the in-process environment's errors."""
+    """`teacher`, `label`, `time_limit` and `goal` of a reset: `options` over the constructor's defaults,
+    checked with the in-process environment's errors."""
     options = dict(options or {})  # checked in the in-process environment's order
     chosen = {"teacher": options.pop("teacher", teacher)}
     check_teacher(link, chosen["teacher"])
@@ -46,6 +46,7 @@ def reset_options(link: SimLink, options: dict[str, Any] | None, teacher: str, l
     if time_limit is not None and int(time_limit) < 1:
         raise ValueError("time_limit must be at least 1 frame")
     chosen["label"] = bool(options.pop("label", label))
+    chosen["goal"] = bool(options.pop("goal", False))
     if options:
         raise ValueError(f"unknown reset options {sorted(options)}; known: {', '.join(RESET_OPTIONS)}")
     chosen["time_limit"] = None if time_limit is None else int(time_limit)

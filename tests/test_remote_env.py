@@ -42,6 +42,10 @@ def run_script(env: gym.Env) -> list:
     for i in range(60):
         action = env.unwrapped.teacher_action() if i % 3 else int(rng.integers(4))
         out.append(env.step(action))
+    out.append(env.reset(seed=10, options={"label": True, "goal": True}))  # infos with `teacher_goal`
+    for _ in range(40):
+        out.append(env.step(env.unwrapped.teacher_action()))
+    assert any("teacher_goal" in step[4] for step in out[-40:])
     out.append(env.reset(seed=9, options={"time_limit": 3}))
     for _ in range(3):
         out.append(env.step(2))
