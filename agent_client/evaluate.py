@@ -183,6 +183,7 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
                 total[key] = total.get(key, 0) + value
         searching = total["search_frames"]
         phase_frames = {"heading": total["frames"] - searching, "searching": searching}
+        goals = by_goal(total, phase_frames["heading"])
         summary["shadow"] = {
             "rounds": len(shadowed),
             "frames": total["frames"],
@@ -193,9 +194,9 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
             if total["frames"] > searching
             else None,
             "disagreements": {phase: _kinds(total, phase, frames) for phase, frames in phase_frames.items() if frames},
-            "by_goal": by_goal(total, phase_frames["heading"]),
+            "by_goal": goals,
+            "by_view": by_view(goals),
         }
-        summary["shadow"]["by_view"] = by_view(summary["shadow"]["by_goal"])
     return summary
 
 
@@ -210,7 +211,6 @@ def by_goal(total: dict[str, int], heading: int) -> list[dict[str, Any]]:
             continue
         rows.append({"distance_m": parts[1], "view": parts[2], "frames": frames, "share": frames / max(1, heading),
                      "agreement": total.get(key + ":agree", 0) / frames})  # fmt: skip
-
     return sorted(rows, key=lambda row: (_low(row["distance_m"]), _view_order(row["view"])))
 
 

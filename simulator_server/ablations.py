@@ -236,6 +236,7 @@ def summarise(task: str, names: list[str], results: list[AblationRound], first_s
               rounds: int) -> dict[str, Any]:  # fmt: skip
     """Each variant against `none` on the same seeds: score (and success) totals, their ratio with a paired
     bootstrap interval, and how many rounds it scored more / fewer."""
+    from agent_client.evaluate import by_goal, by_view  # a network's shadow split, for the copies
     from agent_client.stats import ratio_interval, wilson_interval  # the evaluations' own intervals
 
     by = {(r.variant, r.seed): r for r in results}
@@ -266,23 +267,20 @@ def summarise(task: str, names: list[str], results: list[AblationRound], first_s
             else None,
             "collisions_per_round": sum(r.collisions for r in mine) / rounds,
             # the flawless teacher's heading frames by its target, as `evaluate --shadow` splits a network's
-            "by_goal": _by_goal(mine) if all(r.goals is not None for r in mine) else None,
+            "by_goal": by_goal(*_goal_counts(mine)) if all(r.goals is not None for r in mine) else None,
         })  # fmt: skip
         if rows[-1]["by_goal"] is not None:
-            from agent_client.evaluate import by_view
-
             rows[-1]["by_view"] = by_view(rows[-1]["by_goal"])
     return {"task": task, "first_seed": first_seed, "rounds": rounds, "has_success": has_success, "variants": rows}
 
 
-def _by_goal(rounds: list[AblationRound]) -> list[dict[str, Any]]:
-    from agent_client.evaluate import by_goal
-
+def _goal_counts(rounds: list[AblationRound]) -> tuple[dict[str, int], int]:
+    """The rounds' `goals` counts summed, and the heading frames they cover (`by_goal`'s arguments)."""
     total: dict[str, int] = {}
     for r in rounds:
         for key, count in (r.goals or {}).items():
             total[key] = total.get(key, 0) + count
-    return by_goal(total, sum(count for key, count in total.items() if not key.endswith(":agree")))
+    return total, sum(count for key, count in total.items() if not key.endswith(":agree"))
 
 
 def markdown(summary: dict[str, Any]) -> str:
