@@ -78,6 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="store each frame with this probability: the frames come from more, different rounds",
     )
+    c.add_argument("--noise-run", type=int, default=1, metavar="FRAMES",
+                   help="each random action of --noise goes on for this many frames (runs of turns take targets out "
+                   "of view, and the teacher's labels turn back to them; default 1)")  # fmt: skip
+    c.add_argument("--goal", action="store_true",
+                   help="store each frame's teacher target too (distance, bearing, frames unseen: the data set's "
+                   "goal field, which `prediction-server train --aux-goal` learns from); ~6 %% slower")  # fmt: skip
     servers(c, predictor=False)
 
     e = sub.add_parser("evaluate", help="the network drives; success rate against the teacher on the same seeds")
@@ -217,7 +223,7 @@ def _collect(args: argparse.Namespace) -> int:
         sims = _sims(args.sim) or [stack.enter_context(Stack(None, workers=min(args.agents, 2))).simulator]
         result = collect(sims, task=args.task, frames=args.frames, seed=args.seed, out=args.out,
                          teacher=args.teacher, agents=args.agents, resume=args.resume, noise=args.noise,
-                         keep=args.keep)  # fmt: skip
+                         keep=args.keep, goal=args.goal, noise_run=args.noise_run)  # fmt: skip
     print(f"{result['samples']} frames in {args.out} ({result['new_episodes']} new episodes)")
     emit(result, args.json)
     return 0

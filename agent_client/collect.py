@@ -30,9 +30,12 @@ def collect(
     resume: bool = False,
     noise: float = 0.0,
     keep: float = 1.0,
+    goal: bool = False,
+    noise_run: int = 1,
     progress: bool = True,
 ) -> dict:
-    """Collect at least `frames` teacher frames of `task` into the data set `out`."""
+    """Collect at least `frames` teacher frames of `task` into the data set `out` (with `goal`, each frame's
+    teacher target too: the data set's `goal` field)."""
     # two vectors per simulator: a server started with --workers 2 then gets a connection per worker (the
     # kernel spreads connections), and one vector steps while the other's reply is on its way
     addresses = [sims[i % len(sims)] for i in range(min(agents, 2 * len(sims)))]
@@ -46,7 +49,7 @@ def collect(
             link.close()
         raise
     writer = DatasetWriter(out, action_names=actions, frame_shape=links[0].frame_shape, resume=resume,
-                           world=links[0].world)  # fmt: skip
+                           world=links[0].world, goals=goal)  # fmt: skip
     done = writer.episodes
     lock = threading.Lock()
     failed = threading.Event()  # one vector failed: the others take no new episodes
@@ -74,9 +77,10 @@ def collect(
                 ready = finished.pop(count["next"], None)
                 if ready is None:
                     return
-                for step, (frame, action) in enumerate(zip(ready.frames, ready.actions, strict=True)):
+                goals = ready.goals if ready.goals is not None else [None] * len(ready.frames)
+                for step, (frame, action, target) in enumerate(zip(ready.frames, ready.actions, goals, strict=True)):
                     writer.add(frame, actions.index(action), task=task, source="demo", seed=ready.seed,
-                               episode=ready.index, step=step)  # fmt: skip
+                               episode=ready.index, step=step, goal=target)  # fmt: skip
                 writer.maybe_flush()
                 count["written"] += len(ready.frames)
                 count["episodes"] += 1
@@ -86,7 +90,19 @@ def collect(
 
     def agent(i: int) -> None:
         try:
-            record_rounds(links[i], task, take, seed, finish, slots=slots[i], teacher=teacher, noise=noise, keep=keep)
+            record_rounds(
+                links[i],
+                task,
+                take,
+                seed,
+                finish,
+                slots=slots[i],
+                teacher=teacher,
+                noise=noise,
+                keep=keep,
+                goal=goal,
+                noise_run=noise_run,
+            )
         except BaseException:
             failed.set()
             raise

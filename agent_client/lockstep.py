@@ -27,6 +27,7 @@ import numpy as np
 
 from agent_client.links import Memory, PredictorLink, SimLink, SimVecLink
 from agent_client.policy import ARGMAX, Policy
+from protocol.dataset import NO_GOAL
 
 SHADOW_COUNTS = ("frames", "agree", "search_frames", "search_agree")
 GOAL_BINS_M = (2.0, 4.0, 6.0, 8.0)  # `shadow`'s distance bins of the teacher's target: 0-2, 2-4, 4-6, 6-8, 8+ m
@@ -277,26 +278,63 @@ class Episode:
     frames: list[np.ndarray]
     actions: list[str]
     success: bool
+    goals: list[tuple[float, float, float]] | None = None  # per kept frame, with `goal`: see `goal_row`
+
+
+def goal_row(goal: dict[str, Any] | None) -> tuple[float, float, float]:
+    """A data set's `goal` of a frame from its `teacher_goal` (None: the teacher searches): distance, bearing,
+    frames unseen (NaN for all while it searches, for the last if the target never showed)."""
+    if goal is None:
+        return NO_GOAL
+    unseen = goal["unseen_frames"]
+    return (float(goal["distance"]), float(goal["bearing"]), float("nan") if unseen is None else float(unseen))
 
 
 NOISE_ACTIONS = ("turn_left", "turn_right", "forward")
 
 
+@dataclass(frozen=True)
+class Recording:
+    """How a teacher round is recorded (`play_teacher_round`, `record_rounds`): a random action instead of the
+    teacher's with probability `noise` a frame, each such action kept for `noise_run` frames; each frame kept
+    with probability `keep`; with `goal` the teacher's target beside each kept frame."""
+
+    noise: float = 0.0
+    keep: float = 1.0
+    goal: bool = False
+    noise_run: int = 1
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.noise <= 1 and 0 < self.keep <= 1 and self.noise_run >= 1):
+            raise ValueError(f"noise in [0, 1], keep in (0, 1] and noise_run >= 1, got {self}")
+
+
 def play_teacher_round(
-    sim: SimLink, task: str, seed: int, teacher: str, index: int, noise: float = 0.0, keep: float = 1.0
+    sim: SimLink,
+    task: str,
+    seed: int,
+    teacher: str,
+    index: int,
+    noise: float = 0.0,
+    keep: float = 1.0,
+    goal: bool = False,
+    noise_run: int = 1,
 ) -> Episode:
     """Play one round with the teacher's actions (which come with each step, no extra round trip).
 
     With `noise` > 0, each step performs a random action with that probability instead of the teacher's
     (the recorded label is still the teacher's): the data then covers states just off the teacher's
-    path, where a learned policy ends up when it errs (the DART remedy for covariate shift).
-    With `keep` < 1 each frame is stored with that probability: the same number of frames then comes
-    from more rounds (more rooms, palettes and lighting) and neighbouring frames are less alike.
+    path, where a learned policy ends up when it errs (the DART remedy for covariate shift); with
+    `noise_run` > 1 each random action goes on for that many frames (runs of turns: a target leaves the view
+    and the teacher's labels turn back to it). With `keep` < 1 each frame is stored with that probability:
+    the same number of frames then comes from more rounds (more rooms, palettes and lighting) and
+    neighbouring frames are less alike.
+    With `goal` each kept frame's teacher target is recorded too (`Episode.goals`).
     """
-    frame, info = sim.reset(task, seed, teacher=teacher, label=True)
-    recorder = _Recorder(index, seed, noise, keep)
+    frame, info = sim.reset(task, seed, teacher=teacher, label=True, goal=goal)
+    recorder = _Recorder(index, seed, Recording(noise, keep, goal, noise_run))
     while True:
-        action = recorder.act(frame, info["teacher_action"])
+        action = recorder.act(frame, info["teacher_action"], info.get("teacher_goal"))
         frame, _, terminated, truncated, info = sim.step(action)
         if terminated or truncated:
             return recorder.episode(bool(info["success"]))
@@ -306,24 +344,34 @@ class _Recorder:
     """One episode being recorded: which frames it keeps and which actions it performs (noise), drawn from
     its own generator seeded by the round's seed, so it records the same whoever plays it."""
 
-    def __init__(self, index: int, seed: int, noise: float, keep: float) -> None:
-        self.index, self.seed, self.noise, self.keep = index, seed, noise, keep
+    def __init__(self, index: int, seed: int, how: Recording) -> None:
+        self.index, self.seed, self.how = index, seed, how
         self.rng = np.random.default_rng([seed, 7919])
         self.frames: list[np.ndarray] = []
         self.actions: list[str] = []
+        self.goals: list[tuple[float, float, float]] | None = [] if how.goal else None
+        self.run: tuple[str, int] | None = None  # the random action being repeated, and frames left of it
 
-    def act(self, frame: np.ndarray, label: str) -> str:
-        """Record (frame, label) if kept; the action to perform."""
-        if self.keep >= 1 or self.rng.random() < self.keep:
+    def act(self, frame: np.ndarray, label: str, goal: dict[str, Any] | None = None) -> str:
+        """Record (frame, label, and with goals the teacher's target) if kept; the action to perform."""
+        if self.how.keep >= 1 or self.rng.random() < self.how.keep:
             self.frames.append(frame.copy())
             self.actions.append(label)
-        if self.noise > 0 and self.rng.random() < self.noise:
-            return NOISE_ACTIONS[int(self.rng.integers(len(NOISE_ACTIONS)))]
+            if self.goals is not None:
+                self.goals.append(goal_row(goal))
+        if self.run is not None:  # a run of one random action goes on (no draws: `noise_run` 1 draws as before)
+            action, left = self.run
+            self.run = (action, left - 1) if left > 1 else None
+            return action
+        if self.how.noise > 0 and self.rng.random() < self.how.noise:
+            action = NOISE_ACTIONS[int(self.rng.integers(len(NOISE_ACTIONS)))]
+            self.run = (action, self.how.noise_run - 1) if self.how.noise_run > 1 else None
+            return action
         return label
 
     def episode(self, success: bool) -> Episode:
         """The finished episode."""
-        return Episode(self.index, self.seed, self.frames, self.actions, success)
+        return Episode(self.index, self.seed, self.frames, self.actions, success, self.goals)
 
 
 def record_rounds(
@@ -337,36 +385,40 @@ def record_rounds(
     teacher: str = "memory",
     noise: float = 0.0,
     keep: float = 1.0,
+    goal: bool = False,
+    noise_run: int = 1,
 ) -> None:
-    """Record teacher episodes `take()` (None: no more) in `slots` lock-step rounds; `done(episode)` for each."""
+    """Record teacher episodes `take()` (None: no more) in `slots` lock-step rounds; `done(episode)` for each
+    (as `play_teacher_round` records them)."""
+    how = Recording(noise, keep, goal, noise_run)
     active: dict[int, _Recorder] = {}
     for i in range(slots):
         index = take()
         if index is None:
             break
-        active[i] = _Recorder(index, seed + index, noise, keep)
+        active[i] = _Recorder(index, seed + index, how)
     if not active:
         return
     n = len(active)
 
-    def start_all() -> tuple[np.ndarray, list[str]]:
-        # a retired slot's environment is a placeholder that is never stepped
+    def start_all() -> tuple[np.ndarray, list[dict[str, Any]]]:
+        # each slot's frame and info (the teacher's label); a retired slot's environment is a placeholder that
+        # is never stepped
         seeds = [active[i].seed if i in active else 0 for i in range(n)]
-        frames, infos = sim.reset_many(task, seeds, teacher=teacher, label=True)
-        return frames, [info["teacher_action"] for info in infos]
+        return sim.reset_many(task, seeds, teacher=teacher, label=True, goal=goal)
 
-    frames, labels = start_all()
+    frames, current = start_all()
     retried = False
     while active:
         actions: list[str | None] = [None] * n
         for i, recorder in active.items():
-            actions[i] = recorder.act(frames[i], labels[i])
+            actions[i] = recorder.act(frames[i], current[i]["teacher_action"], current[i].get("teacher_goal"))
         result = step_or_reconnect(sim, actions, retried)
         retried = result is None
         if result is None:  # the episodes in flight start over (the same data)
             for i, recorder in active.items():
-                active[i] = _Recorder(recorder.index, recorder.seed, noise, keep)
-            frames, labels = start_all()
+                active[i] = _Recorder(recorder.index, recorder.seed, how)
+            frames, current = start_all()
             continue
         frames, _, terminated, truncated, infos = result
         restart: list[int] = []
@@ -374,22 +426,22 @@ def record_rounds(
             info = infos[i]
             assert info is not None
             if not (terminated[i] or truncated[i]):
-                labels[i] = info["teacher_action"]
+                current[i] = info
                 continue
             done(active[i].episode(bool(info["success"])))
             index = take()
             if index is None:
                 del active[i]
             else:
-                active[i] = _Recorder(index, seed + index, noise, keep)
+                active[i] = _Recorder(index, seed + index, how)
                 restart.append(i)
         if restart:
             new, new_infos = sim.reset_many(task, [active[i].seed for i in restart], indices=restart,
-                                            teacher=teacher, label=True)  # fmt: skip
+                                            teacher=teacher, label=True, goal=goal)  # fmt: skip
             frames = frames.copy()
             for j, i in enumerate(restart):
                 frames[i] = new[j]
-                labels[i] = new_infos[j]["teacher_action"]
+                current[i] = new_infos[j]
 
 
 def spread(agents: int, links: int) -> list[int]:

@@ -85,6 +85,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--code-cache", metavar="DIR", help="a recurrent network: keep the frozen encoder's codes of "
                        "each data-set shard in DIR and reuse them (keyed by shard, encoder weights, precision, "
                        "threads and torch version)")  # fmt: skip
+    train.add_argument("--aux-goal", type=float, default=d.aux_goal, metavar="WEIGHT",
+                       help="a recurrent network: also fit, from its memory, where the teacher's target is (bearing "
+                       "and distance, from data collected with --goal; also while it is out of view), with this "
+                       "weight beside the policy's loss; the extra layer is not saved (default 0: off)")  # fmt: skip
+    train.add_argument("--encoder-only", action="store_true",
+                       help="a recurrent network: take only the encoder from --init, even from a model of the same "
+                       "network (its memory starts fresh)")  # fmt: skip
     add_json_flag(train)
 
     init = sub.add_parser("init", help="write an untrained model file (a starting point, or a test double)")

@@ -31,3 +31,5 @@ class TrainConfig:
     tensorboard: str | None = None  # directory for TensorBoard event files (needs the `tensorboard` extra)
     device: str = "auto"  # "cpu", "cuda", or "auto" (CUDA where present); under torchrun, one device per rank
     code_cache: str | None = None  # a recurrent network's frozen-encoder codes per shard, kept and reused here
+    aux_goal: float = 0.0  # a recurrent network: weight of the auxiliary target, the teacher's target (`goal`)
+    encoder_only: bool = False  # a recurrent network: take only the encoder from --init, even of the same network

@@ -126,24 +126,33 @@ class RecurrentNet(nn.Module):
             return [(self.project, self.gru, self.out)]
         return [(m["project"], m["gru"], m["out"]) for m in self.members]
 
-    def member_logits(
+    def member_outputs(
         self, codes: torch.Tensor, state: torch.Tensor | None = None
-    ) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """Codes (B, T, hidden) → each member's logits (B, T, outputs) and the state after them (B,
-        state_size); `state` None is a round's start. What training fits, one loss per member."""
-        logits, states = [], []
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
+        """Codes (B, T, hidden) → each member's logits (B, T, outputs), its GRU's outputs (B, T, memory: what
+        an auxiliary target reads the memory from), and the state after them (B, state_size); `state` None is a
+        round's start."""
+        logits, memories, states = [], [], []
         chunks = [None] * self.heads if state is None else state.split(self.memory, dim=-1)
         for (project, gru, out), h in zip(self._members(), chunks, strict=True):
             z = project(codes)
             if not self.remember:  # every frame from zeros: T sequences of one frame
                 memory = gru(z.reshape(-1, 1, z.shape[-1]))[0].reshape(z.shape)
-                logits.append(out(torch.cat([z, memory], dim=-1)))
-                states.append(torch.zeros_like(memory[:, -1]))
-                continue
-            memory, last = gru(z, None if h is None else h[None].contiguous())
+                last = torch.zeros_like(memory[:, -1])[None]
+            else:
+                memory, last = gru(z, None if h is None else h[None].contiguous())
             logits.append(out(torch.cat([z, memory], dim=-1)))
+            memories.append(memory)
             states.append(last[0])
-        return logits, states[0] if self.heads == 1 else torch.cat(states, dim=-1)
+        return logits, memories, states[0] if self.heads == 1 else torch.cat(states, dim=-1)
+
+    def member_logits(
+        self, codes: torch.Tensor, state: torch.Tensor | None = None
+    ) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """Codes (B, T, hidden) → each member's logits (B, T, outputs) and the state after them (B,
+        state_size); `state` None is a round's start. What training fits, one loss per member."""
+        logits, _, state = self.member_outputs(codes, state)
+        return logits, state
 
     def sequence(self, codes: torch.Tensor, state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Codes (B, T, hidden) of T consecutive frames → logits (B, T, outputs) and the state after them

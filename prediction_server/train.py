@@ -41,7 +41,7 @@ def labelled(dirs: list[str], action_names: tuple[str, ...]) -> tuple[Samples, n
         y = mapping[samples.actions]
         keep = y >= 0
         dropped += int((~keep).sum())
-        parts.append(Samples(**{k: getattr(samples, k)[keep] for k in Samples.__dataclass_fields__}))
+        parts.append(samples.take(keep))
         labels.append(y[keep])
     return Samples.concatenate(parts), np.concatenate(labels), dropped
 
@@ -201,6 +201,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     spec.world = world
     if recurrent(spec.network):
         return train_recurrent(cfg, module, spec, dist.device, dist.world)
+    if cfg.aux_goal or cfg.encoder_only:
+        raise ValueError(f"--aux-goal and --encoder-only train a recurrent network's memory; {spec.network} has none")
     module = module.to(dist.device, memory_format=torch.channels_last)
     trained: nn.Module = module
     if dist.world > 1:

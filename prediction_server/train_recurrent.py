@@ -9,6 +9,12 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
 - every frame of the data sets is encoded once (in the training's precision); the data sets
   must hold whole rounds (`collect --keep 1`), every step of every episode, since the memory learns from
   frames in order;
+- with `--aux-goal W` the data sets must hold the teacher's targets (`collect --goal`), and a linear layer
+  on each memory's outputs also fits where the teacher's target is (sin and cos of its bearing, its distance
+  / 4 m, capped at 8 m) on every frame where the teacher heads for one, in view or not, its squared error
+  weighted W beside the policy's cross-entropy: the memory is taught to keep a target that left the view.
+  The layer is not saved (inference never reads it); the epoch lines report its loss (`aux_loss`, training;
+  `val_aux_loss`, validation) and the bearing error where the target is out of view (`val_bearing_deg`);
 - the memory and output layers learn over whole rounds (backpropagation through each round's frames, in fp32:
   bf16 rounding of a state would accumulate over hundreds of frames), `--batch-size` rounds a step, Adam or
   SGD with the `--schedule`; several memories on one encoder (`rgb_gru_x3`) each learn on their own loss;
@@ -26,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -58,6 +65,7 @@ class Rounds:
     labels: list[np.ndarray]
     keys: list[tuple[int, int]]  # (seed, episode) of each round
     dropped: int = 0
+    goals: list[np.ndarray] | None = None  # (T, 3) float32 each: the data sets' `goal` (read with `goals=True`)
 
     @property
     def frames(self) -> int:
@@ -66,16 +74,20 @@ class Rounds:
 
     def take(self, index: np.ndarray) -> Rounds:
         """The rounds at `index`, in that order."""
-        return Rounds([self.codes[i] for i in index], [self.labels[i] for i in index], [self.keys[i] for i in index])
+        goals = None if self.goals is None else [self.goals[i] for i in index]
+        return Rounds([self.codes[i] for i in index], [self.labels[i] for i in index], [self.keys[i] for i in index],
+                      goals=goals)  # fmt: skip
 
 
-def encoder_from(init: str, module: nn.Module, spec: ModelSpec) -> tuple[str, dict[str, Any] | None, str]:
-    """Load `init`'s weights into `module`: all of them from a model of the same recurrent network, else the
-    encoder's from a model of the same preprocessing and encoder layers (a frame network, or a recurrent
-    network of another memory: `rgb_gru_x3` on a trained `rgb_gru`'s encoder). Returns the file's version, world, and
-    what was taken (`all` or `encoder`); a `ValueError` names what does not fit."""
+def encoder_from(init: str, module: nn.Module, spec: ModelSpec,
+                 encoder_only: bool = False) -> tuple[str, dict[str, Any] | None, str]:  # fmt: skip
+    """Load `init`'s weights into `module`: all of them from a model of the same recurrent network (unless
+    `encoder_only`), else the encoder's from a model of the same preprocessing and encoder layers (a frame
+    network, or a recurrent network of another memory: `rgb_gru_x3` on a trained `rgb_gru`'s encoder). Returns
+    the file's version, world, and what was taken (`all` or `encoder`); a `ValueError` names what does not
+    fit."""
     source, source_spec, version = load_model(init)
-    if source_spec.network == spec.network:
+    if source_spec.network == spec.network and not encoder_only:
         module.load_state_dict(source.state_dict())
         return version, source_spec.world, "all"
     if source_spec.preprocessing != spec.preprocessing:
@@ -117,12 +129,13 @@ def _shard_codes(frames: np.ndarray, module: nn.Module, spec: ModelSpec, precisi
 
 
 def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision: str,
-                  device: torch.device, cache: str | None = None) -> Rounds:  # fmt: skip
-    """Every frame of the data sets `dirs` through `module.encode`, grouped into rounds in step order; a
-    `DatasetError` names a data set that holds only some frames of a round. With `cache`, each shard's codes
+                  device: torch.device, cache: str | None = None, goals: bool = False) -> Rounds:  # fmt: skip
+    """Every frame of the data sets `dirs` through `module.encode`, grouped into rounds in step order (with
+    `goals`, their `goal` rows too); a `DatasetError` names a data set that holds only some frames of a round,
+    or with `goals` one collected without them. With `cache`, each shard's codes
     are read from there when an earlier run with the same encoder (`encoder_digest`) stored them, and stored
     there otherwise (atomically; a file of the wrong shape is made again)."""
-    codes: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    codes: dict[tuple[int, int], list[tuple[np.ndarray, ...]]] = {}
     dropped = 0
     module.eval()
     digest = encoder_digest(module, spec, precision, device) if cache else ""
@@ -130,6 +143,9 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         os.makedirs(cache, exist_ok=True)
     for directory in dirs:
         manifest = read_manifest(directory)
+        if goals and not manifest.get("goal"):
+            raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal fits: "
+                               "collect it with --goal")  # fmt: skip
         names = manifest["action_names"]
         mapping = np.array([spec.action_names.index(a) if a in spec.action_names else -100 for a in names])
         for entry, shard in zip(manifest["shards"], iter_shards(directory), strict=True):
@@ -148,8 +164,9 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
                     atomic_write(path, buffer.getvalue())
             for key in sorted(set(zip(shard.seed.tolist(), shard.episode.tolist(), strict=True))):
                 rows = (shard.seed == key[0]) & (shard.episode == key[1])
-                codes.setdefault((directory, *key), []).append((shard.step[rows], z[rows], y[rows]))  # type: ignore[arg-type]
-    rounds = Rounds([], [], [], dropped)
+                piece = (shard.step[rows], z[rows], y[rows]) + ((shard.goal[rows],) if goals else ())  # type: ignore[index]
+                codes.setdefault((directory, *key), []).append(piece)  # type: ignore[arg-type]
+    rounds = Rounds([], [], [], dropped, [] if goals else None)
     for (directory, seed, episode), pieces in sorted(codes.items(), key=lambda kv: (kv[0][0], kv[0][2])):
         steps = np.concatenate([p[0] for p in pieces])
         order = np.argsort(steps, kind="stable")
@@ -160,6 +177,8 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         rounds.codes.append(np.concatenate([p[1] for p in pieces])[order])
         rounds.labels.append(np.concatenate([p[2] for p in pieces])[order])
         rounds.keys.append((seed, episode))
+        if rounds.goals is not None:
+            rounds.goals.append(np.concatenate([p[3] for p in pieces])[order])
     if not rounds.codes:
         raise DatasetError(f"the data sets {dirs} hold no frames")
     return rounds
@@ -176,38 +195,114 @@ def _cached(path: str, frames: int, code_size: int) -> np.ndarray | None:
     return z if z.shape == (frames, code_size) and z.dtype == np.float16 else None
 
 
-def _padded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    """Codes (B, T, code) float32 and labels (B, T) of the rounds at `index`, padded to the longest (-100)."""
+def _padded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Codes (B, T, code) float32, labels (B, T) and with goals their `goal_targets` (B, T, 3; NaN: none) of the
+    rounds at `index`, padded to the longest (labels -100, targets NaN)."""
     longest = max(len(rounds.labels[i]) for i in index)
     x = np.zeros((len(index), longest, rounds.codes[index[0]].shape[1]), np.float32)
     y = np.full((len(index), longest), -100, np.int64)
+    g = None if rounds.goals is None else np.full((len(index), longest, 3), np.nan, np.float32)
     for row, i in enumerate(index):
         x[row, : len(rounds.labels[i])] = rounds.codes[i]
         y[row, : len(rounds.labels[i])] = rounds.labels[i]
-    return torch.from_numpy(x), torch.from_numpy(y)
+        if g is not None and rounds.goals is not None:
+            g[row, : len(rounds.labels[i])] = goal_targets(rounds.goals[i])
+    return torch.from_numpy(x), torch.from_numpy(y), None if g is None else torch.from_numpy(g)
 
 
-def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32) -> float | None:
-    """Fraction of labelled frames whose argmax differs from the label, each round played from a zero state."""
+GOAL_CAP_M = 8.0  # distances beyond are fitted as this far
+GOAL_SCALE_M = 4.0
+
+
+def goal_targets(goal: np.ndarray) -> np.ndarray:
+    """A data set's `goal` rows (distance m, bearing rad, frames unseen) → what the auxiliary layer fits: (sin
+    bearing, cos bearing, min(distance, 8 m) / 4 m); NaN where the teacher heads for no target."""
+    distance, bearing = goal[:, 0], goal[:, 1]
+    return np.stack([np.sin(bearing), np.cos(bearing), np.minimum(distance, GOAL_CAP_M) / GOAL_SCALE_M], axis=1)
+
+
+def aux_heads(module: nn.Module) -> nn.ModuleList:
+    """One linear layer per member, from its memory's outputs to `goal_targets` (not part of the model)."""
+    return nn.ModuleList(nn.Linear(module.memory, 3) for _ in range(module.heads))
+
+
+def aux_loss(heads: nn.ModuleList, memories: list[torch.Tensor], targets: torch.Tensor) -> list[torch.Tensor]:
+    """Each member's mean squared error of `heads` on its memory's outputs against `targets` (B, T, 3), over
+    the frames that have a target (zero when none has)."""
+    mask = ~torch.isnan(targets[..., 0])
+    wanted = targets[mask]
+    if not len(wanted):
+        return [memories[0].sum() * 0.0 for _ in memories]
+    return [nn.functional.mse_loss(head(memory[mask]), wanted) for head, memory in zip(heads, memories, strict=True)]
+
+
+def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
+                   heads: nn.ModuleList | None = None) -> tuple[float | None, dict[str, float]]:  # fmt: skip
+    """Fraction of labelled frames whose argmax differs from the label, each round played from a zero state;
+    with the auxiliary `heads` (and the rounds' goals) also their loss (`aux_loss`, the members' mean) and the
+    mean bearing error in degrees of the first member where the target is out of view (`bearing_deg`)."""
     if rounds is None or not rounds.codes:
-        return None
+        return None, {}
     module.eval()
     wrong = labelled = 0
+    aux_total = targets = unseen = 0.0
+    bearing_error = 0.0
     with torch.inference_mode():
         for start in range(0, len(rounds.codes), batch):
-            x, y = _padded(rounds, np.arange(start, min(start + batch, len(rounds.codes))))
+            index = np.arange(start, min(start + batch, len(rounds.codes)))
+            x, y, g = _padded(rounds, index)
+            logits, memories, _ = module.member_outputs(x)
+            mean = logits[0] if module.heads == 1 else torch.stack([z.log_softmax(-1) for z in logits]).logsumexp(0)
             mask = y >= 0
-            wrong += int((module.sequence(x)[0].argmax(-1)[mask] != y[mask]).sum())
+            wrong += int((mean.argmax(-1)[mask] != y[mask]).sum())
             labelled += int(mask.sum())
-    return wrong / labelled if labelled else None
+            if heads is None or g is None:
+                continue
+            has = ~torch.isnan(g[..., 0])
+            n = int(has.sum())
+            aux_total += float(sum(aux_loss(heads, memories, g))) / len(heads) * n
+            targets += n
+            away = torch.from_numpy(_out_of_view(rounds, index, g.shape[1])) & has
+            if int(away.sum()):
+                p, t = heads[0](memories[0][away]), g[away]
+                diff = torch.atan2(p[:, 0], p[:, 1]) - torch.atan2(t[:, 0], t[:, 1])
+                bearing_error += float(torch.rad2deg(torch.atan2(diff.sin(), diff.cos()).abs()).sum())
+                unseen += int(away.sum())
+    error = wrong / labelled if labelled else None
+    if heads is None or not targets:
+        return error, {}
+    return error, {"aux_loss": aux_total / targets, "bearing_deg": bearing_error / unseen if unseen else float("nan")}
 
 
-def member_losses(module: nn.Module, x: torch.Tensor, y: torch.Tensor) -> list[torch.Tensor]:
-    """The cross-entropy of each member's logits over rounds `x` (B, T, code) with labels `y` (B, T; -100 left
-    out): one loss for a plain network, one per member for an ensemble, which learns on its members' own losses
-    and never on its mean policy's (that would train the members together, as one wider network)."""
-    members = module.member_logits(x)[0]
-    return [nn.functional.cross_entropy(z.reshape(-1, z.shape[-1]), y.reshape(-1), ignore_index=-100) for z in members]
+def _out_of_view(rounds: Rounds, index: np.ndarray, longest: int) -> np.ndarray:
+    """(B, T) bool: the frames whose target is out of view (frames unseen > 0) of the rounds at `index`."""
+    assert rounds.goals is not None
+    away = np.zeros((len(index), longest), bool)
+    for row, i in enumerate(index):
+        away[row, : len(rounds.goals[i])] = rounds.goals[i][:, 2] > 0
+    return away
+
+
+def member_losses(
+    module: nn.Module,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    goal: torch.Tensor | None = None,
+    heads: nn.ModuleList | None = None,
+    weight: float = 0.0,
+) -> tuple[list[torch.Tensor], float]:
+    """The loss of each member over rounds `x` (B, T, code) with labels `y` (B, T; -100 left out): the
+    cross-entropy of its logits, plus with the auxiliary `heads` `weight` times their squared error on the
+    `goal` targets (B, T, 3); and the auxiliary loss, the members' mean (0 without). One loss for a plain
+    network, one per member for an ensemble, which learns on its members' own losses and never on its mean
+    policy's (that would train the members together, as one wider network)."""
+    logits, memories, _ = module.member_outputs(x)
+    losses = [nn.functional.cross_entropy(z.reshape(-1, z.shape[-1]), y.reshape(-1), ignore_index=-100) for z in logits]
+    if heads is None or goal is None:
+        return losses, 0.0
+    aux = aux_loss(heads, memories, goal)
+    mean = float(sum(a.detach() for a in aux)) / len(aux)
+    return [loss + weight * a for loss, a in zip(losses, aux, strict=True)], mean
 
 
 def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device: torch.device,
@@ -220,19 +315,26 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         raise ValueError(f"{spec.network} takes its encoder from --init: a trained "
                          f"{'rgb_cnn' if spec.preprocessing == 'rgb' else 'paper_cnn'}, or a {spec.network} to go "
                          "on from")  # fmt: skip
-    init_version, init_world, taken = encoder_from(cfg.init, module, spec)
+    init_version, init_world, taken = encoder_from(cfg.init, module, spec, cfg.encoder_only)
     if init_world is not None and init_world != spec.world:
         raise DatasetError(f"--init {cfg.init} was trained on world {init_world}; the data is world {spec.world}")
     module.to(device)
     rng = np.random.default_rng(cfg.seed)
-    rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache)
+    if cfg.aux_goal < 0 or (cfg.aux_goal and not module.remember):
+        raise ValueError(f"--aux-goal is a weight >= 0 for a network with a memory, got {cfg.aux_goal} for "
+                         f"{spec.network}")  # fmt: skip
+    goals = cfg.aux_goal > 0
+    rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache, goals)
     test = encode_rounds(cfg.test, module, spec, cfg.precision, device, cfg.code_cache) if cfg.test else None
+    heads = aux_heads(module).to(device) if goals else None
     order = rng.permutation(len(rounds.codes))
     n_val = int(round(len(order) * cfg.val_split)) if cfg.val_split > 0 and len(order) > 1 else 0
     train_set, val_set = rounds.take(np.sort(order[n_val:])), rounds.take(np.sort(order[:n_val]))
     for name, p in module.named_parameters():
         p.requires_grad_(not name.startswith(ENCODER_KEYS))
     trainable = [p for p in module.parameters() if p.requires_grad]
+    if heads is not None:
+        trainable += list(heads.parameters())
     steps_per_epoch = -(-len(train_set.codes) // cfg.batch_size)
     optimizer, scheduler = make_optimizer(cfg, trainable, cfg.epochs * steps_per_epoch)
     history: list[dict[str, Any]] = []
@@ -240,26 +342,32 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     for epoch in range(1, cfg.epochs + 1):
         module.train()
         perm = rng.permutation(len(train_set.codes))
-        total = seen = 0.0
+        total = seen = aux_total = 0.0
         started = time.perf_counter()
         bar = tqdm(range(0, len(perm), cfg.batch_size), desc=f"epoch {epoch}/{cfg.epochs}", unit="batch",
                    leave=False, disable=cfg.quiet)  # fmt: skip
         for i in bar:
-            x, y = _padded(train_set, perm[i : i + cfg.batch_size])
-            losses = member_losses(module, x.to(device), y.to(device))
+            x, y, g = _padded(train_set, perm[i : i + cfg.batch_size])
+            losses, aux = member_losses(module, x.to(device), y.to(device), None if g is None else g.to(device),
+                                        heads, cfg.aux_goal)  # fmt: skip
             optimizer.zero_grad(set_to_none=True)
             sum(losses).backward()  # the members' parameters are disjoint: each gets its own loss's gradient
-            loss = sum(loss.detach() for loss in losses) / len(losses)  # a member's mean, as one network's
+            # a member's mean, as one network's: the policy's cross-entropy alone (the auxiliary loss is `aux`)
+            loss = sum(loss.detach() for loss in losses) / len(losses) - cfg.aux_goal * aux
             optimizer.step()
             scheduler.step()
             frames = int((y >= 0).sum())
             total += float(loss.detach()) * frames
+            aux_total += aux * frames
             seen += frames
             bar.set_postfix(loss=f"{total / max(seen, 1):.4f}")
         seconds = time.perf_counter() - started
-        val_error = sequence_error(module, val_set)
-        test_error = sequence_error(module, test)
+        val_error, val_aux = sequence_error(module, val_set, heads=heads)
+        test_error, _ = sequence_error(module, test)
         row = epoch_row(epoch, total / max(seen, 1), val_error, test_error, seen, seconds)
+        if heads is not None:
+            row["aux_loss"] = round(aux_total / max(seen, 1), 5)  # per labelled frame, as `train_loss`
+            row.update({f"val_{k}": None if math.isnan(v) else round(v, 5) for k, v in val_aux.items()})
         history.append(row)
         score = val_error if val_error is not None else row["train_loss"]
         if score <= best:
@@ -272,6 +380,9 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                 "dropped_samples": rounds.dropped,
                 "init": {"path": cfg.init, "version": init_version, "taken": taken, "frozen": "encoder"},
             }
+            if heads is not None:
+                fields["aux_goal"] = {"weight": cfg.aux_goal, "targets": "sin, cos of bearing; distance / 4 m, <= 8 m",
+                                      "saved": False}  # fmt: skip
             summary = save_best(cfg, module, spec, fields, row, history)
         row["saved"] = best_epoch == epoch
         if not cfg.quiet:

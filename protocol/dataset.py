@@ -8,7 +8,10 @@ A data set is a directory:
 
 Each shard holds `frames` (N, H, W, 3) uint8 RGB, `actions` (N,) uint8 indices into the manifest's
 `action_names`, and per-sample `task` and `source` (unicode), `seed`, `episode` (int64) and `step`
-(int32). A shard is written under a temporary name and renamed, then the manifest is replaced the same
+(int32). A data set collected with the teacher's targets (`goal` in the manifest) holds `goal` too: (N, 3)
+float32 of the target the teacher heads for at that frame, its distance (m), bearing (radians from the
+agent's heading, positive to the left) and frames since it last showed (0 in view), all NaN while the
+teacher searches. A shard is written under a temporary name and renamed, then the manifest is replaced the same
 way, so a killed writer leaves the data set as it was after its last complete shard. Shards the manifest
 does not list are ignored (and removed by a resuming writer). Readers check every shard against the
 manifest (sample count, SHA-256) and name the file that is wrong.
@@ -51,21 +54,33 @@ class Samples:
     seed: np.ndarray
     episode: np.ndarray
     step: np.ndarray
+    goal: np.ndarray | None = None  # (N, 3) float32: the teacher's target (a data set collected with `goal`)
 
     def __len__(self) -> int:
         return len(self.actions)
 
+    def take(self, index: np.ndarray) -> Samples:
+        """The samples at `index` (an index array or a boolean mask)."""
+        return Samples(**{k: None if (v := getattr(self, k)) is None else v[index] for k in self.__dataclass_fields__})
+
     @staticmethod
     def concatenate(parts: Sequence[Samples]) -> Samples:
-        """One Samples from many."""
-        return Samples(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in Samples.__dataclass_fields__})
+        """One Samples from many (with `goal` if every part has it)."""
+        goals = [p.goal for p in parts]
+        joined = {k: np.concatenate([getattr(p, k) for p in parts]) for k in ARRAYS}
+        return Samples(**joined, goal=None if any(g is None for g in goals) else np.concatenate(goals))
+
+
+ARRAYS = ("frames", "actions", "task", "source", "seed", "episode", "step")  # in every shard
+NO_GOAL = (float("nan"),) * 3  # `goal` while the teacher searches
 
 
 class DatasetWriter:
     """Appends samples to a data set directory, a shard at a time.
 
     `add()` buffers; `flush()` writes the buffer as a shard (call it at episode ends so shards hold whole
-    episodes); `close()` flushes. With `resume=True` an existing data set is continued.
+    episodes); `close()` flushes. With `resume=True` an existing data set is continued. With `goals` every
+    sample carries the teacher's target (`add`'s `goal`) and the manifest says so.
     """
 
     def __init__(
@@ -77,6 +92,7 @@ class DatasetWriter:
         shard_size: int = 1000,
         resume: bool = False,
         world: dict[str, Any] | None = None,
+        goals: bool = False,
     ) -> None:
         self.directory = Path(directory)
         self.shard_size = shard_size
@@ -95,6 +111,9 @@ class DatasetWriter:
                     f"{self.directory} holds frames of world {world_of(self.manifest)}, the simulator is {world}: "
                     "collect into a new directory"
                 )
+            if (has := bool(self.manifest.get("goal"))) != goals:
+                raise DatasetError(f"{self.directory} {'holds' if has else 'lacks'} the teacher's targets (goal): "
+                                   f"continue it {'with' if has else 'without'} them")  # fmt: skip
             remove_leftovers(self.directory)  # half-written shards or manifests of a killed writer
             listed = {s["file"] for s in self.manifest["shards"]}
             for stray in self.directory.glob("shard-*.npz"):
@@ -110,6 +129,9 @@ class DatasetWriter:
                 "samples": 0,
                 "shards": [],
             }
+            if goals:
+                self.manifest["goal"] = True
+        self.goals = goals
         self._pending: dict[str, list[Any]] = {k: [] for k in Samples.__dataclass_fields__}
 
     @property
@@ -123,9 +145,19 @@ class DatasetWriter:
         return int(self.manifest["samples"])
 
     def add(
-        self, frame: np.ndarray, action: int, *, task: str, source: str, seed: int, episode: int, step: int
+        self,
+        frame: np.ndarray,
+        action: int,
+        *,
+        task: str,
+        source: str,
+        seed: int,
+        episode: int,
+        step: int,
+        goal: Sequence[float] | None = None,
     ) -> None:
-        """Buffer one sample."""
+        """Buffer one sample; `goal` (distance, bearing, frames unseen; `NO_GOAL` while the teacher searches)
+        is given if and only if the writer was made with `goals`."""
         if source not in SOURCES:
             raise ValueError(f"source {source!r} is not one of {SOURCES}")
         if tuple(frame.shape) != tuple(self.manifest["frame_shape"]) or frame.dtype != np.uint8:
@@ -134,6 +166,10 @@ class DatasetWriter:
             )
         if not 0 <= action < len(self.manifest["action_names"]):
             raise ValueError(f"action {action} is not an index into {self.manifest['action_names']}")
+        if (goal is not None) != self.goals or (goal is not None and len(goal) != 3):
+            wanted = "carry a goal of 3 numbers" if self.goals else "have no goal (it was made without goals)"
+            raise ValueError(f"this data set's samples {wanted}, got {goal!r}")
+        self._pending["goal"].append(goal)
         for key, value in (("frames", frame), ("actions", action), ("task", task), ("source", source),
                            ("seed", seed), ("episode", episode), ("step", step)):  # fmt: skip
             self._pending[key].append(value)
@@ -152,6 +188,8 @@ class DatasetWriter:
             "episode": np.asarray(p["episode"], dtype=np.int64),
             "step": np.asarray(p["step"], dtype=np.int32),
         }
+        if self.goals:
+            arrays["goal"] = np.asarray(p["goal"], dtype=np.float32).reshape(-1, 3)
         index = len(self.manifest["shards"])
         name = f"shard-{index:06d}.npz"
         data = npz_bytes(arrays)
@@ -221,6 +259,7 @@ def iter_shards(directory: str | os.PathLike[str]) -> Iterator[Samples]:
     """Each shard of a data set, verified against the manifest."""
     manifest = read_manifest(directory)
     shape = tuple(manifest["frame_shape"])
+    fields = (*ARRAYS, "goal") if manifest.get("goal") else ARRAYS
     for entry in manifest["shards"]:
         path = Path(directory) / entry["file"]
         try:
@@ -231,12 +270,17 @@ def iter_shards(directory: str | os.PathLike[str]) -> Iterator[Samples]:
             raise DatasetError(f"shard {path} is corrupt: its SHA-256 does not match the manifest")
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-                samples = Samples(**{k: npz[k] for k in Samples.__dataclass_fields__})
+                samples = Samples(**{k: npz[k] for k in fields})
         except (KeyError, ValueError, OSError) as exc:
             raise DatasetError(f"shard {path} is not a valid shard: {exc}") from None
-        if len(samples) != entry["samples"] or samples.frames.shape[1:] != shape:
+        if (
+            len(samples) != entry["samples"]
+            or samples.frames.shape[1:] != shape
+            or (samples.goal is not None and samples.goal.shape != (len(samples), 3))
+        ):
+            goal = "" if samples.goal is None else f" and goals {samples.goal.shape}"
             raise DatasetError(
-                f"shard {path} holds {samples.frames.shape}, the manifest says {entry['samples']} x {shape}"
+                f"shard {path} holds {samples.frames.shape}{goal}, the manifest says {entry['samples']} x {shape}"
             )
         yield samples
 

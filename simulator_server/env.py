@@ -10,7 +10,7 @@
 | info | `task`, `success`, `score`, `collisions`, `frames`, `pose` {x, y, heading_deg}, `events`; |
 | | with `label=True`: `teacher_action` (the teacher's action id for the new state) and `teacher_searching` |
 | | (it knows no target to head for); with `options={"goal": True}` too, `teacher_goal` (its target: |
-| | {`distance` m, `in_view`, `unseen_frames`}; absent while it searches); |
+| | {`distance` m, `bearing` rad, `in_view`, `unseen_frames`}; absent while it searches); |
 | | `is_success` in the final step's info of tasks that have success (Stable-Baselines3 reads it) |
 | make | `gymnasium.make("simulator_server:ActiveNav/ReachFlag-v1", label=True, teacher="visual")`; `FollowLine`, |
 | | `ReachCorrectObject`, `EatDisks`; each task's rules are the docstring of its env class |

@@ -121,7 +121,8 @@ class Teacher:
 
     def goal_info(self, goal: np.ndarray | None, frame: int) -> dict[str, float | int | bool] | None:
         """What labelled infos say of `plan()`'s target at the round's `frame`: its straight-line `distance`
-        (m) from the agent, whether it shows in the frame (`in_view`, the teachers' one-row rule) and for how
+        (m) from the agent, its `bearing` (radians in [-pi, pi) from the agent's heading, positive to the left:
+        the angle `steer` turns by), whether it shows in the frame (`in_view`, the teachers' one-row rule) and for how
         many frames it has not (`unseen_frames`: 0 in view, None if never; counted over the frames this was
         called for, so call it every frame of a labelled round); None for no target.
 
@@ -133,17 +134,21 @@ class Teacher:
                     self.last_in_view[target.key] = frame
         if goal is None:
             return None
+        where = {"distance": distance(goal, self.world.position), "bearing": self.bearing(goal)}
         if self.mode != "memory":
-            return {"distance": distance(goal, self.world.position), "in_view": True, "unseen_frames": 0}
+            return {**where, "in_view": True, "unseen_frames": 0}
         key = next((k for k, v in self.known.items() if v is goal or np.array_equal(v, goal)), None)
         seen = self.last_in_view.get(key) if key is not None else None
-        return {"distance": distance(goal, self.world.position), "in_view": seen == frame,
-                "unseen_frames": None if seen is None else frame - seen}  # fmt: skip
+        return {**where, "in_view": seen == frame, "unseen_frames": None if seen is None else frame - seen}
+
+    def bearing(self, point: np.ndarray) -> float:
+        """The angle (radians, [-pi, pi)) from the agent's heading to `point`, positive to the left."""
+        d = point - self.world.position
+        return float((math.atan2(d[1], d[0]) - self.world.heading + math.pi) % (2 * math.pi) - math.pi)
 
     def steer(self, waypoint: np.ndarray) -> int:
         """The original steering rule towards `waypoint`."""
-        d = waypoint - self.world.position
-        angle = (math.atan2(d[1], d[0]) - self.world.heading + math.pi) % (2 * math.pi) - math.pi
+        angle = self.bearing(waypoint)
         if abs(angle) >= self.tolerance:
             return TURN_LEFT if angle > 0 else TURN_RIGHT
         return FORWARD

@@ -369,6 +369,36 @@ def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_p
         sim.close()
 
 
+def test_collection_with_goal_keeps_the_teachers_target_beside_the_same_frames(tmp_path: Path) -> None:
+    """`collect --goal` stores, beside frames bit-identical to a collection without it, each frame's target as
+    the in-process environment's teacher reports it."""
+    from agent_client.lockstep import goal_row
+    from protocol.dataset import load_dataset
+    from simulator_server.env import NavigationEnv
+
+    with Stack(None) as stack:
+        for name, goal in (("goal", True), ("plain", False)):
+            collect([stack.simulator], task="eat_disks", frames=900, seed=21, out=str(tmp_path / name), agents=2,
+                    goal=goal, progress=False)  # fmt: skip
+    with_goal, manifest = load_dataset(tmp_path / "goal")
+    plain, _ = load_dataset(tmp_path / "plain")
+    assert manifest["goal"] is True and plain.goal is None and with_goal.goal is not None
+    assert (with_goal.frames == plain.frames).all() and (with_goal.actions == plain.actions).all()
+    env = NavigationEnv("eat_disks", teacher="memory", label=True)
+    for index in sorted(set(with_goal.episode.tolist())):
+        _, info = env.reset(seed=21 + index, options={"goal": True})
+        want = []
+        while True:
+            want.append(goal_row(info.get("teacher_goal")))
+            _, _, terminated, truncated, info = env.step(info["teacher_action"])
+            if terminated or truncated:
+                break
+        got = with_goal.goal[with_goal.episode == index]
+        np.testing.assert_array_equal(got, np.asarray(want, np.float32))
+        heading = ~np.isnan(got[:, 0])
+        assert heading.any() and (~heading).any() and (got[heading, 2] > 0).any()  # some out of view
+
+
 def test_the_end_to_end_bench_measures_both_sides(capsys: pytest.CaptureFixture[str]) -> None:
     assert agent_main(["bench", "--rounds", "4", "--agents", "2", "--seconds", "0.3"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

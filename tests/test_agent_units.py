@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import subprocess
 import sys
 
@@ -184,3 +185,25 @@ def test_the_shadow_summary_splits_heading_frames_by_target() -> None:
         ("0-2", "unseen_11-25"), ("2-4", "in_view"), ("2-4", "unseen_1-10"), ("2-4", "unseen_51+")]  # fmt: skip
     assert [r["frames"] for r in rows] == [1, 4, 1, 2] and [r["share"] for r in rows] == [1 / 8, 4 / 8, 1 / 8, 2 / 8]
     assert [r["agreement"] for r in rows] == [0.0, 0.75, 0.0, 1.0]
+
+
+def test_noise_runs_repeat_one_random_action_and_keep_the_teachers_labels() -> None:
+    from agent_client.lockstep import Recording, _Recorder
+
+    frame = np.zeros((2, 2, 3), np.uint8)
+
+    def play(how: Recording, seed: int = 5, frames: int = 400) -> tuple[list[str], list[str]]:
+        recorder = _Recorder(0, seed, how)
+        performed = [recorder.act(frame, "forward") for _ in range(frames)]
+        return performed, recorder.actions
+
+    single, labels = play(Recording(noise=0.2))
+    assert labels == ["forward"] * 400 and 0 < sum(a != "forward" for a in single) < 400
+    assert play(Recording(noise=0.2, noise_run=1))[0] == single  # runs of one draw as the plain noise did
+    runs, labels = play(Recording(noise=0.02, noise_run=7))
+    assert labels == ["forward"] * 400
+    # a random forward looks like the label; the turns come in whole runs of 7 of one action
+    lengths = [len(list(group)) for action, group in itertools.groupby(runs) if action != "forward"]
+    assert len(lengths) >= 2 and all(n % 7 == 0 for n in lengths)
+    with pytest.raises(ValueError, match="noise_run >= 1"):
+        Recording(noise_run=0)

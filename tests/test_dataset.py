@@ -91,6 +91,40 @@ def test_a_data_set_records_its_world_and_refuses_another_on_resume(tmp_path: Pa
         DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True, world={"version": 3})
 
 
+def test_a_data_set_of_teacher_targets_keeps_them_beside_every_sample(tmp_path: Path) -> None:
+    from protocol.dataset import NO_GOAL, Samples
+
+    goals = [(2.5, -0.25, 0.0), NO_GOAL, (7.0, 3.0, 12.0)]
+    with DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), goals=True, shard_size=2) as writer:
+        for step, goal in enumerate(goals):
+            writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="demo", seed=0, episode=step, step=0,
+                       goal=goal)  # fmt: skip
+            writer.maybe_flush()
+        with pytest.raises(ValueError, match="carry a goal of 3 numbers"):
+            writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="demo", seed=0, episode=9, step=0)
+    samples, manifest = load_dataset(tmp_path)
+    assert manifest["goal"] is True and len(manifest["shards"]) == 2
+    assert samples.goal is not None and samples.goal.dtype == np.float32
+    np.testing.assert_array_equal(samples.goal, np.asarray(goals, np.float32))  # NaN rows compare equal
+    kept = samples.take(np.array([True, False, True]))
+    assert kept.goal is not None and len(kept) == 2 and kept.goal[1, 2] == 12.0
+    mixed = Samples.concatenate([kept, Samples(**{k: getattr(kept, k) for k in ("frames", "actions", "task",
+                                 "source", "seed", "episode", "step")})])  # fmt: skip
+    assert len(mixed) == 4 and mixed.goal is None  # only where every part has them
+    with pytest.raises(DatasetError, match="holds the teacher's targets"):
+        DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True)
+    plain = tmp_path / "plain"
+    write(plain, range(1))
+    assert load_dataset(plain)[0].goal is None and "goal" not in read_manifest(plain)
+    with pytest.raises(DatasetError, match="lacks the teacher's targets"):
+        DatasetWriter(plain, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True, goals=True)
+    with (
+        DatasetWriter(tmp_path / "p2", action_names=ACTIONS, frame_shape=(4, 5, 3)) as writer,
+        pytest.raises(ValueError, match="have no goal"),
+    ):
+        writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="demo", seed=0, episode=0, step=0, goal=NO_GOAL)
+
+
 def test_shards_are_npz_files_deflated_at_level_one(tmp_path: Path) -> None:
     import io
     import zipfile

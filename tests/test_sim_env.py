@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import subprocess
 import sys
 import warnings
@@ -166,7 +167,8 @@ def test_bad_reset_options_and_actions_are_clear_errors() -> None:
 @pytest.mark.parametrize("mode", ["memory", "visual"])
 def test_labels_say_which_target_the_teacher_heads_for_and_since_when_it_is_out_of_view(mode: str) -> None:
     """`teacher_goal` is the known (memory) or visible (visual) target the teacher's action heads for, its
-    distance, whether the frame shows it and the frames since it last did, counted here independently."""
+    distance and bearing, whether the frame shows it and the frames since it last did, counted here
+    independently."""
     env = NavigationEnv("eat_disks", teacher=mode, label=True)
     _, info = env.reset(seed=11)
     heading = 0
@@ -192,6 +194,9 @@ def test_labels_say_which_target_the_teacher_heads_for_and_since_when_it_is_out_
             (target,) = [t for t in targets if abs(float(np.linalg.norm(t.position - p)) - goal["distance"]) < 1e-9]
             pool = env.teacher.known if mode == "memory" else {t.key for t in targets if t.key in last_seen}
             assert target.key in pool
+            d = target.position - p
+            turn = math.degrees(math.atan2(d[1], d[0])) - info["pose"]["heading_deg"]  # left of the heading: +
+            assert goal["bearing"] == pytest.approx(math.radians((turn + 180) % 360 - 180), abs=1e-6)
             assert goal["in_view"] == (last_seen.get(target.key) == info["frames"])
             assert goal["unseen_frames"] == info["frames"] - last_seen[target.key]
             views["in_view" if goal["in_view"] else "unseen"] += 1

@@ -159,19 +159,27 @@ def test_two_processes_under_torchrun_train_the_model_one_process_trains(
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-3, msg=f"{name} differs between 1 and 2 processes")
 
 
-def cue_dataset(directory: Path, episodes: int, seed: int, steps: int = 12, every: int = 1) -> None:
+CUE_BEARING = {0: 0.0, 2: 0.9, 3: -0.9}  # a cue's target: ahead, to the left, to the right (radians)
+
+
+def cue_dataset(
+    directory: Path, episodes: int, seed: int, steps: int = 12, every: int = 1, goals: bool = False
+) -> None:
     """Only a round's first frame shows the action (toy_dataset's bright region); the later frames are noise
     with the same label: a frame network can only guess them, a network with a memory can know them. `every`
-    > 1 stores only every so many steps (not whole rounds)."""
+    > 1 stores only every so many steps (not whole rounds). With `goals` each frame carries a teacher target
+    whose bearing the cue gives (`CUE_BEARING`), in view at the first frame only, 1 m nearer each step."""
     rng = np.random.default_rng(seed)
-    with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64) as writer:
+    with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64,
+                       goals=goals) as writer:  # fmt: skip
         for episode in range(episodes):
             action = int(rng.choice([0, 2, 3]))
             for step in range(0, steps, every):
                 frame = rng.integers(0, 60, (90, 120, 3), dtype=np.uint8)
                 if step == 0:
                     frame[{2: np.s_[:, :50], 3: np.s_[:, 70:], 0: np.s_[:, 50:70]}[action]] += 150
-                writer.add(frame, action, task="toy", source="demo", seed=seed, episode=episode, step=step)
+                goal = (12.0 - step, CUE_BEARING[action], float(step)) if goals else None
+                writer.add(frame, action, task="toy", source="demo", seed=seed, episode=episode, step=step, goal=goal)
             writer.maybe_flush()
 
 
@@ -287,7 +295,7 @@ def test_an_ensemble_of_memories_learns_each_on_its_own_loss_and_acts_by_their_m
     x, y = codes, torch.tensor([[spec.action_names.index(ACTIONS[a]) for a in labels]])
     net.train()
     net.zero_grad()
-    sum(member_losses(net, x, y)).backward()
+    sum(member_losses(net, x, y)[0]).backward()
     got = net.members[1].out.weight.grad.clone()
     net.zero_grad()
     own = net.member_logits(x)[0][1]
@@ -329,6 +337,54 @@ def test_a_recurrent_network_wants_whole_rounds_and_an_encoder(cue: tuple[Path, 
     with pytest.raises(ValueError, match="wants an encoder on rgb frames"):
         train(TrainConfig(data=[str(data)], network="rgb_gru", init=str(encoder), out=out, epochs=1, quiet=True))
     assert not Path(out).exists()
+
+
+def test_the_auxiliary_target_teaches_the_memory_where_a_target_out_of_view_is(
+    cue: tuple[Path, Path, Path], tmp_path: Path
+) -> None:
+    from prediction_server.networks import build_network
+    from prediction_server.train_recurrent import aux_heads, member_losses
+
+    encoder, data, test = cue
+    cue_dataset(tmp_path / "goals", 60, seed=3, goals=True)  # the cue set's frames, with where the target is
+    out = tmp_path / "aux.safetensors"
+    summary = train(TrainConfig(data=[str(tmp_path / "goals")], test=[str(test)], network="paper_gru", out=str(out),
+                                init=str(encoder), epochs=8, batch_size=8, lr=3e-3, seed=0, aux_goal=1.0,
+                                quiet=True))  # fmt: skip
+    rows = summary["history"]
+    assert summary["test_error"] <= 0.05 and summary["aux_goal"]["saved"] is False
+    assert rows[-1]["aux_loss"] < rows[0]["aux_loss"] / 4
+    # the bearing is read from the memory alone, 1 to 11 frames after the cue: "ahead" every time is 34 deg off
+    assert rows[-1]["val_bearing_deg"] < 12
+    plain = build_network("paper_gru")
+    net, spec, _ = load_model(out)
+    assert net.state_dict().keys() == plain.state_dict().keys()  # the auxiliary layer is not in the model
+    assert spec.training["config"]["aux_goal"] == 1.0
+    # its loss reaches the memory: the GRU's gradient differs with and without it
+    x, y = torch.randn(2, 5, 500), torch.tensor([[0, 2, 2, 0, 1]] * 2)
+    g = torch.tensor(np.tile([[0.5, 0.8, 1.0]], (2, 5, 1)), dtype=torch.float32)
+    heads = aux_heads(plain)
+    grads = []
+    for weight in (0.0, 1.0):
+        plain.zero_grad()
+        losses, aux = member_losses(plain, x, y, g, heads, weight)
+        sum(losses).backward()
+        grads.append(plain.gru.weight_hh_l0.grad.clone())
+        assert aux > 0
+    assert not torch.allclose(grads[0], grads[1])
+    # a recurrent model of the same network gives only its encoder when asked
+    again = train(TrainConfig(data=[str(tmp_path / "goals")], network="paper_gru", init=str(out), encoder_only=True,
+                              out=str(tmp_path / "fresh.safetensors"), epochs=1, batch_size=8, quiet=True))  # fmt: skip
+    assert again["init"]["taken"] == "encoder"
+    with pytest.raises(DatasetError, match="collect it with --goal"):
+        train(TrainConfig(data=[str(data)], network="paper_gru", init=str(encoder), aux_goal=1.0,
+                          out=str(tmp_path / "x.safetensors"), epochs=1, quiet=True))  # fmt: skip
+    with pytest.raises(ValueError, match="has none"):
+        train(TrainConfig(data=[str(tmp_path / "goals")], network="paper_cnn", aux_goal=1.0,
+                          out=str(tmp_path / "x.safetensors"), epochs=1, quiet=True))  # fmt: skip
+    with pytest.raises(ValueError, match="weight >= 0 for a network with a memory"):
+        train(TrainConfig(data=[str(tmp_path / "goals")], network="paper_gru_nomemory", init=str(encoder),
+                          aux_goal=1.0, out=str(tmp_path / "x.safetensors"), epochs=1, quiet=True))  # fmt: skip
 
 
 def test_a_recurrent_training_reuses_the_codes_it_kept(cue: tuple[Path, Path, Path], tmp_path: Path) -> None:
