@@ -358,11 +358,12 @@ def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_p
 
     with Stack(None) as stack:
         collect([stack.simulator], task="reach_flag", frames=250, seed=11, out=str(tmp_path / "v"), agents=5,
-                noise=0.3, keep=0.5, progress=False)  # fmt: skip
+                noise=0.1, noise_run=4, keep=0.5, progress=False)  # fmt: skip
         data, _ = load_dataset(tmp_path / "v")
         sim = SimLink(stack.simulator)
         for index in sorted(set(data.episode.tolist())):
-            episode = play_teacher_round(sim, "reach_flag", 11 + index, "memory", index, noise=0.3, keep=0.5)
+            episode = play_teacher_round(sim, "reach_flag", 11 + index, "memory", index, noise=0.1, keep=0.5,
+                                         noise_run=4)  # fmt: skip
             mine = data.episode == index
             assert (data.frames[mine] == np.stack(episode.frames)).all()
             assert [sim.actions[a] for a in data.actions[mine]] == episode.actions
