@@ -50,6 +50,8 @@ def collect(
         raise
     writer = DatasetWriter(out, action_names=actions, frame_shape=links[0].frame_shape, resume=resume,
                            world=links[0].world, goals=goal)  # fmt: skip
+    if noise > 0:  # the labels are then not the actions taken (what `train` of a `last_action` network reads)
+        writer.manifest["noise"] = {"probability": noise, "run": noise_run}
     done = writer.episodes
     lock = threading.Lock()
     failed = threading.Event()  # one vector failed: the others take no new episodes

@@ -91,20 +91,30 @@ class RecurrentNet(nn.Module):
     With `heads` > 1 the encoder feeds that many memories (fc, GRU, outputs each, `members.K.*`), each
     initialised on its own and trained on its own loss (`member_logits`); the network's output is their
     average policy, log(mean of their softmaxes), and its state theirs side by side (`heads` × `memory`).
-    One member is the plain network, its parameters named `project.*`, `gru.*`, `out.*`."""
+    One member is the plain network, its parameters named `project.*`, `gru.*`, `out.*`.
+
+    With `last_action` (one member, remembering) the GRU also reads, beside each frame's code, a one-hot of the
+    action taken at the frame before (zeros at a round's start, or for an action without an output): the
+    agent's own motion, which a memory of a target out of view must otherwise infer from the frames. Training
+    feeds the recorded actions (`member_outputs(..., actions=)`: a teacher's data set, where the label is the
+    action taken); playing, the network feeds back its own argmax, carried in the state after the GRU's
+    (`state_size` = `memory` + `outputs`): right where the agent acts by argmax, as `evaluate` does."""
 
     def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 500,
-                 memory: int = 128, remember: bool = True, heads: int = 1):  # fmt: skip
+                 memory: int = 128, remember: bool = True, heads: int = 1, last_action: bool = False):  # fmt: skip
         super().__init__()
         if heads < 1 or (heads > 1 and not remember):
             raise ValueError(f"a recurrent network has one or more remembering heads, got {heads}, {remember=}")
+        if last_action and (heads > 1 or not remember):
+            raise ValueError(f"last_action needs one remembering member, got {heads=}, {remember=}")
         encoder = PaperCNN(channels, height, width, outputs, hidden)
         self.features = encoder.features
         self.head = encoder.head[:3]  # Flatten, Linear, ReLU: `paper_cnn`'s parameter names
 
         def member() -> dict[str, nn.Module]:
             return {"project": nn.Sequential(nn.Linear(hidden, memory), nn.ReLU()),
-                    "gru": nn.GRU(memory, memory, batch_first=True), "out": nn.Linear(2 * memory, outputs)}  # fmt: skip
+                    "gru": nn.GRU(memory + (outputs if last_action else 0), memory, batch_first=True),
+                    "out": nn.Linear(2 * memory, outputs)}  # fmt: skip
 
         if heads == 1:
             for name, layer in member().items():
@@ -114,7 +124,9 @@ class RecurrentNet(nn.Module):
         self.remember = remember
         self.heads = heads
         self.memory = memory
-        self.state_size = memory * heads if remember else 0
+        self.outputs = outputs
+        self.last_action = last_action
+        self.state_size = (memory * heads + (outputs if last_action else 0)) if remember else 0
         self.code_size = hidden
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
@@ -127,11 +139,15 @@ class RecurrentNet(nn.Module):
         return [(m["project"], m["gru"], m["out"]) for m in self.members]
 
     def member_outputs(
-        self, codes: torch.Tensor, state: torch.Tensor | None = None
+        self, codes: torch.Tensor, state: torch.Tensor | None = None, actions: torch.Tensor | None = None
     ) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
         """Codes (B, T, hidden) → each member's logits (B, T, outputs), its GRU's outputs (B, T, memory: what
         an auxiliary target reads the memory from), and the state after them (B, state_size); `state` None is a
-        round's start."""
+        round's start. With `last_action`, `actions` (B, T) int64 are the actions taken at those frames (an
+        index without an output, such as -100, feeds zeros); None feeds the network's own argmax back, a frame
+        at a time. Without `last_action`, `actions` is ignored."""
+        if self.last_action:
+            return self._last_action_outputs(codes, state, actions)
         logits, memories, states = [], [], []
         chunks = [None] * self.heads if state is None else state.split(self.memory, dim=-1)
         for (project, gru, out), h in zip(self._members(), chunks, strict=True):
@@ -145,6 +161,35 @@ class RecurrentNet(nn.Module):
             memories.append(memory)
             states.append(last[0])
         return logits, memories, states[0] if self.heads == 1 else torch.cat(states, dim=-1)
+
+    def _last_action_outputs(
+        self, codes: torch.Tensor, state: torch.Tensor | None, actions: torch.Tensor | None
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
+        """`member_outputs` of a `last_action` network (one member): the GRU reads [projected code, one-hot of
+        the previous action]; the state is [GRU state, one-hot of the last action]."""
+        batch, steps = codes.shape[:2]
+        if state is None:
+            h, before = None, codes.new_zeros(batch, self.outputs)
+        else:
+            h, before = state[:, : self.memory][None].contiguous(), state[:, self.memory :]
+        z = self.project(codes)
+        if actions is not None:
+            taken = nn.functional.one_hot(actions.clamp(0, self.outputs), self.outputs + 1)[..., : self.outputs]
+            taken = taken.to(z.dtype) * (actions >= 0)[..., None]
+            previous = torch.cat([before[:, None], taken[:, :-1]], dim=1)
+            memory, h = self.gru(torch.cat([z, previous], dim=-1), h)
+            logits = self.out(torch.cat([z, memory], dim=-1))
+            last = taken[:, -1] if steps else before
+        else:  # playing: each frame's argmax is the next frame's previous action
+            outs, rows, last = [], [], before
+            for t in range(steps):
+                m, h = self.gru(torch.cat([z[:, t : t + 1], last[:, None]], dim=-1), h)
+                row = self.out(torch.cat([z[:, t], m[:, 0]], dim=-1))
+                last = nn.functional.one_hot(row.argmax(-1), self.outputs).to(z.dtype)
+                outs.append(m)
+                rows.append(row[:, None])
+            memory, logits = torch.cat(outs, dim=1), torch.cat(rows, dim=1)
+        return [logits], [memory], torch.cat([h[0], last], dim=-1)
 
     def member_logits(
         self, codes: torch.Tensor, state: torch.Tensor | None = None
@@ -204,6 +249,10 @@ NETWORKS: dict[str, NetworkSpec] = {
     "small_cnn": NetworkSpec("small_cnn", SmallCNN, "luminance", 1, {"hidden": 128}),
     "paper_gru": NetworkSpec("paper_gru", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128}, True),
     "rgb_gru": NetworkSpec("rgb_gru", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128}, True),
+    # rgb_gru whose memory also reads the action taken at the frame before (its own argmax, playing)
+    "rgb_gru_act": NetworkSpec(
+        "rgb_gru_act", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "last_action": True}, True
+    ),
     # three memories on one encoder, each trained on its own, acting by their average policy
     "rgb_gru_x3": NetworkSpec("rgb_gru_x3", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 3}, True),
     # paper_gru without its memory (the GRU from zeros at every frame): the control for what the memory adds

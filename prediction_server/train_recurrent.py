@@ -128,11 +128,13 @@ def _shard_codes(frames: np.ndarray, module: nn.Module, spec: ModelSpec, precisi
     return np.concatenate(parts)
 
 
-def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision: str,
-                  device: torch.device, cache: str | None = None, goals: bool = False) -> Rounds:  # fmt: skip
+def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision: str, device: torch.device,
+                  cache: str | None = None, goals: bool = False, taken: bool = False) -> Rounds:  # fmt: skip
     """Every frame of the data sets `dirs` through `module.encode`, grouped into rounds in step order (with
     `goals`, their `goal` rows too); a `DatasetError` names a data set that holds only some frames of a round,
-    or with `goals` one collected without them. With `cache`, each shard's codes
+    or with `goals` one collected without them, or with `taken` (the labels must be the actions taken, as a
+    `last_action` network reads them) one whose labels are not: frames the teacher did not drive (source
+    other than demo) or collected with `--noise`. With `cache`, each shard's codes
     are read from there when an earlier run with the same encoder (`encoder_digest`) stored them, and stored
     there otherwise (atomically; a file of the wrong shape is made again)."""
     codes: dict[tuple[int, int], list[tuple[np.ndarray, ...]]] = {}
@@ -146,10 +148,17 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         if goals and not manifest.get("goal"):
             raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal fits: "
                                "collect it with --goal")  # fmt: skip
+        if taken and manifest.get("noise"):
+            raise DatasetError(f"data set {directory} was collected with --noise: its labels are the teacher's, "
+                               f"not the actions taken, which {spec.network} reads as its previous action")  # fmt: skip
         names = manifest["action_names"]
         mapping = np.array([spec.action_names.index(a) if a in spec.action_names else -100 for a in names])
         for entry, shard in zip(manifest["shards"], iter_shards(directory), strict=True):
             y = mapping[shard.actions].astype(np.int64)
+            if taken and (shard.source != "demo").any():
+                raise DatasetError(f"data set {directory} holds frames the teacher did not drive (source "
+                                   f"{sorted(set(shard.source.tolist()) - {'demo'})}): their labels are not the "
+                                   f"actions taken, which {spec.network} reads as its previous action")  # fmt: skip
             dropped += int((y < 0).sum())
             path = ""
             if cache:
@@ -251,7 +260,7 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
         for start in range(0, len(rounds.codes), batch):
             index = np.arange(start, min(start + batch, len(rounds.codes)))
             x, y, g = _padded(rounds, index)
-            logits, memories, _ = module.member_outputs(x)
+            logits, memories, _ = module.member_outputs(x, actions=y)
             mean = logits[0] if module.heads == 1 else torch.stack([z.log_softmax(-1) for z in logits]).logsumexp(0)
             mask = y >= 0
             wrong += int((mean.argmax(-1)[mask] != y[mask]).sum())
@@ -296,7 +305,7 @@ def member_losses(
     `goal` targets (B, T, 3); and the auxiliary loss, the members' mean (0 without). One loss for a plain
     network, one per member for an ensemble, which learns on its members' own losses and never on its mean
     policy's (that would train the members together, as one wider network)."""
-    logits, memories, _ = module.member_outputs(x)
+    logits, memories, _ = module.member_outputs(x, actions=y)
     losses = [nn.functional.cross_entropy(z.reshape(-1, z.shape[-1]), y.reshape(-1), ignore_index=-100) for z in logits]
     if heads is None or goal is None:
         return losses, 0.0
@@ -324,8 +333,11 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         raise ValueError(f"--aux-goal is a weight >= 0 for a network with a memory, got {cfg.aux_goal} for "
                          f"{spec.network}")  # fmt: skip
     goals = cfg.aux_goal > 0
-    rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache, goals)
-    test = encode_rounds(cfg.test, module, spec, cfg.precision, device, cfg.code_cache) if cfg.test else None
+    taken = bool(getattr(module, "last_action", False))
+    rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache, goals, taken)
+    test = None
+    if cfg.test:
+        test = encode_rounds(cfg.test, module, spec, cfg.precision, device, cfg.code_cache, taken=taken)
     heads = aux_heads(module).to(device) if goals else None
     order = rng.permutation(len(rounds.codes))
     n_val = int(round(len(order) * cfg.val_split)) if cfg.val_split > 0 and len(order) > 1 else 0

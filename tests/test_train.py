@@ -425,3 +425,73 @@ def test_a_recurrent_training_reuses_the_codes_it_kept(cue: tuple[Path, Path, Pa
     with torch.no_grad():
         net.features[0].weight[0, 0, 0, 0] += 1e-3
     assert encoder_digest(net, spec, "bf16", cpu) != digest
+
+
+def cycle_dataset(directory: Path, episodes: int, seed: int, source: str = "demo") -> None:
+    """Frames of noise; a round starts with a random action and then goes round forward → turn_left →
+    turn_right → forward: only the action before says the next one, no frame does."""
+    rng = np.random.default_rng(seed)
+    with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64) as writer:
+        for episode in range(episodes):
+            action = int(rng.choice([0, 2, 3]))
+            for step in range(12):
+                frame = rng.integers(0, 60, (90, 120, 3), dtype=np.uint8)
+                writer.add(frame, action, task="toy", source=source, seed=seed, episode=episode, step=step)
+                action = {0: 2, 2: 3, 3: 0}[action]
+            writer.maybe_flush()
+
+
+def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(toy: tuple[Path, Path], tmp_path: Path) -> None:
+    from prediction_server.inference import Model
+
+    encoder = tmp_path / "rgb.safetensors"
+    train(TrainConfig(data=[str(toy[0])], network="rgb_cnn", out=str(encoder), epochs=1, batch_size=32, seed=0,
+                      quiet=True))  # fmt: skip
+    cycle_dataset(tmp_path / "train", 60, seed=3)
+    cycle_dataset(tmp_path / "test", 20, seed=4)
+    common = {"data": [str(tmp_path / "train")], "test": [str(tmp_path / "test")], "init": str(encoder),
+              "epochs": 12, "batch_size": 8, "lr": 3e-3, "seed": 0, "quiet": True}  # fmt: skip
+    out = tmp_path / "act.safetensors"
+    summary = train(TrainConfig(network="rgb_gru_act", out=str(out), **common))  # type: ignore[arg-type]
+    # fed the actions taken, it misses only a round's first frame (a guess: 2 in 3 wrong, 1 in 18 of the frames)
+    assert summary["test_error"] <= 0.12
+    blind = train(TrainConfig(network="rgb_gru", out=str(tmp_path / "blind.safetensors"), **common))  # type: ignore[arg-type]
+    assert blind["test_error"] >= 0.4  # the same memory without the action: the frames say nothing
+    # served a frame at a time, it carries its own argmax in its state and goes round from its first guess
+    model = Model.from_file(out, "fp32")
+    assert model.state_size == 128 + 3
+    frames = load_frames(tmp_path / "test")[0][:12]
+    state, served = None, []
+    for frame in frames:
+        prediction = model.predict(frame[None], state)
+        state = prediction.state
+        served.append(prediction.actions[0])
+    after = {"forward": "turn_left", "turn_left": "turn_right", "turn_right": "forward"}
+    assert served[1:] == [after[a] for a in served[:-1]]
+    assert state is not None and state[0, 128:].tolist() == [float(n == served[-1]) for n in model.spec.action_names]
+    # playing (its argmax fed back) and training (those actions fed in) are the same computation
+    net, spec, _ = load_model(out)
+    with torch.no_grad():
+        codes = net.encode(model.preprocess(frames))[None]
+        played, _, end = net.member_outputs(codes)
+        taken = played[0].argmax(-1)
+        forced, _, forced_end = net.member_outputs(codes, actions=taken)
+    assert [spec.action_names[i] for i in taken[0].tolist()] == served
+    torch.testing.assert_close(forced[0], played[0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(forced_end, end, rtol=1e-5, atol=1e-6)
+    # labels that are not the actions taken are refused: rounds an agent drove, a collection with --noise
+    cycle_dataset(tmp_path / "dagger", 2, seed=5, source="dagger")
+    with pytest.raises(DatasetError, match="the teacher did not drive"):
+        driven = {**common, "data": [str(tmp_path / "dagger")]}
+        train(TrainConfig(network="rgb_gru_act", out=str(tmp_path / "x.st"), **driven))  # type: ignore[arg-type]
+    noisy = read_manifest_json(tmp_path / "train")
+    noisy["noise"] = {"probability": 0.1, "run": 1}
+    (tmp_path / "train" / "manifest.json").write_text(json.dumps(noisy))
+    with pytest.raises(DatasetError, match="collected with --noise"):
+        train(TrainConfig(network="rgb_gru_act", out=str(tmp_path / "x.st"), **common))  # type: ignore[arg-type]
+    assert not (tmp_path / "x.st").exists()
+
+
+def read_manifest_json(directory: Path) -> dict:
+    """A data set's manifest as written."""
+    return json.loads((directory / "manifest.json").read_text())
