@@ -80,6 +80,9 @@ class SmallCNN(ConvNet):
         super().__init__(features, channels, height, width, outputs, hidden)
 
 
+GOAL_OUTPUTS = 3  # where the teacher's target is, as a tracker says it (`train_recurrent.goal_targets`)
+
+
 class RecurrentNet(nn.Module):
     """`PaperCNN`'s encoder (convolutions, fc `hidden` + ReLU), fc `memory` + ReLU, a one-layer GRU of `memory`
     over the frames of a round, and `outputs` logits from the frame's code and the GRU's state together.
@@ -97,16 +100,25 @@ class RecurrentNet(nn.Module):
     action taken at the frame before (zeros at a round's start, or for an action without an output): the
     agent's own motion, which a memory of a target out of view must otherwise infer from the frames. Training
     feeds the recorded actions (`member_outputs(..., actions=)`: a teacher's data set, where the label is the
-    action taken); playing, the network feeds back its own argmax, carried in the state after the GRU's
-    (`state_size` = `memory` + `outputs`): right where the agent acts by argmax, as `evaluate` does."""
+    action taken); playing, the network feeds back its own argmax, carried at the end of the state
+    (`state_size` = `memory` + `outputs`): right where the agent acts by argmax, as `evaluate` does.
+
+    With `tracker` (one member, remembering) the previous action goes to a second GRU of `memory` instead, the
+    tracker, whose linear layer `track_out` says where the teacher's target is (sin, cos of its bearing, its
+    distance / 4 m: `train_recurrent.goal_targets`, fitted by `--aux-goal` alone); the policy reads the frame's
+    code, its own GRU's output and that estimate, detached: the policy's loss never reaches the tracker, so
+    the actions reach the policy only as where the target is, not as a habit to copy. State: the policy GRU's,
+    the tracker's, then the last action's one-hot (2 × `memory` + `outputs`)."""
 
     def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 500,
-                 memory: int = 128, remember: bool = True, heads: int = 1, last_action: bool = False):  # fmt: skip
+                 memory: int = 128, remember: bool = True, heads: int = 1, last_action: bool = False,
+                 tracker: bool = False):  # fmt: skip
         super().__init__()
         if heads < 1 or (heads > 1 and not remember):
             raise ValueError(f"a recurrent network has one or more remembering heads, got {heads}, {remember=}")
-        if last_action and (heads > 1 or not remember):
-            raise ValueError(f"last_action needs one remembering member, got {heads=}, {remember=}")
+        if (last_action or tracker) and (heads > 1 or not remember or (last_action and tracker)):
+            raise ValueError(f"last_action or tracker needs one remembering member, got {heads=}, {remember=}, "
+                             f"{last_action=}, {tracker=}")  # fmt: skip
         encoder = PaperCNN(channels, height, width, outputs, hidden)
         self.features = encoder.features
         self.head = encoder.head[:3]  # Flatten, Linear, ReLU: `paper_cnn`'s parameter names
@@ -114,19 +126,25 @@ class RecurrentNet(nn.Module):
         def member() -> dict[str, nn.Module]:
             return {"project": nn.Sequential(nn.Linear(hidden, memory), nn.ReLU()),
                     "gru": nn.GRU(memory + (outputs if last_action else 0), memory, batch_first=True),
-                    "out": nn.Linear(2 * memory, outputs)}  # fmt: skip
+                    "out": nn.Linear(2 * memory + (GOAL_OUTPUTS if tracker else 0), outputs)}  # fmt: skip
 
         if heads == 1:
             for name, layer in member().items():
                 self.add_module(name, layer)
         else:
             self.members = nn.ModuleList(nn.ModuleDict(member()) for _ in range(heads))
+        if tracker:
+            self.track = nn.GRU(memory + outputs, memory, batch_first=True)
+            self.track_out = nn.Linear(memory, GOAL_OUTPUTS)
         self.remember = remember
         self.heads = heads
         self.memory = memory
         self.outputs = outputs
         self.last_action = last_action
-        self.state_size = (memory * heads + (outputs if last_action else 0)) if remember else 0
+        self.tracker = tracker
+        self.state_size = 0
+        if remember:
+            self.state_size = memory * (heads + tracker) + (outputs if last_action or tracker else 0)
         self.code_size = hidden
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
@@ -143,11 +161,12 @@ class RecurrentNet(nn.Module):
     ) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
         """Codes (B, T, hidden) → each member's logits (B, T, outputs), its GRU's outputs (B, T, memory: what
         an auxiliary target reads the memory from), and the state after them (B, state_size); `state` None is a
-        round's start. With `last_action`, `actions` (B, T) int64 are the actions taken at those frames (an
-        index without an output, such as -100, feeds zeros); None feeds the network's own argmax back, a frame
-        at a time. Without `last_action`, `actions` is ignored."""
-        if self.last_action:
-            return self._last_action_outputs(codes, state, actions)
+        round's start. With `last_action` or `tracker`, `actions` (B, T) int64 are the actions taken at those
+        frames (an index without an output, such as -100, feeds zeros); None feeds the network's own argmax
+        back, a frame at a time; a `tracker` network's outputs are then its tracker's. Otherwise `actions` is
+        ignored."""
+        if self.last_action or self.tracker:
+            return self._action_outputs(codes, state, actions)
         logits, memories, states = [], [], []
         chunks = [None] * self.heads if state is None else state.split(self.memory, dim=-1)
         for (project, gru, out), h in zip(self._members(), chunks, strict=True):
@@ -162,34 +181,41 @@ class RecurrentNet(nn.Module):
             states.append(last[0])
         return logits, memories, states[0] if self.heads == 1 else torch.cat(states, dim=-1)
 
-    def _last_action_outputs(
+    def _action_outputs(
         self, codes: torch.Tensor, state: torch.Tensor | None, actions: torch.Tensor | None
     ) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
-        """`member_outputs` of a `last_action` network (one member): the GRU reads [projected code, one-hot of
-        the previous action]; the state is [GRU state, one-hot of the last action]."""
-        batch, steps = codes.shape[:2]
+        """`member_outputs` of a `last_action` or `tracker` network (one member, the class docstring)."""
+        size, outputs = self.memory, self.outputs
         if state is None:
-            h, before = None, codes.new_zeros(batch, self.outputs)
+            h, k, before = None, None, codes.new_zeros(codes.shape[0], outputs)
         else:
-            h, before = state[:, : self.memory][None].contiguous(), state[:, self.memory :]
+            h, before = state[:, :size][None].contiguous(), state[:, -outputs:]
+            k = state[:, size : 2 * size][None].contiguous() if self.tracker else None
         z = self.project(codes)
+
+        def run(z: torch.Tensor, previous: torch.Tensor, h: Any, k: Any) -> tuple[torch.Tensor, ...]:
+            """Frames (B, t, ·) with the previous actions → logits, what the auxiliary target reads, states."""
+            if not self.tracker:
+                memory, h = self.gru(torch.cat([z, previous], dim=-1), h)
+                return self.out(torch.cat([z, memory], dim=-1)), memory, h, k
+            memory, h = self.gru(z, h)
+            tracked, k = self.track(torch.cat([z, previous], dim=-1), k)
+            return self.out(torch.cat([z, memory, self.track_out(tracked).detach()], dim=-1)), tracked, h, k
+
         if actions is not None:
-            taken = nn.functional.one_hot(actions.clamp(0, self.outputs), self.outputs + 1)[..., : self.outputs]
+            taken = nn.functional.one_hot(actions.clamp(0, outputs), outputs + 1)[..., :outputs]
             taken = taken.to(z.dtype) * (actions >= 0)[..., None]
-            previous = torch.cat([before[:, None], taken[:, :-1]], dim=1)
-            memory, h = self.gru(torch.cat([z, previous], dim=-1), h)
-            logits = self.out(torch.cat([z, memory], dim=-1))
-            last = taken[:, -1] if steps else before
+            logits, read, h, k = run(z, torch.cat([before[:, None], taken[:, :-1]], dim=1), h, k)
+            last = taken[:, -1]
         else:  # playing: each frame's argmax is the next frame's previous action
-            outs, rows, last = [], [], before
-            for t in range(steps):
-                m, h = self.gru(torch.cat([z[:, t : t + 1], last[:, None]], dim=-1), h)
-                row = self.out(torch.cat([z[:, t], m[:, 0]], dim=-1))
-                last = nn.functional.one_hot(row.argmax(-1), self.outputs).to(z.dtype)
-                outs.append(m)
-                rows.append(row[:, None])
-            memory, logits = torch.cat(outs, dim=1), torch.cat(rows, dim=1)
-        return [logits], [memory], torch.cat([h[0], last], dim=-1)
+            rows, reads, last = [], [], before
+            for t in range(codes.shape[1]):
+                row, piece, h, k = run(z[:, t : t + 1], last[:, None], h, k)
+                last = nn.functional.one_hot(row[:, 0].argmax(-1), outputs).to(z.dtype)
+                rows.append(row)
+                reads.append(piece)
+            logits, read = torch.cat(rows, dim=1), torch.cat(reads, dim=1)
+        return [logits], [read], torch.cat([h[0], *([k[0]] if self.tracker else []), last], dim=-1)
 
     def member_logits(
         self, codes: torch.Tensor, state: torch.Tensor | None = None
@@ -252,6 +278,10 @@ NETWORKS: dict[str, NetworkSpec] = {
     # rgb_gru whose memory also reads the action taken at the frame before (its own argmax, playing)
     "rgb_gru_act": NetworkSpec(
         "rgb_gru_act", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "last_action": True}, True
+    ),
+    # rgb_gru beside a tracker of the teacher's target that reads the previous action (trained by --aux-goal)
+    "rgb_gru_track": NetworkSpec(
+        "rgb_gru_track", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tracker": True}, True
     ),
     # three memories on one encoder, each trained on its own, acting by their average policy
     "rgb_gru_x3": NetworkSpec("rgb_gru_x3", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 3}, True),

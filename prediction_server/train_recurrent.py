@@ -15,6 +15,11 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   weighted W beside the policy's cross-entropy: the memory is taught to keep a target that left the view.
   The layer is not saved (inference never reads it); the epoch lines report its loss (`aux_loss`, training;
   `val_aux_loss`, validation) and the bearing error where the target is out of view (`val_bearing_deg`);
+- a network whose memory reads the previous action (`rgb_gru_act`) is fed the data's labels as the actions
+  taken (teacher-driven data without `--noise` only); `--action-dropout P` hides each with probability P
+  in training (zeros, as at a round's start), against a policy that learns to copy its last action;
+  `rgb_gru_track` feeds them to its tracker instead, which learns from `--aux-goal` alone (its layer is
+  then the model's own, and saved: the policy reads it);
 - the memory and output layers learn over whole rounds (backpropagation through each round's frames, in fp32:
   bf16 rounding of a state would accumulate over hundreds of frames), `--batch-size` rounds a step, Adam or
   SGD with the `--schedule`; several memories on one encoder (`rgb_gru_x3`) each learn on their own loss;
@@ -231,7 +236,10 @@ def goal_targets(goal: np.ndarray) -> np.ndarray:
 
 
 def aux_heads(module: nn.Module) -> nn.ModuleList:
-    """One linear layer per member, from its memory's outputs to `goal_targets` (not part of the model)."""
+    """One linear layer per member, from its memory's outputs to `goal_targets` (not part of the model); a
+    `tracker` network's own `track_out`, on its tracker's outputs (part of the model, which the policy reads)."""
+    if getattr(module, "tracker", False):
+        return nn.ModuleList([module.track_out])
     return nn.ModuleList(nn.Linear(module.memory, 3) for _ in range(module.heads))
 
 
@@ -299,13 +307,15 @@ def member_losses(
     goal: torch.Tensor | None = None,
     heads: nn.ModuleList | None = None,
     weight: float = 0.0,
+    actions: torch.Tensor | None = None,
 ) -> tuple[list[torch.Tensor], float]:
     """The loss of each member over rounds `x` (B, T, code) with labels `y` (B, T; -100 left out): the
     cross-entropy of its logits, plus with the auxiliary `heads` `weight` times their squared error on the
-    `goal` targets (B, T, 3); and the auxiliary loss, the members' mean (0 without). One loss for a plain
+    `goal` targets (B, T, 3); and the auxiliary loss, the members' mean (0 without). A `last_action`
+    network reads `actions` as the actions taken (default `y`; -100 where one is hidden). One loss for a plain
     network, one per member for an ensemble, which learns on its members' own losses and never on its mean
     policy's (that would train the members together, as one wider network)."""
-    logits, memories, _ = module.member_outputs(x, actions=y)
+    logits, memories, _ = module.member_outputs(x, actions=y if actions is None else actions)
     losses = [nn.functional.cross_entropy(z.reshape(-1, z.shape[-1]), y.reshape(-1), ignore_index=-100) for z in logits]
     if heads is None or goal is None:
         return losses, 0.0
@@ -332,12 +342,19 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     if cfg.aux_goal < 0 or (cfg.aux_goal and not module.remember):
         raise ValueError(f"--aux-goal is a weight >= 0 for a network with a memory, got {cfg.aux_goal} for "
                          f"{spec.network}")  # fmt: skip
+    reads_actions = bool(getattr(module, "last_action", False) or getattr(module, "tracker", False))
+    if getattr(module, "tracker", False) and not cfg.aux_goal:
+        raise ValueError(f"{spec.network}'s tracker learns only from --aux-goal (a weight > 0, on data collected "
+                         "with --goal)")  # fmt: skip
     goals = cfg.aux_goal > 0
-    taken = bool(getattr(module, "last_action", False))
-    rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache, goals, taken)
+    if not 0 <= cfg.action_dropout < 1 or (cfg.action_dropout and not reads_actions):
+        raise ValueError(f"--action-dropout is a probability in [0, 1) for a network that reads its previous "
+                         f"action (rgb_gru_act), got {cfg.action_dropout} for {spec.network}")  # fmt: skip
+    hide = torch.Generator().manual_seed(cfg.seed)  # which previous actions --action-dropout hides
+    rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache, goals, reads_actions)
     test = None
     if cfg.test:
-        test = encode_rounds(cfg.test, module, spec, cfg.precision, device, cfg.code_cache, taken=taken)
+        test = encode_rounds(cfg.test, module, spec, cfg.precision, device, cfg.code_cache, taken=reads_actions)
     heads = aux_heads(module).to(device) if goals else None
     order = rng.permutation(len(rounds.codes))
     n_val = int(round(len(order) * cfg.val_split)) if cfg.val_split > 0 and len(order) > 1 else 0
@@ -345,8 +362,8 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     for name, p in module.named_parameters():
         p.requires_grad_(not name.startswith(ENCODER_KEYS))
     trainable = [p for p in module.parameters() if p.requires_grad]
-    if heads is not None:
-        trainable += list(heads.parameters())
+    if heads is not None:  # a tracker's head is the model's own, and trainable already
+        trainable += [p for p in heads.parameters() if not any(p is q for q in trainable)]
     steps_per_epoch = -(-len(train_set.codes) // cfg.batch_size)
     optimizer, scheduler = make_optimizer(cfg, trainable, cfg.epochs * steps_per_epoch)
     history: list[dict[str, Any]] = []
@@ -360,8 +377,11 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                    leave=False, disable=cfg.quiet)  # fmt: skip
         for i in bar:
             x, y, g = _padded(train_set, perm[i : i + cfg.batch_size])
+            shown = None
+            if cfg.action_dropout:  # a hidden action at frame t is a zero input at t + 1
+                shown = y.masked_fill(torch.rand(y.shape, generator=hide) < cfg.action_dropout, -100).to(device)
             losses, aux = member_losses(module, x.to(device), y.to(device), None if g is None else g.to(device),
-                                        heads, cfg.aux_goal)  # fmt: skip
+                                        heads, cfg.aux_goal, shown)  # fmt: skip
             optimizer.zero_grad(set_to_none=True)
             sum(losses).backward()  # the members' parameters are disjoint: each gets its own loss's gradient
             # a member's mean, as one network's: the policy's cross-entropy alone (the auxiliary loss is `aux`)
@@ -394,7 +414,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
             }
             if heads is not None:
                 fields["aux_goal"] = {"weight": cfg.aux_goal, "targets": "sin, cos of bearing; distance / 4 m, <= 8 m",
-                                      "saved": False}  # fmt: skip
+                                      "saved": bool(getattr(module, "tracker", False))}  # fmt: skip
             summary = save_best(cfg, module, spec, fields, row, history)
         row["saved"] = best_epoch == epoch
         if not cfg.quiet:

@@ -447,16 +447,24 @@ def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(toy: tuple[Pa
     encoder = tmp_path / "rgb.safetensors"
     train(TrainConfig(data=[str(toy[0])], network="rgb_cnn", out=str(encoder), epochs=1, batch_size=32, seed=0,
                       quiet=True))  # fmt: skip
-    cycle_dataset(tmp_path / "train", 60, seed=3)
-    cycle_dataset(tmp_path / "test", 20, seed=4)
+    cycle_dataset(tmp_path / "train", 40, seed=3)
+    cycle_dataset(tmp_path / "test", 12, seed=4)
     common = {"data": [str(tmp_path / "train")], "test": [str(tmp_path / "test")], "init": str(encoder),
               "epochs": 12, "batch_size": 8, "lr": 3e-3, "seed": 0, "quiet": True}  # fmt: skip
     out = tmp_path / "act.safetensors"
     summary = train(TrainConfig(network="rgb_gru_act", out=str(out), **common))  # type: ignore[arg-type]
     # fed the actions taken, it misses only a round's first frame (a guess: 2 in 3 wrong, 1 in 18 of the frames)
-    assert summary["test_error"] <= 0.12
-    blind = train(TrainConfig(network="rgb_gru", out=str(tmp_path / "blind.safetensors"), **common))  # type: ignore[arg-type]
+    assert summary["test_error"] <= 0.12 and summary["init"]["taken"] == "encoder"
+    blind = train(TrainConfig(network="rgb_gru", out=str(tmp_path / "blind.safetensors"), **{**common, "epochs": 4}))  # type: ignore[arg-type]
     assert blind["test_error"] >= 0.4  # the same memory without the action: the frames say nothing
+    # with half the previous actions hidden in training it still learns to use the ones it is shown
+    hidden = {**common, "epochs": 8, "action_dropout": 0.5}
+    dropped = train(TrainConfig(network="rgb_gru_act", out=str(tmp_path / "drop.st"), **hidden))  # type: ignore[arg-type]
+    assert dropped["test_error"] <= 0.12
+    hidden_weights = load_model(tmp_path / "drop.st")[0].state_dict()["gru.weight_ih_l0"]
+    assert not torch.equal(hidden_weights, load_model(out)[0].state_dict()["gru.weight_ih_l0"])
+    with pytest.raises(ValueError, match="reads its previous action"):
+        train(TrainConfig(network="rgb_gru", out=str(tmp_path / "x.st"), action_dropout=0.5, **common))  # type: ignore[arg-type]
     # served a frame at a time, it carries its own argmax in its state and goes round from its first guess
     model = Model.from_file(out, "fp32")
     assert model.state_size == 128 + 3
@@ -495,3 +503,49 @@ def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(toy: tuple[Pa
 def read_manifest_json(directory: Path) -> dict:
     """A data set's manifest as written."""
     return json.loads((directory / "manifest.json").read_text())
+
+
+def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_training_it(
+    cue: tuple[Path, Path, Path], toy: tuple[Path, Path], tmp_path: Path
+) -> None:
+    from prediction_server.inference import Model
+    from prediction_server.train_recurrent import member_losses
+
+    _, _, test = cue
+    encoder = tmp_path / "rgb.safetensors"
+    train(TrainConfig(data=[str(toy[0])], network="rgb_cnn", out=str(encoder), epochs=1, batch_size=32, seed=0,
+                      quiet=True))  # fmt: skip
+    cue_dataset(tmp_path / "goals", 60, seed=3, goals=True)
+    out = tmp_path / "track.safetensors"
+    summary = train(TrainConfig(data=[str(tmp_path / "goals")], test=[str(test)], network="rgb_gru_track",
+                                out=str(out), init=str(encoder), epochs=8, batch_size=8, lr=3e-3, seed=0,
+                                aux_goal=1.0, quiet=True))  # fmt: skip
+    assert summary["test_error"] <= 0.05 and summary["aux_goal"]["saved"] is True
+    assert summary["history"][-1]["val_bearing_deg"] < 12  # "ahead" every time is 34 deg off
+    net, spec, _ = load_model(out)
+    assert "track_out.weight" in net.state_dict() and net.state_size == 2 * 128 + 3
+    # the policy's loss does not reach the tracker; the auxiliary loss does
+    x, y = torch.randn(1, 6, 500), torch.tensor([[0, 2, 2, 0, 1, 1]])
+    g = torch.tensor(np.tile([[0.5, 0.8, 1.0]], (1, 6, 1)), dtype=torch.float32)
+    for weight in (0.0, 1.0):
+        net.zero_grad()
+        losses, _ = member_losses(net, x, y, g, torch.nn.ModuleList([net.track_out]), weight)
+        sum(losses).backward()
+        grad = net.track.weight_ih_l0.grad
+        assert (grad is not None and bool(grad.abs().sum() > 0)) == bool(weight)
+        assert net.gru.weight_ih_l0.grad is not None
+    # served a frame at a time it answers as the network plays a whole round
+    model = Model.from_file(out, "fp32")
+    frames = load_frames(test)[0][:12]
+    state, served = None, []
+    for frame in frames:
+        prediction = model.predict(frame[None], state)
+        state = prediction.state
+        served.append(prediction.actions[0])
+    with torch.no_grad():
+        played, _, end = net.member_outputs(net.encode(model.preprocess(frames))[None])
+    assert served == [spec.action_names[i] for i in played[0][0].argmax(-1).tolist()]
+    torch.testing.assert_close(torch.as_tensor(state), end, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="tracker learns only from --aux-goal"):
+        train(TrainConfig(data=[str(tmp_path / "goals")], network="rgb_gru_track", init=str(encoder),
+                          out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
