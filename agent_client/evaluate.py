@@ -21,7 +21,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from agent_client.links import PredictorLink, SimVecLink, require_same_world
+from agent_client.links import PredictorLink, SimVecLink, require_argmax_for, require_same_world
 from agent_client.lockstep import PredictorLost, in_threads, play_rounds, spread
 from agent_client.policy import ARGMAX, Policy
 from agent_client.stats import wilson_interval
@@ -86,7 +86,9 @@ def evaluate(
     links = [SimVecLink(address, name="evaluator") for address in sims[:agents]]
     slots = spread(agents, len(links))
     pred_link = PredictorLink(predictor, name="evaluator")
-    require_same_world(links[0], pred_link.model_info())
+    info = pred_link.model_info()
+    require_same_world(links[0], info)
+    require_argmax_for(info, policy)
     full_limit = links[0].time_limit(task)
     limit = max(1, int(round(full_limit * time_limit_fraction)))
     todo = [r for r in range(rounds) if r not in records]

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from agent_client.policy import Policy
 from protocol import Client, decode_image, encode_image
 from protocol.server import CONTROL_TOKEN_ENV
 
@@ -33,6 +34,16 @@ def require_same_world(sim: SimLink, model: dict[str, Any]) -> None:
         raise ValueError(
             f"model {model.get('name')} ({model.get('version')}) was trained on world {trained}; the simulator at "
             f"{sim.address} is world {sim.world}: retrain it on this world (RESULTS.md has the commands)"
+        )
+
+
+def require_argmax_for(model: dict[str, Any], policy: Policy) -> None:
+    """Refuse to play a model whose state feeds its own argmax back as the action taken (`model_info`'s
+    `state_feeds_argmax`) by any policy but argmax: its memory would be told actions it did not take."""
+    if model.get("state_feeds_argmax") and not policy.deterministic:
+        raise ValueError(
+            f"model {model.get('name')} ({model.get('network')}) reads the action it took from its state, which "
+            f"holds its argmax: play it with --policy argmax, not {policy}"
         )
 
 

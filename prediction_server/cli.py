@@ -90,9 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "and distance, from data collected with --goal; also while it is out of view), with this "
                        "weight beside the policy's loss; the extra layer is not saved (default 0: off)")  # fmt: skip
     train.add_argument("--action-dropout", type=float, default=d.action_dropout, metavar="P",
-                       help="a network whose memory reads the previous action (rgb_gru_act): in training, hide it "
-                       "(feed zeros) at each frame with probability P, so that the policy cannot lean on it alone "
-                       "and copy its last action (default 0)")  # fmt: skip
+                       help="a network that reads the previous action (rgb_gru_act, rgb_gru_track): in training, "
+                       "hide it (feed zeros) at each frame with probability P, so that the policy cannot lean on it "
+                       "alone and copy its last action (default 0)")  # fmt: skip
     train.add_argument("--encoder-only", action="store_true",
                        help="a recurrent network: take only the encoder from --init, even from a model of the same "
                        "network (its memory starts fresh)")  # fmt: skip

@@ -33,4 +33,4 @@ class TrainConfig:
     code_cache: str | None = None  # a recurrent network's frozen-encoder codes per shard, kept and reused here
     aux_goal: float = 0.0  # a recurrent network: weight of the auxiliary target, the teacher's target (`goal`)
     encoder_only: bool = False  # a recurrent network: take only the encoder from --init, even of the same network
-    action_dropout: float = 0.0  # a `last_action` network: chance a frame's previous action is hidden in training
+    action_dropout: float = 0.0  # a network reading the previous action: chance it is hidden at a training frame

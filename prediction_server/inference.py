@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from prediction_server.modelfile import ModelSpec, load_model
-from prediction_server.networks import autocast_parts, state_size
+from prediction_server.networks import autocast_parts, feeds_argmax, state_size
 from prediction_server.preprocess import PREPROCESSING, precision_context, resolve_precision
 
 
@@ -101,6 +101,8 @@ class Model:
             "training": self.spec.training,
             "world": self.spec.world,
             "state_size": self.state_size,
+            # the state ends with the action the model answered, which its memory reads as the one taken
+            "state_feeds_argmax": feeds_argmax(self.module),
         }
 
     def logits(self, frames: np.ndarray, state: np.ndarray | None = None) -> tuple[torch.Tensor, np.ndarray | None]:

@@ -252,6 +252,12 @@ def autocast_parts(module: nn.Module) -> list[nn.Module]:
     return [module.features, module.head] if isinstance(module, RecurrentNet) else [module]
 
 
+def feeds_argmax(module: nn.Module) -> bool:
+    """Whether a network's state ends with its own last argmax, which its memory reads as the action taken
+    (`last_action` and `tracker` networks): right only where the agent acts by argmax."""
+    return bool(getattr(module, "last_action", False) or getattr(module, "tracker", False))
+
+
 def state_size(module: nn.Module) -> int:
     """How many numbers of state a network carries from frame to frame (0: it sees one frame only)."""
     return int(getattr(module, "state_size", 0))

@@ -51,7 +51,7 @@ from tqdm import tqdm
 from prediction_server.config import TrainConfig
 from prediction_server.epochs import epoch_row, save_best
 from prediction_server.modelfile import ModelSpec, load_model
-from prediction_server.networks import NETWORKS
+from prediction_server.networks import NETWORKS, feeds_argmax
 from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context
 from protocol.atomicfile import atomic_write
@@ -342,7 +342,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     if cfg.aux_goal < 0 or (cfg.aux_goal and not module.remember):
         raise ValueError(f"--aux-goal is a weight >= 0 for a network with a memory, got {cfg.aux_goal} for "
                          f"{spec.network}")  # fmt: skip
-    reads_actions = bool(getattr(module, "last_action", False) or getattr(module, "tracker", False))
+    reads_actions = feeds_argmax(module)  # and in training, the data's labels as the actions taken
     if getattr(module, "tracker", False) and not cfg.aux_goal:
         raise ValueError(f"{spec.network}'s tracker learns only from --aux-goal (a weight > 0, on data collected "
                          "with --goal)")  # fmt: skip

@@ -237,6 +237,7 @@ def test_without_its_memory_the_same_network_guesses(cue: tuple[Path, Path, Path
     samples = sorted(zip(*load_frames(test), strict=True), key=lambda s: (s[2], s[3]))[:12]  # round 0, in order
     stateless = Model.from_file(blank, "fp32")
     assert stateless.state_size == 0 and stateless.info()["state_size"] == 0
+    assert stateless.info()["state_feeds_argmax"] is False
     frames = np.stack([frame for frame, *_ in samples])
     prediction = stateless.predict(frames)
     assert prediction.state is None and len(prediction.actions) == 12
@@ -467,7 +468,7 @@ def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(toy: tuple[Pa
         train(TrainConfig(network="rgb_gru", out=str(tmp_path / "x.st"), action_dropout=0.5, **common))  # type: ignore[arg-type]
     # served a frame at a time, it carries its own argmax in its state and goes round from its first guess
     model = Model.from_file(out, "fp32")
-    assert model.state_size == 128 + 3
+    assert model.state_size == 128 + 3 and model.info()["state_feeds_argmax"] is True
     frames = load_frames(tmp_path / "test")[0][:12]
     state, served = None, []
     for frame in frames:
