@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ import torch
 
 from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.train import TrainConfig, train
-from protocol.dataset import DatasetError, DatasetWriter
+from protocol.dataset import DatasetError, DatasetWriter, read_manifest
 
 ACTIONS = ("forward", "backward", "turn_left", "turn_right")
 
@@ -216,11 +217,8 @@ def test_a_recurrent_network_learns_what_only_an_earlier_frame_showed(cue: tuple
 
     model = Model.from_file(out, "fp32")
     samples = sorted(zip(*load_frames(test), strict=True), key=lambda s: (s[2], s[3]))[:12]  # round 0, in order
-    state, wrong = None, 0
-    for frame, label, _, _ in samples:
-        prediction = model.predict(frame[None], state)
-        state = prediction.state
-        wrong += prediction.actions[0] != ACTIONS[label]
+    served, state = served_round(model, np.stack([s[0] for s in samples]))
+    wrong = sum(a != ACTIONS[s[1]] for a, s in zip(served, samples, strict=True))
     assert state is not None and state.shape == (1, 128) and wrong <= 1
 
 
@@ -285,11 +283,7 @@ def test_an_ensemble_of_memories_learns_each_on_its_own_loss_and_acts_by_their_m
     torch.testing.assert_close(torch.softmax(logits, dim=-1), mean, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(state, torch.cat([h for _, h in alone], dim=-1), rtol=0, atol=0)
     # served one frame at a time, its state carried, it answers as over the whole round
-    h, served = None, []
-    for frame in frames:
-        prediction = model.predict(frame[None], h)
-        h = prediction.state
-        served.append(prediction.actions[0])
+    served, h = served_round(model, frames)
     assert h is not None and h.shape == (1, 384)
     assert served == [spec.action_names[i] for i in logits[0].argmax(-1).tolist()]
     # each member learns on its own loss: member 1's gradient is its own cross-entropy's, not the mean policy's
@@ -311,6 +305,17 @@ def test_an_ensemble_of_memories_learns_each_on_its_own_loss_and_acts_by_their_m
     for key, value in load_model(tmp_path / "y.st")[0].state_dict().items():
         if key.startswith(("features.", "head.")):
             torch.testing.assert_close(value, weights[key], rtol=0, atol=0)
+
+
+def served_round(model: Any, frames: np.ndarray) -> tuple[list[str], np.ndarray | None]:
+    """`model` (an `inference.Model`) answers a round's frames one at a time, each with the state the one
+    before left (none at the first): its actions, and the state after the last."""
+    state, actions = None, []
+    for frame in frames:
+        prediction = model.predict(frame[None], state)
+        state = prediction.state
+        actions.append(prediction.actions[0])
+    return actions, state
 
 
 def load_frames(directory: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -389,8 +394,6 @@ def test_the_auxiliary_target_teaches_the_memory_where_a_target_out_of_view_is(
 
 
 def test_a_recurrent_training_reuses_the_codes_it_kept(cue: tuple[Path, Path, Path], tmp_path: Path) -> None:
-    from protocol.dataset import read_manifest
-
     encoder, data, test = cue
     cache = tmp_path / "codes"
 
@@ -442,12 +445,19 @@ def cycle_dataset(directory: Path, episodes: int, seed: int, source: str = "demo
             writer.maybe_flush()
 
 
-def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(toy: tuple[Path, Path], tmp_path: Path) -> None:
-    from prediction_server.inference import Model
-
-    encoder = tmp_path / "rgb.safetensors"
+@pytest.fixture(scope="module")
+def rgb_encoder(toy: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An `rgb_cnn` trained one epoch on the toy problem: an encoder for the rgb memories."""
+    encoder = tmp_path_factory.mktemp("rgb") / "rgb.safetensors"
     train(TrainConfig(data=[str(toy[0])], network="rgb_cnn", out=str(encoder), epochs=1, batch_size=32, seed=0,
                       quiet=True))  # fmt: skip
+    return encoder
+
+
+def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(rgb_encoder: Path, tmp_path: Path) -> None:
+    from prediction_server.inference import Model
+
+    encoder = rgb_encoder
     cycle_dataset(tmp_path / "train", 40, seed=3)
     cycle_dataset(tmp_path / "test", 12, seed=4)
     common = {"data": [str(tmp_path / "train")], "test": [str(tmp_path / "test")], "init": str(encoder),
@@ -470,11 +480,7 @@ def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(toy: tuple[Pa
     model = Model.from_file(out, "fp32")
     assert model.state_size == 128 + 3 and model.info()["state_feeds_argmax"] is True
     frames = load_frames(tmp_path / "test")[0][:12]
-    state, served = None, []
-    for frame in frames:
-        prediction = model.predict(frame[None], state)
-        state = prediction.state
-        served.append(prediction.actions[0])
+    served, state = served_round(model, frames)
     after = {"forward": "turn_left", "turn_left": "turn_right", "turn_right": "forward"}
     assert served[1:] == [after[a] for a in served[:-1]]
     assert state is not None and state[0, 128:].tolist() == [float(n == served[-1]) for n in model.spec.action_names]
@@ -493,7 +499,7 @@ def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(toy: tuple[Pa
     with pytest.raises(DatasetError, match="the teacher did not drive"):
         driven = {**common, "data": [str(tmp_path / "dagger")]}
         train(TrainConfig(network="rgb_gru_act", out=str(tmp_path / "x.st"), **driven))  # type: ignore[arg-type]
-    noisy = read_manifest_json(tmp_path / "train")
+    noisy = read_manifest(tmp_path / "train")
     noisy["noise"] = {"probability": 0.1, "run": 1}
     (tmp_path / "train" / "manifest.json").write_text(json.dumps(noisy))
     with pytest.raises(DatasetError, match="collected with --noise"):
@@ -501,21 +507,14 @@ def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(toy: tuple[Pa
     assert not (tmp_path / "x.st").exists()
 
 
-def read_manifest_json(directory: Path) -> dict:
-    """A data set's manifest as written."""
-    return json.loads((directory / "manifest.json").read_text())
-
-
 def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_training_it(
-    cue: tuple[Path, Path, Path], toy: tuple[Path, Path], tmp_path: Path
+    cue: tuple[Path, Path, Path], rgb_encoder: Path, tmp_path: Path
 ) -> None:
     from prediction_server.inference import Model
     from prediction_server.train_recurrent import member_losses
 
     _, _, test = cue
-    encoder = tmp_path / "rgb.safetensors"
-    train(TrainConfig(data=[str(toy[0])], network="rgb_cnn", out=str(encoder), epochs=1, batch_size=32, seed=0,
-                      quiet=True))  # fmt: skip
+    encoder = rgb_encoder
     cue_dataset(tmp_path / "goals", 60, seed=3, goals=True)
     out = tmp_path / "track.safetensors"
     summary = train(TrainConfig(data=[str(tmp_path / "goals")], test=[str(test)], network="rgb_gru_track",
@@ -538,11 +537,7 @@ def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_tr
     # served a frame at a time it answers as the network plays a whole round
     model = Model.from_file(out, "fp32")
     frames = load_frames(test)[0][:12]
-    state, served = None, []
-    for frame in frames:
-        prediction = model.predict(frame[None], state)
-        state = prediction.state
-        served.append(prediction.actions[0])
+    served, state = served_round(model, frames)
     with torch.no_grad():
         played, _, end = net.member_outputs(net.encode(model.preprocess(frames))[None])
     assert served == [spec.action_names[i] for i in played[0][0].argmax(-1).tolist()]
