@@ -51,7 +51,15 @@ from protocol.dataset import read_manifest
 # The recurrent networks of `prediction_server.networks` (the agent wing does not import torch; a test checks
 # this against the registry): they train on whole rounds, their encoder the table's model's, frozen
 # (`paper_gru_nomemory` too: paper_gru's layers without the memory, the control for what it adds).
-RECURRENT_NETWORKS = ("paper_gru", "rgb_gru", "rgb_gru_x3", "rgb_gru_act", "rgb_gru_track", "paper_gru_nomemory")
+RECURRENT_NETWORKS = (
+    "paper_gru",
+    "rgb_gru",
+    "rgb_gru_x3",
+    "rgb_gru_act",
+    "rgb_gru_track",
+    "rgb_gru_fc",
+    "paper_gru_nomemory",
+)
 
 
 @dataclass(frozen=True)

@@ -93,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a network that reads the previous action (rgb_gru_act, rgb_gru_track): in training, "
                        "hide it (feed zeros) at each frame with probability P, so that the policy cannot lean on it "
                        "alone and copy its last action (default 0)")  # fmt: skip
+    train.add_argument("--unseen-weight", type=float, default=d.unseen_weight, metavar="W",
+                       help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
+                       "heads for a target out of view (data collected with --goal), which its demonstrations hold "
+                       "few of (default 1: every frame alike)")  # fmt: skip
     train.add_argument("--encoder-only", action="store_true",
                        help="a recurrent network: take only the encoder from --init, even from a model of the same "
                        "network (its memory starts fresh)")  # fmt: skip

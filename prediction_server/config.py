@@ -34,3 +34,4 @@ class TrainConfig:
     aux_goal: float = 0.0  # a recurrent network: weight of the auxiliary target, the teacher's target (`goal`)
     encoder_only: bool = False  # a recurrent network: take only the encoder from --init, even of the same network
     action_dropout: float = 0.0  # a network reading the previous action: chance it is hidden at a training frame
+    unseen_weight: float = 1.0  # a recurrent network: loss weight of frames whose teacher's target is out of view

@@ -9,6 +9,8 @@
 | `paper_gru` | 1×90×120 luminance + state | `paper_cnn`'s layers to fc 500 + ReLU (the encoder), fc 128 + ReLU, |
 | | | a GRU of 128 (the memory, carried from frame to frame), 3 outputs from [fc 128, GRU 128] |
 | `rgb_gru` | 3×90×120 RGB + state | the same on colour |
+| `rgb_gru_fc` | 3×90×120 RGB + state | `rgb_gru` with its fc 500 learning with the memory (only the |
+| | | convolutions frozen) |
 | `rgb_gru_x3` | 3×90×120 RGB + state | `rgb_gru`'s encoder and three memories (fc, GRU, outputs each), trained |
 | | | each on its own loss; the output is their mean policy, the state theirs side by side |
 
@@ -108,11 +110,17 @@ class RecurrentNet(nn.Module):
     distance / 4 m: `train_recurrent.goal_targets`, fitted by `--aux-goal` alone); the policy reads the frame's
     code, its own GRU's output and that estimate, detached: the policy's loss never reaches the tracker, so
     the actions reach the policy only as where the target is, not as a habit to copy. State: the policy GRU's,
-    the tracker's, then the last action's one-hot (2 × `memory` + `outputs`)."""
+    the tracker's, then the last action's one-hot (2 × `memory` + `outputs`).
+
+    With `tune_fc` the encoder's fc layer belongs to the part that learns: a frame's code is its convolutions'
+    output (flattened, `code_size` 70 × 8 × 11 on a 90×120 frame), and fc + ReLU run in `sequence`, in fp32,
+    before the memory. Only the convolutions are then frozen (`frozen`): the fc layer the frame network
+    trained for one frame's action may drop what a memory needs from frame to frame, such as how the view
+    turned."""
 
     def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 500,
                  memory: int = 128, remember: bool = True, heads: int = 1, last_action: bool = False,
-                 tracker: bool = False):  # fmt: skip
+                 tracker: bool = False, tune_fc: bool = False):  # fmt: skip
         super().__init__()
         if heads < 1 or (heads > 1 and not remember):
             raise ValueError(f"a recurrent network has one or more remembering heads, got {heads}, {remember=}")
@@ -145,11 +153,15 @@ class RecurrentNet(nn.Module):
         self.state_size = 0
         if remember:
             self.state_size = memory * (heads + tracker) + (outputs if last_action or tracker else 0)
-        self.code_size = hidden
+        self.tune_fc = tune_fc
+        self.code_size = self.head[1].in_features if tune_fc else hidden
+        # the parameters that stay as --init gave them, by name (`train_recurrent` freezes them)
+        self.frozen = ("features.",) if tune_fc else ("features.", "head.1.")
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
-        """Frames (N, C, H, W) → their codes (N, hidden): what the recurrent part sees of a frame."""
-        return self.head(self.features(x))
+        """Frames (N, C, H, W) → their codes (N, `code_size`): what the recurrent part sees of a frame (the
+        frozen part's output: fc + ReLU included, unless `tune_fc`)."""
+        return self.features(x).flatten(1) if self.tune_fc else self.head(self.features(x))
 
     def _members(self) -> list[tuple[nn.Module, nn.Module, nn.Module]]:
         if self.heads == 1:
@@ -159,12 +171,14 @@ class RecurrentNet(nn.Module):
     def member_outputs(
         self, codes: torch.Tensor, state: torch.Tensor | None = None, actions: torch.Tensor | None = None
     ) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
-        """Codes (B, T, hidden) → each member's logits (B, T, outputs), its GRU's outputs (B, T, memory: what
+        """Codes (B, T, code) → each member's logits (B, T, outputs), its GRU's outputs (B, T, memory: what
         an auxiliary target reads the memory from), and the state after them (B, state_size); `state` None is a
         round's start. With `last_action` or `tracker`, `actions` (B, T) int64 are the actions taken at those
         frames (an index without an output, such as -100, feeds zeros); None feeds the network's own argmax
         back, a frame at a time; a `tracker` network's outputs are then its tracker's. Otherwise `actions` is
-        ignored."""
+        ignored. Codes are `encode`'s (B, T, `code_size`)."""
+        if self.tune_fc:
+            codes = self.head[2](self.head[1](codes))
         if self.last_action or self.tracker:
             return self._action_outputs(codes, state, actions)
         logits, memories, states = [], [], []
@@ -247,9 +261,11 @@ class RecurrentNet(nn.Module):
 
 
 def autocast_parts(module: nn.Module) -> list[nn.Module]:
-    """The parts of `module` that inference runs under autocast: a recurrent network's encoder (its memory and
-    outputs run in fp32), all of any other network."""
-    return [module.features, module.head] if isinstance(module, RecurrentNet) else [module]
+    """The parts of `module` that inference runs under autocast: a recurrent network's frozen encoder (its
+    memory and outputs, and with `tune_fc` its fc layer, run in fp32), all of any other network."""
+    if not isinstance(module, RecurrentNet):
+        return [module]
+    return [module.features] if module.tune_fc else [module.features, module.head]
 
 
 def feeds_argmax(module: nn.Module) -> bool:
@@ -288,6 +304,10 @@ NETWORKS: dict[str, NetworkSpec] = {
     # rgb_gru beside a tracker of the teacher's target that reads the previous action (trained by --aux-goal)
     "rgb_gru_track": NetworkSpec(
         "rgb_gru_track", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tracker": True}, True
+    ),
+    # rgb_gru whose encoder's fc layer learns with the memory (only the convolutions frozen)
+    "rgb_gru_fc": NetworkSpec(
+        "rgb_gru_fc", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tune_fc": True}, True
     ),
     # three memories on one encoder, each trained on its own, acting by their average policy
     "rgb_gru_x3": NetworkSpec("rgb_gru_x3", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 3}, True),

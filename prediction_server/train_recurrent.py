@@ -1,11 +1,12 @@
-"""Training a recurrent network (`paper_gru`, `rgb_gru`, `rgb_gru_x3`) on whole rounds, its encoder frozen.
+"""Training a recurrent network (`paper_gru`, `rgb_gru`, `rgb_gru_x3`, ...) on whole rounds, its encoder frozen.
 
 `prediction-server train --network paper_gru --init ENCODER.safetensors --data DIR --test DIR` (the `train`
 command; `train.train` hands a recurrent network to `train_recurrent`):
 
 - the encoder (convolutions and fc + ReLU) comes from `--init`, a trained `paper_cnn` / `rgb_cnn` of the
   same preprocessing or another recurrent model's (or a recurrent model of the same network, to go on
-  from), and stays as it is;
+  from), and stays as it is (`rgb_gru_fc`: its convolutions; its fc layer learns with the memory, from the
+  weights `--init` gave it);
 - every frame of the data sets is encoded once (in the training's precision); the data sets
   must hold whole rounds (`collect --keep 1`), every step of every episode, since the memory learns from
   frames in order;
@@ -15,6 +16,10 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   weighted W beside the policy's cross-entropy: the memory is taught to keep a target that left the view.
   The layer is not saved (inference never reads it); the epoch lines report its loss (`aux_loss`, training;
   `val_aux_loss`, validation) and the bearing error where the target is out of view (`val_bearing_deg`);
+- with `--unseen-weight W` (data collected with `--goal`) the policy's cross-entropy counts W times on the
+  frames where the teacher heads for a target out of view (its frames unseen > 0), and once elsewhere: the
+  demonstrations hold few of them (a disk leaves the teacher's view in ~10 % of its heading frames, the
+  network's in a third), and they are where the memory must steer;
 - a network whose memory reads the previous action (`rgb_gru_act`) is fed the data's labels as the actions
   taken (teacher-driven data without `--noise` only); `--action-dropout P` hides each with probability P
   in training (zeros, as at a round's start), against a policy that learns to copy its last action;
@@ -108,12 +113,18 @@ def encoder_from(init: str, module: nn.Module, spec: ModelSpec,
     return version, source_spec.world, "encoder"
 
 
+def frozen_keys(module: nn.Module) -> tuple[str, ...]:
+    """The names (prefixes) of the parameters that training leaves as `--init` gave them: the encoder, or with
+    `tune_fc` its convolutions alone."""
+    return tuple(getattr(module, "frozen", ENCODER_KEYS))
+
+
 def encoder_digest(module: nn.Module, spec: ModelSpec, precision: str, device: torch.device) -> str:
     """What a frame's code depends on besides the frame: the encoder's weights, the preprocessing, the
     precision, the device, torch's threads and version (the last bit of a bf16 convolution may follow them)."""
     h = hashlib.sha256()
     for name, tensor in sorted(module.state_dict().items()):
-        if name.startswith(ENCODER_KEYS):
+        if name.startswith(frozen_keys(module)):
             h.update(name.encode())
             h.update(tensor.detach().float().cpu().numpy().tobytes())
     context = (spec.preprocessing, precision, device.type, torch.get_num_threads(), torch.__version__)
@@ -151,8 +162,8 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
     for directory in dirs:
         manifest = read_manifest(directory)
         if goals and not manifest.get("goal"):
-            raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal fits: "
-                               "collect it with --goal")  # fmt: skip
+            raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal "
+                               "and --unseen-weight read: collect it with --goal")  # fmt: skip
         if taken and manifest.get("noise"):
             raise DatasetError(f"data set {directory} was collected with --noise: its labels are the teacher's, "
                                f"not the actions taken, which {spec.network} reads as its previous action")  # fmt: skip
@@ -256,12 +267,13 @@ def aux_loss(heads: nn.ModuleList, memories: list[torch.Tensor], targets: torch.
 def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
                    heads: nn.ModuleList | None = None) -> tuple[float | None, dict[str, float]]:  # fmt: skip
     """Fraction of labelled frames whose argmax differs from the label, each round played from a zero state;
-    with the auxiliary `heads` (and the rounds' goals) also their loss (`aux_loss`, the members' mean) and the
-    mean bearing error in degrees of the first member where the target is out of view (`bearing_deg`)."""
+    with the rounds' goals also that fraction on the frames whose target is out of view (`unseen_error`); with
+    the auxiliary `heads` also their loss (`aux_loss`, the members' mean) and the mean bearing error in
+    degrees of the first member where the target is out of view (`bearing_deg`)."""
     if rounds is None or not rounds.codes:
         return None, {}
     module.eval()
-    wrong = labelled = 0
+    wrong = labelled = wrong_away = labelled_away = 0
     aux_total = targets = unseen = 0.0
     bearing_error = 0.0
     with torch.inference_mode():
@@ -271,24 +283,32 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
             logits, memories, _ = module.member_outputs(x, actions=y)
             mean = logits[0] if module.heads == 1 else torch.stack([z.log_softmax(-1) for z in logits]).logsumexp(0)
             mask = y >= 0
-            wrong += int((mean.argmax(-1)[mask] != y[mask]).sum())
+            missed = mean.argmax(-1) != y
+            wrong += int(missed[mask].sum())
             labelled += int(mask.sum())
-            if heads is None or g is None:
+            if g is None:
+                continue
+            away = torch.from_numpy(_out_of_view(rounds, index, g.shape[1]))
+            wrong_away += int(missed[mask & away].sum())
+            labelled_away += int((mask & away).sum())
+            if heads is None:
                 continue
             has = ~torch.isnan(g[..., 0])
             n = int(has.sum())
             aux_total += float(sum(aux_loss(heads, memories, g))) / len(heads) * n
             targets += n
-            away = torch.from_numpy(_out_of_view(rounds, index, g.shape[1])) & has
+            away &= has
             if int(away.sum()):
                 p, t = heads[0](memories[0][away]), g[away]
                 diff = torch.atan2(p[:, 0], p[:, 1]) - torch.atan2(t[:, 0], t[:, 1])
                 bearing_error += float(torch.rad2deg(torch.atan2(diff.sin(), diff.cos()).abs()).sum())
                 unseen += int(away.sum())
     error = wrong / labelled if labelled else None
-    if heads is None or not targets:
-        return error, {}
-    return error, {"aux_loss": aux_total / targets, "bearing_deg": bearing_error / unseen if unseen else float("nan")}
+    extras = {"unseen_error": wrong_away / labelled_away} if labelled_away else {}
+    if heads is not None and targets:
+        extras["aux_loss"] = aux_total / targets
+        extras["bearing_deg"] = bearing_error / unseen if unseen else float("nan")
+    return error, extras
 
 
 def _out_of_view(rounds: Rounds, index: np.ndarray, longest: int) -> np.ndarray:
@@ -308,15 +328,24 @@ def member_losses(
     heads: nn.ModuleList | None = None,
     weight: float = 0.0,
     actions: torch.Tensor | None = None,
+    frame_weights: torch.Tensor | None = None,
 ) -> tuple[list[torch.Tensor], float]:
     """The loss of each member over rounds `x` (B, T, code) with labels `y` (B, T; -100 left out): the
-    cross-entropy of its logits, plus with the auxiliary `heads` `weight` times their squared error on the
-    `goal` targets (B, T, 3); and the auxiliary loss, the members' mean (0 without). A `last_action`
-    network reads `actions` as the actions taken (default `y`; -100 where one is hidden). One loss for a plain
-    network, one per member for an ensemble, which learns on its members' own losses and never on its mean
-    policy's (that would train the members together, as one wider network)."""
+    cross-entropy of its logits (with `frame_weights` (B, T), their weighted mean over the labelled frames),
+    plus with the auxiliary `heads` `weight` times their squared error on the `goal` targets (B, T, 3); and
+    the auxiliary loss, the members' mean (0 without). A `last_action` network reads `actions` as the actions
+    taken (default `y`; -100 where one is hidden). One loss for a plain network, one per member for an
+    ensemble, which learns on its members' own losses and never on its mean policy's (that would train the
+    members together, as one wider network)."""
     logits, memories, _ = module.member_outputs(x, actions=y if actions is None else actions)
-    losses = [nn.functional.cross_entropy(z.reshape(-1, z.shape[-1]), y.reshape(-1), ignore_index=-100) for z in logits]
+    if frame_weights is None:
+        losses = [nn.functional.cross_entropy(z.reshape(-1, z.shape[-1]), y.reshape(-1), ignore_index=-100)
+                  for z in logits]  # fmt: skip
+    else:
+        w = frame_weights.reshape(-1) * (y.reshape(-1) >= 0)
+        losses = [(nn.functional.cross_entropy(z.reshape(-1, z.shape[-1]), y.reshape(-1), ignore_index=-100,
+                                               reduction="none") * w).sum() / w.sum().clamp_min(1e-12)
+                  for z in logits]  # fmt: skip
     if heads is None or goal is None:
         return losses, 0.0
     aux = aux_loss(heads, memories, goal)
@@ -346,7 +375,9 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     if getattr(module, "tracker", False) and not cfg.aux_goal:
         raise ValueError(f"{spec.network}'s tracker learns only from --aux-goal (a weight > 0, on data collected "
                          "with --goal)")  # fmt: skip
-    goals = cfg.aux_goal > 0
+    if cfg.unseen_weight <= 0:
+        raise ValueError(f"--unseen-weight is a weight > 0 (1: every frame alike), got {cfg.unseen_weight}")
+    goals = cfg.aux_goal > 0 or cfg.unseen_weight != 1  # both read the data's `goal`
     if not 0 <= cfg.action_dropout < 1 or (cfg.action_dropout and not reads_actions):
         raise ValueError(f"--action-dropout is a probability in [0, 1) for a network that reads its previous "
                          f"action (rgb_gru_act), got {cfg.action_dropout} for {spec.network}")  # fmt: skip
@@ -355,12 +386,12 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     test = None
     if cfg.test:
         test = encode_rounds(cfg.test, module, spec, cfg.precision, device, cfg.code_cache, taken=reads_actions)
-    heads = aux_heads(module).to(device) if goals else None
+    heads = aux_heads(module).to(device) if cfg.aux_goal > 0 else None
     order = rng.permutation(len(rounds.codes))
     n_val = int(round(len(order) * cfg.val_split)) if cfg.val_split > 0 and len(order) > 1 else 0
     train_set, val_set = rounds.take(np.sort(order[n_val:])), rounds.take(np.sort(order[:n_val]))
     for name, p in module.named_parameters():
-        p.requires_grad_(not name.startswith(ENCODER_KEYS))
+        p.requires_grad_(not name.startswith(frozen_keys(module)))
     trainable = [p for p in module.parameters() if p.requires_grad]
     if heads is not None:  # a tracker's head is the model's own, and trainable already
         trainable += [p for p in heads.parameters() if not any(p is q for q in trainable)]
@@ -380,8 +411,12 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
             shown = None
             if cfg.action_dropout:  # a hidden action at frame t is a zero input at t + 1
                 shown = y.masked_fill(torch.rand(y.shape, generator=hide) < cfg.action_dropout, -100).to(device)
+            weights = None
+            if cfg.unseen_weight != 1:
+                away = _out_of_view(train_set, perm[i : i + cfg.batch_size], y.shape[1])
+                weights = torch.from_numpy(np.where(away, cfg.unseen_weight, 1.0).astype(np.float32)).to(device)
             losses, aux = member_losses(module, x.to(device), y.to(device), None if g is None else g.to(device),
-                                        heads, cfg.aux_goal, shown)  # fmt: skip
+                                        heads, cfg.aux_goal, shown, weights)  # fmt: skip
             optimizer.zero_grad(set_to_none=True)
             sum(losses).backward()  # the members' parameters are disjoint: each gets its own loss's gradient
             # a member's mean, as one network's: the policy's cross-entropy alone (the auxiliary loss is `aux`)
@@ -399,7 +434,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         row = epoch_row(epoch, total / max(seen, 1), val_error, test_error, seen, seconds)
         if heads is not None:
             row["aux_loss"] = round(aux_total / max(seen, 1), 5)  # per labelled frame, as `train_loss`
-            row.update({f"val_{k}": None if math.isnan(v) else round(v, 5) for k, v in val_aux.items()})
+        row.update({f"val_{k}": None if math.isnan(v) else round(v, 5) for k, v in val_aux.items()})
         history.append(row)
         score = val_error if val_error is not None else row["train_loss"]
         if score <= best:
@@ -410,7 +445,12 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                 "processes": 1,
                 "val_samples": val_set.frames,
                 "dropped_samples": rounds.dropped,
-                "init": {"path": cfg.init, "version": init_version, "taken": taken, "frozen": "encoder"},
+                "init": {
+                    "path": cfg.init,
+                    "version": init_version,
+                    "taken": taken,
+                    "frozen": "convolutions" if getattr(module, "tune_fc", False) else "encoder",
+                },
             }
             if heads is not None:
                 fields["aux_goal"] = {"weight": cfg.aux_goal, "targets": "sin, cos of bearing; distance / 4 m, <= 8 m",

@@ -393,6 +393,46 @@ def test_the_auxiliary_target_teaches_the_memory_where_a_target_out_of_view_is(
                           aux_goal=1.0, out=str(tmp_path / "x.safetensors"), epochs=1, quiet=True))  # fmt: skip
 
 
+def test_the_frames_whose_target_is_out_of_view_can_count_more(cue: tuple[Path, Path, Path],
+                                                                tmp_path: Path) -> None:  # fmt: skip
+    from prediction_server.networks import build_network
+    from prediction_server.train_recurrent import member_losses
+
+    torch.manual_seed(0)
+    net = build_network("paper_gru")
+    x, y = torch.randn(2, 6, 500), torch.tensor([[0, 2, -100, 0, 1, 2], [1, 1, 0, 2, -100, -100]])
+    (plain,), _ = member_losses(net, x, y)
+    (ones,), _ = member_losses(net, x, y, frame_weights=torch.ones(2, 6))
+    torch.testing.assert_close(ones, plain)
+    w = torch.tensor([[5.0, 1, 9, 1, 5, 5], [1, 5, 1, 1, 7, 3]])  # the weights of unlabelled frames count nowhere
+    (weighted,), _ = member_losses(net, x, y, frame_weights=w)
+    logits, _ = net.sequence(x)
+    keep = y >= 0
+    each = torch.nn.functional.cross_entropy(logits[keep], y[keep], reduction="none")
+    torch.testing.assert_close(weighted, (each * w[keep]).sum() / w[keep].sum())
+    assert not torch.allclose(weighted, plain)
+
+    encoder, data, _ = cue
+    cue_dataset(tmp_path / "goals", 20, seed=3, goals=True)  # frame 0 shows the target, frames 1..11 do not
+    common = {"data": [str(tmp_path / "goals")], "network": "paper_gru", "init": str(encoder), "epochs": 2,
+              "batch_size": 8, "seed": 0, "quiet": True}  # fmt: skip
+    runs = [train(TrainConfig(out=str(tmp_path / f"w{w}.st"), unseen_weight=w, **common)) for w in (1.0, 5.0)]  # type: ignore[arg-type]
+    # the error where the target is out of view is reported where the goals are read
+    assert all(0 <= row["val_unseen_error"] <= 1 for row in runs[1]["history"])
+    assert "val_unseen_error" not in runs[0]["history"][0]
+    assert runs[0]["history"][0]["train_loss"] != runs[1]["history"][0]["train_loss"]
+    assert load_model(tmp_path / "w5.0.st")[1].training["config"]["unseen_weight"] == 5.0
+    with pytest.raises(DatasetError, match="and --unseen-weight read: collect it with --goal"):
+        train(TrainConfig(data=[str(data)], network="paper_gru", init=str(encoder), unseen_weight=5.0,
+                          out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
+    with pytest.raises(ValueError, match="is a weight > 0"):
+        train(TrainConfig(out=str(tmp_path / "x.st"), **{**common, "epochs": 1}, unseen_weight=0.0))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="--unseen-weight train a recurrent network's memory; paper_cnn has none"):
+        train(TrainConfig(data=[str(tmp_path / "goals")], network="paper_cnn", unseen_weight=5.0,
+                          out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
+    assert not (tmp_path / "x.st").exists()
+
+
 def test_a_recurrent_training_reuses_the_codes_it_kept(cue: tuple[Path, Path, Path], tmp_path: Path) -> None:
     encoder, data, test = cue
     cache = tmp_path / "codes"
@@ -505,6 +545,44 @@ def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(rgb_encoder: 
     with pytest.raises(DatasetError, match="collected with --noise"):
         train(TrainConfig(network="rgb_gru_act", out=str(tmp_path / "x.st"), **common))  # type: ignore[arg-type]
     assert not (tmp_path / "x.st").exists()
+
+
+def test_a_memory_can_train_its_encoders_fc_layer_too(cue: tuple[Path, Path, Path], rgb_encoder: Path,
+                                                      tmp_path: Path) -> None:  # fmt: skip
+    from prediction_server.inference import Model
+
+    _, data, test = cue
+    out, cache = tmp_path / "fc.safetensors", tmp_path / "codes"
+    common = {"data": [str(data)], "test": [str(test)], "init": str(rgb_encoder), "epochs": 12, "batch_size": 8,
+              "lr": 3e-3, "seed": 0, "code_cache": str(cache), "quiet": True}  # fmt: skip
+    summary = train(TrainConfig(network="rgb_gru_fc", out=str(out), **common))  # type: ignore[arg-type]
+    assert summary["test_error"] <= 0.05 and summary["init"] == {**summary["init"], "frozen": "convolutions"}
+    net, spec, _ = load_model(out)
+    source = load_model(rgb_encoder)[0].state_dict()
+    for key, value in net.state_dict().items():  # the convolutions stay; the fc layer learnt from where it was
+        if key.startswith("features."):
+            torch.testing.assert_close(value, source[key], rtol=0, atol=0)
+    assert not torch.equal(net.state_dict()["head.1.weight"], source["head.1.weight"])
+    assert net.code_size == 70 * 8 * 11 and net.state_size == 128
+    # its codes (the convolutions' output) are kept apart from rgb_gru's of the same encoder in one cache
+    train(TrainConfig(network="rgb_gru", out=str(tmp_path / "plain.st"), **{**common, "epochs": 1}))  # type: ignore[arg-type]
+    shapes = sorted({np.load(f).shape[1] for f in cache.iterdir()})
+    shards = len(read_manifest(data)["shards"]) + len(read_manifest(test)["shards"])
+    assert shapes == [500, 70 * 8 * 11] and len(list(cache.iterdir())) == 2 * shards
+    # served a frame at a time (its convolutions under the serving precision, fc and memory in fp32) it answers
+    # as the network plays a whole round
+    for precision in ("fp32", "bf16"):
+        model = Model.from_file(out, precision)
+        frames = load_frames(test)[0][:12]
+        served, state = served_round(model, frames)
+        with torch.no_grad():
+            played, _, end = net.member_outputs(net.encode(model.preprocess(frames))[None])
+        if precision == "fp32":
+            assert served == [spec.action_names[i] for i in played[0][0].argmax(-1).tolist()]
+            torch.testing.assert_close(torch.as_tensor(state), end, rtol=1e-4, atol=1e-5)
+        else:  # bf16 convolutions: a close answer, the same actions on these clear frames
+            assert sum(a != b for a, b in zip(served, [spec.action_names[i] for i in played[0][0].argmax(-1)],
+                                              strict=True)) <= 1  # fmt: skip
 
 
 def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_training_it(
