@@ -199,7 +199,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run nothing: write the outputs from the finished steps (fig8: its finished runs)")  # fmt: skip
     r.add_argument("--export", metavar="DIR", help="then copy the workspace without its data sets and models to DIR "
                    "(small enough to commit; a copy resumes with --out DIR --resume)")  # fmt: skip
-    for command in (c, e, a, d, w, k, b, r):
+    m = sub.add_parser("compare", help="evaluations on the same seeds, round by round against the first")
+    m.add_argument("base", help="the base evaluation's per-round JSON lines (evaluate --out)")
+    m.add_argument("others", nargs="+", metavar="other", help="evaluations of the same seeds to compare with it")
+    m.add_argument(
+        "--common",
+        action="store_true",
+        help="compare on the seeds every file holds (default: files of other seeds are refused)",
+    )
+    for command in (c, e, a, d, w, k, b, r, m):
         add_json_flag(command)
     return parser
 
@@ -424,8 +432,26 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from agent_client.compare import compare, describe
+    from agent_client.evaluate import load_records
+
+    files = {}
+    for path in [args.base, *args.others]:
+        if path in files:
+            raise ValueError(f"{path} is named twice")
+        try:
+            files[path] = load_records(path)
+        except (OSError, ValueError, TypeError) as e:
+            raise ValueError(f"{path} is not an evaluation's per-round JSON lines (evaluate --out): {e}") from None
+    result = compare(files, common=args.common)
+    print("\n".join(describe(result)))
+    emit(result, args.json)
+    return 0
+
+
 COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo,
-            "watch": _watch, "soak": _soak, "bench": _bench, "reproduce": _reproduce}  # fmt: skip
+            "watch": _watch, "soak": _soak, "bench": _bench, "reproduce": _reproduce, "compare": _compare}  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -217,3 +217,59 @@ def test_noise_runs_repeat_one_random_action_and_keep_the_teachers_labels() -> N
     assert len(lengths) >= 2 and all(n % 7 == 0 for n in lengths)
     with pytest.raises(ValueError, match="noise_run >= 1"):
         Recording(noise_run=0)
+
+
+def _rounds(scores: list[int], teacher: list[int] | None, seed: int = 0, success: list[bool] | None = None,
+            ) -> list[RoundRecord]:  # fmt: skip
+    won = success or [False] * len(scores)
+    return [RoundRecord(round=i, seed=seed + i, success=won[i], frames=500, score=s, collisions=0,
+                        teacher_success=None if teacher is None else False, teacher_frames=None,
+                        teacher_score=None if teacher is None else teacher[i])
+            for i, s in enumerate(scores)]  # fmt: skip
+
+
+def test_compare_pairs_rounds_by_seed_in_points_of_the_teachers_score(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from agent_client.cli import main
+    from agent_client.compare import compare, paired
+
+    teacher = [3, 2, 4, 0, 3, 3, 2, 1]
+    base, other = _rounds([2, 2, 3, 0, 1, 3, 2, 0], teacher), _rounds([3, 2, 4, 1, 1, 2, 2, 1], teacher)
+    p = paired(base, list(reversed(other)))  # matched by seed, not by order
+    assert (p["more"], p["fewer"], p["rounds"]) == (4, 1, 8)
+    assert p["points_of_teacher"] == pytest.approx((16 - 13) / 18 * 100)
+    assert p["score_diff_per_round"] == pytest.approx(3 / 8)
+    low, high = p["points_of_teacher_ci95"]
+    assert low <= p["points_of_teacher"] <= high and low < high
+    same = paired(base, base)
+    assert same["points_of_teacher"] == 0 and same["points_of_teacher_ci95"] == [0, 0] and same["mcnemar_p"] == 1
+    # the teacher's scores may come from either file; where both hold them they must agree
+    assert paired(_rounds([2, 2, 3, 0, 1, 3, 2, 0], None), other)["points_of_teacher"] == p["points_of_teacher"]
+    with pytest.raises(ValueError, match="teacher's scores of base and other differ"):
+        paired(base, _rounds([3, 2, 4, 1, 1, 2, 2, 1], [3] * 8))
+    # success: rounds won and lost, McNemar's exact p
+    wins = paired(_rounds([0] * 6, None, success=[True, False, False, False, True, False]),
+                  _rounds([0] * 6, None, success=[True, True, True, True, False, False]))  # fmt: skip
+    assert (wins["won"], wins["lost"]) == (3, 1) and wins["mcnemar_p"] == mcnemar_p(3, 1)
+    # other seeds are refused, or with common only the shared ones count
+    later = _rounds([1] * 8, teacher[4:] + [1] * 4, seed=4)
+    with pytest.raises(ValueError, match="not played on the same seeds: 4 only in base"):
+        paired(base, later)
+    shared = compare({"a": base, "b": later}, common=True)
+    assert shared["left_out"] == {"a": 4, "b": 4} and shared["rows"][1]["paired"]["rounds"] == 4
+    assert shared["measure"] == "score" and shared["rows"][0]["summary"]["disks_eaten"] == 6
+    with pytest.raises(ValueError, match="holds seed 0 twice"):
+        paired(base + base[:1], other)
+    # the command: files of per-round lines in, a line per file and the JSON summary out
+    files = []
+    for name, records in (("base", base), ("other", other)):
+        path = tmp_path / f"{name}.jsonl"
+        path.write_text("".join(json.dumps(vars(r)) + "\n" for r in records))
+        files.append(str(path))
+    assert main(["compare", *files, "--json", str(tmp_path / "c.json")]) == 0
+    result = json.loads((tmp_path / "c.json").read_text())
+    assert result["rows"][1]["paired"]["points_of_teacher"] == pytest.approx(p["points_of_teacher"])
+    assert main(["compare", files[0], str(tmp_path / "missing.jsonl")]) == 1
+    (tmp_path / "bad.jsonl").write_text('{"round": 0}\n')
+    assert main(["compare", files[0], str(tmp_path / "bad.jsonl")]) == 1
