@@ -102,6 +102,15 @@ def build_parser() -> argparse.ArgumentParser:
                        "network (its memory starts fresh)")  # fmt: skip
     add_json_flag(train)
 
+    ensemble = sub.add_parser("ensemble", help="one model of several recurrent models on one frozen encoder, "
+                              "acting by their average policy (nothing is trained)")  # fmt: skip
+    ensemble.add_argument("models", nargs="+", metavar="MODEL", help="two or more model files of one recurrent "
+                          "network, trained on the same frozen encoder (train --init M --encoder-only)")  # fmt: skip
+    ensemble.add_argument("--out", required=True, help="model file to write")
+    ensemble.add_argument("--weights-dtype", choices=["float32", "float16", "bfloat16"], default="float32",
+                          help="dtype of the saved weights (default float32: each member's own)")  # fmt: skip
+    add_json_flag(ensemble)
+
     init = sub.add_parser("init", help="write an untrained model file (a starting point, or a test double)")
     init.add_argument("--network", default="paper_cnn", help="network name (the registered networks)")
     init.add_argument("--out", required=True, help="model file to write")
@@ -158,6 +167,16 @@ def _init(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ensemble(args: argparse.Namespace) -> int:
+    from prediction_server.ensemble import ensemble_models
+
+    summary = ensemble_models(args.models, args.out, args.weights_dtype)
+    print(f"{args.out}: {summary['network']} of {summary['heads']} members, version {summary['version']}, "
+          f"{summary['bytes'] / 1e6:.1f} MB")  # fmt: skip
+    emit(summary, args.json)
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from prediction_server.bench import main as bench_main
 
@@ -179,7 +198,7 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"serve": _serve, "train": _train, "init": _init, "bench": _bench}
+COMMANDS = {"serve": _serve, "train": _train, "init": _init, "ensemble": _ensemble, "bench": _bench}
 
 
 if __name__ == "__main__":

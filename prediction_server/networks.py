@@ -105,12 +105,17 @@ class RecurrentNet(nn.Module):
     action taken); playing, the network feeds back its own argmax, carried at the end of the state
     (`state_size` = `memory` + `outputs`): right where the agent acts by argmax, as `evaluate` does.
 
-    With `tracker` (one member, remembering) the previous action goes to a second GRU of `memory` instead, the
+    With `tracker` (remembering) the previous action goes to a second GRU of `memory` instead, the
     tracker, whose linear layer `track_out` says where the teacher's target is (sin, cos of its bearing, its
     distance / 4 m: `train_recurrent.goal_targets`, fitted by `--aux-goal` alone); the policy reads the frame's
     code, its own GRU's output and that estimate, detached: the policy's loss never reaches the tracker, so
     the actions reach the policy only as where the target is, not as a habit to copy. State: the policy GRU's,
     the tracker's, then the last action's one-hot (2 × `memory` + `outputs`).
+
+    `last_action` and `tracker` take `heads` too: each member has its own memory (and tracker), and every
+    member reads the one action the network took, the argmax of their average policy (playing) or the
+    recorded action (training). State: each member's memories in turn, then the last action's one-hot.
+    `ensemble_models` makes such a network of separately trained ones that share their frozen encoder.
 
     With `tune_fc` the encoder's fc layer belongs to the part that learns: a frame's code is its convolutions'
     output (flattened, `code_size` 70 × 8 × 11 on a 90×120 frame), and fc + ReLU run in `sequence`, in fp32,
@@ -124,26 +129,27 @@ class RecurrentNet(nn.Module):
         super().__init__()
         if heads < 1 or (heads > 1 and not remember):
             raise ValueError(f"a recurrent network has one or more remembering heads, got {heads}, {remember=}")
-        if (last_action or tracker) and (heads > 1 or not remember or (last_action and tracker)):
-            raise ValueError(f"last_action or tracker needs one remembering member, got {heads=}, {remember=}, "
+        if (last_action or tracker) and (not remember or (last_action and tracker)):
+            raise ValueError(f"last_action or tracker needs remembering members, got {heads=}, {remember=}, "
                              f"{last_action=}, {tracker=}")  # fmt: skip
         encoder = PaperCNN(channels, height, width, outputs, hidden)
         self.features = encoder.features
         self.head = encoder.head[:3]  # Flatten, Linear, ReLU: `paper_cnn`'s parameter names
 
         def member() -> dict[str, nn.Module]:
-            return {"project": nn.Sequential(nn.Linear(hidden, memory), nn.ReLU()),
-                    "gru": nn.GRU(memory + (outputs if last_action else 0), memory, batch_first=True),
-                    "out": nn.Linear(2 * memory + (GOAL_OUTPUTS if tracker else 0), outputs)}  # fmt: skip
+            layers = {"project": nn.Sequential(nn.Linear(hidden, memory), nn.ReLU()),
+                      "gru": nn.GRU(memory + (outputs if last_action else 0), memory, batch_first=True),
+                      "out": nn.Linear(2 * memory + (GOAL_OUTPUTS if tracker else 0), outputs)}  # fmt: skip
+            if tracker:
+                layers["track"] = nn.GRU(memory + outputs, memory, batch_first=True)
+                layers["track_out"] = nn.Linear(memory, GOAL_OUTPUTS)
+            return layers
 
         if heads == 1:
             for name, layer in member().items():
                 self.add_module(name, layer)
         else:
             self.members = nn.ModuleList(nn.ModuleDict(member()) for _ in range(heads))
-        if tracker:
-            self.track = nn.GRU(memory + outputs, memory, batch_first=True)
-            self.track_out = nn.Linear(memory, GOAL_OUTPUTS)
         self.remember = remember
         self.heads = heads
         self.memory = memory
@@ -152,7 +158,7 @@ class RecurrentNet(nn.Module):
         self.tracker = tracker
         self.state_size = 0
         if remember:
-            self.state_size = memory * (heads + tracker) + (outputs if last_action or tracker else 0)
+            self.state_size = memory * heads * (1 + tracker) + (outputs if last_action or tracker else 0)
         self.tune_fc = tune_fc
         self.code_size = self.head[1].in_features if tune_fc else hidden
         # the parameters that stay as --init gave them, by name (`train_recurrent` freezes them)
@@ -167,6 +173,12 @@ class RecurrentNet(nn.Module):
         if self.heads == 1:
             return [(self.project, self.gru, self.out)]
         return [(m["project"], m["gru"], m["out"]) for m in self.members]
+
+    def track_outs(self) -> list[nn.Module]:
+        """Each member's `track_out` (a `tracker` network), in member order."""
+        if not self.tracker:
+            return []
+        return [self.track_out] if self.heads == 1 else [m["track_out"] for m in self.members]
 
     def member_outputs(
         self, codes: torch.Tensor, state: torch.Tensor | None = None, actions: torch.Tensor | None = None
@@ -198,38 +210,60 @@ class RecurrentNet(nn.Module):
     def _action_outputs(
         self, codes: torch.Tensor, state: torch.Tensor | None, actions: torch.Tensor | None
     ) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
-        """`member_outputs` of a `last_action` or `tracker` network (one member, the class docstring)."""
+        """`member_outputs` of a `last_action` or `tracker` network (the class docstring)."""
         size, outputs = self.memory, self.outputs
-        if state is None:
-            h, k, before = None, None, codes.new_zeros(codes.shape[0], outputs)
-        else:
-            h, before = state[:, :size][None].contiguous(), state[:, -outputs:]
-            k = state[:, size : 2 * size][None].contiguous() if self.tracker else None
-        z = self.project(codes)
+        per = size * (2 if self.tracker else 1)  # state numbers of one member
+        layers = [self] if self.heads == 1 else list(self.members)
 
-        def run(z: torch.Tensor, previous: torch.Tensor, h: Any, k: Any) -> tuple[torch.Tensor, ...]:
-            """Frames (B, t, ·) with the previous actions → logits, what the auxiliary target reads, states."""
+        def part(m: Any, name: str) -> nn.Module:
+            return getattr(m, name) if m is self else m[name]
+
+        if state is None:
+            hs: list[Any] = [None] * self.heads
+            ks: list[Any] = [None] * self.heads
+            before = codes.new_zeros(codes.shape[0], outputs)
+        else:
+            before = state[:, -outputs:]
+            hs = [state[:, i * per : i * per + size][None].contiguous() for i in range(self.heads)]
+            ks = [state[:, i * per + size : (i + 1) * per][None].contiguous() if self.tracker else None
+                  for i in range(self.heads)]  # fmt: skip
+        zs = [part(m, "project")(codes) for m in layers]
+
+        def run(i: int, z: torch.Tensor, previous: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            """Member i on frames (B, t, ·) with the previous actions → logits, what the auxiliary target reads
+            (its states kept in `hs`, `ks`)."""
+            m = layers[i]
             if not self.tracker:
-                memory, h = self.gru(torch.cat([z, previous], dim=-1), h)
-                return self.out(torch.cat([z, memory], dim=-1)), memory, h, k
-            memory, h = self.gru(z, h)
-            tracked, k = self.track(torch.cat([z, previous], dim=-1), k)
-            return self.out(torch.cat([z, memory, self.track_out(tracked).detach()], dim=-1)), tracked, h, k
+                memory, hs[i] = part(m, "gru")(torch.cat([z, previous], dim=-1), hs[i])
+                return part(m, "out")(torch.cat([z, memory], dim=-1)), memory
+            memory, hs[i] = part(m, "gru")(z, hs[i])
+            tracked, ks[i] = part(m, "track")(torch.cat([z, previous], dim=-1), ks[i])
+            where = part(m, "track_out")(tracked).detach()
+            return part(m, "out")(torch.cat([z, memory, where], dim=-1)), tracked
 
         if actions is not None:
             taken = nn.functional.one_hot(actions.clamp(0, outputs), outputs + 1)[..., :outputs]
-            taken = taken.to(z.dtype) * (actions >= 0)[..., None]
-            logits, read, h, k = run(z, torch.cat([before[:, None], taken[:, :-1]], dim=1), h, k)
+            taken = taken.to(codes.dtype) * (actions >= 0)[..., None]
+            previous = torch.cat([before[:, None], taken[:, :-1]], dim=1)
+            logits, reads = map(list, zip(*(run(i, zs[i], previous) for i in range(self.heads)), strict=True))
             last = taken[:, -1]
-        else:  # playing: each frame's argmax is the next frame's previous action
-            rows, reads, last = [], [], before
+        else:  # playing: each frame's argmax (of the members' mean policy) is the next frame's previous action
+            rows: list[list[torch.Tensor]] = [[] for _ in layers]
+            pieces: list[list[torch.Tensor]] = [[] for _ in layers]
+            last = before
             for t in range(codes.shape[1]):
-                row, piece, h, k = run(z[:, t : t + 1], last[:, None], h, k)
-                last = nn.functional.one_hot(row[:, 0].argmax(-1), outputs).to(z.dtype)
-                rows.append(row)
-                reads.append(piece)
-            logits, read = torch.cat(rows, dim=1), torch.cat(reads, dim=1)
-        return [logits], [read], torch.cat([h[0], *([k[0]] if self.tracker else []), last], dim=-1)
+                frame = [run(i, zs[i][:, t : t + 1], last[:, None]) for i in range(self.heads)]
+                for i, (row, piece) in enumerate(frame):
+                    rows[i].append(row)
+                    pieces[i].append(piece)
+                mean = (
+                    frame[0][0] if self.heads == 1 else torch.stack([r.log_softmax(-1) for r, _ in frame]).logsumexp(0)
+                )
+                last = nn.functional.one_hot(mean[:, 0].argmax(-1), outputs).to(codes.dtype)
+            logits = [torch.cat(r, dim=1) for r in rows]
+            reads = [torch.cat(p, dim=1) for p in pieces]
+        kept = [x[0] for i in range(self.heads) for x in ([hs[i], ks[i]] if self.tracker else [hs[i]])]
+        return logits, reads, torch.cat([*kept, last], dim=-1)
 
     def member_logits(
         self, codes: torch.Tensor, state: torch.Tensor | None = None
@@ -295,15 +329,17 @@ NETWORKS: dict[str, NetworkSpec] = {
     "paper_cnn": NetworkSpec("paper_cnn", PaperCNN, "luminance", 1, {"hidden": 500}),
     "rgb_cnn": NetworkSpec("rgb_cnn", PaperCNN, "rgb", 3, {"hidden": 500}),
     "small_cnn": NetworkSpec("small_cnn", SmallCNN, "luminance", 1, {"hidden": 128}),
-    "paper_gru": NetworkSpec("paper_gru", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128}, True),
-    "rgb_gru": NetworkSpec("rgb_gru", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128}, True),
+    "paper_gru": NetworkSpec(
+        "paper_gru", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128, "heads": 1}, True
+    ),
+    "rgb_gru": NetworkSpec("rgb_gru", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 1}, True),
     # rgb_gru whose memory also reads the action taken at the frame before (its own argmax, playing)
     "rgb_gru_act": NetworkSpec(
-        "rgb_gru_act", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "last_action": True}, True
+        "rgb_gru_act", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "last_action": True, "heads": 1}, True
     ),
     # rgb_gru beside a tracker of the teacher's target that reads the previous action (trained by --aux-goal)
     "rgb_gru_track": NetworkSpec(
-        "rgb_gru_track", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tracker": True}, True
+        "rgb_gru_track", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tracker": True, "heads": 1}, True
     ),
     # rgb_gru whose encoder's fc layer learns with the memory (only the convolutions frozen)
     "rgb_gru_fc": NetworkSpec(

@@ -98,6 +98,11 @@ def encoder_from(init: str, module: nn.Module, spec: ModelSpec,
     fit."""
     source, source_spec, version = load_model(init)
     if source_spec.network == spec.network and not encoder_only:
+        theirs, mine = getattr(source, "heads", 1), getattr(module, "heads", 1)
+        if theirs != mine:
+            raise ValueError(f"--init {init} is a {spec.network} of {theirs} members (an ensemble), this training's "
+                             f"has {mine}: go on from one of its members' files, or take its encoder alone with "
+                             "--encoder-only")  # fmt: skip
         module.load_state_dict(source.state_dict())
         return version, source_spec.world, "all"
     if source_spec.preprocessing != spec.preprocessing:
@@ -248,9 +253,10 @@ def goal_targets(goal: np.ndarray) -> np.ndarray:
 
 def aux_heads(module: nn.Module) -> nn.ModuleList:
     """One linear layer per member, from its memory's outputs to `goal_targets` (not part of the model); a
-    `tracker` network's own `track_out`, on its tracker's outputs (part of the model, which the policy reads)."""
+    `tracker` network's own `track_out` of each member, on its tracker's outputs (part of the model, which the
+    policy reads)."""
     if getattr(module, "tracker", False):
-        return nn.ModuleList([module.track_out])
+        return nn.ModuleList(module.track_outs())
     return nn.ModuleList(nn.Linear(module.memory, 3) for _ in range(module.heads))
 
 
