@@ -243,7 +243,7 @@ class RecurrentNet(nn.Module):
 
         if actions is not None:
             taken = nn.functional.one_hot(actions.clamp(0, outputs), outputs + 1)[..., :outputs]
-            taken = taken.to(codes.dtype) * (actions >= 0)[..., None]
+            taken = taken.to(zs[0].dtype) * (actions >= 0)[..., None]
             previous = torch.cat([before[:, None], taken[:, :-1]], dim=1)
             logits, reads = map(list, zip(*(run(i, zs[i], previous) for i in range(self.heads)), strict=True))
             last = taken[:, -1]
@@ -259,7 +259,7 @@ class RecurrentNet(nn.Module):
                 mean = (
                     frame[0][0] if self.heads == 1 else torch.stack([r.log_softmax(-1) for r, _ in frame]).logsumexp(0)
                 )
-                last = nn.functional.one_hot(mean[:, 0].argmax(-1), outputs).to(codes.dtype)
+                last = nn.functional.one_hot(mean[:, 0].argmax(-1), outputs).to(zs[0].dtype)
             logits = [torch.cat(r, dim=1) for r in rows]
             reads = [torch.cat(p, dim=1) for p in pieces]
         kept = [x[0] for i in range(self.heads) for x in ([hs[i], ks[i]] if self.tracker else [hs[i]])]
