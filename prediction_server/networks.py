@@ -23,7 +23,7 @@ frame. Its encoder's parameters are named as `paper_cnn`'s (`features.*`, `head.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -169,16 +169,19 @@ class RecurrentNet(nn.Module):
         frozen part's output: fc + ReLU included, unless `tune_fc`)."""
         return self.features(x).flatten(1) if self.tune_fc else self.head(self.features(x))
 
+    def _member_layers(self) -> list[Mapping[str, nn.Module]]:
+        """Each member's layers by name (`project`, `gru`, `out`; with `tracker` also `track`, `track_out`)."""
+        if self.heads > 1:
+            return list(self.members)
+        names = ("project", "gru", "out") + (("track", "track_out") if self.tracker else ())
+        return [{name: getattr(self, name) for name in names}]
+
     def _members(self) -> list[tuple[nn.Module, nn.Module, nn.Module]]:
-        if self.heads == 1:
-            return [(self.project, self.gru, self.out)]
-        return [(m["project"], m["gru"], m["out"]) for m in self.members]
+        return [(m["project"], m["gru"], m["out"]) for m in self._member_layers()]
 
     def track_outs(self) -> list[nn.Module]:
         """Each member's `track_out` (a `tracker` network), in member order."""
-        if not self.tracker:
-            return []
-        return [self.track_out] if self.heads == 1 else [m["track_out"] for m in self.members]
+        return [m["track_out"] for m in self._member_layers()] if self.tracker else []
 
     def member_outputs(
         self, codes: torch.Tensor, state: torch.Tensor | None = None, actions: torch.Tensor | None = None
@@ -213,11 +216,7 @@ class RecurrentNet(nn.Module):
         """`member_outputs` of a `last_action` or `tracker` network (the class docstring)."""
         size, outputs = self.memory, self.outputs
         per = size * (2 if self.tracker else 1)  # state numbers of one member
-        layers = [self] if self.heads == 1 else list(self.members)
-
-        def part(m: Any, name: str) -> nn.Module:
-            return getattr(m, name) if m is self else m[name]
-
+        layers = self._member_layers()
         if state is None:
             hs: list[Any] = [None] * self.heads
             ks: list[Any] = [None] * self.heads
@@ -227,19 +226,18 @@ class RecurrentNet(nn.Module):
             hs = [state[:, i * per : i * per + size][None].contiguous() for i in range(self.heads)]
             ks = [state[:, i * per + size : (i + 1) * per][None].contiguous() if self.tracker else None
                   for i in range(self.heads)]  # fmt: skip
-        zs = [part(m, "project")(codes) for m in layers]
+        zs = [m["project"](codes) for m in layers]
 
         def run(i: int, z: torch.Tensor, previous: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             """Member i on frames (B, t, ·) with the previous actions → logits, what the auxiliary target reads
             (its states kept in `hs`, `ks`)."""
             m = layers[i]
             if not self.tracker:
-                memory, hs[i] = part(m, "gru")(torch.cat([z, previous], dim=-1), hs[i])
-                return part(m, "out")(torch.cat([z, memory], dim=-1)), memory
-            memory, hs[i] = part(m, "gru")(z, hs[i])
-            tracked, ks[i] = part(m, "track")(torch.cat([z, previous], dim=-1), ks[i])
-            where = part(m, "track_out")(tracked).detach()
-            return part(m, "out")(torch.cat([z, memory, where], dim=-1)), tracked
+                memory, hs[i] = m["gru"](torch.cat([z, previous], dim=-1), hs[i])
+                return m["out"](torch.cat([z, memory], dim=-1)), memory
+            memory, hs[i] = m["gru"](z, hs[i])
+            tracked, ks[i] = m["track"](torch.cat([z, previous], dim=-1), ks[i])
+            return m["out"](torch.cat([z, memory, m["track_out"](tracked).detach()], dim=-1)), tracked
 
         if actions is not None:
             taken = nn.functional.one_hot(actions.clamp(0, outputs), outputs + 1)[..., :outputs]
@@ -256,9 +254,7 @@ class RecurrentNet(nn.Module):
                 for i, (row, piece) in enumerate(frame):
                     rows[i].append(row)
                     pieces[i].append(piece)
-                mean = (
-                    frame[0][0] if self.heads == 1 else torch.stack([r.log_softmax(-1) for r, _ in frame]).logsumexp(0)
-                )
+                mean = mean_policy([row for row, _ in frame])
                 last = nn.functional.one_hot(mean[:, 0].argmax(-1), outputs).to(zs[0].dtype)
             logits = [torch.cat(r, dim=1) for r in rows]
             reads = [torch.cat(p, dim=1) for p in pieces]
@@ -277,10 +273,7 @@ class RecurrentNet(nn.Module):
         """Codes (B, T, hidden) of T consecutive frames → logits (B, T, outputs) and the state after them
         (B, state_size); `state` None is a round's start. Several heads: the log of their mean softmax."""
         logits, state = self.member_logits(codes, state)
-        if self.heads == 1:
-            return logits[0], state
-        log_p = torch.stack([torch.log_softmax(x, dim=-1) for x in logits])
-        return torch.logsumexp(log_p, dim=0) - math.log(self.heads), state
+        return mean_policy(logits), state
 
     def forward(
         self, x: torch.Tensor, state: torch.Tensor | None = None
@@ -292,6 +285,14 @@ class RecurrentNet(nn.Module):
         with torch.autocast(x.device.type, enabled=False):
             logits, state = self.sequence(code.float()[:, None], None if state is None else state.float())
         return logits[:, 0] if not self.remember else (logits[:, 0], state)
+
+
+def mean_policy(logits: list[torch.Tensor]) -> torch.Tensor:
+    """The members' average policy: the log of the mean of their softmaxes (…, outputs); a lone member's
+    logits as they are."""
+    if len(logits) == 1:
+        return logits[0]
+    return torch.stack([x.log_softmax(-1) for x in logits]).logsumexp(0) - math.log(len(logits))
 
 
 def autocast_parts(module: nn.Module) -> list[nn.Module]:

@@ -56,7 +56,7 @@ from tqdm import tqdm
 from prediction_server.config import TrainConfig
 from prediction_server.epochs import epoch_row, save_best
 from prediction_server.modelfile import ModelSpec, load_model
-from prediction_server.networks import NETWORKS, feeds_argmax
+from prediction_server.networks import NETWORKS, feeds_argmax, mean_policy
 from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context
 from protocol.atomicfile import atomic_write
@@ -287,7 +287,7 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
             index = np.arange(start, min(start + batch, len(rounds.codes)))
             x, y, g = _padded(rounds, index)
             logits, memories, _ = module.member_outputs(x, actions=y)
-            mean = logits[0] if module.heads == 1 else torch.stack([z.log_softmax(-1) for z in logits]).logsumexp(0)
+            mean = mean_policy(logits)
             mask = y >= 0
             missed = mean.argmax(-1) != y
             wrong += int(missed[mask].sum())
