@@ -19,33 +19,32 @@ from collections import defaultdict
 
 import numpy as np
 
+from agent_client.compare import by_seed
+from agent_client.evaluate import load_records
+from agent_client.stats import ratio_interval
+from simulator_server.ablations import AblationRound
+
 
 def main(evals: list[str], copy_files: list[str]) -> None:
     """Print the comparison described in the module docstring."""
-    net: dict[int, tuple[int, int]] = {}
-    for path in evals:
-        with open(path) as fh:
-            for line in fh:
-                r = json.loads(line)
-                net[r["seed"]] = (r["score"], r["teacher_score"])
+    net = by_seed([r for path in evals for r in load_records(path)], "the evaluations")  # a seed twice: refused
     copies: dict[str, dict[int, int]] = defaultdict(dict)
     for path in copy_files:
         with open(path) as fh:
-            for line in fh:
-                r = json.loads(line)
-                copies[r["variant"]][r["seed"]] = r["score"]
+            for r in (AblationRound(**json.loads(line)) for line in fh if line.strip()):
+                copies[r.variant][r.seed] = r.score
     seeds = sorted(net)
-    if any(copies["none"].get(s) != net[s][1] for s in seeds):
+    if any(copies[v].get(s) is None for v in copies for s in seeds):
+        raise SystemExit("a copy did not play every seed of the evaluations")
+    if any(copies["none"][s] != net[s].teacher_score for s in seeds):
         raise SystemExit("the copies' flawless teacher is not the evaluations' teacher on every seed")
-    teacher = np.array([net[s][1] for s in seeds], float)
-    network = np.array([net[s][0] for s in seeds], float)
+    teacher = np.array([net[s].teacher_score for s in seeds], float)
+    network = np.array([net[s].score for s in seeds], float)
     names = sorted(v for v in copies if v != "none")
     rows = np.array([[copies[v][s] for s in seeds] for v in names], float)
-    picks = np.random.default_rng(0).integers(0, len(seeds), size=(4000, len(seeds)))
 
     def points(x: np.ndarray, sign: str = "+") -> str:
-        boot = x[picks].sum(1) / teacher[picks].sum(1) * 100
-        low, high = np.percentile(boot, [2.5, 97.5])
+        low, high = (100 * b for b in ratio_interval(x, teacher, resamples=4000))
         return f"{x.sum() / teacher.sum() * 100:{sign}.2f} ({low:{sign}.2f} to {high:{sign}.2f})"
 
     def zeros(x: np.ndarray) -> str:
