@@ -96,10 +96,10 @@ def stop_process(process: subprocess.Popen[str], grace: float = 10.0) -> None:
             process.wait(timeout=5)
 
 
-def start_simulator(workers: int = 1) -> Child:
-    """`simulator-server serve` on a free loopback port with `workers` processes."""
-    return start_server("simulator", ["-m", "simulator_server.cli", "serve", "--port", "0", "--workers",
-                                      str(workers)], "simulator")  # fmt: skip
+def start_simulator(workers: int = 1, extra: list[str] | None = None) -> Child:
+    """`simulator-server serve` on a free loopback port with `workers` processes (`extra`: more flags)."""
+    argv = ["-m", "simulator_server.cli", "serve", "--port", "0", "--workers", str(workers)]
+    return start_server("simulator", [*argv, *(extra or [])], "simulator")
 
 
 def start_predictor(model: str, models_dir: str | None = None, extra: list[str] | None = None) -> Child:
@@ -116,16 +116,18 @@ def start_predictor(model: str, models_dir: str | None = None, extra: list[str] 
 class Stack:
     """The two servers, started together and stopped together (a context manager)."""
 
-    def __init__(self, model: str | None, *, workers: int = 1, predictor_args: list[str] | None = None) -> None:
+    def __init__(self, model: str | None, *, workers: int = 1, predictor_args: list[str] | None = None,
+                 simulator_args: list[str] | None = None) -> None:  # fmt: skip
         self.model = model
         self.workers = workers
         self.predictor_args = predictor_args or []
+        self.simulator_args = simulator_args or []
         self.children: list[Child] = []
 
     def start(self) -> Stack:
         """Start the simulator and (with a model) the predictor."""
         try:
-            self.children.append(start_simulator(self.workers))
+            self.children.append(start_simulator(self.workers, self.simulator_args))
             if self.model:
                 self.children.append(start_predictor(self.model, extra=self.predictor_args))
         except BaseException:

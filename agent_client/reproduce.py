@@ -191,6 +191,8 @@ class Scale:
     recurrent_dagger_budget: int  # labels per DAgger iteration of a recurrent recipe (`Recipe.dagger`)
     recurrent_fine_tune_epochs: int
     sweep: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+    # (task, frames): the simulator's time limits where they are not the task's own, for every round played
+    time_limits: tuple[tuple[str, int], ...] = ()
     # `recipes`: each row changes table2's (table3's) direct imitation in one or two ways (`Recipe`)
     recipes: tuple[Recipe, ...] = (
         Recipe("reach_correct_object", teacher="visual"),
@@ -304,6 +306,9 @@ SCALES = {
         recurrent_args=("--batch-size", "4"),
         recurrent_dagger_budget=120,
         recurrent_fine_tune_epochs=1,
+        # a third of the tasks' own (an untrained network plays every round to the limit); still past most of
+        # the teacher's rounds of the search tasks (reach_flag's take 106-201 frames)
+        time_limits=(("reach_flag", 150), ("reach_correct_object", 170), ("follow_line", 85), ("eat_disks", 170)),
         # every change at once (every path runs), a row that only changes the policy on eat_disks, and memories
         recipes=(
             replace(RCO_VISUAL_RGB, policy="sample"),
@@ -378,7 +383,8 @@ class Workspace:
     def sim(self) -> str:
         """The simulator's address (two worker processes, started on first use)."""
         if self._sim is None:
-            self._sim = self._stack.enter_context(Stack(None, workers=2)).simulator
+            limits = [f"--time-limit={task}={frames}" for task, frames in self.scale.time_limits]
+            self._sim = self._stack.enter_context(Stack(None, workers=2, simulator_args=limits)).simulator
         return self._sim
 
     def predictor(self, model: str) -> str:

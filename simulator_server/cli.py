@@ -68,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_MAX_ENVIRONMENTS,
         help=f"most environments, all sessions together (default {DEFAULT_MAX_ENVIRONMENTS})",
     )
+    own = ", ".join(f"{name} {task.time_limit}" for name, task in TASKS.items())
+    serve.add_argument("--time-limit", action="append", default=[], metavar="TASK=FRAMES",
+                       help=f"a task's time limit in frames, every round (repeatable; default: {own})")  # fmt: skip
     serve.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     _add_camera(serve)
 
@@ -131,10 +134,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def time_limits(pairs: list[str]) -> dict[str, int]:
+    """`--time-limit TASK=FRAMES` values as {task: frames}; an unknown task or a limit under 1 frame is a
+    `ValueError`."""
+    limits = {}
+    for pair in pairs:
+        task, sep, frames = pair.partition("=")
+        if not sep or not frames.strip().isdigit():
+            raise ValueError(f"--time-limit takes TASK=FRAMES, got {pair!r}")
+        if task not in TASKS:
+            raise ValueError(f"--time-limit: unknown task {task!r}; known: {', '.join(TASKS)}")
+        if int(frames) < 1:
+            raise ValueError(f"--time-limit {pair}: a round needs at least 1 frame")
+        limits[task] = int(frames)
+    return limits
+
+
 def _serve(args: argparse.Namespace) -> int:
     from simulator_server.server import SimulatorServer
 
-    config = _config(args)
+    config = replace_nested(_config(args), task={"time_limits": time_limits(args.time_limit)})
     if args.workers <= 1 or args.worker:
         server = SimulatorServer(config, idle_timeout=args.idle_timeout, max_connections=args.max_connections,
                                  max_environments=args.max_environments)  # fmt: skip

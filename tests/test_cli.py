@@ -46,6 +46,9 @@ CUDA = torch.cuda.is_available()
         ("prediction-server", ["train", "--data", "/nonexistent", "--out", "/tmp/never.safetensors"], "no manifest"),
         ("simulator-server", ["time-limits", "--tasks", "fly", "--rounds", "1"], "unknown task"),
         ("simulator-server", ["frames", "--width", "8"], "at least 16x16"),
+        ("simulator-server", ["serve", "--workers", "2", "--time-limit", "fly=30"], "unknown task 'fly'"),
+        ("simulator-server", ["serve", "--time-limit", "reach_flag=0"], "at least 1 frame"),
+        ("simulator-server", ["serve", "--time-limit", "reach_flag"], "TASK=FRAMES"),
         ("simulator-server", ["teacher-ablations", "--variants", "slip:2", "--rounds", "1"], "teacher flaw 'slip:2'"),
         (
             "agent-client",

@@ -14,6 +14,7 @@ from protocol.thread import ServerThread
 from simulator_server.config import ACTIONS
 from simulator_server.env import NavigationEnv
 from simulator_server.server import SimulatorServer
+from simulator_server.tasks import TASKS
 
 
 @pytest.fixture(scope="module")
@@ -109,17 +110,23 @@ def test_many_sessions_are_independent(sim: tuple[str, int]) -> None:
 
 def test_serve_with_two_workers_on_one_port() -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0", "--workers", "2"],
+        [sys.executable, "-m", "simulator_server.cli", "serve", "--port", "0", "--workers", "2",
+         "--time-limit", "follow_line=3"],
         stdout=subprocess.PIPE,
         text=True,
-    )
+    )  # fmt: skip
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()
         assert line.startswith("listening on 127.0.0.1:")
         port = int(line.rsplit(":", 1)[1])
         clients = [Client("127.0.0.1", port) for _ in range(6)]
-        for client in clients:
+        for client in clients:  # each worker plays with the time limit given to the command
+            limits = {t["name"]: t["time_limit"] for t in client.request("list_tasks")["tasks"]}
+            assert limits["follow_line"] == 3 and limits["reach_flag"] == TASKS["reach_flag"].time_limit
+            assert client.request("reset", task="follow_line", seed=5)["time_limit"] == 3
+            steps = [client.request("step", action="forward") for _ in range(3)]
+            assert [s["truncated"] for s in steps] == [False, False, True]
             assert client.request("reset", task="reach_flag", seed=5)["info"]["frames"] == 0
             client.close()
         # a second group on the same port is refused, with one clear line (SO_REUSEPORT would have let it in)
