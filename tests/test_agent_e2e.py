@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import signal
@@ -19,11 +21,13 @@ from agent_client.collect import collect
 from agent_client.evaluate import PredictorLost, evaluate, load_records
 from agent_client.launcher import Stack
 from agent_client.links import PredictorLink
+from prediction_server.cli import main as prediction_main
 
 
 def init_model(path: Path, network: str = "small_cnn", seed: int = 0) -> Path:
-    subprocess.run([sys.executable, "-m", "prediction_server.cli", "init", "--network", network, "--out", str(path),
-                    "--seed", str(seed)], check=True, capture_output=True)  # fmt: skip
+    """`prediction-server init`, run in this process (a process of its own would spend seconds importing torch)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert prediction_main(["init", "--network", network, "--out", str(path), "--seed", str(seed)]) == 0
     return path
 
 
