@@ -306,8 +306,9 @@ SCALES = {
         recurrent_args=("--batch-size", "4"),
         recurrent_dagger_budget=120,
         recurrent_fine_tune_epochs=1,
-        # a third of the tasks' own (an untrained network plays every round to the limit); still past most of
-        # the teacher's rounds of the search tasks (reach_flag's take 106-201 frames)
+        # a third of the tasks' own: an untrained network plays every round to the limit. Some of the teacher's
+        # rounds end there too (reach_flag's four quick evaluation rounds take it 106-201 frames): quick
+        # numbers say that the steps run, not what they measure
         time_limits=(("reach_flag", 150), ("reach_correct_object", 170), ("follow_line", 85), ("eat_disks", 170)),
         # every change at once (every path runs), a row that only changes the policy on eat_disks, and memories
         recipes=(
