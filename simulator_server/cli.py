@@ -139,14 +139,15 @@ def time_limits(pairs: list[str]) -> dict[str, int]:
     `ValueError`."""
     limits = {}
     for pair in pairs:
-        task, sep, frames = pair.partition("=")
-        if not sep or not frames.strip().isdigit():
+        task, sep, value = pair.partition("=")
+        if not sep or not value.strip().isdigit():
             raise ValueError(f"--time-limit takes TASK=FRAMES, got {pair!r}")
         if task not in TASKS:
-            raise ValueError(f"--time-limit: unknown task {task!r}; known: {', '.join(TASKS)}")
-        if int(frames) < 1:
+            raise ValueError(f"--time-limit: unknown task {task!r}; tasks are {sorted(TASKS)}")
+        frames = int(value)
+        if frames < 1:
             raise ValueError(f"--time-limit {pair}: a round needs at least 1 frame")
-        limits[task] = int(frames)
+        limits[task] = frames
     return limits
 
 
