@@ -105,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--shadow", action="store_true",
                    help="the teacher also labels the network's own frames (never acting there): how often the "
                    "network acts as the teacher would, while it heads for a target and while it searches")  # fmt: skip
+    e.add_argument("--teacher-from", metavar="JSONL",
+                   help="take the teacher's rounds from an earlier evaluation's per-round file of these seeds "
+                   "(same task, world, time limit and teacher) instead of playing them again: about half the "
+                   "frames; the teacher still plays the first --agents rounds, which must match the file")  # fmt: skip
     e.add_argument("--out", default=None, help="per-round JSON lines (default runs/eval-TASK.jsonl)")
     e.add_argument("--resume", action="store_true", help="continue the rounds in --out")
     servers(e, predictor=True)
@@ -261,7 +265,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         fraction = 1.0 if args.sweep else args.time_limit_fraction
         summary = evaluate(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed, agents=args.agents,
                            time_limit_fraction=fraction, teacher=args.teacher, policy=args.policy,
-                           shadow=args.shadow, out=out, resume=args.resume)  # fmt: skip
+                           shadow=args.shadow, out=out, resume=args.resume,
+                           teacher_from=args.teacher_from)  # fmt: skip
         model = serving(predictor)
     _print_summary(summary)
     base = os.path.splitext(out)[0]

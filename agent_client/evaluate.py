@@ -62,11 +62,17 @@ def evaluate(
     out: str | None = None,
     resume: bool = False,
     progress: bool = True,
+    teacher_from: str | None = None,
 ) -> dict[str, Any]:
     """Play `rounds` rounds, the network acting by `policy`; returns the summary (and writes per-round JSON
     lines to `out`).
 
     With `teacher_rounds=False` only the network plays (half the frames; the teacher's fields are None).
+    With `teacher_from`, the per-round file of an earlier evaluation that holds the teacher's rounds of these
+    seeds, the teacher's fields are taken from it (the teacher's rounds follow from their seeds: same task,
+    world, time limit and teacher, same rounds), and the teacher plays only the first `agents` rounds still to
+    play, which must match the file's (else a `TeacherMismatch`, once they are recorded: they are real); a
+    seed the file lacks is a `ValueError` before anything plays. The summary's `teacher_from` says so.
     With `shadow` the teacher also labels the network's own frames, without acting, and the summary says how
     often the network acted as the teacher would have (`shadow`: over all frames and while it searched).
     An existing `out` without `resume`, or with rounds of another policy, is a `ValueError`.
@@ -82,6 +88,18 @@ def evaluate(
                     if rec.policy != str(policy):
                         raise ValueError(f"{out} has rounds of the {rec.policy} policy, not {policy}")
                     records[rec.round] = rec
+    todo = [r for r in range(rounds) if r not in records]
+    known = teacher_rounds_of(teacher_from) if teacher_from else {}
+    if teacher_from:
+        missing = [seed + r for r in todo if seed + r not in known]
+        if missing:
+            raise ValueError(f"{teacher_from} has no teacher round of seed {missing[0]} ({len(missing)} of the "
+                             f"{len(todo)} seeds to play are missing)")  # fmt: skip
+        if not teacher_rounds:
+            raise ValueError("teacher_from gives the teacher's rounds; teacher_rounds=False asks for none")
+    # the teacher plays every round, or (teacher_from) the first `agents` to check the file against, then none
+    phases = [(todo, teacher_rounds)] if not known else [(todo[:agents], True), (todo[agents:], False)]
+    mismatches: list[str] = []
     # one lock-step vector per simulator, the agents spread over them
     links = [SimVecLink(address, name="evaluator") for address in sims[:agents]]
     slots = spread(agents, len(links))
@@ -91,7 +109,7 @@ def evaluate(
     require_argmax_for(info, policy)
     full_limit = links[0].time_limit(task)
     limit = max(1, int(round(full_limit * time_limit_fraction)))
-    todo = [r for r in range(rounds) if r not in records]
+    queue: list[int] = []  # the current phase's rounds still to start
     lock = threading.Lock()
     failed = threading.Event()  # one vector failed: the others take no new rounds
     sink = open(out, "a") if out else None  # noqa: SIM115 - closed in the finally below
@@ -100,12 +118,19 @@ def evaluate(
 
     def take() -> tuple[int, int] | None:
         with lock:
-            if failed.is_set() or not todo:
+            if failed.is_set() or not queue:
                 return None
-            r = todo.pop(0)
+            r = queue.pop(0)
             return r, seed + r
 
     def done(r: int, round_seed: int, net: dict[str, Any], ref: dict[str, Any] | None) -> None:
+        if ref is None and known:
+            ref = known[round_seed]
+        elif ref is not None and known:
+            theirs, ours = known[round_seed], {"success": bool(ref["success"]), "frames": ref["frames"],
+                                               "score": ref["score"]}  # fmt: skip
+            if theirs != ours:
+                mismatches.append(f"seed {round_seed}: the file's teacher {theirs}, this one's {ours}")
         played = ref is not None
         record = RoundRecord(r, round_seed, bool(net["success"]), net["frames"], net["score"], net["collisions"],
                              bool(ref["success"]) if played else None, ref["frames"] if played else None,
@@ -117,12 +142,12 @@ def evaluate(
                 sink.flush()
             bar.update(1)
 
-    def run(i: int) -> int:
+    def run(i: int, with_teacher: bool) -> int:
         # its own predictor connection per simulator: predict_batch calls of two vectors interleave freely
         pred = pred_link if i == 0 else PredictorLink(predictor, name=f"evaluator{i}")
         try:
             return play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher,
-                               teacher_rounds=teacher_rounds, policy=policy, shadow=shadow)  # fmt: skip
+                               teacher_rounds=with_teacher, policy=policy, shadow=shadow)  # fmt: skip
         except BaseException:
             failed.set()
             raise
@@ -131,7 +156,16 @@ def evaluate(
                 pred.close()
 
     try:
-        steps = sum(in_threads(len(links), run))
+        steps = 0
+        for jobs, with_teacher in phases:
+            queue[:] = jobs
+            steps += sum(in_threads(len(links), lambda i, t=with_teacher: run(i, t)))  # type: ignore[misc]
+            if mismatches:
+                raise TeacherMismatch(f"{teacher_from} does not hold this evaluation's teacher rounds (another "
+                                      f"task, world, time limit or teacher?): {len(mismatches)} of the "
+                                      f"{len(jobs)} rounds replayed differ; {mismatches[0]}")  # fmt: skip
+    except TeacherMismatch:
+        raise
     except Exception as exc:  # Ctrl-C and the like pass through as they are
         where = f"; {len(records)} finished rounds are in {out}, rerun with --resume" if out else ""
         if isinstance(exc, PredictorLost):
@@ -146,9 +180,30 @@ def evaluate(
     elapsed = time.perf_counter() - started
     summary = summarise(list(records.values()), task, links[0].has_success[task], limit)
     summary["policy"] = str(policy)
+    if teacher_from:
+        summary["teacher_from"] = {"file": teacher_from, "replayed": len(phases[0][0])}
     # simulator frames (the network's rounds and the teacher's) per second of this run
     summary["frames_per_s"] = steps / elapsed if elapsed > 0 and steps else None
     return summary
+
+
+class TeacherMismatch(ValueError):
+    """`evaluate(teacher_from=...)`: the teacher, replaying rounds of the file, did not play them as it says."""
+
+
+def teacher_rounds_of(path: str) -> dict[int, dict[str, Any]]:
+    """The teacher's rounds in an `evaluate` per-round file, by seed: {seed: {success, frames, score}} (rounds
+    where the teacher did not play are left out)."""
+    out = {}
+    try:
+        records = load_records(path)
+    except (TypeError, ValueError) as exc:  # other fields, or not JSON
+        raise ValueError(f"{path} is not an evaluation's per-round file: {exc}") from None
+    for rec in records:
+        if rec.teacher_success is not None:
+            out[rec.seed] = {"success": bool(rec.teacher_success), "frames": rec.teacher_frames,
+                             "score": rec.teacher_score}  # fmt: skip
+    return out
 
 
 def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: int) -> dict[str, Any]:

@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
                        "heads for a target out of view (data collected with --goal), which its demonstrations hold "
                        "few of (default 1: every frame alike)")  # fmt: skip
+    train.add_argument("--memory", type=int, default=d.memory, metavar="UNITS",
+                       help="a new recurrent network: units of its memory, each GRU's (default: the network's, 128); "
+                       "recorded in the model file")  # fmt: skip
     train.add_argument("--encoder-only", action="store_true",
                        help="a recurrent network: take only the encoder from --init, even from a model of the same "
                        "network (its memory starts fresh)")  # fmt: skip

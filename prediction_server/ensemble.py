@@ -45,11 +45,16 @@ def ensemble_models(paths: list[str], out: str, dtype: str = "float32") -> dict[
         kinds = sorted(n for n, s in NETWORKS.items() if "heads" in s.defaults)
         raise ValueError(f"{paths[0]} is a {name}: an ensemble is made of recurrent networks with members "
                          f"(heads); these are {kinds}")  # fmt: skip
-    shape = {k: v for k, v in first.hyperparameters.items() if k != "heads"}
+    defaults = NETWORKS[name].defaults  # a hyperparameter given as its default is the same network
+
+    def shape_of(spec: ModelSpec) -> dict[str, Any]:
+        return {k: v for k, v in {**defaults, **spec.hyperparameters}.items() if k != "heads"}
+
+    shape = shape_of(first)
     encoder = {k: v for k, v in first_module.state_dict().items() if k.startswith(frozen_keys(first_module))}
     members: list[dict[str, torch.Tensor]] = []
     for path, (module, spec, _) in zip(paths, loaded, strict=True):
-        mine = {k: v for k, v in spec.hyperparameters.items() if k != "heads"}
+        mine = shape_of(spec)
         if spec.network != name or mine != shape:
             raise ValueError(f"{path} is a {spec.network} {mine}, {paths[0]} a {name} {shape}: one network only")
         if tuple(spec.input_shape) != tuple(first.input_shape) or spec.action_names != first.action_names:

@@ -64,14 +64,20 @@ def error_rate(module: nn.Module, preprocess: Any, frames: np.ndarray, labels: n
 def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module, ModelSpec, str | None, Any]:
     """The network to train: the `--init` model's (its weights, version and world), or a new one of
     `cfg.network` taking frames of `input_shape` (the data's)."""
+    if cfg.memory is not None and cfg.memory < 1:
+        raise ValueError(f"--memory is a recurrent network's units, at least 1, got {cfg.memory}")
+    hyper = {} if cfg.memory is None else {"memory": cfg.memory}
     if recurrent(cfg.network):  # its encoder (or all of it) is read from --init by `train_recurrent`
-        spec = ModelSpec(cfg.network, {}, input_shape, DEFAULT_ACTIONS)  # type: ignore[arg-type]
+        spec = ModelSpec(cfg.network, hyper, input_shape, DEFAULT_ACTIONS)  # type: ignore[arg-type]
         return spec.build(), spec, None, None
     if cfg.init:
         module, spec, init_version = load_model(cfg.init)
         if recurrent(spec.network) and not cfg.network:  # going on from a recurrent model: `train_recurrent`
-            spec = ModelSpec(spec.network, {}, input_shape, DEFAULT_ACTIONS)
+            spec = ModelSpec(spec.network, hyper, input_shape, DEFAULT_ACTIONS)
             return spec.build(), spec, None, None
+    if cfg.memory is not None:
+        raise ValueError(f"--memory is for a recurrent network; {cfg.network or 'paper_cnn'} has no memory")
+    if cfg.init:
         if cfg.network and cfg.network != spec.network:
             raise ValueError(f"--init {cfg.init} is a {spec.network}, not the --network {cfg.network} asked for")
         if tuple(spec.input_shape) != tuple(input_shape):

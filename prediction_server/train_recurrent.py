@@ -103,6 +103,11 @@ def encoder_from(init: str, module: nn.Module, spec: ModelSpec,
             raise ValueError(f"--init {init} is a {spec.network} of {theirs} members (an ensemble), this training's "
                              f"has {mine}: go on from one of its members' files, or take its encoder alone with "
                              "--encoder-only")  # fmt: skip
+        theirs, mine = getattr(source, "memory", None), getattr(module, "memory", None)
+        if theirs != mine:
+            raise ValueError(f"--init {init} is a {spec.network} of memory {theirs}, this training's has {mine}: "
+                             f"give --memory {theirs} to go on from it, or take its encoder alone with "
+                             "--encoder-only")  # fmt: skip
         module.load_state_dict(source.state_dict())
         return version, source_spec.world, "all"
     if source_spec.preprocessing != spec.preprocessing:

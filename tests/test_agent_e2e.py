@@ -18,7 +18,7 @@ import pytest
 
 from agent_client.cli import main as agent_main
 from agent_client.collect import collect
-from agent_client.evaluate import PredictorLost, evaluate, load_records
+from agent_client.evaluate import PredictorLost, TeacherMismatch, evaluate, load_records
 from agent_client.launcher import Stack
 from agent_client.links import PredictorLink
 from prediction_server.cli import main as prediction_main
@@ -126,6 +126,47 @@ def test_predictor_killed_mid_evaluation_keeps_rounds_and_resume_continues(tmp_p
         done = evaluate([stack.simulator], stack.predictor, task="reach_flag", rounds=12, seed=0, agents=2,
                         time_limit_fraction=0.1, out=str(out), resume=True, progress=False)  # fmt: skip
     assert done["rounds"] == 12 and sorted(r.round for r in load_records(str(out))) == list(range(12))
+
+
+def test_the_teachers_rounds_can_come_from_an_earlier_evaluation_which_is_checked(tmp_path: Path) -> None:
+    full, reused = tmp_path / "full.jsonl", tmp_path / "reused.jsonl"
+    common = {"task": "reach_flag", "rounds": 6, "seed": 30, "agents": 2, "time_limit_fraction": 0.15,
+              "progress": False}  # fmt: skip
+    with Stack(str(init_model(tmp_path / "m.safetensors"))) as stack:
+        played = evaluate([stack.simulator], stack.predictor, out=str(full), **common)  # type: ignore[arg-type]
+        taken = evaluate([stack.simulator], stack.predictor, out=str(reused), teacher_from=str(full), **common)  # type: ignore[arg-type]
+        assert taken["teacher_from"] == {"file": str(full), "replayed": 2}
+        # the same rounds, the same records: the teacher's of 4 of them read from the file
+        by_round = sorted((r.round, r) for r in load_records(str(reused)))
+        assert [r for _, r in by_round] == sorted(load_records(str(full)), key=lambda r: r.round)
+        assert {k: taken[k] for k in played if k != "frames_per_s"} == {
+            k: played[k] for k in played if k != "frames_per_s"
+        }
+        # the rounds past the replayed ones are the file's, not played: a changed one comes back as it is
+        rows = [json.loads(line) for line in full.read_text().splitlines()]
+        last = max(rows, key=lambda row: row["round"])
+        last["teacher_frames"] += 1
+        (tmp_path / "other.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+        evaluate([stack.simulator], stack.predictor, out=str(tmp_path / "y.jsonl"),
+                 teacher_from=str(tmp_path / "other.jsonl"), **common)  # type: ignore[arg-type]  # fmt: skip
+        assert (
+            max(load_records(str(tmp_path / "y.jsonl")), key=lambda r: r.round).teacher_frames == last["teacher_frames"]
+        )
+        # a file whose teacher did not play these rounds as this one does: the replayed rounds say so
+        rows = [json.loads(line) for line in full.read_text().splitlines()]
+        first = min(rows, key=lambda row: row["round"])
+        first["teacher_frames"] += 1
+        (tmp_path / "other.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+        with pytest.raises(TeacherMismatch, match=rf"1 of the 2 rounds replayed differ; seed {first['seed']}: "):
+            evaluate([stack.simulator], stack.predictor, out=str(tmp_path / "x.jsonl"),
+                     teacher_from=str(tmp_path / "other.jsonl"), **common)  # type: ignore[arg-type]  # fmt: skip
+        assert len(load_records(str(tmp_path / "x.jsonl"))) == 2  # what really played is kept
+        (tmp_path / "junk.jsonl").write_text('{"round": 0, "seeds": 30}\n')
+        with pytest.raises(ValueError, match=r"junk\.jsonl is not an evaluation's per-round file"):
+            evaluate([stack.simulator], stack.predictor, teacher_from=str(tmp_path / "junk.jsonl"), **common)  # type: ignore[arg-type]
+        # a seed the file lacks is refused before anything plays
+        with pytest.raises(ValueError, match=r"has no teacher round of seed 36 \(1 of the 7 seeds"):
+            evaluate([stack.simulator], stack.predictor, teacher_from=str(full), **{**common, "rounds": 7})  # type: ignore[arg-type]
 
 
 def test_wrong_addresses_are_one_clear_line(capsys: pytest.CaptureFixture[str]) -> None:

@@ -222,6 +222,33 @@ def test_a_recurrent_network_learns_what_only_an_earlier_frame_showed(cue: tuple
     assert state is not None and state.shape == (1, 128) and wrong <= 1
 
 
+def test_the_memorys_size_is_chosen_recorded_and_kept_when_training_goes_on(cue: tuple[Path, Path, Path],
+                                                                            tmp_path: Path) -> None:  # fmt: skip
+    from prediction_server.inference import Model
+
+    encoder, data, test = cue
+    out = tmp_path / "m32.safetensors"
+    summary = train(TrainConfig(data=[str(data)], test=[str(test)], network="paper_gru", init=str(encoder),
+                                memory=32, out=str(out), epochs=12, batch_size=8, lr=3e-3, seed=0,
+                                quiet=True))  # fmt: skip
+    assert summary["test_error"] <= 0.1  # 32 units hold the cue (a frame network guesses: >= 0.4)
+    gru, spec, _ = load_model(out)
+    assert spec.hyperparameters == {"memory": 32} and gru.gru.hidden_size == 32
+    samples = sorted(zip(*load_frames(test), strict=True), key=lambda s: (s[2], s[3]))[:12]
+    _, state = served_round(Model.from_file(out, "fp32"), np.stack([s[0] for s in samples]))
+    assert state is not None and state.shape == (1, 32)
+    common = {"data": [str(data)], "epochs": 1, "batch_size": 8, "quiet": True}
+    with pytest.raises(ValueError, match=r"of memory 32, this training's has 128: give --memory 32"):
+        train(TrainConfig(init=str(out), out=str(tmp_path / "a.st"), **common))  # type: ignore[arg-type]
+    again = train(TrainConfig(init=str(out), memory=32, out=str(tmp_path / "b.st"), **common))  # type: ignore[arg-type]
+    assert again["init"]["taken"] == "all"
+    with pytest.raises(ValueError, match="at least 1, got 0"):
+        train(TrainConfig(network="paper_gru", init=str(encoder), memory=0, out=str(tmp_path / "c.st"), **common))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="--memory is for a recurrent network; paper_cnn has no memory"):
+        train(TrainConfig(init=str(encoder), memory=64, out=str(tmp_path / "d.st"), **common))  # type: ignore[arg-type]
+    assert not any((tmp_path / name).exists() for name in ("a.st", "c.st", "d.st"))
+
+
 def test_without_its_memory_the_same_network_guesses(cue: tuple[Path, Path, Path], tmp_path: Path) -> None:
     # paper_gru's layers and training, the GRU from zeros at every frame: what the memory adds, separated
     encoder, data, test = cue
