@@ -17,6 +17,7 @@ import os
 import threading
 import time
 from dataclasses import asdict, dataclass
+from functools import partial
 from typing import Any
 
 from tqdm import tqdm
@@ -159,7 +160,7 @@ def evaluate(
         steps = 0
         for jobs, with_teacher in phases:
             queue[:] = jobs
-            steps += sum(in_threads(len(links), lambda i, t=with_teacher: run(i, t)))  # type: ignore[misc]
+            steps += sum(in_threads(len(links), partial(run, with_teacher=with_teacher)))
             if mismatches:
                 raise TeacherMismatch(f"{teacher_from} does not hold this evaluation's teacher rounds (another "
                                       f"task, world, time limit or teacher?): {len(mismatches)} of the "
