@@ -107,8 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "network acts as the teacher would, while it heads for a target and while it searches")  # fmt: skip
     e.add_argument("--teacher-from", metavar="JSONL",
                    help="take the teacher's rounds from an earlier evaluation's per-round file of these seeds "
-                   "(same task, world, time limit and teacher) instead of playing them again: about half the "
-                   "frames; the teacher still plays the first --agents rounds, which must match the file")  # fmt: skip
+                   "(same task, world, time limit and teacher) instead of playing them again (about half the "
+                   "simulator's frames); the teacher still plays the first --agents rounds, which must match the "
+                   "file")  # fmt: skip
     e.add_argument("--out", default=None, help="per-round JSON lines (default runs/eval-TASK.jsonl)")
     e.add_argument("--resume", action="store_true", help="continue the rounds in --out")
     servers(e, predictor=True)
