@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -142,21 +143,24 @@ def test_the_teachers_rounds_can_come_from_an_earlier_evaluation_which_is_checke
         assert {k: taken[k] for k in played if k != "frames_per_s"} == {
             k: played[k] for k in played if k != "frames_per_s"
         }
+
+        def one_teacher_round_changed(pick: Any) -> dict:
+            """`full` with the teacher's frames of one round (`pick` of the rows) changed, as other.jsonl."""
+            rows = [json.loads(line) for line in full.read_text().splitlines()]
+            row = pick(rows, key=lambda row: row["round"])
+            row["teacher_frames"] += 1
+            (tmp_path / "other.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+            return row
+
         # the rounds past the replayed ones are the file's, not played: a changed one comes back as it is
-        rows = [json.loads(line) for line in full.read_text().splitlines()]
-        last = max(rows, key=lambda row: row["round"])
-        last["teacher_frames"] += 1
-        (tmp_path / "other.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+        last = one_teacher_round_changed(max)
         evaluate([stack.simulator], stack.predictor, out=str(tmp_path / "y.jsonl"),
                  teacher_from=str(tmp_path / "other.jsonl"), **common)  # type: ignore[arg-type]  # fmt: skip
         assert (
             max(load_records(str(tmp_path / "y.jsonl")), key=lambda r: r.round).teacher_frames == last["teacher_frames"]
         )
         # a file whose teacher did not play these rounds as this one does: the replayed rounds say so
-        rows = [json.loads(line) for line in full.read_text().splitlines()]
-        first = min(rows, key=lambda row: row["round"])
-        first["teacher_frames"] += 1
-        (tmp_path / "other.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+        first = one_teacher_round_changed(min)
         with pytest.raises(TeacherMismatch, match=rf"1 of the 2 rounds replayed differ; seed {first['seed']}: "):
             evaluate([stack.simulator], stack.predictor, out=str(tmp_path / "x.jsonl"),
                      teacher_from=str(tmp_path / "other.jsonl"), **common)  # type: ignore[arg-type]  # fmt: skip
