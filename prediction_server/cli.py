@@ -97,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
                        "heads for a target out of view (data collected with --goal), which its demonstrations hold "
                        "few of (default 1: every frame alike)")  # fmt: skip
+    train.add_argument("--code-dropout", type=float, default=d.code_dropout, metavar="P",
+                       help="a recurrent network: in training, drop each number of the frozen encoder's output "
+                       "with probability P (the rest scaled by 1 / (1 - P)), against a memory that overfits its "
+                       "rounds; play and the errors read every number (default 0: off)")  # fmt: skip
     train.add_argument("--memory", type=int, default=d.memory, metavar="UNITS",
                        help="a new recurrent network: units of its memory, each GRU's (default: the network's, 128); "
                        "recorded in the model file")  # fmt: skip

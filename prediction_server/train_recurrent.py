@@ -25,6 +25,9 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   in training (zeros, as at a round's start), against a policy that learns to copy its last action;
   `rgb_gru_track` feeds them to its tracker instead, which learns from `--aux-goal` alone (its layer is
   then the model's own, and saved: the policy reads it);
+- `--code-dropout P` drops each number of the frozen encoder's output (`rgb_gru_fc`: of its convolutions')
+  with probability P at every training frame, scaling the rest by 1 / (1 - P) (inverted dropout), against a
+  memory that overfits its rounds; validation, test and play read the codes whole;
 - the memory and output layers learn over whole rounds (backpropagation through each round's frames, in fp32:
   bf16 rounding of a state would accumulate over hundreds of frames), `--batch-size` rounds a step, Adam or
   SGD with the `--schedule`; several memories on one encoder (`rgb_gru_x3`) each learn on their own loss;
@@ -392,7 +395,9 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     if not 0 <= cfg.action_dropout < 1 or (cfg.action_dropout and not reads_actions):
         raise ValueError(f"--action-dropout is a probability in [0, 1) for a network that reads its previous "
                          f"action (rgb_gru_act), got {cfg.action_dropout} for {spec.network}")  # fmt: skip
-    hide = torch.Generator().manual_seed(cfg.seed)  # which previous actions --action-dropout hides
+    if not 0 <= cfg.code_dropout < 1:
+        raise ValueError(f"--code-dropout is a probability in [0, 1), got {cfg.code_dropout}")
+    hide = torch.Generator().manual_seed(cfg.seed)  # which previous actions --action-dropout hides, and codes
     rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache, goals, reads_actions)
     test = None
     if cfg.test:
@@ -422,6 +427,8 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
             shown = None
             if cfg.action_dropout:  # a hidden action at frame t is a zero input at t + 1
                 shown = y.masked_fill(torch.rand(y.shape, generator=hide) < cfg.action_dropout, -100).to(device)
+            if cfg.code_dropout:  # inverted dropout: the expected code is the one play reads
+                x = x * (torch.rand(x.shape, generator=hide) >= cfg.code_dropout) / (1 - cfg.code_dropout)
             weights = None
             if cfg.unseen_weight != 1:
                 away = _out_of_view(train_set, perm[i : i + cfg.batch_size], y.shape[1])

@@ -249,6 +249,34 @@ def test_the_memorys_size_is_chosen_recorded_and_kept_when_training_goes_on(cue:
     assert not any((tmp_path / name).exists() for name in ("a.st", "c.st", "d.st"))
 
 
+def test_code_dropout_drops_codes_in_training_only_each_from_the_seed(cue: tuple[Path, Path, Path],
+                                                                      tmp_path: Path) -> None:  # fmt: skip
+    from prediction_server.train_recurrent import encode_rounds, sequence_error
+
+    encoder, data, test = cue
+    common = {"data": [str(data)], "test": [str(test)], "network": "paper_gru", "init": str(encoder), "epochs": 12,
+              "batch_size": 8, "lr": 3e-3, "seed": 0, "precision": "fp32", "code_cache": str(tmp_path / "codes"),
+              "quiet": True}  # fmt: skip
+    learnt = train(TrainConfig(out=str(tmp_path / "a.st"), code_dropout=0.3, **common))  # type: ignore[arg-type]
+    assert learnt["test_error"] <= 0.1 and learnt["config"]["code_dropout"] == 0.3  # the cue is still learnt
+    short = {**common, "epochs": 2}
+    for name, p in (("b", 0.3), ("c", 0.3), ("plain", 0.0)):
+        train(TrainConfig(out=str(tmp_path / f"{name}.st"), code_dropout=p, **short))  # type: ignore[arg-type]
+    weights = [dict(load_model(tmp_path / f"{n}.st")[0].state_dict()) for n in ("b", "c", "plain")]
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])  # the same seed, the same drops
+    assert not all(torch.equal(weights[0][k], weights[2][k]) for k in weights[0])  # codes were dropped
+    # the recorded test error is the saved model's on whole codes: the errors drop nothing
+    a, spec, _ = load_model(tmp_path / "a.st")
+    rounds = encode_rounds([str(test)], a, spec, "fp32", torch.device("cpu"))
+    assert sequence_error(a, rounds)[0] == pytest.approx(learnt["test_error"])
+    once = {"data": [str(data)], "epochs": 1, "batch_size": 8, "quiet": True}
+    with pytest.raises(ValueError, match=r"--code-dropout is a probability in \[0, 1\), got 1.0"):
+        train(TrainConfig(network="paper_gru", init=str(encoder), code_dropout=1.0, out=str(tmp_path / "x.st"), **once))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="--code-dropout and --unseen-weight train a recurrent network's memory"):
+        train(TrainConfig(code_dropout=0.2, out=str(tmp_path / "y.st"), **once))  # type: ignore[arg-type]
+    assert not any((tmp_path / name).exists() for name in ("x.st", "y.st"))
+
+
 def test_without_its_memory_the_same_network_guesses(cue: tuple[Path, Path, Path], tmp_path: Path) -> None:
     # paper_gru's layers and training, the GRU from zeros at every frame: what the memory adds, separated
     encoder, data, test = cue
