@@ -82,13 +82,10 @@ def evaluate(
     if out and os.path.exists(out):
         if not resume:
             raise ValueError(f"{out} exists; pass --resume to continue it or choose another --out")
-        with open(out) as fh:
-            for line in fh:
-                if line.strip():
-                    rec = RoundRecord(**json.loads(line))
-                    if rec.policy != str(policy):
-                        raise ValueError(f"{out} has rounds of the {rec.policy} policy, not {policy}")
-                    records[rec.round] = rec
+        for rec in load_records(out):
+            if rec.policy != str(policy):
+                raise ValueError(f"{out} has rounds of the {rec.policy} policy, not {policy}")
+            records[rec.round] = rec
     todo = [r for r in range(rounds) if r not in records]
     known = teacher_rounds_of(teacher_from) if teacher_from else {}
     if teacher_from:

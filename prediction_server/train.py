@@ -70,14 +70,15 @@ def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module,
     if recurrent(cfg.network):  # its encoder (or all of it) is read from --init by `train_recurrent`
         spec = ModelSpec(cfg.network, hyper, input_shape, DEFAULT_ACTIONS)  # type: ignore[arg-type]
         return spec.build(), spec, None, None
-    if cfg.init:
-        module, spec, init_version = load_model(cfg.init)
-        if recurrent(spec.network) and not cfg.network:  # going on from a recurrent model: `train_recurrent`
-            spec = ModelSpec(spec.network, hyper, input_shape, DEFAULT_ACTIONS)
-            return spec.build(), spec, None, None
+    init = load_model(cfg.init) if cfg.init else None
+    if init is not None and recurrent(init[1].network) and not cfg.network:  # going on: `train_recurrent`
+        spec = ModelSpec(init[1].network, hyper, input_shape, DEFAULT_ACTIONS)
+        return spec.build(), spec, None, None
     if cfg.memory is not None:
-        raise ValueError(f"--memory is for a recurrent network; {cfg.network or 'paper_cnn'} has no memory")
-    if cfg.init:
+        named = cfg.network or (init[1].network if init else "paper_cnn")
+        raise ValueError(f"--memory is for a recurrent network; {named} has no memory")
+    if init is not None:
+        module, spec, init_version = init
         if cfg.network and cfg.network != spec.network:
             raise ValueError(f"--init {cfg.init} is a {spec.network}, not the --network {cfg.network} asked for")
         if tuple(spec.input_shape) != tuple(input_shape):
