@@ -38,7 +38,7 @@ from tqdm import tqdm
 from agent_client.evaluate import evaluate
 from agent_client.launcher import train_model
 from agent_client.links import Memory, PredictorLink, SimVecLink, require_same_world
-from agent_client.lockstep import PredictorLost, step_or_reconnect
+from agent_client.lockstep import PredictorLost, goal_row, step_or_reconnect
 from agent_client.plots import plot_lines, write_csv
 from agent_client.report import Report, percent
 from agent_client.seeds import EVAL, active_seed
@@ -91,9 +91,11 @@ def act_and_query(
     sim: SimVecLink, predictor: PredictorLink, writer: DatasetWriter, cfg: ActiveConfig, iteration: int, progress: bool
 ) -> dict[str, float]:
     """`cfg.agents` agents act in lock-step until the label budget (or the frame cap) is reached; queried
-    frames go into `writer`. Returns frames visited, labels queried and entropy's rate above beta. A recurrent
-    model's memory is each agent's own and starts empty with each round (with `dagger`, every frame of a round
-    is written in order: whole rounds, the last ones cut where the budget ends)."""
+    frames go into `writer`, each with the action performed (the teacher's where entropy or random queried,
+    the network's with `dagger`; if `writer.taken`) and the teacher's target (if `writer.goals`). Returns
+    frames visited, labels queried and entropy's rate above beta. A recurrent model's memory is each agent's
+    own and starts empty with each round (with `dagger`, every frame of a round is written in order: whole
+    rounds, the last ones cut where the budget ends)."""
     rng = np.random.default_rng([cfg.seed, iteration])
     n = cfg.agents
     episodes = itertools.count()
@@ -105,14 +107,14 @@ def act_and_query(
     def start(indices: list[int] | None) -> tuple[np.ndarray, list[dict[str, Any]]]:
         chosen = list(range(n)) if indices is None else indices
         return sim.reset_many(cfg.task, [seeds[i] for i in chosen], indices=indices, teacher=cfg.teacher,
-                              label=True)  # fmt: skip
+                              label=True, goal=writer.goals)  # fmt: skip
 
-    def start_all() -> tuple[np.ndarray, list[str], list[int]]:
-        """Every agent's round (re)started: frames, the teacher's labels, steps played."""
+    def start_all() -> tuple[np.ndarray, list[dict[str, Any]], list[int]]:
+        """Every agent's round (re)started: frames, infos (the teacher's labels and targets), steps played."""
         frames, infos = start(None)
-        return frames.copy(), [info["teacher_action"] for info in infos], [0] * n
+        return frames.copy(), infos, [0] * n
 
-    frames, labels, steps = start_all()
+    frames, infos, steps = start_all()
     memory: list[Memory | None] = [None] * n  # a recurrent model's state, each agent's own
     retried = False
     while queried < budget and visited < cap:
@@ -127,14 +129,16 @@ def act_and_query(
             memory[i] = prediction["memory"]
             visited += 1
             above_beta += prediction["entropy"] > cfg.beta
-            action = prediction["action"]
+            action, label = prediction["action"], infos[i]["teacher_action"]
             if should_query(cfg.strategy, prediction["entropy"], cfg.beta, rng, above_beta / visited):
-                writer.add(frames[i], sim.actions.index(labels[i]), task=cfg.task, source=_source(cfg.strategy),
-                           seed=seeds[i], episode=seeds[i], step=steps[i])  # fmt: skip
+                if cfg.strategy != "dagger":  # entropy and random perform the teacher's action
+                    action = label
+                writer.add(frames[i], sim.actions.index(label), task=cfg.task, source=_source(cfg.strategy),
+                           seed=seeds[i], episode=seeds[i], step=steps[i],
+                           goal=goal_row(infos[i].get("teacher_goal")) if writer.goals else None,
+                           taken=sim.actions.index(action) if writer.taken else None)  # fmt: skip
                 queried += 1
                 bar.update(1)
-                if cfg.strategy != "dagger":  # entropy and random perform the teacher's action
-                    action = labels[i]
             actions[i] = action
         if queried >= budget or visited >= cap:
             break
@@ -142,10 +146,10 @@ def act_and_query(
         retried = result is None
         if result is None:  # new rounds start (what was queried stays: the rounds in flight end there)
             seeds = [active_seed(cfg.seed, iteration, next(episodes)) for _ in range(n)]
-            frames, labels, steps = start_all()
+            frames, infos, steps = start_all()
             memory = [None] * n
             continue
-        frames, _, terminated, truncated, infos = result
+        frames, _, terminated, truncated, stepped = result
         frames = frames.copy()
         restart = []
         for i in range(n):
@@ -154,11 +158,11 @@ def act_and_query(
                 seeds[i], steps[i], memory[i] = active_seed(cfg.seed, iteration, next(episodes)), 0, None
                 restart.append(i)
             else:
-                labels[i] = infos[i]["teacher_action"]
+                infos[i] = stepped[i]
         if restart:
             new, new_infos = start(restart)
             for j, i in enumerate(restart):
-                frames[i], labels[i] = new[j], new_infos[j]["teacher_action"]
+                frames[i], infos[i] = new[j], new_infos[j]
         writer.maybe_flush()
     bar.close()
     writer.close()
@@ -232,9 +236,11 @@ def run_active(
         if os.path.exists(active_dir):
             shutil.rmtree(active_dir)  # a half-finished iteration starts over
         with _links(sim, predictor) as (sim_link, pred_link):
-            writer = DatasetWriter(
-                active_dir, action_names=sim_link.actions, frame_shape=sim_link.frame_shape, world=sim_link.world
-            )
+            # the actions performed, which a network reading its previous action trains on (not the labels where
+            # the network drove), and the teacher's targets where the starting data has them (--aux-goal)
+            writer = DatasetWriter(active_dir, action_names=sim_link.actions, frame_shape=sim_link.frame_shape,
+                                   world=sim_link.world, goals=bool(read_manifest(cfg.data).get("goal")),
+                                   taken=True)  # fmt: skip
             acted = act_and_query(sim_link, pred_link, writer, cfg, iteration, progress)
         data_dirs = [cfg.data] + [os.path.join(cfg.run_dir, f"active-{i:02d}") for i in range(1, iteration + 1)]
         data_dirs = [d for d in data_dirs if read_manifest(d)["samples"] > 0]

@@ -35,7 +35,7 @@ def collect(
     progress: bool = True,
 ) -> dict:
     """Collect at least `frames` teacher frames of `task` into the data set `out` (with `goal`, each frame's
-    teacher target too: the data set's `goal` field)."""
+    teacher target too: the data set's `goal` field; with `noise` > 0, the action performed: its `taken`)."""
     # two vectors per simulator: a server started with --workers 2 then gets a connection per worker (the
     # kernel spreads connections), and one vector steps while the other's reply is on its way
     addresses = [sims[i % len(sims)] for i in range(min(agents, 2 * len(sims)))]
@@ -49,8 +49,8 @@ def collect(
             link.close()
         raise
     writer = DatasetWriter(out, action_names=actions, frame_shape=links[0].frame_shape, resume=resume,
-                           world=links[0].world, goals=goal)  # fmt: skip
-    if noise > 0:  # the labels are then not the actions taken (what `train` of a `last_action` network reads)
+                           world=links[0].world, goals=goal, taken=noise > 0)  # fmt: skip
+    if noise > 0:  # the labels are then not the actions performed (recorded as `taken`)
         writer.manifest["noise"] = {"probability": noise, "run": noise_run}
     done = writer.episodes
     lock = threading.Lock()
@@ -80,9 +80,12 @@ def collect(
                 if ready is None:
                     return
                 goals = ready.goals if ready.goals is not None else [None] * len(ready.frames)
-                for step, (frame, action, target) in enumerate(zip(ready.frames, ready.actions, goals, strict=True)):
+                taken = ready.taken if ready.taken is not None else [None] * len(ready.frames)
+                rows = zip(ready.frames, ready.actions, goals, taken, strict=True)
+                for step, (frame, action, target, performed) in enumerate(rows):
                     writer.add(frame, actions.index(action), task=task, source="demo", seed=ready.seed,
-                               episode=ready.index, step=step, goal=target)  # fmt: skip
+                               episode=ready.index, step=step, goal=target,
+                               taken=None if performed is None else actions.index(performed))  # fmt: skip
                 writer.maybe_flush()
                 count["written"] += len(ready.frames)
                 count["episodes"] += 1

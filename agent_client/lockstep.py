@@ -279,6 +279,7 @@ class Episode:
     actions: list[str]
     success: bool
     goals: list[tuple[float, float, float]] | None = None  # per kept frame, with `goal`: see `goal_row`
+    taken: list[str] | None = None  # per kept frame with `noise` > 0: the action performed (else the label)
 
 
 def goal_row(goal: dict[str, Any] | None) -> tuple[float, float, float]:
@@ -350,15 +351,25 @@ class _Recorder:
         self.frames: list[np.ndarray] = []
         self.actions: list[str] = []
         self.goals: list[tuple[float, float, float]] | None = [] if how.goal else None
+        self.taken: list[str] | None = [] if how.noise > 0 else None
         self.run: tuple[str, int] | None = None  # the random action being repeated, and frames left of it
 
     def act(self, frame: np.ndarray, label: str, goal: dict[str, Any] | None = None) -> str:
-        """Record (frame, label, and with goals the teacher's target) if kept; the action to perform."""
-        if self.how.keep >= 1 or self.rng.random() < self.how.keep:
+        """Record (frame, label, with goals the teacher's target, with noise the action performed) if kept;
+        the action to perform."""
+        kept = self.how.keep >= 1 or self.rng.random() < self.how.keep  # drawn before the noise's draws
+        action = self._perform(label)
+        if kept:
             self.frames.append(frame.copy())
             self.actions.append(label)
             if self.goals is not None:
                 self.goals.append(goal_row(goal))
+            if self.taken is not None:
+                self.taken.append(action)
+        return action
+
+    def _perform(self, label: str) -> str:
+        """The action performed at this frame: the teacher's `label`, or with noise a random one."""
         if self.run is not None:  # a run of one random action goes on (no draws: `noise_run` 1 draws as before)
             action, left = self.run
             self.run = (action, left - 1) if left > 1 else None
@@ -371,7 +382,7 @@ class _Recorder:
 
     def episode(self, success: bool) -> Episode:
         """The finished episode."""
-        return Episode(self.index, self.seed, self.frames, self.actions, success, self.goals)
+        return Episode(self.index, self.seed, self.frames, self.actions, success, self.goals, self.taken)
 
 
 def record_rounds(

@@ -20,8 +20,9 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   frames where the teacher heads for a target out of view (its frames unseen > 0), and once elsewhere: the
   demonstrations hold few of them (a disk leaves the teacher's view in ~10 % of its heading frames, the
   network's in a third), and they are where the memory must steer;
-- a network whose memory reads the previous action (`rgb_gru_act`) is fed the data's labels as the actions
-  taken (teacher-driven data without `--noise` only); `--action-dropout P` hides each with probability P
+- a network whose memory reads the previous action (`rgb_gru_act`) is fed the actions performed: a data
+  set's `taken` where it records them (DAgger rounds the network drove), else its labels (teacher-driven data
+  without `--noise` only); `--action-dropout P` hides each with probability P
   in training (zeros, as at a round's start), against a policy that learns to copy its last action;
   `rgb_gru_track` feeds them to its tracker instead, which learns from `--aux-goal` alone (its layer is
   then the model's own, and saved: the policy reads it);
@@ -72,13 +73,15 @@ ENCODE_BATCH = 256
 @dataclass
 class Rounds:
     """Whole rounds as their frames' codes (float16, (T, code) each) and labels (int64, (T,); -100 where the
-    network has no output for the action)."""
+    network has no output for the action); with `taken` the actions performed (the same shape; None: the
+    labels are the actions performed)."""
 
     codes: list[np.ndarray]
     labels: list[np.ndarray]
     keys: list[tuple[int, int]]  # (seed, episode) of each round
     dropped: int = 0
     goals: list[np.ndarray] | None = None  # (T, 3) float32 each: the data sets' `goal` (read with `goals=True`)
+    taken: list[np.ndarray] | None = None  # (T,) int64 each (read with `taken=True`)
 
     @property
     def frames(self) -> int:
@@ -88,8 +91,9 @@ class Rounds:
     def take(self, index: np.ndarray) -> Rounds:
         """The rounds at `index`, in that order."""
         goals = None if self.goals is None else [self.goals[i] for i in index]
+        taken = None if self.taken is None else [self.taken[i] for i in index]
         return Rounds([self.codes[i] for i in index], [self.labels[i] for i in index], [self.keys[i] for i in index],
-                      goals=goals)  # fmt: skip
+                      goals=goals, taken=taken)  # fmt: skip
 
 
 def encoder_from(init: str, module: nn.Module, spec: ModelSpec,
@@ -160,9 +164,10 @@ def _shard_codes(frames: np.ndarray, module: nn.Module, spec: ModelSpec, precisi
 def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision: str, device: torch.device,
                   cache: str | None = None, goals: bool = False, taken: bool = False) -> Rounds:  # fmt: skip
     """Every frame of the data sets `dirs` through `module.encode`, grouped into rounds in step order (with
-    `goals`, their `goal` rows too); a `DatasetError` names a data set that holds only some frames of a round,
-    or with `goals` one collected without them, or with `taken` (the labels must be the actions taken, as a
-    `last_action` network reads them) one whose labels are not: frames the teacher did not drive (source
+    `goals`, their `goal` rows too; with `taken`, the actions performed, which a `last_action` network reads:
+    a data set's `taken` where it records them, else its labels); a `DatasetError` names a data set that holds
+    only some frames of a round, or with `goals` one collected without them, or with `taken` one that does not
+    record the actions performed and whose labels are not them: frames the teacher did not drive (source
     other than demo) or collected with `--noise`. With `cache`, each shard's codes
     are read from there when an earlier run with the same encoder (`encoder_digest`) stored them, and stored
     there otherwise (atomically; a file of the wrong shape is made again)."""
@@ -177,14 +182,15 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         if goals and not manifest.get("goal"):
             raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal "
                                "and --unseen-weight read: collect it with --goal")  # fmt: skip
-        if taken and manifest.get("noise"):
+        recorded = taken and bool(manifest.get("taken"))  # else the labels must be the actions performed
+        if taken and not recorded and manifest.get("noise"):
             raise DatasetError(f"data set {directory} was collected with --noise: its labels are the teacher's, "
                                f"not the actions taken, which {spec.network} reads as its previous action")  # fmt: skip
         names = manifest["action_names"]
         mapping = np.array([spec.action_names.index(a) if a in spec.action_names else -100 for a in names])
         for entry, shard in zip(manifest["shards"], iter_shards(directory), strict=True):
             y = mapping[shard.actions].astype(np.int64)
-            if taken and (shard.source != "demo").any():
+            if taken and not recorded and (shard.source != "demo").any():
                 raise DatasetError(f"data set {directory} holds frames the teacher did not drive (source "
                                    f"{sorted(set(shard.source.tolist()) - {'demo'})}): their labels are not the "
                                    f"actions taken, which {spec.network} reads as its previous action")  # fmt: skip
@@ -202,9 +208,11 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
                     atomic_write(path, buffer.getvalue())
             for key in sorted(set(zip(shard.seed.tolist(), shard.episode.tolist(), strict=True))):
                 rows = (shard.seed == key[0]) & (shard.episode == key[1])
-                piece = (shard.step[rows], z[rows], y[rows]) + ((shard.goal[rows],) if goals else ())  # type: ignore[index]
+                performed = mapping[shard.taken[rows]].astype(np.int64) if recorded else y[rows]  # type: ignore[index]
+                piece = (shard.step[rows], z[rows], y[rows], performed)
+                piece += (shard.goal[rows],) if goals else ()  # type: ignore[index]
                 codes.setdefault((directory, *key), []).append(piece)  # type: ignore[arg-type]
-    rounds = Rounds([], [], [], dropped, [] if goals else None)
+    rounds = Rounds([], [], [], dropped, [] if goals else None, [] if taken else None)
     for (directory, seed, episode), pieces in sorted(codes.items(), key=lambda kv: (kv[0][0], kv[0][2])):
         steps = np.concatenate([p[0] for p in pieces])
         order = np.argsort(steps, kind="stable")
@@ -215,8 +223,10 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         rounds.codes.append(np.concatenate([p[1] for p in pieces])[order])
         rounds.labels.append(np.concatenate([p[2] for p in pieces])[order])
         rounds.keys.append((seed, episode))
+        if rounds.taken is not None:
+            rounds.taken.append(np.concatenate([p[3] for p in pieces])[order])
         if rounds.goals is not None:
-            rounds.goals.append(np.concatenate([p[3] for p in pieces])[order])
+            rounds.goals.append(np.concatenate([p[4] for p in pieces])[order])
     if not rounds.codes:
         raise DatasetError(f"the data sets {dirs} hold no frames")
     return rounds
@@ -233,19 +243,25 @@ def _cached(path: str, frames: int, code_size: int) -> np.ndarray | None:
     return z if z.shape == (frames, code_size) and z.dtype == np.float16 else None
 
 
-def _padded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Codes (B, T, code) float32, labels (B, T) and with goals their `goal_targets` (B, T, 3; NaN: none) of the
-    rounds at `index`, padded to the longest (labels -100, targets NaN)."""
+def _padded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Codes (B, T, code) float32, labels (B, T), the actions performed (B, T; the labels where the rounds do
+    not record them) and with goals their `goal_targets` (B, T, 3; NaN: none) of the rounds at `index`, padded
+    to the longest (labels and actions -100, targets NaN)."""
     longest = max(len(rounds.labels[i]) for i in index)
     x = np.zeros((len(index), longest, rounds.codes[index[0]].shape[1]), np.float32)
     y = np.full((len(index), longest), -100, np.int64)
+    a = None if rounds.taken is None else np.full((len(index), longest), -100, np.int64)
     g = None if rounds.goals is None else np.full((len(index), longest, 3), np.nan, np.float32)
     for row, i in enumerate(index):
         x[row, : len(rounds.labels[i])] = rounds.codes[i]
         y[row, : len(rounds.labels[i])] = rounds.labels[i]
+        if a is not None and rounds.taken is not None:
+            a[row, : len(rounds.labels[i])] = rounds.taken[i]
         if g is not None and rounds.goals is not None:
             g[row, : len(rounds.labels[i])] = goal_targets(rounds.goals[i])
-    return torch.from_numpy(x), torch.from_numpy(y), None if g is None else torch.from_numpy(g)
+    labels = torch.from_numpy(y)
+    performed = labels if a is None else torch.from_numpy(a)
+    return torch.from_numpy(x), labels, performed, None if g is None else torch.from_numpy(g)
 
 
 GOAL_CAP_M = 8.0  # distances beyond are fitted as this far
@@ -293,8 +309,8 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
     with torch.inference_mode():
         for start in range(0, len(rounds.codes), batch):
             index = np.arange(start, min(start + batch, len(rounds.codes)))
-            x, y, g = _padded(rounds, index)
-            logits, memories, _ = module.member_outputs(x, actions=y)
+            x, y, performed, g = _padded(rounds, index)
+            logits, memories, _ = module.member_outputs(x, actions=performed)
             mean = mean_policy(logits)
             mask = y >= 0
             missed = mean.argmax(-1) != y
@@ -385,7 +401,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     if cfg.aux_goal < 0 or (cfg.aux_goal and not module.remember):
         raise ValueError(f"--aux-goal is a weight >= 0 for a network with a memory, got {cfg.aux_goal} for "
                          f"{spec.network}")  # fmt: skip
-    reads_actions = feeds_argmax(module)  # and in training, the data's labels as the actions taken
+    reads_actions = feeds_argmax(module)  # and in training, the actions performed (`taken`, else the labels)
     if getattr(module, "tracker", False) and not cfg.aux_goal:
         raise ValueError(f"{spec.network}'s tracker learns only from --aux-goal (a weight > 0, on data collected "
                          "with --goal)")  # fmt: skip
@@ -423,10 +439,10 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         bar = tqdm(range(0, len(perm), cfg.batch_size), desc=f"epoch {epoch}/{cfg.epochs}", unit="batch",
                    leave=False, disable=cfg.quiet)  # fmt: skip
         for i in bar:
-            x, y, g = _padded(train_set, perm[i : i + cfg.batch_size])
-            shown = None
+            x, y, performed, g = _padded(train_set, perm[i : i + cfg.batch_size])
+            shown = performed
             if cfg.action_dropout:  # a hidden action at frame t is a zero input at t + 1
-                shown = y.masked_fill(torch.rand(y.shape, generator=hide) < cfg.action_dropout, -100).to(device)
+                shown = performed.masked_fill(torch.rand(y.shape, generator=hide) < cfg.action_dropout, -100)
             if cfg.code_dropout:  # inverted dropout: the expected code is the one play reads
                 x = x * (torch.rand(x.shape, generator=hide) >= cfg.code_dropout) / (1 - cfg.code_dropout)
             weights = None
@@ -434,7 +450,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                 away = _out_of_view(train_set, perm[i : i + cfg.batch_size], y.shape[1])
                 weights = torch.from_numpy(np.where(away, cfg.unseen_weight, 1.0).astype(np.float32)).to(device)
             losses, aux = member_losses(module, x.to(device), y.to(device), None if g is None else g.to(device),
-                                        heads, cfg.aux_goal, shown, weights)  # fmt: skip
+                                        heads, cfg.aux_goal, shown.to(device), weights)  # fmt: skip
             optimizer.zero_grad(set_to_none=True)
             sum(losses).backward()  # the members' parameters are disjoint: each gets its own loss's gradient
             # a member's mean, as one network's: the policy's cross-entropy alone (the auxiliary loss is `aux`)

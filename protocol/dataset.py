@@ -11,10 +11,14 @@ Each shard holds `frames` (N, H, W, 3) uint8 RGB, `actions` (N,) uint8 indices i
 (int32). A data set collected with the teacher's targets (`goal` in the manifest) holds `goal` too: (N, 3)
 float32 of the target the teacher heads for at that frame, its distance (m), bearing (radians from the
 agent's heading, positive to the left) and frames since it last showed (0 in view), all NaN while the
-teacher searches. A shard is written under a temporary name and renamed, then the manifest is replaced the same
-way, so a killed writer leaves the data set as it was after its last complete shard. Shards the manifest
-does not list are ignored (and removed by a resuming writer). Readers check every shard against the
-manifest (sample count, SHA-256) and name the file that is wrong.
+teacher searches. A data set that records the actions performed (`taken` in the manifest) holds `taken` too:
+(N,) uint8 indices of the action the agent performed at that frame, which differ from `actions` (the teacher's
+labels) where another policy drove (DAgger: the network acts, the teacher labels).
+
+A shard is written under a temporary name and renamed, then the manifest is replaced the same way, so a killed
+writer leaves the data set as it was after its last complete shard. Shards the manifest does not list are
+ignored (and removed by a resuming writer). Readers check every shard against the manifest (sample count,
+SHA-256) and name the file that is wrong.
 """
 
 from __future__ import annotations
@@ -55,6 +59,7 @@ class Samples:
     episode: np.ndarray
     step: np.ndarray
     goal: np.ndarray | None = None  # (N, 3) float32: the teacher's target (a data set collected with `goal`)
+    taken: np.ndarray | None = None  # (N,) uint8: the action performed (a data set that records it)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -65,13 +70,16 @@ class Samples:
 
     @staticmethod
     def concatenate(parts: Sequence[Samples]) -> Samples:
-        """One Samples from many (with `goal` if every part has it)."""
-        goals = [p.goal for p in parts]
+        """One Samples from many (with `goal` or `taken` if every part has it)."""
         joined = {k: np.concatenate([getattr(p, k) for p in parts]) for k in ARRAYS}
-        return Samples(**joined, goal=None if any(g is None for g in goals) else np.concatenate(goals))
+        for key in OPTIONAL:
+            pieces = [getattr(p, key) for p in parts]
+            joined[key] = None if any(x is None for x in pieces) else np.concatenate(pieces)
+        return Samples(**joined)
 
 
 ARRAYS = ("frames", "actions", "task", "source", "seed", "episode", "step")  # in every shard
+OPTIONAL = ("goal", "taken")  # in the shards of a data set whose manifest names them
 NO_GOAL = (float("nan"),) * 3  # `goal` while the teacher searches
 
 
@@ -80,7 +88,8 @@ class DatasetWriter:
 
     `add()` buffers; `flush()` writes the buffer as a shard (call it at episode ends so shards hold whole
     episodes); `close()` flushes. With `resume=True` an existing data set is continued. With `goals` every
-    sample carries the teacher's target (`add`'s `goal`) and the manifest says so.
+    sample carries the teacher's target (`add`'s `goal`), with `taken` the action performed (`add`'s
+    `taken`), and the manifest says so.
     """
 
     def __init__(
@@ -93,6 +102,7 @@ class DatasetWriter:
         resume: bool = False,
         world: dict[str, Any] | None = None,
         goals: bool = False,
+        taken: bool = False,
     ) -> None:
         self.directory = Path(directory)
         self.shard_size = shard_size
@@ -111,9 +121,11 @@ class DatasetWriter:
                     f"{self.directory} holds frames of world {world_of(self.manifest)}, the simulator is {world}: "
                     "collect into a new directory"
                 )
-            if (has := bool(self.manifest.get("goal"))) != goals:
-                raise DatasetError(f"{self.directory} {'holds' if has else 'lacks'} the teacher's targets (goal): "
-                                   f"continue it {'with' if has else 'without'} them")  # fmt: skip
+            kept = (("goal", goals, "the teacher's targets"), ("taken", taken, "the actions performed"))
+            for key, wanted, what in kept:
+                if (has := bool(self.manifest.get(key))) != wanted:
+                    raise DatasetError(f"{self.directory} {'holds' if has else 'lacks'} {what} ({key}): "
+                                       f"continue it {'with' if has else 'without'} them")  # fmt: skip
             remove_leftovers(self.directory)  # half-written shards or manifests of a killed writer
             listed = {s["file"] for s in self.manifest["shards"]}
             for stray in self.directory.glob("shard-*.npz"):
@@ -131,7 +143,9 @@ class DatasetWriter:
             }
             if goals:
                 self.manifest["goal"] = True
-        self.goals = goals
+            if taken:
+                self.manifest["taken"] = True
+        self.goals, self.taken = goals, taken
         self._pending: dict[str, list[Any]] = {k: [] for k in Samples.__dataclass_fields__}
 
     @property
@@ -155,21 +169,28 @@ class DatasetWriter:
         episode: int,
         step: int,
         goal: Sequence[float] | None = None,
+        taken: int | None = None,
     ) -> None:
         """Buffer one sample; `goal` (distance, bearing, frames unseen; `NO_GOAL` while the teacher searches)
-        is given if and only if the writer was made with `goals`."""
+        is given if and only if the writer was made with `goals`, `taken` (the index of the action performed)
+        if and only if it was made with `taken`."""
         if source not in SOURCES:
             raise ValueError(f"source {source!r} is not one of {SOURCES}")
         if tuple(frame.shape) != tuple(self.manifest["frame_shape"]) or frame.dtype != np.uint8:
             raise ValueError(
                 f"frame has shape {frame.shape} {frame.dtype}, expected {self.manifest['frame_shape']} uint8"
             )
-        if not 0 <= action < len(self.manifest["action_names"]):
-            raise ValueError(f"action {action} is not an index into {self.manifest['action_names']}")
+        for name, value in (("action", action), ("taken", action if taken is None else taken)):
+            if not 0 <= value < len(self.manifest["action_names"]):
+                raise ValueError(f"{name} {value} is not an index into {self.manifest['action_names']}")
         if (goal is not None) != self.goals or (goal is not None and len(goal) != 3):
             wanted = "carry a goal of 3 numbers" if self.goals else "have no goal (it was made without goals)"
             raise ValueError(f"this data set's samples {wanted}, got {goal!r}")
+        if (taken is not None) != self.taken:
+            wanted = "record the action performed" if self.taken else "have no taken (it was made without them)"
+            raise ValueError(f"this data set's samples {wanted}, got taken={taken!r}")
         self._pending["goal"].append(goal)
+        self._pending["taken"].append(taken)
         for key, value in (("frames", frame), ("actions", action), ("task", task), ("source", source),
                            ("seed", seed), ("episode", episode), ("step", step)):  # fmt: skip
             self._pending[key].append(value)
@@ -190,6 +211,8 @@ class DatasetWriter:
         }
         if self.goals:
             arrays["goal"] = np.asarray(p["goal"], dtype=np.float32).reshape(-1, 3)
+        if self.taken:
+            arrays["taken"] = np.asarray(p["taken"], dtype=np.uint8)
         index = len(self.manifest["shards"])
         name = f"shard-{index:06d}.npz"
         data = npz_bytes(arrays)
@@ -259,7 +282,7 @@ def iter_shards(directory: str | os.PathLike[str]) -> Iterator[Samples]:
     """Each shard of a data set, verified against the manifest."""
     manifest = read_manifest(directory)
     shape = tuple(manifest["frame_shape"])
-    fields = (*ARRAYS, "goal") if manifest.get("goal") else ARRAYS
+    fields = ARRAYS + tuple(key for key in OPTIONAL if manifest.get(key))
     for entry in manifest["shards"]:
         path = Path(directory) / entry["file"]
         try:
@@ -277,10 +300,12 @@ def iter_shards(directory: str | os.PathLike[str]) -> Iterator[Samples]:
             len(samples) != entry["samples"]
             or samples.frames.shape[1:] != shape
             or (samples.goal is not None and samples.goal.shape != (len(samples), 3))
+            or (samples.taken is not None and samples.taken.shape != (len(samples),))
         ):
-            goal = "" if samples.goal is None else f" and goals {samples.goal.shape}"
+            extra = "".join(f" and {key} {getattr(samples, key).shape}" for key in OPTIONAL
+                            if getattr(samples, key) is not None)  # fmt: skip
             raise DatasetError(
-                f"shard {path} holds {samples.frames.shape}{goal}, the manifest says {entry['samples']} x {shape}"
+                f"shard {path} holds {samples.frames.shape}{extra}, the manifest says {entry['samples']} x {shape}"
             )
         yield samples
 

@@ -419,7 +419,9 @@ def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_p
             mine = data.episode == index
             assert (data.frames[mine] == np.stack(episode.frames)).all()
             assert [sim.actions[a] for a in data.actions[mine]] == episode.actions
+            assert episode.taken is not None and [sim.actions[a] for a in data.taken[mine]] == episode.taken
         sim.close()
+    assert data.taken is not None and (data.taken != data.actions).any()  # the noise: performed, not the label
 
 
 def test_collection_with_goal_keeps_the_teachers_target_beside_the_same_frames(tmp_path: Path) -> None:

@@ -209,6 +209,14 @@ def test_noise_runs_repeat_one_random_action_and_keep_the_teachers_labels() -> N
 
     single, labels = play(Recording(noise=0.2))
     assert labels == ["forward"] * 400 and 0 < sum(a != "forward" for a in single) < 400
+    recorder = _Recorder(0, 5, Recording(noise=0.2))  # each frame records what was performed
+    assert [recorder.act(frame, "forward") for _ in range(400)] == single == recorder.taken
+    recorder = _Recorder(0, 5, Recording(noise=0.2, keep=0.5))  # the kept frames only
+    performed = [recorder.act(frame, "forward") for _ in range(400)]
+    assert recorder.taken is not None and 100 < len(recorder.taken) == len(recorder.actions) < 300
+    rest = iter(performed)
+    assert recorder.taken != recorder.actions and all(a in rest for a in recorder.taken)  # a subsequence
+    assert _Recorder(0, 5, Recording()).taken is None  # without noise the labels are the actions performed
     assert play(Recording(noise=0.2, noise_run=1))[0] == single  # runs of one draw as the plain noise did
     runs, labels = play(Recording(noise=0.02, noise_run=7))
     assert labels == ["forward"] * 400

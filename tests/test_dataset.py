@@ -125,6 +125,37 @@ def test_a_data_set_of_teacher_targets_keeps_them_beside_every_sample(tmp_path: 
         writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="demo", seed=0, episode=0, step=0, goal=NO_GOAL)
 
 
+def test_a_data_set_can_record_the_actions_performed_beside_the_labels(tmp_path: Path) -> None:
+    from protocol.dataset import Samples
+
+    with DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), taken=True, shard_size=2) as writer:
+        for step, (label, performed) in enumerate([(0, 0), (1, 2), (2, 1)]):
+            writer.add(np.zeros((4, 5, 3), np.uint8), label, task="t", source="dagger", seed=0, episode=0,
+                       step=step, taken=performed)  # fmt: skip
+            writer.maybe_flush()
+        with pytest.raises(ValueError, match="record the action performed"):
+            writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="demo", seed=0, episode=1, step=0)
+        with pytest.raises(ValueError, match="taken 7 is not an index"):
+            writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="demo", seed=0, episode=1, step=0, taken=7)
+    samples, manifest = load_dataset(tmp_path)
+    assert manifest["taken"] is True and "goal" not in manifest and samples.goal is None
+    assert samples.taken is not None and samples.taken.dtype == np.uint8
+    assert samples.taken.tolist() == [0, 2, 1] and samples.actions.tolist() == [0, 1, 2]
+    assert samples.take(np.array([2, 0])).taken.tolist() == [1, 0]  # type: ignore[union-attr]
+    plain = tmp_path / "plain"
+    write(plain, range(1))
+    assert Samples.concatenate([samples, load_dataset(plain)[0]]).taken is None  # only where every part has them
+    with pytest.raises(DatasetError, match="holds the actions performed"):
+        DatasetWriter(tmp_path, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True)
+    with pytest.raises(DatasetError, match="lacks the actions performed"):
+        DatasetWriter(plain, action_names=ACTIONS, frame_shape=(4, 5, 3), resume=True, taken=True)
+    with (
+        DatasetWriter(tmp_path / "p2", action_names=ACTIONS, frame_shape=(4, 5, 3)) as writer,
+        pytest.raises(ValueError, match="have no taken"),
+    ):
+        writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="demo", seed=0, episode=0, step=0, taken=0)
+
+
 def test_shards_are_npz_files_deflated_at_level_one(tmp_path: Path) -> None:
     import io
     import zipfile

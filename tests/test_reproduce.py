@@ -275,6 +275,7 @@ def test_recipes_against_table2s_rows(workspace: Path, capsys: pytest.CaptureFix
     queried, _ = load_dataset(run_dir / "active-01")
     for episode in np.unique(queried.episode):  # whole rounds from their first frame (the last one cut)
         assert sorted(queried.step[queried.episode == episode]) == list(range((queried.episode == episode).sum()))
+    assert queried.taken is not None and (queried.taken != queried.actions).any()  # the network drove, not the teacher
     _, tuned, _ = load_model(run_dir / "model-01.safetensors")
     assert tuned.network == "paper_gru" and tuned.training["init"]["taken"] == "all"
     # rgb_gru on the encoder of the first row's model (an rgb_cnn), not table2's

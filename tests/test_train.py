@@ -540,6 +540,22 @@ def cycle_dataset(directory: Path, episodes: int, seed: int, source: str = "demo
             writer.maybe_flush()
 
 
+def driven_dataset(directory: Path, episodes: int, seed: int) -> None:
+    """Frames of noise, driven by a random policy (`taken`) and labelled by a teacher whose action follows the
+    one performed before (forward → turn_left → turn_right → forward), not its own last label."""
+    rng = np.random.default_rng(seed)
+    after = {0: 2, 2: 3, 3: 0}
+    with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64, taken=True) as w:
+        for episode in range(episodes):
+            label = int(rng.choice([0, 2, 3]))
+            for step in range(12):
+                frame = rng.integers(0, 60, (90, 120, 3), dtype=np.uint8)
+                performed = int(rng.choice([0, 2, 3]))
+                w.add(frame, label, task="toy", source="dagger", seed=seed, episode=episode, step=step, taken=performed)
+                label = after[performed]
+            w.maybe_flush()
+
+
 @pytest.fixture(scope="module")
 def rgb_encoder(toy: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An `rgb_cnn` trained one epoch on the toy problem: an encoder for the rgb memories."""
@@ -600,6 +616,27 @@ def test_a_memory_that_reads_its_last_action_plays_on_from_its_own(rgb_encoder: 
     with pytest.raises(DatasetError, match="collected with --noise"):
         train(TrainConfig(network="rgb_gru_act", out=str(tmp_path / "x.st"), **common))  # type: ignore[arg-type]
     assert not (tmp_path / "x.st").exists()
+
+
+def test_a_memory_reads_the_actions_performed_where_the_data_records_them(rgb_encoder: Path, tmp_path: Path) -> None:
+    """Rounds another policy drove (DAgger): the network is fed the actions performed, not the labels."""
+    driven_dataset(tmp_path / "train", 40, seed=3)
+    driven_dataset(tmp_path / "test", 12, seed=4)
+    common = {"data": [str(tmp_path / "train")], "test": [str(tmp_path / "test")], "init": str(rgb_encoder),
+              "epochs": 12, "batch_size": 8, "lr": 3e-3, "seed": 0, "quiet": True}  # fmt: skip
+    summary = train(TrainConfig(network="rgb_gru_act", out=str(tmp_path / "act.st"), **common))  # type: ignore[arg-type]
+    # the label follows the action performed before it: only a round's first frame is a guess (2 in 3 wrong)
+    assert summary["test_error"] <= 0.12
+    # fed its labels instead, the same network could not tell the next label (it follows an action it is not shown)
+    from prediction_server.train_recurrent import encode_rounds, sequence_error
+
+    net, spec, _ = load_model(tmp_path / "act.st")
+    rounds = encode_rounds([str(tmp_path / "test")], net, spec, "fp32", torch.device("cpu"), taken=True)
+    assert rounds.taken is not None and any((t != y).any() for t, y in zip(rounds.taken, rounds.labels, strict=True))
+    error, _ = sequence_error(net, rounds)
+    assert error == pytest.approx(summary["test_error"], abs=1e-5)  # recorded to 5 places
+    rounds.taken = None
+    assert sequence_error(net, rounds)[0] >= 0.4
 
 
 def test_a_memory_can_train_its_encoders_fc_layer_too(cue: tuple[Path, Path, Path], rgb_encoder: Path,
