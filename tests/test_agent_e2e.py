@@ -11,8 +11,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -144,7 +144,7 @@ def test_the_teachers_rounds_can_come_from_an_earlier_evaluation_which_is_checke
             k: played[k] for k in played if k != "frames_per_s"
         }
 
-        def one_teacher_round_changed(pick: Any) -> dict:
+        def one_teacher_round_changed(pick: Callable[..., dict]) -> dict:
             """`full` with the teacher's frames of one round (`pick` of the rows) changed, as other.jsonl."""
             rows = [json.loads(line) for line in full.read_text().splitlines()]
             row = pick(rows, key=lambda row: row["round"])

@@ -260,15 +260,17 @@ def test_code_dropout_drops_codes_in_training_only_each_from_the_seed(cue: tuple
     learnt = train(TrainConfig(out=str(tmp_path / "a.st"), code_dropout=0.3, **common))  # type: ignore[arg-type]
     assert learnt["test_error"] <= 0.1 and learnt["config"]["code_dropout"] == 0.3  # the cue is still learnt
     short = {**common, "epochs": 2}
-    for name, p in (("b", 0.3), ("c", 0.3), ("plain", 0.0)):
-        train(TrainConfig(out=str(tmp_path / f"{name}.st"), code_dropout=p, **short))  # type: ignore[arg-type]
+    summaries = {name: train(TrainConfig(out=str(tmp_path / f"{name}.st"), code_dropout=p, **short))  # type: ignore[arg-type]
+                 for name, p in (("b", 0.3), ("c", 0.3), ("plain", 0.0))}  # fmt: skip
     weights = [dict(load_model(tmp_path / f"{n}.st")[0].state_dict()) for n in ("b", "c", "plain")]
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])  # the same seed, the same drops
     assert not all(torch.equal(weights[0][k], weights[2][k]) for k in weights[0])  # codes were dropped
-    # the recorded test error is the saved model's on whole codes: the errors drop nothing
-    a, spec, _ = load_model(tmp_path / "a.st")
-    rounds = encode_rounds([str(test)], a, spec, "fp32", torch.device("cpu"))
-    assert sequence_error(a, rounds)[0] == pytest.approx(learnt["test_error"])
+    # the recorded test error is the saved model's on whole codes: the errors drop nothing (after 2 epochs the
+    # model still errs, so a dropped code would show)
+    b, spec, _ = load_model(tmp_path / "b.st")
+    rounds = encode_rounds([str(test)], b, spec, "fp32", torch.device("cpu"))
+    recorded = summaries["b"]["test_error"]
+    assert recorded > 0 and sequence_error(b, rounds)[0] == pytest.approx(recorded, abs=1e-5)
     once = {"data": [str(data)], "epochs": 1, "batch_size": 8, "quiet": True}
     with pytest.raises(ValueError, match=r"--code-dropout is a probability in \[0, 1\), got 1.0"):
         train(TrainConfig(network="paper_gru", init=str(encoder), code_dropout=1.0, out=str(tmp_path / "x.st"), **once))  # type: ignore[arg-type]
