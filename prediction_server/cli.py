@@ -97,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
                        "heads for a target out of view (data collected with --goal), which its demonstrations hold "
                        "few of (default 1: every frame alike)")  # fmt: skip
+    train.add_argument("--dagger-search-weight", type=float, default=d.dagger_search_weight, metavar="W",
+                       help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
+                       "heads for no target (it searches) in rounds another policy drove (source dagger; data "
+                       "with --goal); 0 leaves those labels out, the frames still feed the memory "
+                       "(default 1)")  # fmt: skip
     train.add_argument("--code-dropout", type=float, default=d.code_dropout, metavar="P",
                        help="a recurrent network: in training, drop each number of the frozen encoder's output "
                        "with probability P (the rest scaled by 1 / (1 - P)), against a memory that overfits its "

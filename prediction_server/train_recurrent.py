@@ -20,6 +20,11 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   frames where the teacher heads for a target out of view (its frames unseen > 0), and once elsewhere: the
   demonstrations hold few of them (a disk leaves the teacher's view in ~10 % of its heading frames, the
   network's in a third), and they are where the memory must steer;
+- with `--dagger-search-weight W` (data collected with `--goal`) it counts W times on the frames where the
+  teacher heads for no target (it searches) in rounds another policy drove (DAgger: source other than demo):
+  on the network's own rounds the teacher searches in more than half the frames, and its search there
+  follows what it knows, not what the frames show (0: those labels are left out; the frames still feed the
+  memory);
 - a network whose memory reads the previous action (`rgb_gru_act`) is fed the actions performed: a data
   set's `taken` where it records them (DAgger rounds the network drove), else its labels (teacher-driven data
   without `--noise` only); `--action-dropout P` hides each with probability P
@@ -82,6 +87,7 @@ class Rounds:
     dropped: int = 0
     goals: list[np.ndarray] | None = None  # (T, 3) float32 each: the data sets' `goal` (read with `goals=True`)
     taken: list[np.ndarray] | None = None  # (T,) int64 each (read with `taken=True`)
+    driven: list[bool] | None = None  # each round: another policy drove it (its frames' source is not demo)
 
     @property
     def frames(self) -> int:
@@ -92,8 +98,9 @@ class Rounds:
         """The rounds at `index`, in that order."""
         goals = None if self.goals is None else [self.goals[i] for i in index]
         taken = None if self.taken is None else [self.taken[i] for i in index]
+        driven = None if self.driven is None else [self.driven[i] for i in index]
         return Rounds([self.codes[i] for i in index], [self.labels[i] for i in index], [self.keys[i] for i in index],
-                      goals=goals, taken=taken)  # fmt: skip
+                      goals=goals, taken=taken, driven=driven)  # fmt: skip
 
 
 def encoder_from(init: str, module: nn.Module, spec: ModelSpec,
@@ -180,8 +187,8 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
     for directory in dirs:
         manifest = read_manifest(directory)
         if goals and not manifest.get("goal"):
-            raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal "
-                               "and --unseen-weight read: collect it with --goal")  # fmt: skip
+            raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal, "
+                               "--unseen-weight and --dagger-search-weight read: collect it with --goal")  # fmt: skip
         recorded = taken and bool(manifest.get("taken"))  # else the labels must be the actions performed
         if taken and not recorded and manifest.get("noise"):
             raise DatasetError(f"data set {directory} was collected with --noise: its labels are the teacher's, "
@@ -209,10 +216,10 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
             for key in sorted(set(zip(shard.seed.tolist(), shard.episode.tolist(), strict=True))):
                 rows = (shard.seed == key[0]) & (shard.episode == key[1])
                 performed = mapping[shard.taken[rows]].astype(np.int64) if recorded else y[rows]  # type: ignore[index]
-                piece = (shard.step[rows], z[rows], y[rows], performed)
+                piece = (shard.step[rows], z[rows], y[rows], performed, shard.source[rows] != "demo")
                 piece += (shard.goal[rows],) if goals else ()  # type: ignore[index]
                 codes.setdefault((directory, *key), []).append(piece)  # type: ignore[arg-type]
-    rounds = Rounds([], [], [], dropped, [] if goals else None, [] if taken else None)
+    rounds = Rounds([], [], [], dropped, [] if goals else None, [] if taken else None, [])
     for (directory, seed, episode), pieces in sorted(codes.items(), key=lambda kv: (kv[0][0], kv[0][2])):
         steps = np.concatenate([p[0] for p in pieces])
         order = np.argsort(steps, kind="stable")
@@ -225,8 +232,9 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         rounds.keys.append((seed, episode))
         if rounds.taken is not None:
             rounds.taken.append(np.concatenate([p[3] for p in pieces])[order])
+        rounds.driven.append(bool(any(p[4].any() for p in pieces)))  # type: ignore[union-attr]
         if rounds.goals is not None:
-            rounds.goals.append(np.concatenate([p[4] for p in pieces])[order])
+            rounds.goals.append(np.concatenate([p[5] for p in pieces])[order])
     if not rounds.codes:
         raise DatasetError(f"the data sets {dirs} hold no frames")
     return rounds
@@ -341,6 +349,23 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
     return error, extras
 
 
+def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float,
+                  driven_search: float) -> torch.Tensor | None:  # fmt: skip
+    """(B, T) float32 weights of the policy's loss on the rounds at `index` (None: every frame alike): `unseen`
+    where the teacher heads for a target out of view, `driven_search` where it heads for none in a round
+    another policy drove, 1 elsewhere."""
+    if unseen == 1 and driven_search == 1:
+        return None
+    weights = np.where(_out_of_view(rounds, index, longest), unseen, 1.0)
+    if driven_search != 1:
+        assert rounds.goals is not None and rounds.driven is not None
+        for row, i in enumerate(index):
+            if rounds.driven[i]:
+                searching = np.isnan(rounds.goals[i][:, 0])
+                weights[row, : len(searching)][searching] *= driven_search
+    return torch.from_numpy(weights.astype(np.float32))
+
+
 def _out_of_view(rounds: Rounds, index: np.ndarray, longest: int) -> np.ndarray:
     """(B, T) bool: the frames whose target is out of view (frames unseen > 0) of the rounds at `index`."""
     assert rounds.goals is not None
@@ -407,7 +432,10 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                          "with --goal)")  # fmt: skip
     if cfg.unseen_weight <= 0:
         raise ValueError(f"--unseen-weight is a weight > 0 (1: every frame alike), got {cfg.unseen_weight}")
-    goals = cfg.aux_goal > 0 or cfg.unseen_weight != 1  # both read the data's `goal`
+    if cfg.dagger_search_weight < 0:
+        raise ValueError(f"--dagger-search-weight is a weight >= 0 (1: every frame alike), got "
+                         f"{cfg.dagger_search_weight}")  # fmt: skip
+    goals = cfg.aux_goal > 0 or cfg.unseen_weight != 1 or cfg.dagger_search_weight != 1  # all read `goal`
     if not 0 <= cfg.action_dropout < 1 or (cfg.action_dropout and not reads_actions):
         raise ValueError(f"--action-dropout is a probability in [0, 1) for a network that reads its previous "
                          f"action (rgb_gru_act), got {cfg.action_dropout} for {spec.network}")  # fmt: skip
@@ -445,12 +473,11 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                 shown = performed.masked_fill(torch.rand(y.shape, generator=hide) < cfg.action_dropout, -100)
             if cfg.code_dropout:  # inverted dropout: the expected code is the one play reads
                 x = x * (torch.rand(x.shape, generator=hide) >= cfg.code_dropout) / (1 - cfg.code_dropout)
-            weights = None
-            if cfg.unseen_weight != 1:
-                away = _out_of_view(train_set, perm[i : i + cfg.batch_size], y.shape[1])
-                weights = torch.from_numpy(np.where(away, cfg.unseen_weight, 1.0).astype(np.float32)).to(device)
+            weights = frame_weights(train_set, perm[i : i + cfg.batch_size], y.shape[1], cfg.unseen_weight,
+                                    cfg.dagger_search_weight)  # fmt: skip
             losses, aux = member_losses(module, x.to(device), y.to(device), None if g is None else g.to(device),
-                                        heads, cfg.aux_goal, shown.to(device), weights)  # fmt: skip
+                                        heads, cfg.aux_goal, shown.to(device),
+                                        None if weights is None else weights.to(device))  # fmt: skip
             optimizer.zero_grad(set_to_none=True)
             sum(losses).backward()  # the members' parameters are disjoint: each gets its own loss's gradient
             # a member's mean, as one network's: the policy's cross-entropy alone (the auxiliary loss is `aux`)

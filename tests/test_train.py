@@ -274,7 +274,7 @@ def test_code_dropout_drops_codes_in_training_only_each_from_the_seed(cue: tuple
     once = {"data": [str(data)], "epochs": 1, "batch_size": 8, "quiet": True}
     with pytest.raises(ValueError, match=r"--code-dropout is a probability in \[0, 1\), got 1.0"):
         train(TrainConfig(network="paper_gru", init=str(encoder), code_dropout=1.0, out=str(tmp_path / "x.st"), **once))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="--code-dropout and --unseen-weight train a recurrent network's memory"):
+    with pytest.raises(ValueError, match="--dagger-search-weight train a recurrent network's memory"):
         train(TrainConfig(code_dropout=0.2, out=str(tmp_path / "y.st"), **once))  # type: ignore[arg-type]
     assert not any((tmp_path / name).exists() for name in ("x.st", "y.st"))
 
@@ -479,14 +479,46 @@ def test_the_frames_whose_target_is_out_of_view_can_count_more(cue: tuple[Path, 
     assert "val_unseen_error" not in runs[0]["history"][0]
     assert runs[0]["history"][0]["train_loss"] != runs[1]["history"][0]["train_loss"]
     assert load_model(tmp_path / "w5.0.st")[1].training["config"]["unseen_weight"] == 5.0
-    with pytest.raises(DatasetError, match="and --unseen-weight read: collect it with --goal"):
+    with pytest.raises(DatasetError, match="--dagger-search-weight read: collect it with --goal"):
         train(TrainConfig(data=[str(data)], network="paper_gru", init=str(encoder), unseen_weight=5.0,
                           out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
     with pytest.raises(ValueError, match="is a weight > 0"):
         train(TrainConfig(out=str(tmp_path / "x.st"), **{**common, "epochs": 1}, unseen_weight=0.0))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="--unseen-weight train a recurrent network's memory; paper_cnn has none"):
+    with pytest.raises(ValueError, match="--dagger-search-weight train a recurrent network's memory; paper_cnn has"):
         train(TrainConfig(data=[str(tmp_path / "goals")], network="paper_cnn", unseen_weight=5.0,
                           out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
+    assert not (tmp_path / "x.st").exists()
+
+
+def test_the_teachers_search_in_dagger_rounds_can_count_less(cue: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    from prediction_server.train_recurrent import Rounds, frame_weights
+
+    nan, seen, away = (np.nan, np.nan, np.nan), (2.0, 0.1, 0.0), (2.0, 0.1, 4.0)  # searching, in view, unseen
+    goals = [np.array(rows, np.float32) for rows in ([nan, seen, away], [nan, away], [seen, nan, nan, away])]
+    rounds = Rounds([np.zeros((len(g), 2), np.float16) for g in goals], [np.zeros(len(g), np.int64) for g in goals],
+                    [(0, i) for i in range(3)], goals=goals, driven=[True, False, True])  # fmt: skip
+    index = np.array([0, 1, 2])
+    assert frame_weights(rounds, index, 4, 1.0, 1.0) is None  # every frame alike
+    weights = frame_weights(rounds, index, 4, 5.0, 0.0)
+    assert weights is not None and weights.tolist() == [[0, 1, 5, 1], [1, 5, 1, 1], [1, 0, 0, 5]]  # 1: teacher-driven
+    assert frame_weights(rounds, np.array([2, 1]), 4, 1.0, 0.5).tolist() == [[1, 0.5, 0.5, 1], [1, 1, 1, 1]]  # type: ignore[union-attr]
+
+    encoder, _, _ = cue
+    rng = np.random.default_rng(3)
+    with DatasetWriter(tmp_path / "d", action_names=ACTIONS, frame_shape=(90, 120, 3), goals=True, taken=True) as w:
+        for episode in range(8):  # rounds the network drove: the teacher searches on odd frames
+            for step in range(12):
+                w.add(rng.integers(0, 60, (90, 120, 3), dtype=np.uint8), int(rng.choice([0, 2, 3])), task="toy",
+                      source="dagger", seed=3, episode=episode, step=step, taken=int(rng.choice([0, 2, 3])),
+                      goal=nan if step % 2 else seen)  # fmt: skip
+            w.maybe_flush()
+    common = {"data": [str(tmp_path / "d")], "network": "paper_gru", "init": str(encoder), "epochs": 1,
+              "batch_size": 4, "seed": 0, "quiet": True}  # fmt: skip
+    runs = [train(TrainConfig(out=str(tmp_path / f"s{w}.st"), dagger_search_weight=w, **common)) for w in (1.0, 0.0)]  # type: ignore[arg-type]
+    assert runs[0]["history"][0]["train_loss"] != runs[1]["history"][0]["train_loss"]
+    assert load_model(tmp_path / "s0.0.st")[1].training["config"]["dagger_search_weight"] == 0.0
+    with pytest.raises(ValueError, match="--dagger-search-weight is a weight >= 0"):
+        train(TrainConfig(out=str(tmp_path / "x.st"), dagger_search_weight=-1.0, **common))  # type: ignore[arg-type]
     assert not (tmp_path / "x.st").exists()
 
 
