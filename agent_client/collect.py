@@ -9,13 +9,14 @@ episodes already on disk are skipped.
 
 from __future__ import annotations
 
+import os
 import threading
 
 from tqdm import tqdm
 
 from agent_client.links import SimVecLink
 from agent_client.lockstep import Episode, in_threads, record_rounds, spread
-from protocol.dataset import DatasetWriter
+from protocol.dataset import MANIFEST, DatasetWriter, read_manifest
 
 
 def collect(
@@ -48,8 +49,11 @@ def collect(
         for link in links:
             link.close()
         raise
+    record_taken = noise > 0  # the actions performed, which are then not the labels
+    if record_taken and resume and os.path.exists(os.path.join(out, MANIFEST)):
+        record_taken = bool(read_manifest(out).get("taken"))  # a set collected before `taken` goes on without
     writer = DatasetWriter(out, action_names=actions, frame_shape=links[0].frame_shape, resume=resume,
-                           world=links[0].world, goals=goal, taken=noise > 0)  # fmt: skip
+                           world=links[0].world, goals=goal, taken=record_taken)  # fmt: skip
     if noise > 0:  # the labels are then not the actions performed (recorded as `taken`)
         writer.manifest["noise"] = {"probability": noise, "run": noise_run}
     done = writer.episodes
@@ -80,7 +84,7 @@ def collect(
                 if ready is None:
                     return
                 goals = ready.goals if ready.goals is not None else [None] * len(ready.frames)
-                taken = ready.taken if ready.taken is not None else [None] * len(ready.frames)
+                taken = ready.taken if ready.taken is not None and writer.taken else [None] * len(ready.frames)
                 rows = zip(ready.frames, ready.actions, goals, taken, strict=True)
                 for step, (frame, action, target, performed) in enumerate(rows):
                     writer.add(frame, actions.index(action), task=task, source="demo", seed=ready.seed,

@@ -196,12 +196,21 @@ def test_collect_is_resumable_and_reproducible(tmp_path: Path) -> None:
                 progress=False)  # fmt: skip
         more = collect([stack.simulator], task="follow_line", frames=200, seed=3, out=str(tmp_path / "b"), agents=2,
                        resume=True, progress=False)  # fmt: skip
-    assert more["new_episodes"] >= 1
+        # a noise collection made before data sets recorded the actions performed goes on without them
+        first = collect([stack.simulator], task="follow_line", frames=60, seed=3, out=str(tmp_path / "n"), noise=0.2,
+                        progress=False)  # fmt: skip
+        manifest = json.loads((tmp_path / "n" / "manifest.json").read_text())
+        assert manifest.pop("taken") is True
+        (tmp_path / "n" / "manifest.json").write_text(json.dumps(manifest))
+        older = collect([stack.simulator], task="follow_line", frames=first["samples"] + 1, seed=3,
+                        out=str(tmp_path / "n"), noise=0.2, resume=True, progress=False)  # fmt: skip
+    assert more["new_episodes"] >= 1 and older["new_episodes"] >= 1
     from protocol.dataset import load_dataset
 
     a, _ = load_dataset(tmp_path / "a")
     b, _ = load_dataset(tmp_path / "b")
     assert len(a) == len(b) and (a.frames == b.frames).all() and (a.actions == b.actions).all()
+    assert a.taken is None and load_dataset(tmp_path / "n")[0].taken is None  # taken only where noise drove
 
 
 def test_active_learning_runs_and_writes_its_curve(tmp_path: Path) -> None:
