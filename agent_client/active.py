@@ -211,7 +211,8 @@ def run_active(
     if state["model"] is None:
         shutil.copy(initial_model, os.path.join(cfg.run_dir, "model-00.safetensors"))
         state["model"] = "model-00.safetensors"
-    base_labels = read_manifest(cfg.data)["samples"]
+    base = read_manifest(cfg.data)
+    base_labels = base["samples"]
 
     def ref(name: str) -> str:  # a model of the run, as the predictor names it
         return os.path.relpath(os.path.join(cfg.run_dir, name), models_dir or cfg.run_dir)
@@ -239,7 +240,7 @@ def run_active(
             # the actions performed, which a network reading its previous action trains on (not the labels where
             # the network drove), and the teacher's targets where the starting data has them (--aux-goal)
             writer = DatasetWriter(active_dir, action_names=sim_link.actions, frame_shape=sim_link.frame_shape,
-                                   world=sim_link.world, goals=bool(read_manifest(cfg.data).get("goal")),
+                                   world=sim_link.world, goals=bool(base.get("goal")),
                                    taken=True)  # fmt: skip
             acted = act_and_query(sim_link, pred_link, writer, cfg, iteration, progress)
         data_dirs = [cfg.data] + [os.path.join(cfg.run_dir, f"active-{i:02d}") for i in range(1, iteration + 1)]

@@ -216,7 +216,7 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
             for key in sorted(set(zip(shard.seed.tolist(), shard.episode.tolist(), strict=True))):
                 rows = (shard.seed == key[0]) & (shard.episode == key[1])
                 performed = mapping[shard.taken[rows]].astype(np.int64) if recorded else y[rows]  # type: ignore[index]
-                piece = (shard.step[rows], z[rows], y[rows], performed, shard.source[rows] != "demo")
+                piece = (shard.step[rows], z[rows], y[rows], performed, bool((shard.source[rows] != "demo").any()))
                 piece += (shard.goal[rows],) if goals else ()  # type: ignore[index]
                 codes.setdefault((directory, *key), []).append(piece)  # type: ignore[arg-type]
     rounds = Rounds([], [], [], dropped, [] if goals else None, [] if taken else None, [])
@@ -232,7 +232,7 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         rounds.keys.append((seed, episode))
         if rounds.taken is not None:
             rounds.taken.append(np.concatenate([p[3] for p in pieces])[order])
-        rounds.driven.append(bool(any(p[4].any() for p in pieces)))  # type: ignore[union-attr]
+        rounds.driven.append(any(p[4] for p in pieces))  # type: ignore[union-attr]
         if rounds.goals is not None:
             rounds.goals.append(np.concatenate([p[5] for p in pieces])[order])
     if not rounds.codes:

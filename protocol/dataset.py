@@ -180,8 +180,8 @@ class DatasetWriter:
             raise ValueError(
                 f"frame has shape {frame.shape} {frame.dtype}, expected {self.manifest['frame_shape']} uint8"
             )
-        for name, value in (("action", action), ("taken", action if taken is None else taken)):
-            if not 0 <= value < len(self.manifest["action_names"]):
+        for name, value in (("action", action), ("taken", taken)):
+            if value is not None and not 0 <= value < len(self.manifest["action_names"]):
                 raise ValueError(f"{name} {value} is not an index into {self.manifest['action_names']}")
         if (goal is not None) != self.goals or (goal is not None and len(goal) != 3):
             wanted = "carry a goal of 3 numbers" if self.goals else "have no goal (it was made without goals)"
