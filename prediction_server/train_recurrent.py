@@ -54,8 +54,8 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -87,7 +87,11 @@ class Rounds:
     dropped: int = 0
     goals: list[np.ndarray] | None = None  # (T, 3) float32 each: the data sets' `goal` (read with `goals=True`)
     taken: list[np.ndarray] | None = None  # (T,) int64 each (read with `taken=True`)
-    driven: list[bool] | None = None  # each round: another policy drove it (its frames' source is not demo)
+    driven: list[bool] = field(default_factory=list)  # each round: another policy drove it (source not demo)
+
+    def __post_init__(self) -> None:
+        if not self.driven:  # not given: the teacher drove every round
+            self.driven = [False] * len(self.codes)
 
     @property
     def frames(self) -> int:
@@ -98,9 +102,19 @@ class Rounds:
         """The rounds at `index`, in that order."""
         goals = None if self.goals is None else [self.goals[i] for i in index]
         taken = None if self.taken is None else [self.taken[i] for i in index]
-        driven = None if self.driven is None else [self.driven[i] for i in index]
         return Rounds([self.codes[i] for i in index], [self.labels[i] for i in index], [self.keys[i] for i in index],
-                      goals=goals, taken=taken, driven=driven)  # fmt: skip
+                      goals=goals, taken=taken, driven=[self.driven[i] for i in index])  # fmt: skip
+
+
+class _Piece(NamedTuple):
+    """The frames of one round that one shard holds, in the shard's order."""
+
+    steps: np.ndarray
+    codes: np.ndarray
+    labels: np.ndarray
+    performed: np.ndarray  # the actions performed: the data set's `taken`, or its labels
+    driven: bool  # another policy drove some of these frames
+    goals: np.ndarray | None
 
 
 def encoder_from(init: str, module: nn.Module, spec: ModelSpec,
@@ -178,7 +192,7 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
     other than demo) or collected with `--noise`. With `cache`, each shard's codes
     are read from there when an earlier run with the same encoder (`encoder_digest`) stored them, and stored
     there otherwise (atomically; a file of the wrong shape is made again)."""
-    codes: dict[tuple[int, int], list[tuple[np.ndarray, ...]]] = {}
+    codes: dict[tuple[str, int, int], list[_Piece]] = {}
     dropped = 0
     module.eval()
     digest = encoder_digest(module, spec, precision, device) if cache else ""
@@ -216,25 +230,26 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
             for key in sorted(set(zip(shard.seed.tolist(), shard.episode.tolist(), strict=True))):
                 rows = (shard.seed == key[0]) & (shard.episode == key[1])
                 performed = mapping[shard.taken[rows]].astype(np.int64) if recorded else y[rows]  # type: ignore[index]
-                piece = (shard.step[rows], z[rows], y[rows], performed, bool((shard.source[rows] != "demo").any()))
-                piece += (shard.goal[rows],) if goals else ()  # type: ignore[index]
-                codes.setdefault((directory, *key), []).append(piece)  # type: ignore[arg-type]
-    rounds = Rounds([], [], [], dropped, [] if goals else None, [] if taken else None, [])
+                driven = bool((shard.source[rows] != "demo").any())
+                goal = shard.goal[rows] if goals else None  # type: ignore[index]
+                piece = _Piece(shard.step[rows], z[rows], y[rows], performed, driven, goal)
+                codes.setdefault((directory, *key), []).append(piece)
+    rounds = Rounds([], [], [], dropped, [] if goals else None, [] if taken else None)
     for (directory, seed, episode), pieces in sorted(codes.items(), key=lambda kv: (kv[0][0], kv[0][2])):
-        steps = np.concatenate([p[0] for p in pieces])
+        steps = np.concatenate([p.steps for p in pieces])
         order = np.argsort(steps, kind="stable")
         if not np.array_equal(steps[order], np.arange(len(steps))):
             raise DatasetError(f"data set {directory} holds {len(steps)} frames of episode {episode} (seed {seed}), "
                                f"not steps 0..{len(steps) - 1}: a recurrent network trains on whole rounds "
                                "(collect with --keep 1)")  # fmt: skip
-        rounds.codes.append(np.concatenate([p[1] for p in pieces])[order])
-        rounds.labels.append(np.concatenate([p[2] for p in pieces])[order])
+        rounds.codes.append(np.concatenate([p.codes for p in pieces])[order])
+        rounds.labels.append(np.concatenate([p.labels for p in pieces])[order])
         rounds.keys.append((seed, episode))
         if rounds.taken is not None:
-            rounds.taken.append(np.concatenate([p[3] for p in pieces])[order])
-        rounds.driven.append(any(p[4] for p in pieces))  # type: ignore[union-attr]
+            rounds.taken.append(np.concatenate([p.performed for p in pieces])[order])
+        rounds.driven.append(any(p.driven for p in pieces))
         if rounds.goals is not None:
-            rounds.goals.append(np.concatenate([p[5] for p in pieces])[order])
+            rounds.goals.append(np.concatenate([p.goals for p in pieces])[order])  # type: ignore[misc]
     if not rounds.codes:
         raise DatasetError(f"the data sets {dirs} hold no frames")
     return rounds
@@ -358,7 +373,7 @@ def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float
         return None
     weights = np.where(_out_of_view(rounds, index, longest), unseen, 1.0)
     if driven_search != 1:
-        assert rounds.goals is not None and rounds.driven is not None
+        assert rounds.goals is not None
         for row, i in enumerate(index):
             if rounds.driven[i]:
                 searching = np.isnan(rounds.goals[i][:, 0])
