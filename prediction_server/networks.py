@@ -110,7 +110,10 @@ class RecurrentNet(nn.Module):
     distance / 4 m: `train_recurrent.goal_targets`, fitted by `--aux-goal` alone); the policy reads the frame's
     code, its own GRU's output and that estimate, detached: the policy's loss never reaches the tracker, so
     the actions reach the policy only as where the target is, not as a habit to copy. State: the policy GRU's,
-    the tracker's, then the last action's one-hot (2 × `memory` + `outputs`).
+    the tracker's, then the last action's one-hot (2 × `memory` + `outputs`). With `track_known` the tracker
+    also says whether the teacher heads for a target at all (a fourth output, a logit, fitted to `goal_targets`'
+    fourth column): the policy can then tell a target out of view from none known, where the other three
+    outputs are not fitted.
 
     `last_action` and `tracker` take `heads` too: each member has its own memory (and tracker), and every
     member reads the one action the network took, the argmax of their average policy (playing) or the
@@ -125,13 +128,16 @@ class RecurrentNet(nn.Module):
 
     def __init__(self, channels: int = 1, height: int = 90, width: int = 120, outputs: int = 3, hidden: int = 500,
                  memory: int = 128, remember: bool = True, heads: int = 1, last_action: bool = False,
-                 tracker: bool = False, tune_fc: bool = False):  # fmt: skip
+                 tracker: bool = False, tune_fc: bool = False, track_known: bool = False):  # fmt: skip
         super().__init__()
         if heads < 1 or (heads > 1 and not remember):
             raise ValueError(f"a recurrent network has one or more remembering heads, got {heads}, {remember=}")
         if (last_action or tracker) and (not remember or (last_action and tracker)):
             raise ValueError(f"last_action or tracker needs remembering members, got {heads=}, {remember=}, "
                              f"{last_action=}, {tracker=}")  # fmt: skip
+        if track_known and not tracker:
+            raise ValueError("track_known is an output of a tracker: it needs tracker=True")
+        goal_outputs = GOAL_OUTPUTS + track_known
         encoder = PaperCNN(channels, height, width, outputs, hidden)
         self.features = encoder.features
         self.head = encoder.head[:3]  # Flatten, Linear, ReLU: `paper_cnn`'s parameter names
@@ -139,10 +145,10 @@ class RecurrentNet(nn.Module):
         def member() -> dict[str, nn.Module]:
             layers = {"project": nn.Sequential(nn.Linear(hidden, memory), nn.ReLU()),
                       "gru": nn.GRU(memory + (outputs if last_action else 0), memory, batch_first=True),
-                      "out": nn.Linear(2 * memory + (GOAL_OUTPUTS if tracker else 0), outputs)}  # fmt: skip
+                      "out": nn.Linear(2 * memory + (goal_outputs if tracker else 0), outputs)}  # fmt: skip
             if tracker:
                 layers["track"] = nn.GRU(memory + outputs, memory, batch_first=True)
-                layers["track_out"] = nn.Linear(memory, GOAL_OUTPUTS)
+                layers["track_out"] = nn.Linear(memory, goal_outputs)
             return layers
 
         if heads == 1:
@@ -156,6 +162,7 @@ class RecurrentNet(nn.Module):
         self.outputs = outputs
         self.last_action = last_action
         self.tracker = tracker
+        self.track_known = track_known
         self.state_size = 0
         if remember:
             self.state_size = memory * heads * (1 + tracker) + (outputs if last_action or tracker else 0)
@@ -341,6 +348,15 @@ NETWORKS: dict[str, NetworkSpec] = {
     # rgb_gru beside a tracker of the teacher's target that reads the previous action (trained by --aux-goal)
     "rgb_gru_track": NetworkSpec(
         "rgb_gru_track", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tracker": True, "heads": 1}, True
+    ),
+    # rgb_gru_track whose tracker also says whether the teacher heads for a target (searching: none)
+    "rgb_gru_track_known": NetworkSpec(
+        "rgb_gru_track_known",
+        RecurrentNet,
+        "rgb",
+        3,
+        {"hidden": 500, "memory": 128, "tracker": True, "track_known": True, "heads": 1},
+        True,
     ),
     # rgb_gru whose encoder's fc layer learns with the memory (only the convolutions frozen)
     "rgb_gru_fc": NetworkSpec(

@@ -30,7 +30,9 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   without `--noise` only); `--action-dropout P` hides each with probability P
   in training (zeros, as at a round's start), against a policy that learns to copy its last action;
   `rgb_gru_track` feeds them to its tracker instead, which learns from `--aux-goal` alone (its layer is
-  then the model's own, and saved: the policy reads it);
+  then the model's own, and saved: the policy reads it); `rgb_gru_track_known`'s tracker also fits whether
+  the teacher heads for a target (a logit, its binary cross-entropy over every frame added to the squared
+  error; `val_known_error`: the fraction of validation frames where it says wrong);
 - `--code-dropout P` drops each number of the frozen encoder's output (`rgb_gru_fc`: of its convolutions')
   with probability P at every training frame, scaling the rest by 1 / (1 - P) (inverted dropout), against a
   memory that overfits its rounds; validation, test and play read the codes whole;
@@ -65,7 +67,7 @@ from tqdm import tqdm
 from prediction_server.config import TrainConfig
 from prediction_server.epochs import epoch_row, save_best
 from prediction_server.modelfile import ModelSpec, load_model
-from prediction_server.networks import NETWORKS, feeds_argmax, mean_policy
+from prediction_server.networks import GOAL_OUTPUTS, NETWORKS, feeds_argmax, mean_policy
 from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context
 from protocol.atomicfile import atomic_write
@@ -268,13 +270,13 @@ def _cached(path: str, frames: int, code_size: int) -> np.ndarray | None:
 
 def _padded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Codes (B, T, code) float32, labels (B, T), the actions performed (B, T; the labels where the rounds do
-    not record them) and with goals their `goal_targets` (B, T, 3; NaN: none) of the rounds at `index`, padded
+    not record them) and with goals their `goal_targets` (B, T, 4; NaN: none) of the rounds at `index`, padded
     to the longest (labels and actions -100, targets NaN)."""
     longest = max(len(rounds.labels[i]) for i in index)
     x = np.zeros((len(index), longest, rounds.codes[index[0]].shape[1]), np.float32)
     y = np.full((len(index), longest), -100, np.int64)
     a = None if rounds.taken is None else np.full((len(index), longest), -100, np.int64)
-    g = None if rounds.goals is None else np.full((len(index), longest, 3), np.nan, np.float32)
+    g = None if rounds.goals is None else np.full((len(index), longest, GOAL_OUTPUTS + 1), np.nan, np.float32)
     for row, i in enumerate(index):
         x[row, : len(rounds.labels[i])] = rounds.codes[i]
         y[row, : len(rounds.labels[i])] = rounds.labels[i]
@@ -293,9 +295,12 @@ GOAL_SCALE_M = 4.0
 
 def goal_targets(goal: np.ndarray) -> np.ndarray:
     """A data set's `goal` rows (distance m, bearing rad, frames unseen) → what the auxiliary layer fits: (sin
-    bearing, cos bearing, min(distance, 8 m) / 4 m); NaN where the teacher heads for no target."""
+    bearing, cos bearing, min(distance, 8 m) / 4 m; NaN where the teacher heads for no target), and whether it
+    heads for one (1.0 or 0.0: what a `track_known` tracker's fourth output fits)."""
     distance, bearing = goal[:, 0], goal[:, 1]
-    return np.stack([np.sin(bearing), np.cos(bearing), np.minimum(distance, GOAL_CAP_M) / GOAL_SCALE_M], axis=1)
+    known = (~np.isnan(distance)).astype(goal.dtype)
+    where = [np.sin(bearing), np.cos(bearing), np.minimum(distance, GOAL_CAP_M) / GOAL_SCALE_M]
+    return np.stack([*where, known], axis=1)
 
 
 def aux_heads(module: nn.Module) -> nn.ModuleList:
@@ -304,17 +309,25 @@ def aux_heads(module: nn.Module) -> nn.ModuleList:
     policy reads)."""
     if getattr(module, "tracker", False):
         return nn.ModuleList(module.track_outs())
-    return nn.ModuleList(nn.Linear(module.memory, 3) for _ in range(module.heads))
+    return nn.ModuleList(nn.Linear(module.memory, GOAL_OUTPUTS) for _ in range(module.heads))
 
 
 def aux_loss(heads: nn.ModuleList, memories: list[torch.Tensor], targets: torch.Tensor) -> list[torch.Tensor]:
-    """Each member's mean squared error of `heads` on its memory's outputs against `targets` (B, T, 3), over
-    the frames that have a target (zero when none has)."""
+    """Each member's mean squared error of `heads`' first three outputs on its memory's outputs against
+    `targets`' first three columns (B, T, 3 or 4: `goal_targets`), over the frames that have a target (zero
+    when none has); a head of four outputs (`track_known`) adds the binary cross-entropy of its fourth, a
+    logit, against the fourth column over every frame that has one (not NaN: padding)."""
     mask = ~torch.isnan(targets[..., 0])
-    wanted = targets[mask]
-    if not len(wanted):
-        return [memories[0].sum() * 0.0 for _ in memories]
-    return [nn.functional.mse_loss(head(memory[mask]), wanted) for head, memory in zip(heads, memories, strict=True)]
+    wanted = targets[mask][:, :GOAL_OUTPUTS]
+    known = ~torch.isnan(targets[..., GOAL_OUTPUTS]) if targets.shape[-1] > GOAL_OUTPUTS else None
+    losses = []
+    for head, memory in zip(heads, memories, strict=True):
+        loss = nn.functional.mse_loss(head(memory[mask])[:, :GOAL_OUTPUTS], wanted) if len(wanted) else 0.0
+        if head.out_features > GOAL_OUTPUTS and known is not None and bool(known.any()):
+            said = head(memory[known])[:, GOAL_OUTPUTS]
+            loss = loss + nn.functional.binary_cross_entropy_with_logits(said, targets[known][:, GOAL_OUTPUTS])
+        losses.append(loss if isinstance(loss, torch.Tensor) else memory.sum() * 0.0)
+    return losses
 
 
 def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
@@ -329,6 +342,7 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
     wrong = labelled = wrong_away = labelled_away = 0
     aux_total = targets = unseen = 0.0
     bearing_error = 0.0
+    known_wrong = known_frames = 0
     with torch.inference_mode():
         for start in range(0, len(rounds.codes), batch):
             index = np.arange(start, min(start + batch, len(rounds.codes)))
@@ -350,6 +364,11 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
             n = int(has.sum())
             aux_total += float(sum(aux_loss(heads, memories, g))) / len(heads) * n
             targets += n
+            if heads[0].out_features > GOAL_OUTPUTS:  # a tracker that says whether there is a target
+                real = ~torch.isnan(g[..., GOAL_OUTPUTS])
+                said = heads[0](memories[0][real])[:, GOAL_OUTPUTS] > 0
+                known_wrong += int((said != (g[real][:, GOAL_OUTPUTS] > 0.5)).sum())
+                known_frames += int(real.sum())
             away &= has
             if int(away.sum()):
                 p, t = heads[0](memories[0][away]), g[away]
@@ -361,6 +380,8 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
     if heads is not None and targets:
         extras["aux_loss"] = aux_total / targets
         extras["bearing_deg"] = bearing_error / unseen if unseen else float("nan")
+    if known_frames:
+        extras["known_error"] = known_wrong / known_frames
     return error, extras
 
 
@@ -529,7 +550,10 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                 },
             }
             if heads is not None:
-                fields["aux_goal"] = {"weight": cfg.aux_goal, "targets": "sin, cos of bearing; distance / 4 m, <= 8 m",
+                targets = "sin, cos of bearing; distance / 4 m, <= 8 m"
+                if getattr(module, "track_known", False):
+                    targets += "; whether there is a target (logit)"
+                fields["aux_goal"] = {"weight": cfg.aux_goal, "targets": targets,
                                       "saved": bool(getattr(module, "tracker", False))}  # fmt: skip
             summary = save_best(cfg, module, spec, fields, row, history)
         row["saved"] = best_epoch == epoch

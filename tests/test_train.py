@@ -15,7 +15,7 @@ import torch
 
 from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.train import TrainConfig, train
-from protocol.dataset import DatasetError, DatasetWriter, read_manifest
+from protocol.dataset import NO_GOAL, DatasetError, DatasetWriter, read_manifest
 
 ACTIONS = ("forward", "backward", "turn_left", "turn_right")
 
@@ -164,12 +164,19 @@ CUE_BEARING = {0: 0.0, 2: 0.9, 3: -0.9}  # a cue's target: ahead, to the left, t
 
 
 def cue_dataset(
-    directory: Path, episodes: int, seed: int, steps: int = 12, every: int = 1, goals: bool = False
+    directory: Path,
+    episodes: int,
+    seed: int,
+    steps: int = 12,
+    every: int = 1,
+    goals: bool = False,
+    searching: int | None = None,
 ) -> None:
     """Only a round's first frame shows the action (toy_dataset's bright region); the later frames are noise
     with the same label: a frame network can only guess them, a network with a memory can know them. `every`
     > 1 stores only every so many steps (not whole rounds). With `goals` each frame carries a teacher target
-    whose bearing the cue gives (`CUE_BEARING`), in view at the first frame only, 1 m nearer each step."""
+    whose bearing the cue gives (`CUE_BEARING`), in view at the first frame only, 1 m nearer each step; the
+    rounds whose action is `searching` carry none (`NO_GOAL`: the teacher searches)."""
     rng = np.random.default_rng(seed)
     with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64,
                        goals=goals) as writer:  # fmt: skip
@@ -180,6 +187,8 @@ def cue_dataset(
                 if step == 0:
                     frame[{2: np.s_[:, :50], 3: np.s_[:, 70:], 0: np.s_[:, 50:70]}[action]] += 150
                 goal = (12.0 - step, CUE_BEARING[action], float(step)) if goals else None
+                if goals and action == searching:
+                    goal = NO_GOAL
                 writer.add(frame, action, task="toy", source="demo", seed=seed, episode=episode, step=step, goal=goal)
             writer.maybe_flush()
 
@@ -202,10 +211,9 @@ def test_a_recurrent_network_learns_what_only_an_earlier_frame_showed(cue: tuple
     out = tmp_path / "gru.safetensors"
     summary = train(TrainConfig(data=[str(data)], test=[str(test)], network="paper_gru", init=str(encoder),
                                 out=str(out), epochs=12, batch_size=8, lr=3e-3, seed=0, quiet=True))  # fmt: skip
+    # (11 of 12 frames say nothing: without its memory the same network guesses them, >= 40 % wrong, the control
+    # test_without_its_memory_the_same_network_guesses measures)
     assert summary["test_error"] <= 0.05 and summary["rounds"] == 54 and summary["init"]["frozen"] == "encoder"
-    frame_net = train(TrainConfig(data=[str(data)], test=[str(test)], init=str(encoder), out=str(tmp_path / "ff.st"),
-                                  epochs=3, batch_size=32, seed=0, quiet=True))  # fmt: skip
-    assert frame_net["test_error"] >= 0.4  # 11 of 12 frames say nothing: a frame network guesses them
     gru, spec, _ = load_model(out)
     source, _, _ = load_model(encoder)
     for key, value in source.state_dict().items():  # the encoder stayed as --init gave it
@@ -749,3 +757,47 @@ def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_tr
     with pytest.raises(ValueError, match="tracker learns only from --aux-goal"):
         train(TrainConfig(data=[str(tmp_path / "goals")], network="rgb_gru_track", init=str(encoder),
                           out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
+
+
+def test_a_tracker_can_also_learn_whether_the_teacher_heads_for_a_target(
+    cue: tuple[Path, Path, Path], rgb_encoder: Path, tmp_path: Path
+) -> None:
+    from prediction_server.inference import Model
+    from prediction_server.networks import RecurrentNet, build_network
+    from prediction_server.train_recurrent import aux_loss, goal_targets
+
+    # the fourth target: 1 where the teacher heads for a target, 0 where it searches (NaN stays padding's)
+    rows = goal_targets(np.array([[3.0, 0.5, 0.0], NO_GOAL, [9.0, -1.0, 4.0]], np.float32))
+    assert rows.shape == (3, 4) and rows[:, 3].tolist() == [1.0, 0.0, 1.0] and np.isnan(rows[1, :3]).all()
+    np.testing.assert_allclose(rows[2, :3], [np.sin(-1.0), np.cos(-1.0), 2.0], rtol=1e-6)
+    # its loss: the squared error where there is a target, plus the cross-entropy of the logit on every frame
+    net = build_network("rgb_gru_track_known")
+    assert net.track_out.out_features == 4 and net.state_size == 2 * 128 + 3
+    memory = torch.randn(1, 3, 128)
+    g = torch.tensor(np.concatenate([rows, np.full((1, 4), np.nan, np.float32)])[None, :3])
+    (loss,) = aux_loss(torch.nn.ModuleList([net.track_out]), [memory], g)
+    said = net.track_out(memory[0])
+    wanted = torch.nn.functional.mse_loss(said[[0, 2], :3], g[0, [0, 2], :3])
+    wanted = wanted + torch.nn.functional.binary_cross_entropy_with_logits(said[:, 3], g[0, :, 3])
+    torch.testing.assert_close(loss, wanted)
+    # trained on rounds where the teacher searches whenever the cue said "ahead", the tracker tells them apart
+    _, _, test = cue
+    cue_dataset(tmp_path / "goals", 60, seed=3, goals=True, searching=0)
+    out = tmp_path / "known.safetensors"
+    summary = train(TrainConfig(data=[str(tmp_path / "goals")], test=[str(test)], network="rgb_gru_track_known",
+                                out=str(out), init=str(rgb_encoder), epochs=8, batch_size=8, lr=3e-3, seed=0,
+                                aux_goal=1.0, quiet=True))  # fmt: skip
+    last = summary["history"][-1]
+    assert summary["test_error"] <= 0.05 and "whether there is a target" in summary["aux_goal"]["targets"]
+    assert last["val_known_error"] < 0.1  # about a third of the rounds search: guessing one answer is ~33 % off
+    # served a frame at a time it answers as the network plays a whole round
+    played_net, spec, _ = load_model(out)
+    model = Model.from_file(out, "fp32")
+    frames = load_frames(test)[0][:12]
+    served, state = served_round(model, frames)
+    with torch.no_grad():
+        played, _, end = played_net.member_outputs(played_net.encode(model.preprocess(frames))[None])
+    assert served == [spec.action_names[i] for i in played[0][0].argmax(-1).tolist()]
+    torch.testing.assert_close(torch.as_tensor(state), end, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="needs tracker=True"):
+        RecurrentNet(3, track_known=True)
