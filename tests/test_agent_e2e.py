@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -250,20 +251,32 @@ def test_active_learning_refuses_single_frame_queries_for_a_recurrent_model(
     assert code == 1 and "is a recurrent network (paper_gru)" in err and "dagger labels every frame" in err
 
 
-def test_active_learning_outlasts_the_servers_idle_timeout(tmp_path: Path) -> None:
+def test_active_learning_outlasts_the_servers_idle_timeout(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Fine-tuning (a training process: seconds here, minutes at paper scale) outlasts both servers' idle
     timeout, so no connection may be held across it: the run opens its connections for each phase."""
+    import agent_client.active as active
     from agent_client.active import ActiveConfig, run_active
     from agent_client.launcher import start_predictor, stop_process
     from protocol.thread import ServerThread
     from simulator_server.server import SimulatorServer
 
+    idle = 2.0  # long beside a frame's requests on a loaded machine (0.5 s was not), short beside a fine-tune
+    real_fine_tune = active.fine_tune
+
+    def outlasting_fine_tune(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        """The real fine-tune, and then at least 1.5 idle timeouts since it began: what the test is about"""
+        began = time.monotonic()
+        result = real_fine_tune(*args, **kwargs)
+        time.sleep(max(0.0, began + 1.5 * idle - time.monotonic()))
+        return result
+
+    monkeypatch.setattr(active, "fine_tune", outlasting_fine_tune)
     run = tmp_path / "run"
     run.mkdir()
     model = init_model(run / "start.safetensors")
-    sim_thread = ServerThread(SimulatorServer(idle_timeout=0.5))
+    sim_thread = ServerThread(SimulatorServer(idle_timeout=idle))
     host, port = sim_thread.start()
-    predictor = start_predictor(str(model), models_dir=str(run), extra=["--idle-timeout", "0.5"])
+    predictor = start_predictor(str(model), models_dir=str(run), extra=["--idle-timeout", str(idle)])
     try:
         sim = f"{host}:{port}"
         collect([sim], task="follow_line", frames=60, seed=0, out=str(tmp_path / "demo"), progress=False)
