@@ -57,6 +57,7 @@ RECURRENT_NETWORKS = (
     "rgb_gru_x3",
     "rgb_gru_act",
     "rgb_gru_track",
+    "rgb_gru_track_known",
     "rgb_gru_fc",
     "paper_gru_nomemory",
 )
