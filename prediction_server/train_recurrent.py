@@ -335,7 +335,9 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
     """Fraction of labelled frames whose argmax differs from the label, each round played from a zero state;
     with the rounds' goals also that fraction on the frames whose target is out of view (`unseen_error`); with
     the auxiliary `heads` also their loss (`aux_loss`, the members' mean) and the mean bearing error in
-    degrees of the first member where the target is out of view (`bearing_deg`)."""
+    degrees of the first member where the target is out of view (`bearing_deg`), and with heads of four outputs
+    (`track_known`) the fraction of frames where the first member's fourth says wrongly whether there is a
+    target (`known_error`)."""
     if rounds is None or not rounds.codes:
         return None, {}
     module.eval()
