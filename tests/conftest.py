@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import threading
 import time
 from collections.abc import Iterator
@@ -13,6 +14,18 @@ import pytest
 from protocol import Server, Session, decode_image, encode_image
 from protocol.errors import bad_argument
 from protocol.thread import ServerThread
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Share the cores out among the pytest-xdist workers: set here, in the controller, before it starts them,
+    the environment reaches each worker and every server or training process a worker starts, and torch runs
+    its intra-op threads on that share. Left at torch's default (every core in every process) the threads of
+    two workers and their servers contend, and small tests wait on each other's spinning threads (four
+    training tests took 119 s so, 72 s with one thread each, on 2 cores). A value set outside is kept, and a
+    run without workers (`-n 0`) keeps every core."""
+    workers = getattr(config.option, "numprocesses", None)
+    if "OMP_NUM_THREADS" not in os.environ and isinstance(workers, int) and workers > 1:
+        os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // workers))
 
 
 class ToyServer(Server):
