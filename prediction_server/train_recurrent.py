@@ -322,11 +322,12 @@ def aux_loss(heads: nn.ModuleList, memories: list[torch.Tensor], targets: torch.
     known = ~torch.isnan(targets[..., GOAL_OUTPUTS]) if targets.shape[-1] > GOAL_OUTPUTS else None
     losses = []
     for head, memory in zip(heads, memories, strict=True):
-        loss = nn.functional.mse_loss(head(memory[mask])[:, :GOAL_OUTPUTS], wanted) if len(wanted) else 0.0
-        if head.out_features > GOAL_OUTPUTS and known is not None and bool(known.any()):
-            said = head(memory[known])[:, GOAL_OUTPUTS]
-            loss = loss + nn.functional.binary_cross_entropy_with_logits(said, targets[known][:, GOAL_OUTPUTS])
-        losses.append(loss if isinstance(loss, torch.Tensor) else memory.sum() * 0.0)
+        said = head(memory)
+        loss = nn.functional.mse_loss(said[mask][:, :GOAL_OUTPUTS], wanted) if len(wanted) else said.sum() * 0.0
+        if said.shape[-1] > GOAL_OUTPUTS and known is not None and bool(known.any()):
+            loss = loss + nn.functional.binary_cross_entropy_with_logits(said[known][:, GOAL_OUTPUTS],
+                                                                         targets[known][:, GOAL_OUTPUTS])  # fmt: skip
+        losses.append(loss)
     return losses
 
 
