@@ -383,6 +383,20 @@ def served_round(model: Any, frames: np.ndarray) -> tuple[list[str], np.ndarray 
     return actions, state
 
 
+def assert_served_as_played(path: Path, frames: np.ndarray) -> None:
+    """The fp32 model at `path`, served a frame at a time (`served_round`), answers as its network plays the
+    frames as one round: the same actions, and the same state after the last."""
+    from prediction_server.inference import Model
+
+    net, spec, _ = load_model(path)
+    model = Model.from_file(path, "fp32")
+    served, state = served_round(model, frames)
+    with torch.no_grad():
+        played, _, end = net.member_outputs(net.encode(model.preprocess(frames))[None])
+    assert served == [spec.action_names[i] for i in played[0][0].argmax(-1).tolist()]
+    torch.testing.assert_close(torch.as_tensor(state), end, rtol=1e-4, atol=1e-5)
+
+
 def load_frames(directory: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Frames, actions, episodes and steps of a data set."""
     from protocol.dataset import load_dataset
@@ -722,7 +736,6 @@ def test_a_memory_can_train_its_encoders_fc_layer_too(cue: tuple[Path, Path, Pat
 def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_training_it(
     cue: tuple[Path, Path, Path], rgb_encoder: Path, tmp_path: Path
 ) -> None:
-    from prediction_server.inference import Model
     from prediction_server.train_recurrent import member_losses
 
     _, _, test = cue
@@ -734,7 +747,7 @@ def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_tr
                                 aux_goal=1.0, quiet=True))  # fmt: skip
     assert summary["test_error"] <= 0.05 and summary["aux_goal"]["saved"] is True
     assert summary["history"][-1]["val_bearing_deg"] < 12  # "ahead" every time is 34 deg off
-    net, spec, _ = load_model(out)
+    net, _, _ = load_model(out)
     assert "track_out.weight" in net.state_dict() and net.state_size == 2 * 128 + 3
     # the policy's loss does not reach the tracker; the auxiliary loss does
     x, y = torch.randn(1, 6, 500), torch.tensor([[0, 2, 2, 0, 1, 1]])
@@ -746,14 +759,7 @@ def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_tr
         grad = net.track.weight_ih_l0.grad
         assert (grad is not None and bool(grad.abs().sum() > 0)) == bool(weight)
         assert net.gru.weight_ih_l0.grad is not None
-    # served a frame at a time it answers as the network plays a whole round
-    model = Model.from_file(out, "fp32")
-    frames = load_frames(test)[0][:12]
-    served, state = served_round(model, frames)
-    with torch.no_grad():
-        played, _, end = net.member_outputs(net.encode(model.preprocess(frames))[None])
-    assert served == [spec.action_names[i] for i in played[0][0].argmax(-1).tolist()]
-    torch.testing.assert_close(torch.as_tensor(state), end, rtol=1e-4, atol=1e-5)
+    assert_served_as_played(out, load_frames(test)[0][:12])
     with pytest.raises(ValueError, match="tracker learns only from --aux-goal"):
         train(TrainConfig(data=[str(tmp_path / "goals")], network="rgb_gru_track", init=str(encoder),
                           out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
@@ -762,7 +768,6 @@ def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_tr
 def test_a_tracker_can_also_learn_whether_the_teacher_heads_for_a_target(
     cue: tuple[Path, Path, Path], rgb_encoder: Path, tmp_path: Path
 ) -> None:
-    from prediction_server.inference import Model
     from prediction_server.networks import RecurrentNet, build_network
     from prediction_server.train_recurrent import aux_loss, goal_targets
 
@@ -790,14 +795,6 @@ def test_a_tracker_can_also_learn_whether_the_teacher_heads_for_a_target(
     last = summary["history"][-1]
     assert summary["test_error"] <= 0.05 and "whether there is a target" in summary["aux_goal"]["targets"]
     assert last["val_known_error"] < 0.1  # about a third of the rounds search: guessing one answer is ~33 % off
-    # served a frame at a time it answers as the network plays a whole round
-    played_net, spec, _ = load_model(out)
-    model = Model.from_file(out, "fp32")
-    frames = load_frames(test)[0][:12]
-    served, state = served_round(model, frames)
-    with torch.no_grad():
-        played, _, end = played_net.member_outputs(played_net.encode(model.preprocess(frames))[None])
-    assert served == [spec.action_names[i] for i in played[0][0].argmax(-1).tolist()]
-    torch.testing.assert_close(torch.as_tensor(state), end, rtol=1e-4, atol=1e-5)
+    assert_served_as_played(out, load_frames(test)[0][:12])
     with pytest.raises(ValueError, match="needs tracker=True"):
         RecurrentNet(3, track_known=True)
