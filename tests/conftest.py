@@ -28,6 +28,18 @@ def pytest_configure(config: pytest.Config) -> None:
         os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // workers))
 
 
+# The files of the longest tests, longest first (`--durations=0` summed by file, 2026-12-22: 378, 214 and 200 s of
+# the ~960 s in all): `--dist loadfile --no-loadscope-reorder` hands files out in this order, so the longest
+# starts first instead of last (xdist's own order is by test count), and the short ones fill in at the end.
+LONGEST_FIRST = ("test_reproduce.py", "test_train.py", "test_agent_e2e.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Run the files of `LONGEST_FIRST` first, in that order, the rest after them as collected."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 class ToyServer(Server):
     """A server with a few ops that exercise the base: echo an image, add, fail, sleep."""
 
