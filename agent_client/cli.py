@@ -104,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     policy_option(e)
     e.add_argument("--shadow", action="store_true",
                    help="the teacher also labels the network's own frames (never acting there): how often the "
-                   "network acts as the teacher would, while it heads for a target and while it searches")  # fmt: skip
+                   "network acts as the teacher would, while it heads for a target and while it searches; and "
+                   "where each side's frames went (searching, heading for a target in view or out of it) and "
+                   "when each point came, the network's rounds against the teacher's")  # fmt: skip
     e.add_argument("--teacher-from", metavar="JSONL",
                    help="take the teacher's rounds from an earlier evaluation's per-round file of these seeds "
                    "(same task, world, time limit and teacher) instead of playing them again (about half the "
@@ -321,6 +323,15 @@ def _print_summary(s: dict) -> None:
             for row in sh["by_goal"]:
                 share, agree = row["share"] * 100, row["agreement"] * 100
                 print(f"    {row['distance_m']:>4} m, {row['view']:<14} {share:5.1f}%  {agree:5.1f}%")
+        if sh.get("time_by_phase"):
+            print("  frames per round, network / teacher on the same seeds, by the teacher's score (searching, "
+                  "heading in view, heading out of view; median frames to each point):")  # fmt: skip
+            for row in sh["time_by_phase"]:
+                net, ref = row["net"], row["teacher"]
+                cells = "  ".join(f"{net[k]:5.1f} / {ref[k]:5.1f}" for k in ("searching", "in_view", "unseen"))
+                gaps = " / ".join("-" if g is None else f"{g:g}" for g in (net["median_gap"], ref["median_gap"]))
+                print(f"    {row['teacher_score_bin']:>4}: {row['rounds']:4d} rounds, score {net['score']} / "
+                      f"{ref['score']}  {cells}  gap {gaps}")  # fmt: skip
 
 
 def _active(args: argparse.Namespace) -> int:

@@ -11,9 +11,11 @@ gives the success-versus-time-limit curve of the paper's Figure 9.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
+import statistics
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -45,6 +47,11 @@ class RoundRecord:
     # `shadow=True`: the teacher labelled the network's own frames (`lockstep.play_rounds`' counts, each kind of
     # disagreement among them), else None
     shadow: dict[str, int] | None = None
+    # with `shadow`, and where the teacher played here (not `teacher_from`): its own round counted the same way
+    teacher_shadow: dict[str, int] | None = None
+    # with `shadow`: the frame at which each point of the score came (eat_disks: each disk eaten), each side's
+    scored_at: list[int] | None = None
+    teacher_scored_at: list[int] | None = None
 
 
 def evaluate(
@@ -132,7 +139,9 @@ def evaluate(
         played = ref is not None
         record = RoundRecord(r, round_seed, bool(net["success"]), net["frames"], net["score"], net["collisions"],
                              bool(ref["success"]) if played else None, ref["frames"] if played else None,
-                             ref["score"] if played else None, str(policy), net.get("shadow"))  # fmt: skip
+                             ref["score"] if played else None, str(policy), net.get("shadow"),
+                             ref.get("shadow") if played else None, net.get("scored_at"),
+                             ref.get("scored_at") if played else None)  # fmt: skip
         with lock:
             records[r] = record
             if sink:
@@ -252,7 +261,44 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
             "by_goal": goals,
             "by_view": by_view(goals),
         }
+        both = [r for r in records if r.shadow and r.teacher_shadow]
+        if both:
+            summary["shadow"]["time_by_phase"] = time_by_phase(both)
     return summary
+
+
+TEACHER_SCORE_BINS = ((0, 0), (1, 2), (3, 4), (5, None))  # `time_by_phase`'s rounds, by the teacher's score
+
+
+def time_by_phase(records: list[RoundRecord]) -> list[dict[str, Any]]:
+    """Where each side's frames went, the network's rounds against the teacher's own on the same seeds (rounds
+    evaluated with `shadow` where the teacher played): for the rounds of each bin of the teacher's score
+    (`TEACHER_SCORE_BINS`, and "all"), the rounds, each side's points (`net_score`, `teacher_score`), and per
+    round each side's frames `searching` (the teacher knew no target), heading for a target `in_view` and
+    `unseen` (out of view), and the median frames from the round's start or its last point to the next point
+    (`median_gap`; None where no point came)."""
+    groups = [(f"{low}" if low == high else f"{low}+" if high is None else f"{low}-{high}",
+               [r for r in records if low <= (r.teacher_score or 0) <= (math.inf if high is None else high)])
+              for low, high in TEACHER_SCORE_BINS]  # fmt: skip
+    rows = []
+    for name, group in [*groups, ("all", records)]:
+        if not group:
+            continue
+        row: dict[str, Any] = {"teacher_score_bin": name, "rounds": len(group)}
+        for side in ("net", "teacher"):
+            counts = [r.shadow if side == "net" else r.teacher_shadow for r in group]
+            scored = [r.scored_at if side == "net" else r.teacher_scored_at for r in group]
+            search = sum(c["search_frames"] for c in counts if c)
+            seen = sum(v for c in counts if c for k, v in c.items() if k.startswith("goal:") and k.endswith(":in_view"))
+            unseen = sum(v for c in counts if c for k, v in c.items()
+                         if k.startswith("goal:") and ":unseen_" in k and not k.endswith(":agree"))  # fmt: skip
+            gaps = [b - a for at in scored if at for a, b in itertools.pairwise([0, *at])]
+            row[side] = {"score": sum(r.score if side == "net" else r.teacher_score or 0 for r in group),
+                         "searching": search / len(group), "in_view": seen / len(group),
+                         "unseen": unseen / len(group),
+                         "median_gap": statistics.median(gaps) if gaps else None}  # fmt: skip
+        rows.append(row)
+    return rows
 
 
 def by_goal(total: dict[str, int], heading: int) -> list[dict[str, Any]]:

@@ -71,11 +71,24 @@ class _Slot:
     searching: bool = False  # the teacher knows no target for the current frame (labelled rounds)
     goal: dict[str, Any] | None = None  # the target the teacher heads for (`teacher_goal`; labelled rounds)
     shadow: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SHADOW_COUNTS, 0))  # `play_rounds`' shadow
+    scored_at: list[int] = field(default_factory=list)  # the frame of each point of the round's score (`shadow`)
 
     def read_label(self, info: dict[str, Any]) -> None:
         """Take the teacher's label for the slot's current frame from its info (None in unlabelled rounds)."""
         self.label, self.searching = info.get("teacher_action"), bool(info.get("teacher_searching"))
         self.goal = info.get("teacher_goal")
+
+    def read_score(self, info: dict[str, Any]) -> None:
+        """Note the frame (`info["frames"]`) once for each point the round's score rose by in this step."""
+        self.scored_at += [int(info["frames"])] * max(0, int(info["score"]) - len(self.scored_at))
+
+    def finish(self, info: dict[str, Any]) -> dict[str, Any]:
+        """The round's final `info` with its `shadow` counts and `scored_at` frames, ready for the next round
+        on this slot (the teacher's, on the same seed, or a new job's)."""
+        self.read_score(info)
+        info = {**info, "shadow": self.shadow, "scored_at": self.scored_at}
+        self.shadow, self.scored_at = dict.fromkeys(SHADOW_COUNTS, 0), []
+        return info
 
 
 def play_rounds(
@@ -104,7 +117,9 @@ def play_rounds(
     teacher, heading for a target, would have gone forward where the network turned left; `searching:...`),
     and the frames where the teacher heads for a target by its distance and view (`goal_key`:
     `goal:6-8:in_view`, 6 to 8 m away and in the frame; `goal:6-8:unseen_1-10`, out of view for 1 to 10
-    frames; with `:agree` those where the network agreed).
+    frames; with `:agree` those where the network agreed). The teacher's own round is counted the same way in
+    `teacher_info["shadow"]` (its every frame agrees: it is the teacher's time by phase that tells), and each
+    info's `scored_at` lists the frame at which each point of the score came (a disk eaten).
     Returns the simulator frames played. A dropped simulator session is reconnected and the rounds in flight
     start over (a second drop before the next successful step is raised); a lost predictor raises
     `PredictorLost`.
@@ -137,12 +152,14 @@ def play_rounds(
         for i, slot in active.items():
             if slot.phase == "teacher":
                 actions[i] = slot.label
+                if shadow:
+                    _tally(slot, slot.label)
         result = step_or_reconnect(sim, actions, retried)
         retried = result is None
         if result is None:  # the rounds in flight start over
             for slot in active.values():
                 slot.phase, slot.rng, slot.memory = "net", policy.rng(slot.job[1]), None
-                slot.shadow = dict.fromkeys(SHADOW_COUNTS, 0)
+                slot.shadow, slot.scored_at = dict.fromkeys(SHADOW_COUNTS, 0), []
             frames = _reset_vector(sim, task, active, n, time_limit, teacher, shadow)
             continue
         frames, _, terminated, truncated, infos = result
@@ -153,9 +170,11 @@ def play_rounds(
             assert info is not None
             if not (terminated[i] or truncated[i]):
                 slot.read_label(info)
+                if shadow:
+                    slot.read_score(info)
                 continue
-            if slot.phase == "net" and shadow:
-                info = {**info, "shadow": slot.shadow}
+            if shadow:
+                info = slot.finish(info)
             if slot.phase == "net" and teacher_rounds:
                 slot.net_info, slot.phase = info, "teacher"
                 restart[i] = slot
@@ -219,15 +238,15 @@ def _reset_vector(
 
 def _restart(sim: SimVecLink, task: str, slots: dict[int, _Slot], time_limit: int, teacher: str,
              shadow: bool) -> dict[int, Any]:  # fmt: skip
-    """Start the rounds of `slots` (teacher rounds labelled, network rounds with `shadow`), one `reset_many`
-    per kind; the new frame of each slot."""
+    """Start the rounds of `slots` (teacher rounds labelled, network rounds with `shadow`; with `shadow` both
+    know the teacher's target), one `reset_many` per kind; the new frame of each slot."""
     out: dict[int, Any] = {}
     for phase in ("net", "teacher"):
         group = sorted(i for i, s in slots.items() if s.phase == phase)
         if not group:
             continue
         frames, infos = sim.reset_many(task, [slots[i].job[1] for i in group], indices=group, teacher=teacher,
-                                       label=phase == "teacher" or shadow, goal=phase == "net" and shadow,
+                                       label=phase == "teacher" or shadow, goal=shadow,
                                        time_limit=time_limit)  # fmt: skip
         for j, i in enumerate(group):
             slots[i].read_label(infos[j])

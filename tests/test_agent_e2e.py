@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import itertools
 import json
 import os
 import signal
@@ -368,46 +369,59 @@ def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path
 
 
 def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: Path) -> None:
-    """`evaluate --shadow`'s lock-step counts equal the labels of the same rounds played one by one."""
+    """`evaluate --shadow`'s lock-step counts equal the labels of the same rounds played one by one: the
+    network's rounds against the teacher's labels, the teacher's own rounds by phase, and the frame of each
+    disk eaten on both sides."""
     from agent_client.links import SimLink
     from agent_client.lockstep import goal_key, play_policy_round
 
+    def tally(counts: dict, info: dict, action: str) -> None:  # one frame, as `play_rounds` counts it
+        agree = int(action == info["teacher_action"])
+        counts["frames"] += 1
+        counts["agree"] += agree
+        counts["search_frames"] += int(info["teacher_searching"])
+        counts["search_agree"] += agree * int(info["teacher_searching"])
+        if "teacher_goal" in info:
+            key = goal_key(info["teacher_goal"])
+            counts[key] = counts.get(key, 0) + 1
+            counts[key + ":agree"] = counts.get(key + ":agree", 0) + agree
+        if not agree:
+            phase = "searching" if info["teacher_searching"] else "heading"
+            key = f"{phase}:{info['teacher_action']}>{action}"
+            counts[key] = counts.get(key, 0) + 1
+
+    def fresh() -> dict:
+        return dict.fromkeys(("frames", "agree", "search_frames", "search_agree"), 0)
+
     model = init_model(tmp_path / "m.safetensors", network="paper_gru", seed=3)
     with Stack(str(model)) as stack:
-        short = {
-            "task": "eat_disks",
-            "rounds": 3,
-            "seed": 70,
-            "agents": 2,
-            "time_limit_fraction": 0.3,
-            "teacher_rounds": False,
-            "progress": False,
-        }  # 150 frames a round
-        plain = evaluate([stack.simulator], stack.predictor, **short)
+        short = {"task": "eat_disks", "rounds": 3, "seed": 70, "agents": 2, "time_limit_fraction": 0.3,
+                 "progress": False}  # 150 frames a round  # fmt: skip
+        plain = evaluate([stack.simulator], stack.predictor, teacher_rounds=False, **short)
         summary = evaluate([stack.simulator], stack.predictor, shadow=True, out=str(tmp_path / "r.jsonl"), **short)
         records = {r.round: r for r in load_records(str(tmp_path / "r.jsonl"))}
         sim, pred = SimLink(stack.simulator), PredictorLink(stack.predictor)
         for r in range(3):
-            counts = dict.fromkeys(("frames", "agree", "search_frames", "search_agree"), 0)
+            counts, scored = fresh(), []
 
-            def count(frame: np.ndarray, info: dict, prediction: dict | None, counts: dict = counts) -> None:
+            def count(frame: np.ndarray, info: dict, prediction: dict | None, counts: dict = counts,
+                      scored: list = scored) -> None:  # fmt: skip
+                scored.extend([info["frames"]] * (info["score"] - len(scored)))
                 if prediction is not None:
-                    agree = int(prediction["action"] == info["teacher_action"])
-                    counts["frames"] += 1
-                    counts["agree"] += agree
-                    counts["search_frames"] += int(info["teacher_searching"])
-                    counts["search_agree"] += agree * int(info["teacher_searching"])
-                    if "teacher_goal" in info:
-                        key = goal_key(info["teacher_goal"])
-                        counts[key] = counts.get(key, 0) + 1
-                        counts[key + ":agree"] = counts.get(key + ":agree", 0) + agree
-                    if not agree:
-                        phase = "searching" if info["teacher_searching"] else "heading"
-                        key = f"{phase}:{info['teacher_action']}>{prediction['action']}"
-                        counts[key] = counts.get(key, 0) + 1
+                    tally(counts, info, prediction["action"])
 
             play_policy_round(sim, pred, "eat_disks", 70 + r, 150, on_frame=count, label=True, goal=True)
-            assert records[r].shadow == counts and counts["frames"] == 150
+            assert records[r].shadow == counts and counts["frames"] == 150 and records[r].scored_at == scored
+            ours, ours_scored = fresh(), []  # the teacher's own round, one step at a time
+            _, info = sim.reset("eat_disks", 70 + r, time_limit=150, label=True, goal=True)
+            while True:
+                tally(ours, info, info["teacher_action"])
+                _, _, terminated, truncated, info = sim.step(info["teacher_action"])
+                ours_scored.extend([info["frames"]] * (info["score"] - len(ours_scored)))
+                if terminated or truncated:
+                    break
+            assert records[r].teacher_shadow == ours and ours["agree"] == ours["frames"] == 150
+            assert records[r].teacher_scored_at == ours_scored and len(ours_scored) == records[r].teacher_score
         sim.close()
         pred.close()
     assert summary["disks_eaten"] == plain["disks_eaten"]  # the labels change nothing the network does
@@ -423,6 +437,16 @@ def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: 
     assert abs(sum(row["share"] for row in by_goal) - 1) < 1e-9
     assert abs(sum(row["share"] * row["agreement"] for row in by_goal) - sh["agreement_heading"]) < 1e-9
     assert any(row["view"] == "in_view" for row in by_goal) and any(row["view"] != "in_view" for row in by_goal)
+    rows = {row["teacher_score_bin"]: row for row in sh["time_by_phase"]}
+    assert sum(row["rounds"] for name, row in rows.items() if name != "all") == rows["all"]["rounds"] == 3
+    for side, of in (("net", lambda r: r.shadow), ("teacher", lambda r: r.teacher_shadow)):
+        every = rows["all"][side]  # every frame is searching, or heading for a target in view or out of it
+        assert abs(every["searching"] + every["in_view"] + every["unseen"] - 150) < 1e-9
+        assert every["searching"] == sum(of(r)["search_frames"] for r in records.values()) / 3
+    assert rows["all"]["net"]["score"] == summary["disks_eaten"]
+    assert rows["all"]["teacher"]["score"] == summary["teacher_disks_eaten"] > 0
+    gaps = [b - a for r in records.values() for a, b in itertools.pairwise([0, *r.teacher_scored_at])]
+    assert rows["all"]["teacher"]["median_gap"] == np.median(gaps)
 
 
 def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:
