@@ -270,6 +270,15 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
 TEACHER_SCORE_BINS = ((0, 0), (1, 2), (3, 4), (5, None))  # `time_by_phase`'s rounds, by the teacher's score
 
 
+def by_teacher_score(records: list[RoundRecord]) -> list[tuple[str, list[RoundRecord]]]:
+    """`records` split by the teacher's score (`TEACHER_SCORE_BINS`: "0", "1-2", "3-4", "5+"), then "all" of
+    them; bins without a round are left out."""
+    groups = [(f"{low}" if low == high else f"{low}+" if high is None else f"{low}-{high}",
+               [r for r in records if low <= (r.teacher_score or 0) <= (math.inf if high is None else high)])
+              for low, high in TEACHER_SCORE_BINS]  # fmt: skip
+    return [(name, group) for name, group in [*groups, ("all", records)] if group]
+
+
 def time_by_phase(records: list[RoundRecord]) -> list[dict[str, Any]]:
     """Where each side's frames went, the network's rounds against the teacher's own on the same seeds (rounds
     evaluated with `shadow` where the teacher played): for the rounds of each bin of the teacher's score
@@ -277,13 +286,8 @@ def time_by_phase(records: list[RoundRecord]) -> list[dict[str, Any]]:
     round each side's frames `searching` (the teacher knew no target), heading for a target `in_view` and
     `unseen` (out of view), and the median frames from the round's start or its last point to the next point
     (`median_gap`; None where no point came)."""
-    groups = [(f"{low}" if low == high else f"{low}+" if high is None else f"{low}-{high}",
-               [r for r in records if low <= (r.teacher_score or 0) <= (math.inf if high is None else high)])
-              for low, high in TEACHER_SCORE_BINS]  # fmt: skip
     rows = []
-    for name, group in [*groups, ("all", records)]:
-        if not group:
-            continue
+    for name, group in by_teacher_score(records):
         row: dict[str, Any] = {"teacher_score_bin": name, "rounds": len(group)}
         for side in ("net", "teacher"):
             counts = [r.shadow if side == "net" else r.teacher_shadow for r in group]
