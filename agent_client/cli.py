@@ -17,6 +17,7 @@ from contextlib import ExitStack
 from agent_client.active import STRATEGIES, ActiveConfig
 from agent_client.launcher import LaunchError, Stack
 from agent_client.links import TIMEOUT_ENV
+from agent_client.lockstep import TEACHER_PHASES
 from agent_client.policy import ARGMAX, Policy
 from agent_client.reproduce import EXPERIMENTS, SCALES
 from agent_client.seeds import DEMO, EVAL, TRAIN
@@ -107,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "network acts as the teacher would, while it heads for a target and while it searches; and "
                    "where each side's frames went (searching, heading for a target in view or out of it) and "
                    "when each point came, the network's rounds against the teacher's")  # fmt: skip
+    e.add_argument("--teacher-acts", metavar="PHASES", default="",
+                   help="comma-separated phases of the teacher (" + ", ".join(TEACHER_PHASES) + ") in which the "
+                   "teacher acts in the network's rounds instead of the network (implies --shadow): what the "
+                   "network would score if it played as the teacher there")  # fmt: skip
     e.add_argument("--teacher-from", metavar="JSONL",
                    help="take the teacher's rounds from an earlier evaluation's per-round file of these seeds "
                    "(same task, world, time limit and teacher) instead of playing them again (about half the "
@@ -268,8 +273,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         fraction = 1.0 if args.sweep else args.time_limit_fraction
         summary = evaluate(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed, agents=args.agents,
                            time_limit_fraction=fraction, teacher=args.teacher, policy=args.policy,
-                           shadow=args.shadow, out=out, resume=args.resume,
-                           teacher_from=args.teacher_from)  # fmt: skip
+                           shadow=args.shadow, out=out, resume=args.resume, teacher_from=args.teacher_from,
+                           teacher_acts=frozenset(p for p in args.teacher_acts.split(",") if p))  # fmt: skip
         model = serving(predictor)
     _print_summary(summary)
     base = os.path.splitext(out)[0]
@@ -308,6 +313,8 @@ def _print_summary(s: dict) -> None:
             if sh[key] is not None:
                 parts.append(f"{sh[key] * 100:.1f}% while the teacher was {what}")
         print(f"shadow: the network took {'; '.join(parts)} (searching: {sh['search_fraction'] * 100:.1f}% of frames)")
+        if "teacher_acted" in sh:
+            print(f"  the teacher acted instead ({s['teacher_acts']}) in {sh['teacher_acted'] * 100:.1f}% of frames")
         for phase, kinds in sh["disagreements"].items():
             top = ", ".join(f"{k} {v * 100:.1f}%" for k, v in list(kinds.items())[:4])
             print(f"  disagreements while {phase} (teacher>network, of those frames): {top}")

@@ -25,7 +25,7 @@ from typing import Any
 from tqdm import tqdm
 
 from agent_client.links import PredictorLink, SimVecLink, require_argmax_for, require_same_world
-from agent_client.lockstep import PredictorLost, in_threads, play_rounds, spread
+from agent_client.lockstep import TEACHER_PHASES, PredictorLost, in_threads, play_rounds, spread
 from agent_client.policy import ARGMAX, Policy
 from agent_client.stats import wilson_interval
 
@@ -52,6 +52,8 @@ class RoundRecord:
     # with `shadow`: the frame at which each point of the score came (eat_disks: each disk eaten), each side's
     scored_at: list[int] | None = None
     teacher_scored_at: list[int] | None = None
+    # the teacher's phases where it acted in the network's round (`evaluate(teacher_acts=)`), comma-separated
+    teacher_acts: str | None = None
 
 
 def evaluate(
@@ -71,6 +73,7 @@ def evaluate(
     resume: bool = False,
     progress: bool = True,
     teacher_from: str | None = None,
+    teacher_acts: frozenset[str] = frozenset(),
 ) -> dict[str, Any]:
     """Play `rounds` rounds, the network acting by `policy`; returns the summary (and writes per-round JSON
     lines to `out`).
@@ -83,8 +86,17 @@ def evaluate(
     seed the file lacks is a `ValueError` before anything plays. The summary's `teacher_from` says so.
     With `shadow` the teacher also labels the network's own frames, without acting, and the summary says how
     often the network acted as the teacher would have (`shadow`: over all frames and while it searched).
-    An existing `out` without `resume`, or with rounds of another policy, is a `ValueError`.
+    With `teacher_acts` (phases of `lockstep.TEACHER_PHASES`; it implies `shadow`) the teacher does act in
+    the network's rounds, in the frames of those phases (`lockstep.play_rounds`): what the network would
+    score if it played as the teacher there, a measure of what those frames cost it.
+    An existing `out` without `resume`, or with rounds of another policy or other `teacher_acts`, is a
+    `ValueError`.
     """
+    unknown = sorted(teacher_acts - set(TEACHER_PHASES))
+    if unknown:
+        raise ValueError(f"no teacher phase {unknown[0]!r}: teacher_acts takes {', '.join(TEACHER_PHASES)}")
+    shadow = shadow or bool(teacher_acts)
+    acts = ",".join(sorted(teacher_acts)) or None
     records: dict[int, RoundRecord] = {}
     if out and os.path.exists(out):
         if not resume:
@@ -92,6 +104,9 @@ def evaluate(
         for rec in load_records(out):
             if rec.policy != str(policy):
                 raise ValueError(f"{out} has rounds of the {rec.policy} policy, not {policy}")
+            if rec.teacher_acts != acts:
+                raise ValueError(f"{out} has rounds where the teacher acted in {rec.teacher_acts or 'no phase'}, "
+                                 f"not {acts or 'none'}")  # fmt: skip
             records[rec.round] = rec
     todo = [r for r in range(rounds) if r not in records]
     known = teacher_rounds_of(teacher_from) if teacher_from else {}
@@ -141,7 +156,7 @@ def evaluate(
                              bool(ref["success"]) if played else None, ref["frames"] if played else None,
                              ref["score"] if played else None, str(policy), net.get("shadow"),
                              ref.get("shadow") if played else None, net.get("scored_at"),
-                             ref.get("scored_at") if played else None)  # fmt: skip
+                             ref.get("scored_at") if played else None, acts)  # fmt: skip
         with lock:
             records[r] = record
             if sink:
@@ -154,7 +169,8 @@ def evaluate(
         pred = pred_link if i == 0 else PredictorLink(predictor, name=f"evaluator{i}")
         try:
             return play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher,
-                               teacher_rounds=with_teacher, policy=policy, shadow=shadow)  # fmt: skip
+                               teacher_rounds=with_teacher, policy=policy, shadow=shadow,
+                               teacher_acts=teacher_acts)  # fmt: skip
         except BaseException:
             failed.set()
             raise
@@ -187,6 +203,8 @@ def evaluate(
     elapsed = time.perf_counter() - started
     summary = summarise(list(records.values()), task, links[0].has_success[task], limit)
     summary["policy"] = str(policy)
+    if acts:
+        summary["teacher_acts"] = acts
     if teacher_from:
         summary["teacher_from"] = {"file": teacher_from, "replayed": len(phases[0][0])}
     # simulator frames (the network's rounds and the teacher's) per second of this run
@@ -261,6 +279,8 @@ def summarise(records: list[RoundRecord], task: str, has_success: bool, limit: i
             "by_goal": goals,
             "by_view": by_view(goals),
         }
+        if "teacher_acted" in total:  # the share of frames where the teacher acted instead (`teacher_acts`)
+            summary["shadow"]["teacher_acted"] = total["teacher_acted"] / max(1, total["frames"])
         both = [r for r in records if r.shadow and r.teacher_shadow]
         if both:
             summary["shadow"]["time_by_phase"] = time_by_phase(both)

@@ -224,15 +224,23 @@ class PredictorLink:
         return {**reply, "memory": _memories(reply, 1)[0]}
 
     def predict_batch(self, frames: np.ndarray, max_batch: int | None = None,
-                      memory: list[Memory | None] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+                      memory: list[Memory | None] | None = None,
+                      taken: list[str | None] | None = None) -> list[dict[str, Any]]:  # fmt: skip
         """`action`, `probs`, `entropy` and `memory` for each frame of (N, H, W, 3), in order (in chunks of the
-        server's `max_batch`); `memory` holds each row's last one (None: a round's first frame)."""
+        server's `max_batch`); `memory` holds each row's last one (None: a round's first frame), and `taken`
+        the action performed after that row's last frame where it was not the model's answer (None: it was;
+        the server's `taken`, for a model whose state carries the action taken)."""
         step = max_batch or self.max_batch
         results: list[dict[str, Any]] = []
         for i in range(0, len(frames), step):
             rows = None if memory is None else memory[i : i + step]
-            reply = self.client.request("predict_batch", **_with_memory({"images": encode_image(frames[i : i + step])},
-                                                                        rows))  # fmt: skip
+            request = _with_memory({"images": encode_image(frames[i : i + step])}, rows)
+            if taken is not None and rows is not None and "state" in request:  # rows sent as zeros take none
+                acted = [a if m is not None and m.version == request["state_version"] else None
+                         for a, m in zip(taken[i : i + step], rows, strict=True)]  # fmt: skip
+                if any(a is not None for a in acted):
+                    request["taken"] = acted
+            reply = self.client.request("predict_batch", **request)
             got = reply["results"]
             results += [{**r, "memory": m} for r, m in zip(got, _memories(reply, len(got)), strict=True)]
         return results

@@ -32,6 +32,9 @@ from protocol.dataset import NO_GOAL
 SHADOW_COUNTS = ("frames", "agree", "search_frames", "search_agree")
 GOAL_BINS_M = (2.0, 4.0, 6.0, 8.0)  # `shadow`'s distance bins of the teacher's target: 0-2, 2-4, 4-6, 6-8, 8+ m
 UNSEEN_BINS = (11, 26, 51)  # and of the frames it has been out of view: 1-10, 11-25, 26-50, 51+
+# the teacher's phases of a frame (`_Slot.teacher_phase`), where `play_rounds(teacher_acts=)` lets the teacher act
+TEACHER_PHASES = ("searching", "in_view", "unseen_1-10", "unseen_11-25", "unseen_26-50", "unseen_51+",
+                  "unseen_never")  # fmt: skip
 
 
 def _bin(value: float, edges: tuple[float, ...], low: float, last: float = 0) -> str:
@@ -72,11 +75,19 @@ class _Slot:
     goal: dict[str, Any] | None = None  # the target the teacher heads for (`teacher_goal`; labelled rounds)
     shadow: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SHADOW_COUNTS, 0))  # `play_rounds`' shadow
     scored_at: list[int] = field(default_factory=list)  # the frame of each point of the round's score (`shadow`)
+    taken: str | None = None  # the action performed at the last frame where it was not the model's answer
 
     def read_label(self, info: dict[str, Any]) -> None:
         """Take the teacher's label for the slot's current frame from its info (None in unlabelled rounds)."""
         self.label, self.searching = info.get("teacher_action"), bool(info.get("teacher_searching"))
         self.goal = info.get("teacher_goal")
+
+    def teacher_phase(self) -> str | None:
+        """The teacher's phase of the current frame (labelled rounds): `searching`, or heading for a target
+        `in_view` or out of view (`unseen_1-10`, …, `unseen_never`: `goal_key`'s view); None without a label."""
+        if self.searching:
+            return "searching"
+        return None if self.goal is None else goal_key(self.goal).rsplit(":", 1)[1]
 
     def read_score(self, info: dict[str, Any]) -> None:
         """Note the frame (`info["frames"]`) once for each point the round's score rose by in this step."""
@@ -104,9 +115,13 @@ def play_rounds(
     teacher_rounds: bool = True,
     policy: Policy = ARGMAX,
     shadow: bool = False,
+    teacher_acts: frozenset[str] = frozenset(),
 ) -> int:
     """Play jobs from `take()` (None: no more) in `slots` lock-step rounds until none is left; the network
-    acts by `policy`.
+    acts by `policy`, except in the frames of the teacher's phases `teacher_acts` (`TEACHER_PHASES`, with
+    `shadow`), where the teacher's label is performed instead (`shadow`'s `teacher_acted` counts them; the
+    counts of agreement are the network's own choices). A model whose state carries the action taken is
+    told the one performed wherever it was not its answer (`PredictorLink.predict_batch`'s `taken`).
 
     For each job, `done(round, seed, net_info, teacher_info)` gets the final infos of the network's round
     and of the teacher's round on the same seed (None with `teacher_rounds=False`: only the network plays,
@@ -124,6 +139,10 @@ def play_rounds(
     start over (a second drop before the next successful step is raised); a lost predictor raises
     `PredictorLost`.
     """
+    unknown = sorted(teacher_acts - set(TEACHER_PHASES))
+    if unknown or (teacher_acts and not shadow):
+        raise ValueError(f"teacher_acts takes phases of {', '.join(TEACHER_PHASES)}, with shadow (the teacher's "
+                         f"labels); got {', '.join(sorted(teacher_acts))}, shadow={shadow}")  # fmt: skip
     active: dict[int, _Slot] = {}
     for i in range(slots):
         job = take()
@@ -141,14 +160,20 @@ def play_rounds(
         actions: list[str | None] = [None] * n
         if nets:
             try:
-                results = predictor.predict_batch(frames[nets], memory=[active[i].memory for i in nets])
+                results = predictor.predict_batch(frames[nets], memory=[active[i].memory for i in nets],
+                                                  taken=[active[i].taken for i in nets])  # fmt: skip
             except ConnectionError as exc:
                 raise PredictorLost(str(exc)) from None
             for i, result in zip(nets, results, strict=True):
-                actions[i] = policy.act(result, active[i].rng)
-                active[i].memory = result.get("memory")
+                slot = active[i]
+                actions[i] = policy.act(result, slot.rng)
+                slot.memory = result.get("memory")
                 if shadow:
-                    _tally(active[i], actions[i])
+                    _tally(slot, actions[i])
+                if teacher_acts and slot.label is not None and slot.teacher_phase() in teacher_acts:
+                    actions[i] = slot.label
+                    slot.shadow["teacher_acted"] = slot.shadow.get("teacher_acted", 0) + 1
+                slot.taken = actions[i] if actions[i] != result["action"] else None
         for i, slot in active.items():
             if slot.phase == "teacher":
                 actions[i] = slot.label
@@ -158,7 +183,7 @@ def play_rounds(
         retried = result is None
         if result is None:  # the rounds in flight start over
             for slot in active.values():
-                slot.phase, slot.rng, slot.memory = "net", policy.rng(slot.job[1]), None
+                slot.phase, slot.rng, slot.memory, slot.taken = "net", policy.rng(slot.job[1]), None, None
                 slot.shadow, slot.scored_at = dict.fromkeys(SHADOW_COUNTS, 0), []
             frames = _reset_vector(sim, task, active, n, time_limit, teacher, shadow)
             continue

@@ -105,6 +105,26 @@ class Model:
             "state_feeds_argmax": feeds_argmax(self.module),
         }
 
+    def with_taken(self, state: np.ndarray, taken: list[str | None]) -> np.ndarray:
+        """`state` (N, state_size) with row i's last action set to `taken[i]`, where the state carries the
+        action taken (`state_feeds_argmax`: its last len(action_names) numbers are a one-hot of the model's
+        answer, which its memory reads as the action taken): the action performed after the frame that made
+        the row, where it was not the model's answer. None leaves a row as it is; a model whose state carries
+        no action gets `state` back as it is. A name not in `action_names` is a `ValueError`."""
+        names = list(self.spec.action_names)
+        unknown = [a for a in taken if a is not None and a not in names]
+        if unknown:
+            raise ValueError(f"taken holds {unknown[0]!r}; model {self.name} acts by {', '.join(names)}")
+        if len(taken) != len(state):
+            raise ValueError(f"taken has {len(taken)} entries for {len(state)} state rows")
+        if not feeds_argmax(self.module) or all(a is None for a in taken):
+            return state
+        state = np.array(state, dtype=np.float32)
+        for row, action in zip(state, taken, strict=True):
+            if action is not None:
+                row[-len(names) :] = np.eye(len(names), dtype=np.float32)[names.index(action)]
+        return state
+
     def logits(self, frames: np.ndarray, state: np.ndarray | None = None) -> tuple[torch.Tensor, np.ndarray | None]:
         """Raw outputs for a batch of frames (N, H, W, 3) uint8, and for a recurrent model the next state
         (N, state_size) float32 from `state` (None: every row starts a round; a feed-forward model ignores it)."""

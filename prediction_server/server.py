@@ -120,6 +120,17 @@ class PredictionServer(Server):
             if version == serving.version and state.shape[1] != serving.state_size:
                 raise bad_argument(f"state has {state.shape[1]} columns; model {serving.name} {serving.version} "
                                    f"carries {serving.state_size}")  # fmt: skip
+            taken = request.get("taken")
+            if taken is not None:
+                if not isinstance(taken, list) or not all(a is None or isinstance(a, str) for a in taken):
+                    raise bad_argument("taken must be a list of action names or nulls, one per frame")
+                if version == serving.version:  # another model's state starts from zeros: nothing to set
+                    try:
+                        state = serving.with_taken(state, taken)
+                    except ValueError as exc:
+                        raise bad_argument(str(exc)) from None
+        elif request.get("taken") is not None:
+            raise bad_argument("taken sets the action in a state: send it with the state rows it changes")
         prediction, model, reset = await self.batcher.predict(frames, id(session), state, version)
         reply: dict[str, Any] = (
             _result(prediction, 0, model) if single else {"results": [_result(prediction, i, model)

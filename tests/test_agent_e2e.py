@@ -449,6 +449,41 @@ def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: 
     assert rows["all"]["teacher"]["median_gap"] == np.median(gaps)
 
 
+def test_the_teacher_can_act_in_the_networks_rounds_in_the_phases_asked(tmp_path: Path) -> None:
+    """`evaluate(teacher_acts=...)`: acting in every phase, the network's rounds are the teacher's own, point
+    for point; acting while it searches, exactly the searching frames are the teacher's. The model (a tracker,
+    whose state carries the action taken) is told each action performed; a bad phase or a resume with other
+    phases is refused."""
+    from agent_client.lockstep import TEACHER_PHASES
+
+    model = init_model(tmp_path / "t.safetensors", network="rgb_gru_track", seed=5)
+    short = {"task": "eat_disks", "rounds": 3, "seed": 80, "agents": 2, "time_limit_fraction": 0.3,
+             "progress": False}  # 150 frames a round  # fmt: skip
+    with Stack(str(model)) as stack:
+        every = evaluate([stack.simulator], stack.predictor, teacher_acts=frozenset(TEACHER_PHASES),
+                         out=str(tmp_path / "every.jsonl"), **short)  # fmt: skip
+        search = evaluate([stack.simulator], stack.predictor, teacher_acts=frozenset({"searching"}),
+                          out=str(tmp_path / "search.jsonl"), **short)  # fmt: skip
+        with pytest.raises(ValueError, match="teacher acted in searching, not in_view"):
+            evaluate([stack.simulator], stack.predictor, teacher_acts=frozenset({"in_view"}), resume=True,
+                     out=str(tmp_path / "search.jsonl"), **short)  # fmt: skip
+        with pytest.raises(ValueError, match="no teacher phase 'lost'"):
+            evaluate([stack.simulator], stack.predictor, teacher_acts=frozenset({"lost"}), **short)
+    assert every["shadow"]["teacher_acted"] == 1.0 and every["teacher_acts"] == ",".join(sorted(TEACHER_PHASES))
+
+    def views(counts: dict) -> dict:  # the frames by the teacher's target, without the network's agreement
+        return {k: v for k, v in counts.items() if k.startswith("goal:") and not k.endswith(":agree")}
+
+    for r in load_records(str(tmp_path / "every.jsonl")):
+        assert (r.score, r.frames, r.scored_at) == (r.teacher_score, r.teacher_frames, r.teacher_scored_at)
+        assert views(r.shadow) == views(r.teacher_shadow)
+        assert r.shadow["search_frames"] == r.teacher_shadow["search_frames"]
+    assert every["disks_eaten"] == every["teacher_disks_eaten"] > 0
+    rounds = load_records(str(tmp_path / "search.jsonl"))
+    assert all(r.shadow["teacher_acted"] == r.shadow["search_frames"] > 0 for r in rounds)
+    assert all(r.teacher_acts == "searching" for r in rounds) and 0 < search["shadow"]["teacher_acted"] < 1
+
+
 def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:
     from agent_client.links import SimLink
     from agent_client.lockstep import play_teacher_round

@@ -197,3 +197,51 @@ def test_a_recurrent_models_state_travels_with_its_frames(tmp_path: Path) -> Non
         link.close()
     finally:
         thread.stop()
+
+
+def test_a_model_that_reads_its_last_action_is_told_the_one_performed(tmp_path: Path) -> None:
+    """A tracker's state carries its own argmax as the action taken; sent with `taken` (the action performed
+    where it was not the answer) over TCP it answers as its network does on the actions performed; a bad
+    `taken` is refused."""
+    from agent_client.links import PredictorLink
+    from prediction_server.networks import mean_policy
+
+    path = make_model(tmp_path, "tracker", network="rgb_gru_track", seed=4)
+    local = Model.from_file(path, "fp32")
+    names = list(local.spec.action_names)
+    rounds = [frames(6, seed) for seed in (20, 21)]
+    performed = np.random.default_rng(0).integers(0, len(names), (2, 6))  # what the agents did, not the argmax
+    with torch.inference_mode():
+        codes = torch.stack([local.module.encode(local.preprocess(r)) for r in rounds])
+        logits, _, _ = local.module.member_outputs(codes, actions=torch.as_tensor(performed))
+        expected = torch.softmax(mean_policy(logits), dim=-1).numpy()
+    thread = ServerThread(PredictionServer(local, models_dir=tmp_path, max_batch=16, max_wait_ms=2))
+    address = thread.start()
+    try:
+        link = PredictorLink(f"{address[0]}:{address[1]}")
+        memory: list = [None, None]
+        taken: list = [None, None]
+        told = 0
+        for t in range(6):
+            results = link.predict_batch(np.stack([r[t] for r in rounds]), memory=memory, taken=taken)
+            got = np.array([list(r["probs"].values()) for r in results])
+            np.testing.assert_allclose(got, expected[:, t], rtol=1e-4, atol=1e-5)
+            memory = [r["memory"] for r in results]
+            taken = [names[a] if names[a] != r["action"] else None
+                     for a, r in zip(performed[:, t], results, strict=True)]  # fmt: skip
+            told += sum(a is not None for a in taken) if t < 5 else 0
+        assert told > 0  # the check above saw states that were told another action than their answer
+        with Client(*address) as client:
+            state = {"state": encode_image(np.stack([m.state for m in memory])), "state_version": local.version}
+            two = encode_image(np.stack([r[0] for r in rounds]))
+            for fields, match in (({**state, "taken": ["jump", None]}, "'jump'; model tracker acts by"),
+                                  ({**state, "taken": [names[0]]}, "1 entries for 2 state rows"),
+                                  ({**state, "taken": "forward"}, "a list of action names"),
+                                  ({"taken": [names[0], None]}, "send it with the state")):  # fmt: skip
+                with pytest.raises(ProtocolError, match=match) as info:
+                    client.request("predict_batch", images=two, **fields)
+                assert info.value.code == "bad_argument"
+            assert client.request("predict_batch", images=two, **state)["results"]  # the connection goes on
+        link.close()
+    finally:
+        thread.stop()
