@@ -24,7 +24,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from agent_client.links import PredictorLink, SimVecLink, require_argmax_for, require_same_world
+from agent_client.links import PredictorLink, SimVecLink, require_same_world
 from agent_client.lockstep import TEACHER_PHASES, PredictorLost, in_threads, play_rounds, spread
 from agent_client.policy import ARGMAX, Policy
 from agent_client.stats import wilson_interval
@@ -126,7 +126,6 @@ def evaluate(
     pred_link = PredictorLink(predictor, name="evaluator")
     info = pred_link.model_info()
     require_same_world(links[0], info)
-    require_argmax_for(info, policy)
     full_limit = links[0].time_limit(task)
     limit = max(1, int(round(full_limit * time_limit_fraction)))
     queue: list[int] = []  # the current phase's rounds still to start

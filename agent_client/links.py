@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 
-from agent_client.policy import Policy
 from protocol import Client, decode_image, encode_image
 from protocol.server import CONTROL_TOKEN_ENV
 
@@ -34,16 +33,6 @@ def require_same_world(sim: SimLink, model: dict[str, Any]) -> None:
         raise ValueError(
             f"model {model.get('name')} ({model.get('version')}) was trained on world {trained}; the simulator at "
             f"{sim.address} is world {sim.world}: retrain it on this world (RESULTS.md has the commands)"
-        )
-
-
-def require_argmax_for(model: dict[str, Any], policy: Policy) -> None:
-    """Refuse to play a model whose state feeds its own argmax back as the action taken (`model_info`'s
-    `state_feeds_argmax`) by any policy but argmax: its memory would be told actions it did not take."""
-    if model.get("state_feeds_argmax") and not policy.deterministic:
-        raise ValueError(
-            f"model {model.get('name')} ({model.get('network')}) reads the action it took from its state, which "
-            f"holds its argmax: play it with --policy argmax, not {policy}"
         )
 
 
@@ -217,10 +206,14 @@ class PredictorLink:
         self.address = address
         self.client = Client.connect(address, name=name, expect="predictor", timeout=timeout or default_timeout())
 
-    def predict(self, frame: np.ndarray, memory: Memory | None = None) -> dict[str, Any]:
+    def predict(self, frame: np.ndarray, memory: Memory | None = None, taken: str | None = None) -> dict[str, Any]:
         """`action`, `probs`, `entropy`, `model` and `memory` (None for a feed-forward model) for one RGB
-        frame, after the frames whose last `memory` is given."""
-        reply = self.client.request("predict", **_with_memory({"image": encode_image(frame)}, [memory]))
+        frame, after the frames whose last `memory` is given; `taken`: the action performed after that frame
+        where it was not the model's answer (`predict_batch`)."""
+        request = _with_memory({"image": encode_image(frame)}, [memory])
+        if taken is not None and memory is not None and request.get("state_version") == memory.version:
+            request["taken"] = [taken]
+        reply = self.client.request("predict", **request)
         return {**reply, "memory": _memories(reply, 1)[0]}
 
     def predict_batch(self, frames: np.ndarray, max_batch: int | None = None,

@@ -296,14 +296,15 @@ def play_policy_round(
     its target, `teacher_goal`)."""
     frame, info = sim.reset(task, seed, time_limit=time_limit, label=label, goal=goal)
     rng = policy.rng(seed)
-    memory = None
+    memory, taken = None, None
     while True:
         try:
-            prediction = predictor.predict(frame, memory)
+            prediction = predictor.predict(frame, memory, taken)
         except ConnectionError as exc:
             raise PredictorLost(str(exc)) from None
         memory = prediction["memory"]
         action = policy.act(prediction, rng)
+        taken = action if action != prediction["action"] else None  # a model whose state holds its answer is told
         if on_frame is not None:
             on_frame(frame, info, prediction if action == prediction["action"] else {**prediction, "action": action})
         frame, _, terminated, truncated, info = sim.step(action)

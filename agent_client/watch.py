@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from agent_client.links import PredictorLink, SimLink, require_argmax_for
+from agent_client.links import PredictorLink, SimLink
 from agent_client.lockstep import play_policy_round
 from agent_client.policy import ARGMAX, Policy
 
@@ -191,7 +191,6 @@ def watch_rounds(sim: str, predictor: str, task: str, seeds: Iterable[int], beta
     """`watch_round` for each seed on one simulator session and one predictor connection."""
     link, pred = SimLink(sim, name="watch"), PredictorLink(predictor, name="watch")
     try:
-        require_argmax_for(pred.model_info(), policy)
         return [watch_round(link, pred, task, seed, beta, time_limit, policy) for seed in seeds]
     finally:
         link.close()

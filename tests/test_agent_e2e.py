@@ -333,10 +333,11 @@ def test_a_model_of_another_world_is_refused_with_a_clear_error(tmp_path: Path, 
 
 
 @pytest.mark.parametrize(("policy", "network"), [("argmax", "small_cnn"), ("sample", "small_cnn"),
-                                                 ("argmax", "paper_gru")])  # fmt: skip
+                                                 ("argmax", "paper_gru"), ("sample", "rgb_gru_track")])  # fmt: skip
 def test_lock_step_rounds_have_the_outcomes_of_rounds_played_one_by_one(tmp_path: Path, policy: str,
                                                                         network: str) -> None:  # fmt: skip
-    """A recurrent model's memory is each slot's own in lock-step: the same outcomes as rounds played alone."""
+    """A recurrent model's memory is each slot's own in lock-step: the same outcomes as rounds played alone
+    (a tracker played by draws told, on both paths, the action drawn where it was not its answer)."""
     from agent_client.links import SimLink
     from agent_client.lockstep import play_policy_round
     from agent_client.policy import Policy

@@ -11,7 +11,6 @@ import pytest
 
 from agent_client.active import should_query
 from agent_client.evaluate import RoundRecord, success_curve, summarise
-from agent_client.links import require_argmax_for
 from agent_client.policy import ARGMAX, Policy
 from agent_client.stats import mcnemar_p, ratio_interval, wilson_interval
 
@@ -25,15 +24,6 @@ def test_the_agent_imports_neither_server_nor_torch() -> None:
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
-
-
-def test_a_model_that_feeds_back_its_argmax_is_played_by_argmax_only() -> None:
-    feeding = {"name": "m", "network": "rgb_gru_act", "state_feeds_argmax": True}
-    require_argmax_for(feeding, ARGMAX)
-    require_argmax_for({"name": "m", "state_feeds_argmax": False}, Policy("sample"))
-    require_argmax_for({"name": "m"}, Policy("sample"))  # a server from before the field
-    with pytest.raises(ValueError, match="play it with --policy argmax"):
-        require_argmax_for(feeding, Policy("sample"))
 
 
 def test_entropy_gate_uses_the_original_sign() -> None:

@@ -231,6 +231,12 @@ def test_a_model_that_reads_its_last_action_is_told_the_one_performed(tmp_path: 
                      for a, r in zip(performed[:, t], results, strict=True)]  # fmt: skip
             told += sum(a is not None for a in taken) if t < 5 else 0
         assert told > 0  # the check above saw states that were told another action than their answer
+        memory_one, taken_one = None, None  # the first agent alone, a frame a request (`predict`)
+        for t in range(6):
+            result = link.predict(rounds[0][t], memory_one, taken_one)
+            np.testing.assert_allclose(list(result["probs"].values()), expected[0, t], rtol=1e-4, atol=1e-5)
+            memory_one = result["memory"]
+            taken_one = names[performed[0, t]] if names[performed[0, t]] != result["action"] else None
         with Client(*address) as client:
             state = {"state": encode_image(np.stack([m.state for m in memory])), "state_version": local.version}
             two = encode_image(np.stack([r[0] for r in rounds]))
