@@ -298,27 +298,36 @@ def by_teacher_score(records: list[RoundRecord]) -> list[tuple[str, list[RoundRe
     return [(name, group) for name, group in [*groups, ("all", records)] if group]
 
 
+def phase_frames(counts: dict[str, int]) -> dict[str, int]:
+    """One round's `shadow` counts (`lockstep.play_rounds`) as frames `searching` (the teacher knew no
+    target), heading for a target `in_view` and `unseen` (out of view), and out of view by how long
+    (`unseen_1-10`, …, `unseen_never`: `lockstep.goal_view`)."""
+    out = {"searching": counts["search_frames"], "in_view": 0, "unseen": 0}
+    for key, value in counts.items():
+        parts = key.split(":")
+        if parts[0] == "goal" and len(parts) == 3:  # "goal:DISTANCE:VIEW", not its ":agree"
+            out["in_view" if parts[2] == "in_view" else "unseen"] += value
+            if parts[2] != "in_view":
+                out[parts[2]] = out.get(parts[2], 0) + value
+    return out
+
+
 def time_by_phase(records: list[RoundRecord]) -> list[dict[str, Any]]:
     """Where each side's frames went, the network's rounds against the teacher's own on the same seeds (rounds
     evaluated with `shadow` where the teacher played): for the rounds of each bin of the teacher's score
-    (`TEACHER_SCORE_BINS`, and "all"), the rounds, each side's points (`net_score`, `teacher_score`), and per
-    round each side's frames `searching` (the teacher knew no target), heading for a target `in_view` and
-    `unseen` (out of view), and the median frames from the round's start or its last point to the next point
-    (`median_gap`; None where no point came)."""
+    (`by_teacher_score`), the rounds, and for each side (`net`, `teacher`) its points (`score`), per round its
+    frames `searching`, `in_view` and `unseen` (`phase_frames`), and the median frames from the round's start
+    or its last point to the next point (`median_gap`; None where no point came)."""
     rows = []
     for name, group in by_teacher_score(records):
         row: dict[str, Any] = {"teacher_score_bin": name, "rounds": len(group)}
         for side in ("net", "teacher"):
-            counts = [r.shadow if side == "net" else r.teacher_shadow for r in group]
+            frames = [phase_frames((r.shadow if side == "net" else r.teacher_shadow) or {"search_frames": 0})
+                      for r in group]  # fmt: skip
             scored = [r.scored_at if side == "net" else r.teacher_scored_at for r in group]
-            search = sum(c["search_frames"] for c in counts if c)
-            seen = sum(v for c in counts if c for k, v in c.items() if k.startswith("goal:") and k.endswith(":in_view"))
-            unseen = sum(v for c in counts if c for k, v in c.items()
-                         if k.startswith("goal:") and ":unseen_" in k and not k.endswith(":agree"))  # fmt: skip
             gaps = [b - a for at in scored if at for a, b in itertools.pairwise([0, *at])]
             row[side] = {"score": sum(r.score if side == "net" else r.teacher_score or 0 for r in group),
-                         "searching": search / len(group), "in_view": seen / len(group),
-                         "unseen": unseen / len(group),
+                         **{k: sum(f[k] for f in frames) / len(group) for k in ("searching", "in_view", "unseen")},
                          "median_gap": statistics.median(gaps) if gaps else None}  # fmt: skip
         rows.append(row)
     return rows

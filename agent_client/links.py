@@ -176,18 +176,26 @@ class Memory:
     version: str
 
 
-def _with_memory(request: dict[str, Any], memory: list[Memory | None] | None) -> dict[str, Any]:
+def _with_memory(request: dict[str, Any], memory: list[Memory | None] | None,
+                 taken: list[str | None] | None = None) -> dict[str, Any]:  # fmt: skip
     """`request` with the rows' state (`state`, `state_version`) when any row has one: rows without one, or
-    with one from another model than the newest, start from zeros."""
+    with one from another model than the newest, start from zeros. With `taken` (one per row: the action
+    performed after the row's last frame where it was not the model's answer) the rows whose state is sent
+    carry theirs (`taken`); rows sent as zeros take none."""
     known = [m for m in memory or () if m is not None]
     if not known:
         return request
     version, width = known[-1].version, known[-1].state.shape[0]
     state = np.zeros((len(memory or ()), width), np.float32)
+    acted: list[str | None] = [None] * len(state)
     for i, m in enumerate(memory or ()):
         if m is not None and m.version == version:
             state[i] = m.state
-    return {**request, "state": encode_image(state), "state_version": version}
+            acted[i] = taken[i] if taken is not None else None
+    out = {**request, "state": encode_image(state), "state_version": version}
+    if any(a is not None for a in acted):
+        out["taken"] = acted
+    return out
 
 
 def _memories(reply: dict[str, Any], n: int) -> list[Memory | None]:
@@ -210,10 +218,7 @@ class PredictorLink:
         """`action`, `probs`, `entropy`, `model` and `memory` (None for a feed-forward model) for one RGB
         frame, after the frames whose last `memory` is given; `taken`: the action performed after that frame
         where it was not the model's answer (`predict_batch`)."""
-        request = _with_memory({"image": encode_image(frame)}, [memory])
-        if taken is not None and memory is not None and request.get("state_version") == memory.version:
-            request["taken"] = [taken]
-        reply = self.client.request("predict", **request)
+        reply = self.client.request("predict", **_with_memory({"image": encode_image(frame)}, [memory], [taken]))
         return {**reply, "memory": _memories(reply, 1)[0]}
 
     def predict_batch(self, frames: np.ndarray, max_batch: int | None = None,
@@ -227,13 +232,9 @@ class PredictorLink:
         results: list[dict[str, Any]] = []
         for i in range(0, len(frames), step):
             rows = None if memory is None else memory[i : i + step]
-            request = _with_memory({"images": encode_image(frames[i : i + step])}, rows)
-            if taken is not None and rows is not None and "state" in request:  # rows sent as zeros take none
-                acted = [a if m is not None and m.version == request["state_version"] else None
-                         for a, m in zip(taken[i : i + step], rows, strict=True)]  # fmt: skip
-                if any(a is not None for a in acted):
-                    request["taken"] = acted
-            reply = self.client.request("predict_batch", **request)
+            acted = None if taken is None else taken[i : i + step]
+            reply = self.client.request("predict_batch", **_with_memory({"images": encode_image(frames[i : i + step])},
+                                                                        rows, acted))  # fmt: skip
             got = reply["results"]
             results += [{**r, "memory": m} for r, m in zip(got, _memories(reply, len(got)), strict=True)]
         return results

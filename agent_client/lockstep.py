@@ -50,13 +50,16 @@ def _bin(value: float, edges: tuple[float, ...], low: float, last: float = 0) ->
 def goal_key(goal: dict[str, Any]) -> str:
     """The `shadow` count of a teacher's target (`teacher_goal`): "goal:6-8:in_view", or with the frames
     since it showed "goal:2-4:unseen_11-25" ("unseen_never": it never showed in this round)."""
-    where = _bin(goal["distance"], GOAL_BINS_M, 0.0)
-    unseen = goal.get("unseen_frames")
+    return f"goal:{_bin(goal['distance'], GOAL_BINS_M, 0.0)}:{goal_view(goal)}"
+
+
+def goal_view(goal: dict[str, Any]) -> str:
+    """Whether a teacher's target (`teacher_goal`) shows in the frame, or for how many frames it has not:
+    "in_view", "unseen_1-10", …, "unseen_never" (it never showed in this round)."""
     if goal["in_view"]:
-        view = "in_view"
-    else:
-        view = "unseen_never" if unseen is None else f"unseen_{_bin(unseen, UNSEEN_BINS, 1, last=1)}"
-    return f"goal:{where}:{view}"
+        return "in_view"
+    unseen = goal.get("unseen_frames")
+    return "unseen_never" if unseen is None else f"unseen_{_bin(unseen, UNSEEN_BINS, 1, last=1)}"
 
 
 class PredictorLost(RuntimeError):
@@ -84,10 +87,10 @@ class _Slot:
 
     def teacher_phase(self) -> str | None:
         """The teacher's phase of the current frame (labelled rounds): `searching`, or heading for a target
-        `in_view` or out of view (`unseen_1-10`, …, `unseen_never`: `goal_key`'s view); None without a label."""
+        `in_view` or out of view (`unseen_1-10`, …, `unseen_never`: `goal_view`); None without a label."""
         if self.searching:
             return "searching"
-        return None if self.goal is None else goal_key(self.goal).rsplit(":", 1)[1]
+        return None if self.goal is None else goal_view(self.goal)
 
     def read_score(self, info: dict[str, Any]) -> None:
         """Note the frame (`info["frames"]`) once for each point the round's score rose by in this step."""

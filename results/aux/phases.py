@@ -8,7 +8,7 @@ EVAL: an `agent-client evaluate --shadow --out` per-round file where the teacher
 each side's disks, and each side's frames a round searching (the teacher knows no disk), heading for a disk
 in view and heading for one out of view, with the network minus the teacher a round and a percentile
 bootstrap 95 % interval over the rounds (4,000 resamples, seed 0); then each side's frames out of view by
-how long the disk had been out of view (`lockstep.UNSEEN_BINS`), a round.
+how long the disk had been out of view (`evaluate.phase_frames`), a round.
 """
 
 from __future__ import annotations
@@ -17,24 +17,10 @@ import sys
 
 import numpy as np
 
-from agent_client.evaluate import by_teacher_score, load_records
+from agent_client.evaluate import by_teacher_score, load_records, phase_frames
 
 PHASES = ("searching", "in_view", "unseen")
 UNSEEN = ("unseen_1-10", "unseen_11-25", "unseen_26-50", "unseen_51+", "unseen_never")
-
-
-def phase_frames(counts: dict[str, int]) -> dict[str, int]:
-    """One round's `shadow` counts as frames searching, heading in view, heading out of view, and out of view
-    by each `UNSEEN` bin."""
-    out = dict.fromkeys((*PHASES, *UNSEEN), 0)
-    out["searching"] = counts["search_frames"]
-    for key, value in counts.items():
-        parts = key.split(":")
-        if parts[0] == "goal" and len(parts) == 3:
-            out["in_view" if parts[2] == "in_view" else "unseen"] += value
-            if parts[2] != "in_view":
-                out[parts[2]] += value
-    return out
 
 
 def interval(diffs: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
@@ -48,13 +34,12 @@ def main(path: str) -> None:
     records = [r for r in load_records(path) if r.shadow and r.teacher_shadow]
     if not records:
         raise SystemExit(f"{path} has no round where both the network's and the teacher's frames were counted")
-    groups = by_teacher_score(records)
+    groups = [(name, [phase_frames(r.shadow) for r in group], [phase_frames(r.teacher_shadow) for r in group], group)
+              for name, group in by_teacher_score(records)]  # fmt: skip
     rng = np.random.default_rng(0)
     print("teacher's disks | rounds | disks net/teacher | frames a round, net / teacher, net - teacher (95 % CI):")
     print("                                              searching | heading in view | heading out of view")
-    for name, group in groups:
-        net = [phase_frames(r.shadow) for r in group if r.shadow]
-        ref = [phase_frames(r.teacher_shadow) for r in group if r.teacher_shadow]
+    for name, net, ref, group in groups:
         cells = []
         for phase in PHASES:
             a, b = np.array([f[phase] for f in net], float), np.array([f[phase] for f in ref], float)
@@ -63,11 +48,9 @@ def main(path: str) -> None:
         disks = f"{sum(r.score for r in group)}/{sum(r.teacher_score or 0 for r in group)}"
         print(f"{name:>15} | {len(group):6d} | {disks:>17} | {' | '.join(cells)}")
     print("frames out of view a round, by frames since the disk showed (net / teacher):")
-    for name, group in groups:
-        net = [phase_frames(r.shadow) for r in group if r.shadow]
-        ref = [phase_frames(r.teacher_shadow) for r in group if r.teacher_shadow]
-        bins = "  ".join(f"{u.removeprefix('unseen_')} {np.mean([f[u] for f in net]):.1f} / "
-                         f"{np.mean([f[u] for f in ref]):.1f}" for u in UNSEEN)  # fmt: skip
+    for name, net, ref, _ in groups:
+        bins = "  ".join(f"{u.removeprefix('unseen_')} {np.mean([f.get(u, 0) for f in net]):.1f} / "
+                         f"{np.mean([f.get(u, 0) for f in ref]):.1f}" for u in UNSEEN)  # fmt: skip
         print(f"{name:>15}: {bins}")
 
 
