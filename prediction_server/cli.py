@@ -97,6 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
                        "heads for a target out of view (data collected with --goal), which its demonstrations hold "
                        "few of (default 1: every frame alike)")  # fmt: skip
+    train.add_argument("--steer-weight", type=float, default=d.steer_weight, metavar="W",
+                       help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
+                       "turns towards a target in view (data collected with --goal), where a target is off the "
+                       "heading: few frames, where a late turn loses it (default 1: every frame alike)")  # fmt: skip
+    train.add_argument("--mirror", action="store_true",
+                       help="a recurrent network: also learn every training round mirrored left to right (frames "
+                       "flipped, turns swapped; data collected with --goal: the mirrored rounds' search frames, "
+                       "where the teacher always turns left, are left out of the loss)")  # fmt: skip
     train.add_argument("--dagger-search-weight", type=float, default=d.dagger_search_weight, metavar="W",
                        help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
                        "heads for no target (it searches) in rounds another policy drove (source dagger; data "

@@ -209,10 +209,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if recurrent(spec.network):
         return train_recurrent(cfg, module, spec, dist.device, dist.world)
     if (cfg.aux_goal or cfg.encoder_only or cfg.action_dropout or cfg.code_dropout or cfg.unseen_weight != 1
-            or cfg.dagger_search_weight != 1):  # fmt: skip
-        raise ValueError(f"--aux-goal, --encoder-only, --action-dropout, --code-dropout, --unseen-weight and "
-                         f"--dagger-search-weight train a recurrent network's memory; {spec.network} has "
-                         "none")  # fmt: skip
+            or cfg.steer_weight != 1 or cfg.mirror or cfg.dagger_search_weight != 1):  # fmt: skip
+        raise ValueError(f"--aux-goal, --encoder-only, --action-dropout, --code-dropout, --unseen-weight, "
+                         f"--steer-weight, --mirror and --dagger-search-weight train a recurrent network's memory; "
+                         f"{spec.network} has none")  # fmt: skip
     module = module.to(dist.device, memory_format=torch.channels_last)
     trained: nn.Module = module
     if dist.world > 1:

@@ -20,6 +20,18 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   frames where the teacher heads for a target out of view (its frames unseen > 0), and once elsewhere: the
   demonstrations hold few of them (a disk leaves the teacher's view in ~10 % of its heading frames, the
   network's in a third), and they are where the memory must steer;
+- with `--steer-weight W` (data collected with `--goal`) it counts W times on the frames where the teacher
+  turns towards a target in view (its label a turn, its frames unseen 0): those are the frames where a disk
+  is 3 degrees or more off the heading, about 5 % of the in-view frames of its demonstrations, and where a
+  network that has not learnt them goes on forward and loses the disk (eat_disks: 29-43 % wrong where the
+  disk is 3-10 degrees off, against 0.5 % where it is straight ahead);
+- with `--mirror` (data collected with `--goal`) every training round is also learnt mirrored left to right
+  (frames flipped, turns swapped, bearings negated; its frames' codes are the frozen encoder's of the flipped
+  frames, kept in the code cache beside the others): the teacher's search turns left, so that a target
+  comes into its view on the left more often than on the right, and the right's frames are the fewer
+  (eat_disks: 4 in view on the left to 1 on the right where the target is 3 degrees or more off); the
+  mirrored rounds' search frames are left out of the loss (they would teach a search to the right) and
+  feed the memory only; validation rounds stay as they are;
 - with `--dagger-search-weight W` (data collected with `--goal`) it counts W times on the frames where the
   teacher heads for no target (it searches) in rounds another policy drove (DAgger: source other than demo):
   on the network's own rounds the teacher searches in more than half the frames, and its search there
@@ -73,6 +85,8 @@ from prediction_server.preprocess import PREPROCESSING, precision_context
 from protocol.atomicfile import atomic_write
 from protocol.dataset import DatasetError, iter_shards, read_manifest
 
+TURNS = ("turn_left", "turn_right")  # the labels --steer-weight counts where a target is in view
+
 ENCODER_KEYS = ("features.", "head.1.")  # a frame network's encoder, by parameter name
 ENCODE_BATCH = 256
 
@@ -90,10 +104,13 @@ class Rounds:
     goals: list[np.ndarray] | None = None  # (T, 3) float32 each: the data sets' `goal` (read with `goals=True`)
     taken: list[np.ndarray] | None = None  # (T,) int64 each (read with `taken=True`)
     driven: list[bool] = field(default_factory=list)  # each round: another policy drove it (source not demo)
+    mirrored: list[bool] = field(default_factory=list)  # each round: a data set's round mirrored left to right
 
     def __post_init__(self) -> None:
         if not self.driven:  # not given: the teacher drove every round
             self.driven = [False] * len(self.codes)
+        if not self.mirrored:
+            self.mirrored = [False] * len(self.codes)
 
     @property
     def frames(self) -> int:
@@ -105,7 +122,17 @@ class Rounds:
         goals = None if self.goals is None else [self.goals[i] for i in index]
         taken = None if self.taken is None else [self.taken[i] for i in index]
         return Rounds([self.codes[i] for i in index], [self.labels[i] for i in index], [self.keys[i] for i in index],
-                      goals=goals, taken=taken, driven=[self.driven[i] for i in index])  # fmt: skip
+                      goals=goals, taken=taken, driven=[self.driven[i] for i in index],
+                      mirrored=[self.mirrored[i] for i in index])  # fmt: skip
+
+    def __add__(self, other: Rounds) -> Rounds:
+        """These rounds, then `other`'s (both with goals or both without, and the same for `taken`)."""
+        if (self.goals is None) != (other.goals is None) or (self.taken is None) != (other.taken is None):
+            raise ValueError("rounds with goals (or taken) and rounds without cannot be joined")
+        return Rounds(self.codes + other.codes, self.labels + other.labels, self.keys + other.keys,
+                      self.dropped + other.dropped, None if self.goals is None else self.goals + other.goals,  # type: ignore[operator]
+                      None if self.taken is None else self.taken + other.taken,  # type: ignore[operator]
+                      self.driven + other.driven, self.mirrored + other.mirrored)  # fmt: skip
 
 
 class _Piece(NamedTuple):
@@ -173,19 +200,27 @@ def encoder_digest(module: nn.Module, spec: ModelSpec, precision: str, device: t
 
 
 def _shard_codes(frames: np.ndarray, module: nn.Module, spec: ModelSpec, precision: str,
-                 device: torch.device) -> np.ndarray:  # fmt: skip
-    """The frames' codes (N, code) float16 through `module.encode`."""
+                 device: torch.device, mirror: bool = False) -> np.ndarray:  # fmt: skip
+    """The frames' codes (N, code) float16 through `module.encode` (with `mirror`, of the frames flipped left
+    to right)."""
     preprocess = PREPROCESSING[spec.preprocessing]
     parts = []
     with torch.inference_mode(), precision_context(precision, device.type):
         for i in range(0, len(frames), ENCODE_BATCH):
-            x = preprocess(frames[i : i + ENCODE_BATCH]).contiguous(memory_format=torch.channels_last)
+            batch = frames[i : i + ENCODE_BATCH]
+            if mirror:
+                batch = np.ascontiguousarray(batch[:, :, ::-1])
+            x = preprocess(batch).contiguous(memory_format=torch.channels_last)
             parts.append(module.encode(x.to(device)).float().cpu().numpy().astype(np.float16))
     return np.concatenate(parts)
 
 
+MIRRORED = {"turn_left": "turn_right", "turn_right": "turn_left"}  # an action seen in a mirror; others as they are
+
+
 def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision: str, device: torch.device,
-                  cache: str | None = None, goals: bool = False, taken: bool = False) -> Rounds:  # fmt: skip
+                  cache: str | None = None, goals: bool = False, taken: bool = False,
+                  mirror: bool = False) -> Rounds:  # fmt: skip
     """Every frame of the data sets `dirs` through `module.encode`, grouped into rounds in step order (with
     `goals`, their `goal` rows too; with `taken`, the actions performed, which a `last_action` network reads:
     a data set's `taken` where it records them, else its labels); a `DatasetError` names a data set that holds
@@ -193,7 +228,9 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
     record the actions performed and whose labels are not them: frames the teacher did not drive (source
     other than demo) or collected with `--noise`. With `cache`, each shard's codes
     are read from there when an earlier run with the same encoder (`encoder_digest`) stored them, and stored
-    there otherwise (atomically; a file of the wrong shape is made again)."""
+    there otherwise (atomically; a file of the wrong shape is made again). With `mirror`, every round is
+    mirrored left to right: its frames flipped, its turns swapped (labels and actions performed), its
+    targets' bearings negated; the rounds come in the same order as without, marked `mirrored`."""
     codes: dict[tuple[str, int, int], list[_Piece]] = {}
     dropped = 0
     module.eval()
@@ -204,13 +241,15 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         manifest = read_manifest(directory)
         if goals and not manifest.get("goal"):
             raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal, "
-                               "--unseen-weight and --dagger-search-weight read: collect it with --goal")  # fmt: skip
+                               "--unseen-weight, --steer-weight, --mirror and --dagger-search-weight read: collect "
+                               "it with --goal")  # fmt: skip
         recorded = taken and bool(manifest.get("taken"))  # else the labels must be the actions performed
         if taken and not recorded and manifest.get("noise"):
             raise DatasetError(f"data set {directory} was collected with --noise: its labels are the teacher's, "
                                f"not the actions taken, which {spec.network} reads as its previous action")  # fmt: skip
         names = manifest["action_names"]
-        mapping = np.array([spec.action_names.index(a) if a in spec.action_names else -100 for a in names])
+        seen = [MIRRORED.get(a, a) if mirror else a for a in names]
+        mapping = np.array([spec.action_names.index(a) if a in spec.action_names else -100 for a in seen])
         for entry, shard in zip(manifest["shards"], iter_shards(directory), strict=True):
             y = mapping[shard.actions].astype(np.int64)
             if taken and not recorded and (shard.source != "demo").any():
@@ -220,11 +259,12 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
             dropped += int((y < 0).sum())
             path = ""
             if cache:
-                name = hashlib.sha256(f"{entry['sha256']}:{digest}".encode()).hexdigest()[:40]
+                key = f"{entry['sha256']}:{digest}" + (":mirror" if mirror else "")
+                name = hashlib.sha256(key.encode()).hexdigest()[:40]
                 path = os.path.join(cache, f"codes-{name}.npy")
             z = _cached(path, len(y), getattr(module, "code_size", 0))
             if z is None:
-                z = _shard_codes(shard.frames, module, spec, precision, device)
+                z = _shard_codes(shard.frames, module, spec, precision, device, mirror)
                 if path:
                     buffer = io.BytesIO()
                     np.save(buffer, z, allow_pickle=False)
@@ -234,9 +274,11 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
                 performed = mapping[shard.taken[rows]].astype(np.int64) if recorded else y[rows]  # type: ignore[index]
                 driven = bool((shard.source[rows] != "demo").any())
                 goal = shard.goal[rows] if goals else None  # type: ignore[index]
+                if goal is not None and mirror:
+                    goal = goal * np.array([1, -1, 1], goal.dtype)  # the bearing, positive to the left
                 piece = _Piece(shard.step[rows], z[rows], y[rows], performed, driven, goal)
                 codes.setdefault((directory, *key), []).append(piece)
-    rounds = Rounds([], [], [], dropped, [] if goals else None, [] if taken else None)
+    rounds = Rounds([], [], [], dropped, [] if goals else None, [] if taken else None, [], [])
     for (directory, seed, episode), pieces in sorted(codes.items(), key=lambda kv: (kv[0][0], kv[0][2])):
         steps = np.concatenate([p.steps for p in pieces])
         order = np.argsort(steps, kind="stable")
@@ -250,6 +292,7 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         if rounds.taken is not None:
             rounds.taken.append(np.concatenate([p.performed for p in pieces])[order])
         rounds.driven.append(any(p.driven for p in pieces))
+        rounds.mirrored.append(mirror)
         if rounds.goals is not None:
             rounds.goals.append(np.concatenate([p.goals for p in pieces])[order])  # type: ignore[misc]
     if not rounds.codes:
@@ -388,20 +431,26 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
     return error, extras
 
 
-def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float,
-                  driven_search: float) -> torch.Tensor | None:  # fmt: skip
+def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float, driven_search: float,
+                  steer: float = 1.0, turns: tuple[int, ...] = ()) -> torch.Tensor | None:  # fmt: skip
     """(B, T) float32 weights of the policy's loss on the rounds at `index` (None: every frame alike): `unseen`
-    where the teacher heads for a target out of view, `driven_search` where it heads for none in a round
-    another policy drove, 1 elsewhere."""
-    if unseen == 1 and driven_search == 1:
+    where the teacher heads for a target out of view, `steer` where it heads for one in view and its label is
+    one of `turns` (it turns towards it), times `driven_search` where it heads for none in a round another
+    policy drove, 1 elsewhere; 0 where it heads for none in a mirrored round (its search turns one way, which
+    a mirror would turn into the other)."""
+    if unseen == 1 and driven_search == 1 and steer == 1 and not any(rounds.mirrored[i] for i in index):
         return None
     weights = np.where(_out_of_view(rounds, index, longest), unseen, 1.0)
-    if driven_search != 1:
-        assert rounds.goals is not None
-        for row, i in enumerate(index):
-            if rounds.driven[i]:
-                searching = np.isnan(rounds.goals[i][:, 0])
-                weights[row, : len(searching)][searching] *= driven_search
+    assert rounds.goals is not None
+    for row, i in enumerate(index):
+        goal = rounds.goals[i]
+        if steer != 1:
+            turning = (goal[:, 2] == 0) & np.isin(rounds.labels[i], turns)  # NaN (no target) is not 0
+            weights[row, : len(goal)][turning] = steer
+        if driven_search != 1 and rounds.driven[i]:
+            weights[row, : len(goal)][np.isnan(goal[:, 0])] *= driven_search
+        if rounds.mirrored[i]:
+            weights[row, : len(goal)][np.isnan(goal[:, 0])] = 0.0
     return torch.from_numpy(weights.astype(np.float32))
 
 
@@ -474,7 +523,11 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     if cfg.dagger_search_weight < 0:
         raise ValueError(f"--dagger-search-weight is a weight >= 0 (1: every frame alike), got "
                          f"{cfg.dagger_search_weight}")  # fmt: skip
-    goals = cfg.aux_goal > 0 or cfg.unseen_weight != 1 or cfg.dagger_search_weight != 1  # all read `goal`
+    if cfg.steer_weight <= 0:
+        raise ValueError(f"--steer-weight is a weight > 0 (1: every frame alike), got {cfg.steer_weight}")
+    turns = tuple(i for i, name in enumerate(spec.action_names) if name in TURNS)
+    goals = (cfg.aux_goal > 0 or cfg.unseen_weight != 1 or cfg.dagger_search_weight != 1 or cfg.steer_weight != 1
+             or cfg.mirror)  # fmt: skip
     if not 0 <= cfg.action_dropout < 1 or (cfg.action_dropout and not reads_actions):
         raise ValueError(f"--action-dropout is a probability in [0, 1) for a network that reads its previous "
                          f"action (rgb_gru_act), got {cfg.action_dropout} for {spec.network}")  # fmt: skip
@@ -482,6 +535,11 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         raise ValueError(f"--code-dropout is a probability in [0, 1), got {cfg.code_dropout}")
     hide = torch.Generator().manual_seed(cfg.seed)  # which previous actions --action-dropout hides, and codes
     rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache, goals, reads_actions)
+    mirrored = None
+    if cfg.mirror:
+        mirrored = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache, goals, reads_actions,
+                                 mirror=True)  # fmt: skip
+        assert mirrored.keys == rounds.keys
     test = None
     if cfg.test:
         test = encode_rounds(cfg.test, module, spec, cfg.precision, device, cfg.code_cache, taken=reads_actions)
@@ -489,6 +547,8 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     order = rng.permutation(len(rounds.codes))
     n_val = int(round(len(order) * cfg.val_split)) if cfg.val_split > 0 and len(order) > 1 else 0
     train_set, val_set = rounds.take(np.sort(order[n_val:])), rounds.take(np.sort(order[:n_val]))
+    if mirrored is not None:  # the training rounds' mirrors; validation stays as the data sets hold it
+        train_set = train_set + mirrored.take(np.sort(order[n_val:]))
     for name, p in module.named_parameters():
         p.requires_grad_(not name.startswith(frozen_keys(module)))
     trainable = [p for p in module.parameters() if p.requires_grad]
@@ -513,7 +573,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
             if cfg.code_dropout:  # inverted dropout: the expected code is the one play reads
                 x = x * (torch.rand(x.shape, generator=hide) >= cfg.code_dropout) / (1 - cfg.code_dropout)
             weights = frame_weights(train_set, perm[i : i + cfg.batch_size], y.shape[1], cfg.unseen_weight,
-                                    cfg.dagger_search_weight)  # fmt: skip
+                                    cfg.dagger_search_weight, cfg.steer_weight, turns)  # fmt: skip
             losses, aux = member_losses(module, x.to(device), y.to(device), None if g is None else g.to(device),
                                         heads, cfg.aux_goal, shown.to(device),
                                         None if weights is None else weights.to(device))  # fmt: skip
@@ -544,6 +604,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                 "rounds": len(train_set.codes),
                 "processes": 1,
                 "val_samples": val_set.frames,
+                "mirrored_rounds": sum(train_set.mirrored),
                 "dropped_samples": rounds.dropped,
                 "init": {
                     "path": cfg.init,

@@ -171,17 +171,19 @@ def cue_dataset(
     every: int = 1,
     goals: bool = False,
     searching: int | None = None,
+    actions: tuple[int, ...] = (0, 2, 3),
 ) -> None:
     """Only a round's first frame shows the action (toy_dataset's bright region); the later frames are noise
     with the same label: a frame network can only guess them, a network with a memory can know them. `every`
     > 1 stores only every so many steps (not whole rounds). With `goals` each frame carries a teacher target
     whose bearing the cue gives (`CUE_BEARING`), in view at the first frame only, 1 m nearer each step; the
-    rounds whose action is `searching` carry none (`NO_GOAL`: the teacher searches)."""
+    rounds whose action is `searching` carry none (`NO_GOAL`: the teacher searches). Each round's action is
+    drawn from `actions`."""
     rng = np.random.default_rng(seed)
     with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64,
                        goals=goals) as writer:  # fmt: skip
         for episode in range(episodes):
-            action = int(rng.choice([0, 2, 3]))
+            action = int(rng.choice(actions))
             for step in range(0, steps, every):
                 frame = rng.integers(0, 60, (90, 120, 3), dtype=np.uint8)
                 if step == 0:
@@ -541,6 +543,64 @@ def test_the_teachers_search_in_dagger_rounds_can_count_less(cue: tuple[Path, Pa
     assert load_model(tmp_path / "s0.0.st")[1].training["config"]["dagger_search_weight"] == 0.0
     with pytest.raises(ValueError, match="--dagger-search-weight is a weight >= 0"):
         train(TrainConfig(out=str(tmp_path / "x.st"), dagger_search_weight=-1.0, **common))  # type: ignore[arg-type]
+    assert not (tmp_path / "x.st").exists()
+
+
+def test_the_teachers_turns_towards_a_target_in_view_can_count_more(cue: tuple[Path, Path, Path],
+                                                                    tmp_path: Path) -> None:  # fmt: skip
+    from prediction_server.train_recurrent import Rounds, frame_weights
+
+    nan, seen, away = (np.nan, np.nan, np.nan), (2.0, 0.1, 0.0), (2.0, 0.1, 4.0)  # searching, in view, unseen
+    goals = [np.array(rows, np.float32) for rows in ([seen, seen, away, nan], [nan, seen, seen], [away, nan])]
+    labels = [np.array(y, np.int64) for y in ([0, 2, 1, 1], [0, 1, -100], [0, 1])]  # turn_left, turn_right, forward
+    rounds = Rounds([np.zeros((len(g), 2), np.float16) for g in goals], labels, [(0, i) for i in range(3)],
+                    goals=goals, driven=[False, True, False])  # fmt: skip
+    index = np.array([0, 1, 2])
+    assert frame_weights(rounds, index, 4, 1.0, 1.0, 1.0, (0, 1)) is None
+    # in view and turning: weighted; forward in view, turning out of view or while searching: not
+    weights = frame_weights(rounds, index, 4, 5.0, 0.5, 3.0, (0, 1))
+    assert weights is not None and weights.tolist() == [[3, 1, 5, 1], [0.5, 3, 1, 1], [5, 1, 1, 1]]
+
+    encoder, _, _ = cue
+    cue_dataset(tmp_path / "goals", 20, seed=3, goals=True)  # frame 0: the target in view, the label a turn or not
+    common = {"data": [str(tmp_path / "goals")], "network": "paper_gru", "init": str(encoder), "epochs": 1,
+              "batch_size": 8, "seed": 0, "quiet": True}  # fmt: skip
+    runs = [train(TrainConfig(out=str(tmp_path / f"t{w}.st"), steer_weight=w, **common)) for w in (1.0, 5.0)]  # type: ignore[arg-type]
+    assert runs[0]["history"][0]["train_loss"] != runs[1]["history"][0]["train_loss"]
+    assert load_model(tmp_path / "t5.0.st")[1].training["config"]["steer_weight"] == 5.0
+    with pytest.raises(ValueError, match="--steer-weight is a weight > 0"):
+        train(TrainConfig(out=str(tmp_path / "x.st"), steer_weight=0.0, **common))  # type: ignore[arg-type]
+    assert not (tmp_path / "x.st").exists()
+
+
+def test_a_mirrored_training_learns_the_turns_its_data_shows_one_way_only(cue: tuple[Path, Path, Path],
+                                                                         tmp_path: Path) -> None:  # fmt: skip
+    from prediction_server.train_recurrent import Rounds, frame_weights
+
+    # a mirrored round's search frames count for nothing, its others as the weights say
+    goals = [np.array([(np.nan,) * 3, (2.0, 0.1, 0.0)], np.float32)] * 2  # searching, then in view
+    rounds = Rounds([np.zeros((2, 2), np.float16)] * 2, [np.array([0, 1])] * 2, [(0, 0), (0, 0)], goals=goals,
+                    mirrored=[False, True])  # fmt: skip
+    assert frame_weights(rounds, np.array([0]), 2, 1.0, 1.0) is None
+    assert frame_weights(rounds, np.array([0, 1]), 2, 1.0, 1.0, 4.0, (0, 1)).tolist() == [[1, 4], [0, 4]]  # type: ignore[union-attr]
+
+    encoder, _, _ = cue
+    cue_dataset(tmp_path / "left", 60, seed=5, goals=True, actions=(0, 2))  # cues ahead or on the left only
+    cue_dataset(tmp_path / "right", 20, seed=6, actions=(3,))  # cues on the right: turn_right
+    common = {"data": [str(tmp_path / "left")], "test": [str(tmp_path / "right")], "network": "paper_gru",
+              "init": str(encoder), "epochs": 12, "batch_size": 8, "lr": 3e-3, "seed": 0, "quiet": True,
+              "code_cache": str(tmp_path / "codes")}  # fmt: skip
+    plain = train(TrainConfig(out=str(tmp_path / "plain.st"), **common))  # type: ignore[arg-type]
+    mirrored = train(TrainConfig(out=str(tmp_path / "mirror.st"), mirror=True, **common))  # type: ignore[arg-type]
+    assert plain["test_error"] > 0.9  # it never saw a right turn
+    assert mirrored["test_error"] <= 0.1  # the mirror of a left cue is a right cue
+    assert mirrored["rounds"] == 2 * plain["rounds"] and mirrored["mirrored_rounds"] == plain["rounds"]
+    assert mirrored["val_samples"] == plain["val_samples"]  # validation is not mirrored
+    shards = len(read_manifest(tmp_path / "left")["shards"]), len(read_manifest(tmp_path / "right")["shards"])
+    assert len(list((tmp_path / "codes").glob("codes-*.npy"))) == 2 * shards[0] + shards[1]  # mirrors kept apart
+    with pytest.raises(DatasetError, match="--mirror"):
+        train(TrainConfig(**{**common, "data": [str(tmp_path / "right")], "out": str(tmp_path / "x.st"),
+                             "mirror": True}))  # fmt: skip
     assert not (tmp_path / "x.st").exists()
 
 
