@@ -21,10 +21,10 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   demonstrations hold few of them (a disk leaves the teacher's view in ~10 % of its heading frames, the
   network's in a third), and they are where the memory must steer;
 - with `--steer-weight W` (data collected with `--goal`) it counts W times on the frames where the teacher
-  turns towards a target in view (its label a turn, its frames unseen 0): those are the frames where a disk
-  is 3 degrees or more off the heading, about 5 % of the in-view frames of its demonstrations, and where a
-  network that has not learnt them goes on forward and loses the disk (eat_disks: 29-43 % wrong where the
-  disk is 3-10 degrees off, against 0.5 % where it is straight ahead);
+  turns towards a target in view (its label a turn, its frames unseen 0): the frames where a disk is 3
+  degrees or more off the heading, 5 % of the frames of its demonstrations (13 % of those in view), where
+  a network that has not learnt them goes on forward and loses the disk (eat_disks' shipped model: 29-43 %
+  wrong where the disk is 3-10 degrees off, against 0.5 % where it is straight ahead);
 - with `--mirror` (data collected with `--goal`) every training round is also learnt mirrored left to right
   (frames flipped, turns swapped, bearings negated; its frames' codes are the frozen encoder's of the flipped
   frames, kept in the code cache beside the others): the teacher's search turns left, so that a target
