@@ -101,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
                        "turns towards a target in view (data collected with --goal), where a target is off the "
                        "heading: few frames, where a late turn loses it (default 1: every frame alike)")  # fmt: skip
+    train.add_argument("--search-weight", type=float, default=d.search_weight, metavar="W",
+                       help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
+                       "heads for no target (it searches; data collected with --goal); with --mirror, 2 keeps "
+                       "search and heading in the balance they have without it (default 1)")  # fmt: skip
     train.add_argument("--mirror", action="store_true",
                        help="a recurrent network: also learn every training round mirrored left to right (frames "
                        "flipped, turns swapped; data collected with --goal: the mirrored rounds' search frames, "

@@ -208,11 +208,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     spec.world = world
     if recurrent(spec.network):
         return train_recurrent(cfg, module, spec, dist.device, dist.world)
-    if (cfg.aux_goal or cfg.encoder_only or cfg.action_dropout or cfg.code_dropout or cfg.unseen_weight != 1
-            or cfg.steer_weight != 1 or cfg.mirror or cfg.dagger_search_weight != 1):  # fmt: skip
+    weights = (cfg.unseen_weight, cfg.steer_weight, cfg.search_weight, cfg.dagger_search_weight)
+    if cfg.aux_goal or cfg.encoder_only or cfg.action_dropout or cfg.code_dropout or cfg.mirror or weights != (1,) * 4:
         raise ValueError(f"--aux-goal, --encoder-only, --action-dropout, --code-dropout, --unseen-weight, "
-                         f"--steer-weight, --mirror and --dagger-search-weight train a recurrent network's memory; "
-                         f"{spec.network} has none")  # fmt: skip
+                         f"--steer-weight, --search-weight, --mirror and --dagger-search-weight train a recurrent "
+                         f"network's memory; {spec.network} has none")  # fmt: skip
     module = module.to(dist.device, memory_format=torch.channels_last)
     trained: nn.Module = module
     if dist.world > 1:

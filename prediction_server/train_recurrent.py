@@ -31,7 +31,10 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   comes into its view on the left more often than on the right, and the right's frames are the fewer
   (eat_disks: 4 in view on the left to 1 on the right where the target is 3 degrees or more off); the
   mirrored rounds' search frames are left out of the loss (they would teach a search to the right) and
-  feed the memory only; validation rounds stay as they are;
+  feed the memory only (so that, against the heading frames, the search frames count half as much as
+  without the mirror: `--search-weight 2` restores the balance); validation rounds stay as they are;
+- with `--search-weight W` (data collected with `--goal`) it counts W times on the frames where the teacher
+  heads for no target (it searches), in every round;
 - with `--dagger-search-weight W` (data collected with `--goal`) it counts W times on the frames where the
   teacher heads for no target (it searches) in rounds another policy drove (DAgger: source other than demo):
   on the network's own rounds the teacher searches in more than half the frames, and its search there
@@ -241,8 +244,8 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
         manifest = read_manifest(directory)
         if goals and not manifest.get("goal"):
             raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal, "
-                               "--unseen-weight, --steer-weight, --mirror and --dagger-search-weight read: collect "
-                               "it with --goal")  # fmt: skip
+                               "--unseen-weight, --steer-weight, --search-weight, --mirror and --dagger-search-weight "
+                               "read: collect it with --goal")  # fmt: skip
         recorded = taken and bool(manifest.get("taken"))  # else the labels must be the actions performed
         if taken and not recorded and manifest.get("noise"):
             raise DatasetError(f"data set {directory} was collected with --noise: its labels are the teacher's, "
@@ -432,13 +435,15 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
 
 
 def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float, driven_search: float,
-                  steer: float = 1.0, turns: tuple[int, ...] = ()) -> torch.Tensor | None:  # fmt: skip
+                  steer: float = 1.0, turns: tuple[int, ...] = (),
+                  search: float = 1.0) -> torch.Tensor | None:  # fmt: skip
     """(B, T) float32 weights of the policy's loss on the rounds at `index` (None: every frame alike): `unseen`
     where the teacher heads for a target out of view, `steer` where it heads for one in view and its label is
-    one of `turns` (it turns towards it), times `driven_search` where it heads for none in a round another
-    policy drove, 1 elsewhere; 0 where it heads for none in a mirrored round (its search turns one way, which
-    a mirror would turn into the other)."""
-    if unseen == 1 and driven_search == 1 and steer == 1 and not any(rounds.mirrored[i] for i in index):
+    one of `turns` (it turns towards it), `search` where it heads for none (it searches), times
+    `driven_search` there in a round another policy drove, 1 elsewhere; 0 where it searches in a mirrored
+    round (its search turns one way, which a mirror would turn into the other)."""
+    plain = unseen == 1 and driven_search == 1 and steer == 1 and search == 1
+    if plain and not any(rounds.mirrored[i] for i in index):
         return None
     weights = np.where(_out_of_view(rounds, index, longest), unseen, 1.0)
     assert rounds.goals is not None
@@ -447,6 +452,7 @@ def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float
         if steer != 1:
             turning = (goal[:, 2] == 0) & np.isin(rounds.labels[i], turns)  # NaN (no target) is not 0
             weights[row, : len(goal)][turning] = steer
+        weights[row, : len(goal)][np.isnan(goal[:, 0])] *= search
         if driven_search != 1 and rounds.driven[i]:
             weights[row, : len(goal)][np.isnan(goal[:, 0])] *= driven_search
         if rounds.mirrored[i]:
@@ -523,11 +529,13 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     if cfg.dagger_search_weight < 0:
         raise ValueError(f"--dagger-search-weight is a weight >= 0 (1: every frame alike), got "
                          f"{cfg.dagger_search_weight}")  # fmt: skip
+    if cfg.search_weight <= 0:
+        raise ValueError(f"--search-weight is a weight > 0 (1: every frame alike), got {cfg.search_weight}")
     if cfg.steer_weight <= 0:
         raise ValueError(f"--steer-weight is a weight > 0 (1: every frame alike), got {cfg.steer_weight}")
     turns = tuple(i for i, name in enumerate(spec.action_names) if name in TURNS)
     goals = (cfg.aux_goal > 0 or cfg.unseen_weight != 1 or cfg.dagger_search_weight != 1 or cfg.steer_weight != 1
-             or cfg.mirror)  # fmt: skip
+             or cfg.search_weight != 1 or cfg.mirror)  # fmt: skip
     if not 0 <= cfg.action_dropout < 1 or (cfg.action_dropout and not reads_actions):
         raise ValueError(f"--action-dropout is a probability in [0, 1) for a network that reads its previous "
                          f"action (rgb_gru_act), got {cfg.action_dropout} for {spec.network}")  # fmt: skip
@@ -573,7 +581,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
             if cfg.code_dropout:  # inverted dropout: the expected code is the one play reads
                 x = x * (torch.rand(x.shape, generator=hide) >= cfg.code_dropout) / (1 - cfg.code_dropout)
             weights = frame_weights(train_set, perm[i : i + cfg.batch_size], y.shape[1], cfg.unseen_weight,
-                                    cfg.dagger_search_weight, cfg.steer_weight, turns)  # fmt: skip
+                                    cfg.dagger_search_weight, cfg.steer_weight, turns, cfg.search_weight)  # fmt: skip
             losses, aux = member_losses(module, x.to(device), y.to(device), None if g is None else g.to(device),
                                         heads, cfg.aux_goal, shown.to(device),
                                         None if weights is None else weights.to(device))  # fmt: skip

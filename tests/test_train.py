@@ -583,6 +583,8 @@ def test_a_mirrored_training_learns_the_turns_its_data_shows_one_way_only(cue: t
                     mirrored=[False, True])  # fmt: skip
     assert frame_weights(rounds, np.array([0]), 2, 1.0, 1.0) is None
     assert frame_weights(rounds, np.array([0, 1]), 2, 1.0, 1.0, 4.0, (0, 1)).tolist() == [[1, 4], [0, 4]]  # type: ignore[union-attr]
+    # --search-weight counts the search frames as they are, never a mirror's
+    assert frame_weights(rounds, np.array([0, 1]), 2, 1.0, 1.0, 1.0, (), 2.0).tolist() == [[2, 1], [0, 1]]  # type: ignore[union-attr]
 
     encoder, _, _ = cue
     cue_dataset(tmp_path / "left", 60, seed=5, goals=True, actions=(0, 2))  # cues ahead or on the left only
@@ -598,6 +600,8 @@ def test_a_mirrored_training_learns_the_turns_its_data_shows_one_way_only(cue: t
     assert mirrored["val_samples"] == plain["val_samples"]  # validation is not mirrored
     shards = len(read_manifest(tmp_path / "left")["shards"]), len(read_manifest(tmp_path / "right")["shards"])
     assert len(list((tmp_path / "codes").glob("codes-*.npy"))) == 2 * shards[0] + shards[1]  # mirrors kept apart
+    with pytest.raises(ValueError, match="--search-weight is a weight > 0"):
+        train(TrainConfig(**{**common, "out": str(tmp_path / "x.st"), "search_weight": 0.0}))
     with pytest.raises(DatasetError, match="--mirror"):
         train(TrainConfig(**{**common, "data": [str(tmp_path / "right")], "out": str(tmp_path / "x.st"),
                              "mirror": True}))  # fmt: skip
