@@ -449,14 +449,13 @@ def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float
     assert rounds.goals is not None
     for row, i in enumerate(index):
         goal = rounds.goals[i]
+        mine = weights[row, : len(goal)]  # a view: this round's frames
+        searching = np.isnan(goal[:, 0])
         if steer != 1:
-            turning = (goal[:, 2] == 0) & np.isin(rounds.labels[i], turns)  # NaN (no target) is not 0
-            weights[row, : len(goal)][turning] = steer
-        weights[row, : len(goal)][np.isnan(goal[:, 0])] *= search
-        if driven_search != 1 and rounds.driven[i]:
-            weights[row, : len(goal)][np.isnan(goal[:, 0])] *= driven_search
+            mine[(goal[:, 2] == 0) & np.isin(rounds.labels[i], turns)] = steer  # NaN (no target) is not 0
+        mine[searching] *= search * (driven_search if rounds.driven[i] else 1.0)
         if rounds.mirrored[i]:
-            weights[row, : len(goal)][np.isnan(goal[:, 0])] = 0.0
+            mine[searching] = 0.0
     return torch.from_numpy(weights.astype(np.float32))
 
 
