@@ -434,6 +434,17 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
     return error, extras
 
 
+def split_rounds(n: int, val_split: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The training and validation rounds' indices (each sorted) among `n`: `val_split` of them held out.
+
+    The one split a recurrent training makes, drawn first from its seed's generator, so that a script given
+    a model's seed and `val_split` finds the rounds its training held out.
+    """
+    order = rng.permutation(n)
+    n_val = int(round(n * val_split)) if val_split > 0 and n > 1 else 0
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
 def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float, driven_search: float,
                   steer: float = 1.0, turns: tuple[int, ...] = (),
                   search: float = 1.0) -> torch.Tensor | None:  # fmt: skip
@@ -551,11 +562,10 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     if cfg.test:
         test = encode_rounds(cfg.test, module, spec, cfg.precision, device, cfg.code_cache, taken=reads_actions)
     heads = aux_heads(module).to(device) if cfg.aux_goal > 0 else None
-    order = rng.permutation(len(rounds.codes))
-    n_val = int(round(len(order) * cfg.val_split)) if cfg.val_split > 0 and len(order) > 1 else 0
-    train_set, val_set = rounds.take(np.sort(order[n_val:])), rounds.take(np.sort(order[:n_val]))
+    train_idx, val_idx = split_rounds(len(rounds.codes), cfg.val_split, rng)
+    train_set, val_set = rounds.take(train_idx), rounds.take(val_idx)
     if mirrored is not None:  # the training rounds' mirrors; validation stays as the data sets hold it
-        train_set = train_set + mirrored.take(np.sort(order[n_val:]))
+        train_set = train_set + mirrored.take(train_idx)
     for name, p in module.named_parameters():
         p.requires_grad_(not name.startswith(frozen_keys(module)))
     trainable = [p for p in module.parameters() if p.requires_grad]

@@ -18,11 +18,12 @@ import sys
 
 import numpy as np
 import torch
+from sides import off_band, unseen_band  # results/aux/sides.py: this script's folder is on sys.path
 
 from prediction_server.modelfile import load_model
 from prediction_server.networks import feeds_argmax, mean_policy
 from prediction_server.preprocess import resolve_precision
-from prediction_server.train_recurrent import _padded, encode_rounds
+from prediction_server.train_recurrent import _padded, encode_rounds, split_rounds
 
 
 def phase(distance: float, bearing: float, unseen: float) -> str:
@@ -30,10 +31,8 @@ def phase(distance: float, bearing: float, unseen: float) -> str:
     if math.isnan(distance):
         return "searching"
     if unseen > 0:
-        return "out of view " + ("1-10" if unseen <= 10 else "11-50" if unseen <= 50 else "51+")
-    off = abs(math.degrees(bearing))
-    band = "<3°" if off < 3 else "3-10°" if off < 10 else "10-20°" if off < 20 else "20°+"
-    return f"in view {'L' if bearing > 0 else 'R'} {band}"
+        return "out of view " + unseen_band(unseen)
+    return f"in view {'L' if bearing > 0 else 'R'} {off_band(bearing)}"
 
 
 def confusions(path: str) -> tuple[dict[str, np.ndarray], tuple[str, ...]]:
@@ -44,8 +43,8 @@ def confusions(path: str) -> tuple[dict[str, np.ndarray], tuple[str, ...]]:
     precision = resolve_precision(cfg.get("precision", "auto"), device.type)
     rounds = encode_rounds(cfg["data"], module, spec, precision, device, cfg.get("code_cache"), True,
                            feeds_argmax(module))  # fmt: skip
-    order = np.random.default_rng(cfg["seed"]).permutation(len(rounds.codes))  # as train_recurrent splits
-    held = rounds.take(np.sort(order[: int(round(len(order) * cfg["val_split"]))]))
+    _, val = split_rounds(len(rounds.codes), cfg["val_split"], np.random.default_rng(cfg["seed"]))
+    held = rounds.take(val)
     assert held.goals is not None
     n = len(spec.action_names)
     counts: dict[str, np.ndarray] = {}

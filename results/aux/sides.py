@@ -25,14 +25,23 @@ from agent_client.lockstep import play_policy_round
 from agent_client.seeds import EVAL
 
 
+def off_band(bearing: float) -> str:
+    """How far off the heading a target in view is (its bearing in radians): "<3°", "3-10°", "10-20°", "20°+"."""
+    off = abs(math.degrees(bearing))
+    return "<3°" if off < 3 else "3-10°" if off < 10 else "10-20°" if off < 20 else "20°+"
+
+
+def unseen_band(unseen: float) -> str:
+    """How long a target has been out of view (frames, > 0): "1-10", "11-50" or "51+"."""
+    return "1-10" if unseen <= 10 else "11-50" if unseen <= 50 else "51+"
+
+
 def where(goal: dict[str, Any]) -> tuple[str, str]:
     """The side of a target (`teacher_goal`) and its view: "in view, 3-10°", "out of view 11-50", …."""
     side = "left" if goal["bearing"] > 0 else "right"
     if goal["in_view"]:
-        off = abs(math.degrees(goal["bearing"]))
-        return side, "in view, " + ("<3°" if off < 3 else "3-10°" if off < 10 else "10-20°" if off < 20 else "20°+")
-    unseen = goal["unseen_frames"]
-    return side, "out of view " + ("1-10" if unseen <= 10 else "11-50" if unseen <= 50 else "51+")
+        return side, "in view, " + off_band(goal["bearing"])
+    return side, "out of view " + unseen_band(goal["unseen_frames"])
 
 
 def main(model: str, rounds: int) -> None:
