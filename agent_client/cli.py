@@ -111,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--teacher-acts", metavar="PHASES", default="",
                    help="comma-separated phases of the teacher (" + ", ".join(TEACHER_PHASES) + ") in which the "
                    "teacher acts in the network's rounds instead of the network (implies --shadow): what the "
-                   "network would score if it played as the teacher there")  # fmt: skip
+                   "network would score if it played as the teacher there; in_view is in_view_turn (where the "
+                   "teacher turns) and in_view_forward together")  # fmt: skip
     e.add_argument("--teacher-from", metavar="JSONL",
                    help="take the teacher's rounds from an earlier evaluation's per-round file of these seeds "
                    "(same task, world, time limit and teacher) instead of playing them again (about half the "

@@ -32,9 +32,10 @@ from protocol.dataset import NO_GOAL
 SHADOW_COUNTS = ("frames", "agree", "search_frames", "search_agree")
 GOAL_BINS_M = (2.0, 4.0, 6.0, 8.0)  # `shadow`'s distance bins of the teacher's target: 0-2, 2-4, 4-6, 6-8, 8+ m
 UNSEEN_BINS = (11, 26, 51)  # and of the frames it has been out of view: 1-10, 11-25, 26-50, 51+
-# the teacher's phases of a frame (`_Slot.teacher_phase`), where `play_rounds(teacher_acts=)` lets the teacher act
-TEACHER_PHASES = ("searching", "in_view", "unseen_1-10", "unseen_11-25", "unseen_26-50", "unseen_51+",
-                  "unseen_never")  # fmt: skip
+# the teacher's phases of a frame (`_Slot.teacher_phases`), where `play_rounds(teacher_acts=)` lets the teacher act;
+# `in_view` is `in_view_turn` (the teacher's label turns) and `in_view_forward` (it goes forward) together
+TEACHER_PHASES = ("searching", "in_view", "in_view_turn", "in_view_forward", "unseen_1-10", "unseen_11-25",
+                  "unseen_26-50", "unseen_51+", "unseen_never")  # fmt: skip
 
 
 def _bin(value: float, edges: tuple[float, ...], low: float, last: float = 0) -> str:
@@ -91,6 +92,14 @@ class _Slot:
         if self.searching:
             return "searching"
         return None if self.goal is None else goal_view(self.goal)
+
+    def teacher_phases(self) -> tuple[str, ...]:
+        """The `TEACHER_PHASES` the current frame is in: `teacher_phase`'s, and in view also whether the
+        teacher's label turns (`in_view_turn`) or goes forward (`in_view_forward`); none without a label."""
+        phase = self.teacher_phase()
+        if phase == "in_view":
+            return phase, "in_view_forward" if self.label == "forward" else "in_view_turn"
+        return () if phase is None else (phase,)
 
     def read_score(self, info: dict[str, Any]) -> None:
         """Note the frame (`info["frames"]`) once for each point the round's score rose by in this step."""
@@ -173,7 +182,7 @@ def play_rounds(
                 slot.memory = result.get("memory")
                 if shadow:
                     _tally(slot, actions[i])
-                if teacher_acts and slot.label is not None and slot.teacher_phase() in teacher_acts:
+                if teacher_acts and slot.label is not None and not teacher_acts.isdisjoint(slot.teacher_phases()):
                     actions[i] = slot.label
                     slot.shadow["teacher_acted"] = slot.shadow.get("teacher_acted", 0) + 1
                 slot.taken = actions[i] if actions[i] != result["action"] else None

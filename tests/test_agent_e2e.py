@@ -453,8 +453,8 @@ def test_shadow_counts_the_teachers_labels_on_the_networks_own_frames(tmp_path: 
 def test_the_teacher_can_act_in_the_networks_rounds_in_the_phases_asked(tmp_path: Path) -> None:
     """`evaluate(teacher_acts=...)`: acting in every phase, the network's rounds are the teacher's own, point
     for point; acting while it searches, exactly the searching frames are the teacher's. The model (a tracker,
-    whose state carries the action taken) is told each action performed; a bad phase or a resume with other
-    phases is refused."""
+    whose state carries the action taken) is told each action performed; in view, its turns and its forwards
+    together are the same frames; a bad phase or a resume with other phases is refused."""
     from agent_client.lockstep import TEACHER_PHASES
 
     model = init_model(tmp_path / "t.safetensors", network="rgb_gru_track", seed=5)
@@ -465,6 +465,10 @@ def test_the_teacher_can_act_in_the_networks_rounds_in_the_phases_asked(tmp_path
                          out=str(tmp_path / "every.jsonl"), **short)  # fmt: skip
         search = evaluate([stack.simulator], stack.predictor, teacher_acts=frozenset({"searching"}),
                           out=str(tmp_path / "search.jsonl"), **short)  # fmt: skip
+        for name, phases in (("view", {"in_view"}), ("halves", {"in_view_turn", "in_view_forward"}),
+                             ("turns", {"in_view_turn"})):  # fmt: skip
+            evaluate([stack.simulator], stack.predictor, teacher_acts=frozenset(phases),
+                     out=str(tmp_path / f"{name}.jsonl"), **short)  # fmt: skip
         with pytest.raises(ValueError, match="teacher acted in searching, not in_view"):
             evaluate([stack.simulator], stack.predictor, teacher_acts=frozenset({"in_view"}), resume=True,
                      out=str(tmp_path / "search.jsonl"), **short)  # fmt: skip
@@ -483,6 +487,11 @@ def test_the_teacher_can_act_in_the_networks_rounds_in_the_phases_asked(tmp_path
     rounds = load_records(str(tmp_path / "search.jsonl"))
     assert all(r.shadow["teacher_acted"] == r.shadow["search_frames"] > 0 for r in rounds)
     assert all(r.teacher_acts == "searching" for r in rounds) and 0 < search["shadow"]["teacher_acted"] < 1
+    # in view is its turns and its forwards: acting in both halves plays the rounds acting in view plays
+    view, halves, turns = (load_records(str(tmp_path / f"{n}.jsonl")) for n in ("view", "halves", "turns"))
+    assert [(r.score, r.scored_at, r.shadow) for r in view] == [(r.score, r.scored_at, r.shadow) for r in halves]
+    acted = [[r.shadow.get("teacher_acted", 0) for r in rounds] for rounds in (turns, view)]
+    assert all(t <= v for t, v in zip(*acted, strict=True)) and 0 < sum(acted[0]) < sum(acted[1])
 
 
 def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:
