@@ -86,17 +86,13 @@ class _Slot:
         self.label, self.searching = info.get("teacher_action"), bool(info.get("teacher_searching"))
         self.goal = info.get("teacher_goal")
 
-    def teacher_phase(self) -> str | None:
-        """The teacher's phase of the current frame (labelled rounds): `searching`, or heading for a target
-        `in_view` or out of view (`unseen_1-10`, …, `unseen_never`: `goal_view`); None without a label."""
-        if self.searching:
-            return "searching"
-        return None if self.goal is None else goal_view(self.goal)
-
     def teacher_phases(self) -> tuple[str, ...]:
-        """The `TEACHER_PHASES` the current frame is in: `teacher_phase`'s, and in view also whether the
+        """The `TEACHER_PHASES` of the current frame (labelled rounds): `searching`, or heading for a target
+        `in_view` or out of view (`unseen_1-10`, …, `unseen_never`: `goal_view`), in view also whether the
         teacher's label turns (`in_view_turn`) or goes forward (`in_view_forward`); none without a label."""
-        phase = self.teacher_phase()
+        if self.searching:
+            return ("searching",)
+        phase = None if self.goal is None else goal_view(self.goal)
         if phase == "in_view":
             return phase, "in_view_forward" if self.label == "forward" else "in_view_turn"
         return () if phase is None else (phase,)
