@@ -490,7 +490,7 @@ def test_the_teacher_can_act_in_the_networks_rounds_in_the_phases_asked(tmp_path
     # in view is its turns and its forwards: acting in both halves plays the rounds acting in view plays
     view, halves, turns = (load_records(str(tmp_path / f"{n}.jsonl")) for n in ("view", "halves", "turns"))
     assert [(r.score, r.scored_at, r.shadow) for r in view] == [(r.score, r.scored_at, r.shadow) for r in halves]
-    acted = [[r.shadow.get("teacher_acted", 0) for r in rounds] for rounds in (turns, view)]
+    acted = [[r.shadow.get("teacher_acted", 0) for r in played] for played in (turns, view)]
     assert all(t <= v for t, v in zip(*acted, strict=True)) and 0 < sum(acted[0]) < sum(acted[1])
 
 

@@ -16,6 +16,7 @@ import sys
 import torch
 
 from prediction_server.modelfile import load_model, save_model
+from prediction_server.train_recurrent import recurrent
 
 
 def shift(model: str, out: str, shifts: dict[str, float]) -> str:
@@ -24,7 +25,7 @@ def shift(model: str, out: str, shifts: dict[str, float]) -> str:
     unknown = set(shifts) - set(spec.action_names)
     if unknown:
         raise SystemExit(f"{model} has no actions {sorted(unknown)}; its actions are {list(spec.action_names)}")
-    if not hasattr(module, "_members"):
+    if not recurrent(spec.network):
         raise SystemExit(f"{model} is a {spec.network}, not a recurrent network")
     delta = torch.tensor([shifts.get(name, 0.0) for name in spec.action_names])
     with torch.no_grad():
