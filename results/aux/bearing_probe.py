@@ -17,14 +17,22 @@ import sys
 
 import numpy as np
 import torch
+from sides import OFF_EDGES_DEG, off_band  # results/aux/sides.py: this script's folder is on sys.path
 from torch import nn
 
 from prediction_server.modelfile import load_model
 from prediction_server.preprocess import resolve_precision
 from prediction_server.train_recurrent import Rounds, encode_rounds, split_rounds
 
-EDGES = (-20.0, -10.0, -3.0, 0.0, 3.0, 10.0, 20.0)  # degrees of bearing; positive: on the left
-BANDS = ("R 10-20°", "R 3-10°", "R <3°", "L <3°", "L 3-10°", "L 10-20°")
+# `off_band`'s bands under its last limit, right of the heading (outermost first), then left (innermost first)
+_INNER = [off_band(np.radians(low)) for low in (0, *OFF_EDGES_DEG[:-1])]
+BANDS = tuple([f"R {b}" for b in reversed(_INNER)] + [f"L {b}" for b in _INNER])
+
+
+def band_index(degrees: np.ndarray) -> np.ndarray:
+    """The `BANDS` index of each bearing (degrees, positive: on the left, as `sides.where`; under the last limit)."""
+    band = np.searchsorted(OFF_EDGES_DEG, np.abs(degrees), side="right")  # 0: the innermost
+    return np.where(degrees > 0, len(_INNER) + band, len(_INNER) - 1 - band)
 
 
 def banded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -34,9 +42,9 @@ def banded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tenso
     for i in index:
         distance, bearing, unseen = rounds.goals[i].T
         degrees = np.degrees(bearing)
-        keep = ~np.isnan(distance) & (unseen == 0) & (np.abs(degrees) < EDGES[-1])
+        keep = ~np.isnan(distance) & (unseen == 0) & (np.abs(degrees) < OFF_EDGES_DEG[-1])
         codes.append(np.asarray(rounds.codes[i][keep], np.float32))
-        bands.append(np.searchsorted(EDGES, degrees[keep]) - 1)
+        bands.append(band_index(degrees[keep]))
     return torch.from_numpy(np.concatenate(codes)), torch.from_numpy(np.concatenate(bands))
 
 

@@ -24,11 +24,18 @@ from agent_client.links import PredictorLink, SimLink
 from agent_client.lockstep import play_policy_round
 from agent_client.seeds import EVAL
 
+OFF_EDGES_DEG = (3, 10, 20)  # `off_band`'s limits (degrees off the heading; the teacher turns from the first)
+
 
 def off_band(bearing: float) -> str:
-    """How far off the heading a target in view is (its bearing in radians): "<3°", "3-10°", "10-20°", "20°+"."""
-    off = abs(math.degrees(bearing))
-    return "<3°" if off < 3 else "3-10°" if off < 10 else "10-20°" if off < 20 else "20°+"
+    """How far off the heading a target in view is (its bearing in radians): "<3°", "3-10°", "10-20°", "20°+"
+    (`OFF_EDGES_DEG`; a band holds its lower limit)."""
+    off, low = abs(math.degrees(bearing)), 0
+    for edge in OFF_EDGES_DEG:
+        if off < edge:
+            return f"<{edge}°" if low == 0 else f"{low}-{edge}°"
+        low = edge
+    return f"{low}°+"
 
 
 def unseen_band(unseen: float) -> str:
