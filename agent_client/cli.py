@@ -112,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated phases of the teacher (" + ", ".join(TEACHER_PHASES) + ") in which the "
                    "teacher acts in the network's rounds instead of the network (implies --shadow): what the "
                    "network would score if it played as the teacher there; in_view is in_view_turn (where the "
-                   "teacher turns) and in_view_forward together")  # fmt: skip
+                   "teacher turns) and in_view_forward together, in_view_turn is in_view_turn_small (its target "
+                   "under 10 degrees off the heading) and in_view_turn_wide together, and in_view_turn_onset "
+                   "is the first frame of each of its turns in view")  # fmt: skip
     e.add_argument("--teacher-from", metavar="JSONL",
                    help="take the teacher's rounds from an earlier evaluation's per-round file of these seeds "
                    "(same task, world, time limit and teacher) instead of playing them again (about half the "

@@ -18,6 +18,7 @@ goes out with the slot's frame and comes back with its answer, and a new round s
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,9 +34,13 @@ SHADOW_COUNTS = ("frames", "agree", "search_frames", "search_agree")
 GOAL_BINS_M = (2.0, 4.0, 6.0, 8.0)  # `shadow`'s distance bins of the teacher's target: 0-2, 2-4, 4-6, 6-8, 8+ m
 UNSEEN_BINS = (11, 26, 51)  # and of the frames it has been out of view: 1-10, 11-25, 26-50, 51+
 # the teacher's phases of a frame (`_Slot.teacher_phases`), where `play_rounds(teacher_acts=)` lets the teacher act;
-# `in_view` is `in_view_turn` (the teacher's label turns) and `in_view_forward` (it goes forward) together
-TEACHER_PHASES = ("searching", "in_view", "in_view_turn", "in_view_forward", "unseen_1-10", "unseen_11-25",
-                  "unseen_26-50", "unseen_51+", "unseen_never")  # fmt: skip
+# `in_view` is `in_view_turn` (the teacher's label turns) and `in_view_forward` (it goes forward) together, and
+# `in_view_turn` is `in_view_turn_small` (its target under `SMALL_TURN_DEG` off the heading) and `_wide`;
+# `in_view_turn_onset` is a turn's first frame (the teacher's label at the frame before was not this turn)
+TEACHER_PHASES = ("searching", "in_view", "in_view_turn", "in_view_forward", "in_view_turn_small",
+                  "in_view_turn_wide", "in_view_turn_onset", "unseen_1-10", "unseen_11-25", "unseen_26-50",
+                  "unseen_51+", "unseen_never")  # fmt: skip
+SMALL_TURN_DEG = 10.0  # a turn to a target less off than this is `in_view_turn_small` (the teacher turns from 3°)
 
 
 def _bin(value: float, edges: tuple[float, ...], low: float, last: float = 0) -> str:
@@ -72,6 +77,7 @@ class _Slot:
     job: tuple[int, int]  # (round index, seed)
     phase: str = "net"  # "net", then "teacher", then the slot takes the next job
     label: str | None = None  # the teacher's action for the current frame (teacher rounds)
+    previous_label: str | None = None  # and for the frame before (None at a round's first frame)
     net_info: dict[str, Any] = field(default_factory=dict)
     rng: np.random.Generator | None = None  # the policy's draws for the network's round (None: argmax)
     memory: Memory | None = None  # a recurrent model's state after the round's last frame (None: none yet)
@@ -81,21 +87,30 @@ class _Slot:
     scored_at: list[int] = field(default_factory=list)  # the frame of each point of the round's score (`shadow`)
     taken: str | None = None  # the action performed at the last frame where it was not the model's answer
 
-    def read_label(self, info: dict[str, Any]) -> None:
-        """Take the teacher's label for the slot's current frame from its info (None in unlabelled rounds)."""
+    def read_label(self, info: dict[str, Any], first: bool = False) -> None:
+        """Take the teacher's label for the slot's current frame from its info (None in unlabelled rounds);
+        the label it replaces becomes `previous_label` (None at a round's `first` frame)."""
+        self.previous_label = None if first else self.label
         self.label, self.searching = info.get("teacher_action"), bool(info.get("teacher_searching"))
         self.goal = info.get("teacher_goal")
 
     def teacher_phases(self) -> tuple[str, ...]:
         """The `TEACHER_PHASES` of the current frame (labelled rounds): `searching`, or heading for a target
         `in_view` or out of view (`unseen_1-10`, …, `unseen_never`: `goal_view`), in view also whether the
-        teacher's label turns (`in_view_turn`) or goes forward (`in_view_forward`); none without a label."""
+        teacher's label turns (`in_view_turn`) or goes forward (`in_view_forward`), a turn's angle to the target
+        (`in_view_turn_small`: under `SMALL_TURN_DEG`; `in_view_turn_wide`) and whether it starts there
+        (`in_view_turn_onset`: the label at the frame before was not this turn); none without a label."""
         if self.searching:
             return ("searching",)
         phase = None if self.goal is None else goal_view(self.goal)
-        if phase == "in_view":
-            return phase, "in_view_forward" if self.label == "forward" else "in_view_turn"
-        return () if phase is None else (phase,)
+        if phase != "in_view":
+            return () if phase is None else (phase,)
+        if self.label == "forward":
+            return phase, "in_view_forward"
+        assert self.goal is not None
+        small = abs(math.degrees(self.goal["bearing"])) < SMALL_TURN_DEG
+        onset = ("in_view_turn_onset",) if self.previous_label != self.label else ()
+        return phase, "in_view_turn", "in_view_turn_small" if small else "in_view_turn_wide", *onset
 
     def read_score(self, info: dict[str, Any]) -> None:
         """Note the frame (`info["frames"]`) once for each point the round's score rose by in this step."""
@@ -265,7 +280,7 @@ def _reset_vector(
     seeds = [active[i].job[1] if i in active else 0 for i in range(n)]
     frames, infos = sim.reset_many(task, seeds, teacher=teacher, time_limit=time_limit, label=shadow, goal=shadow)
     for i, slot in active.items():
-        slot.read_label(infos[i])
+        slot.read_label(infos[i], first=True)
     return frames.copy()  # decoded frames are read-only views of the reply
 
 
@@ -282,7 +297,7 @@ def _restart(sim: SimVecLink, task: str, slots: dict[int, _Slot], time_limit: in
                                        label=phase == "teacher" or shadow, goal=shadow,
                                        time_limit=time_limit)  # fmt: skip
         for j, i in enumerate(group):
-            slots[i].read_label(infos[j])
+            slots[i].read_label(infos[j], first=True)
             out[i] = frames[j]
     return out
 

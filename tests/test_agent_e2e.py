@@ -454,7 +454,8 @@ def test_the_teacher_can_act_in_the_networks_rounds_in_the_phases_asked(tmp_path
     """`evaluate(teacher_acts=...)`: acting in every phase, the network's rounds are the teacher's own, point
     for point; acting while it searches, exactly the searching frames are the teacher's. The model (a tracker,
     whose state carries the action taken) is told each action performed; in view, its turns and its forwards
-    together are the same frames; a bad phase or a resume with other phases is refused."""
+    together are the same frames, and its turns its small and its wide ones; a turn's first frames are some; a bad
+    phase or a resume with other phases is refused."""
     from agent_client.lockstep import TEACHER_PHASES
 
     model = init_model(tmp_path / "t.safetensors", network="rgb_gru_track", seed=5)
@@ -466,7 +467,8 @@ def test_the_teacher_can_act_in_the_networks_rounds_in_the_phases_asked(tmp_path
         search = evaluate([stack.simulator], stack.predictor, teacher_acts=frozenset({"searching"}),
                           out=str(tmp_path / "search.jsonl"), **short)  # fmt: skip
         for name, phases in (("view", {"in_view"}), ("halves", {"in_view_turn", "in_view_forward"}),
-                             ("turns", {"in_view_turn"})):  # fmt: skip
+                             ("turns", {"in_view_turn"}), ("angles", {"in_view_turn_small", "in_view_turn_wide"}),
+                             ("onsets", {"in_view_turn_onset"})):  # fmt: skip
             evaluate([stack.simulator], stack.predictor, teacher_acts=frozenset(phases),
                      out=str(tmp_path / f"{name}.jsonl"), **short)  # fmt: skip
         with pytest.raises(ValueError, match="teacher acted in searching, not in_view"):
@@ -492,6 +494,10 @@ def test_the_teacher_can_act_in_the_networks_rounds_in_the_phases_asked(tmp_path
     assert [(r.score, r.scored_at, r.shadow) for r in view] == [(r.score, r.scored_at, r.shadow) for r in halves]
     acted = [[r.shadow.get("teacher_acted", 0) for r in played] for played in (turns, view)]
     assert all(t <= v for t, v in zip(*acted, strict=True)) and 0 < sum(acted[0]) < sum(acted[1])
+    # its turns are its small turns and its wide ones together; it acts at the first frame of some turns
+    angles, onsets = (load_records(str(tmp_path / f"{n}.jsonl")) for n in ("angles", "onsets"))
+    assert [(r.score, r.scored_at, r.shadow) for r in turns] == [(r.score, r.scored_at, r.shadow) for r in angles]
+    assert sum(r.shadow.get("teacher_acted", 0) for r in onsets) > 0
 
 
 def test_lock_step_collection_records_what_rounds_played_one_by_one_record(tmp_path: Path) -> None:

@@ -175,6 +175,32 @@ def test_the_shadows_target_bins_name_distance_and_frames_unseen() -> None:
     assert key(30.0, None) == "goal:8+:unseen_never"
 
 
+def test_a_frames_teacher_phases_split_its_turns_in_view_by_angle_and_onset() -> None:
+    import math
+
+    from agent_client.lockstep import TEACHER_PHASES, _Slot
+
+    slot = _Slot((0, 1))
+
+    def phases(label: str, degrees: float = 0.0, in_view: bool = True, first: bool = False) -> tuple[str, ...]:
+        goal = {"distance": 3.0, "bearing": math.radians(degrees), "in_view": in_view,
+                "unseen_frames": 0 if in_view else 4}  # fmt: skip
+        slot.read_label({"teacher_action": label, "teacher_goal": goal}, first=first)
+        return slot.teacher_phases()
+
+    assert phases("turn_left", 9.9, first=True) == ("in_view", "in_view_turn", "in_view_turn_small",
+                                                    "in_view_turn_onset")  # fmt: skip
+    assert phases("turn_left", 10.0) == ("in_view", "in_view_turn", "in_view_turn_wide")  # the same turn goes on
+    assert phases("turn_right", -12.0) == ("in_view", "in_view_turn", "in_view_turn_wide", "in_view_turn_onset")
+    assert phases("forward", 1.0) == ("in_view", "in_view_forward")
+    assert phases("turn_right", -4.0) == ("in_view", "in_view_turn", "in_view_turn_small", "in_view_turn_onset")
+    assert phases("turn_right", -4.0, in_view=False) == ("unseen_1-10",)  # out of view: no turn phases
+    assert phases("turn_right", -3.5, first=True)[-1] == "in_view_turn_onset"  # a round's first frame starts one
+    slot.read_label({"teacher_action": "turn_left", "teacher_searching": True})
+    assert slot.teacher_phases() == ("searching",)
+    assert {"in_view_turn_small", "in_view_turn_wide", "in_view_turn_onset"} <= set(TEACHER_PHASES)
+
+
 def test_the_shadow_summary_splits_heading_frames_by_target() -> None:
     shadow = {"frames": 10, "agree": 6, "search_frames": 2, "search_agree": 1, "goal:2-4:in_view": 4,
               "goal:2-4:in_view:agree": 3, "goal:0-2:unseen_11-25": 1, "goal:0-2:unseen_11-25:agree": 0,
