@@ -36,6 +36,7 @@ class TrainConfig:
     action_dropout: float = 0.0  # a network reading the previous action: chance it is hidden at a training frame
     unseen_weight: float = 1.0  # a recurrent network: loss weight of frames whose teacher's target is out of view
     steer_weight: float = 1.0  # a recurrent network: loss weight of frames where the teacher turns to a target in view
+    steer_from_deg: float = 0.0  # and only where that target is at least this far off the heading (degrees)
     search_weight: float = 1.0  # a recurrent network: loss weight of frames where the teacher searches
     mirror: bool = False  # a recurrent network: also learn every training round mirrored left to right
     dagger_search_weight: float = 1.0  # a recurrent network: loss weight where the teacher searches, in DAgger rounds

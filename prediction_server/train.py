@@ -209,10 +209,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if recurrent(spec.network):
         return train_recurrent(cfg, module, spec, dist.device, dist.world)
     weights = (cfg.unseen_weight, cfg.steer_weight, cfg.search_weight, cfg.dagger_search_weight)
-    if cfg.aux_goal or cfg.encoder_only or cfg.action_dropout or cfg.code_dropout or cfg.mirror or weights != (1,) * 4:
+    flags = (cfg.aux_goal, cfg.encoder_only, cfg.action_dropout, cfg.code_dropout, cfg.mirror, cfg.steer_from_deg)
+    if any(flags) or weights != (1,) * 4:
         raise ValueError(f"--aux-goal, --encoder-only, --action-dropout, --code-dropout, --unseen-weight, "
-                         f"--steer-weight, --search-weight, --mirror and --dagger-search-weight train a recurrent "
-                         f"network's memory; {spec.network} has none")  # fmt: skip
+                         f"--steer-weight, --steer-from-deg, --search-weight, --mirror and --dagger-search-weight "
+                         f"train a recurrent network's memory; {spec.network} has none")  # fmt: skip
     module = module.to(dist.device, memory_format=torch.channels_last)
     trained: nn.Module = module
     if dist.world > 1:

@@ -24,7 +24,9 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   turns towards a target in view (its label a turn, its frames unseen 0): the frames where a disk is 3
   degrees or more off the heading, 5 % of the frames of its demonstrations (13 % of those in view), where
   a network that has not learnt them goes on forward and loses the disk (eat_disks' shipped model: 29-43 %
-  wrong where the disk is 3-10 degrees off, against 0.5 % where it is straight ahead);
+  wrong where the disk is 3-10 degrees off, against 0.5 % where it is straight ahead); `--steer-from-deg D`
+  keeps only the turns to a target at least D degrees off (the wide turns, where eat_disks' network loses
+  its disks: the teacher making those turns gives it +3.0 points, making the late ones -0.9);
 - with `--mirror` (data collected with `--goal`) every training round is also learnt mirrored left to right
   (frames flipped, turns swapped, bearings negated; its frames' codes are the frozen encoder's of the flipped
   frames, kept in the code cache beside the others): the teacher's search turns left, so that a target
@@ -446,13 +448,13 @@ def split_rounds(n: int, val_split: float, rng: np.random.Generator) -> tuple[np
 
 
 def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float, driven_search: float,
-                  steer: float = 1.0, turns: tuple[int, ...] = (),
-                  search: float = 1.0) -> torch.Tensor | None:  # fmt: skip
+                  steer: float = 1.0, turns: tuple[int, ...] = (), search: float = 1.0,
+                  steer_from_deg: float = 0.0) -> torch.Tensor | None:  # fmt: skip
     """(B, T) float32 weights of the policy's loss on the rounds at `index` (None: every frame alike): `unseen`
-    where the teacher heads for a target out of view, `steer` where it heads for one in view and its label is
-    one of `turns` (it turns towards it), `search` where it heads for none (it searches), times
-    `driven_search` there in a round another policy drove, 1 elsewhere; 0 where it searches in a mirrored
-    round (its search turns one way, which a mirror would turn into the other)."""
+    where the teacher heads for a target out of view, `steer` where it heads for one in view at least
+    `steer_from_deg` off the heading and its label is one of `turns` (it turns towards it), `search` where it
+    heads for none (it searches), times `driven_search` there in a round another policy drove, 1 elsewhere; 0
+    where it searches in a mirrored round (its search turns one way, which a mirror would turn into the other)."""
     plain = unseen == 1 and driven_search == 1 and steer == 1 and search == 1
     if plain and not any(rounds.mirrored[i] for i in index):
         return None
@@ -463,7 +465,8 @@ def frame_weights(rounds: Rounds, index: np.ndarray, longest: int, unseen: float
         mine = weights[row, : len(goal)]  # a view: this round's frames
         searching = np.isnan(goal[:, 0])
         if steer != 1:
-            mine[(goal[:, 2] == 0) & np.isin(rounds.labels[i], turns)] = steer  # NaN (no target) is not 0
+            wide = np.abs(goal[:, 1]) >= math.radians(steer_from_deg)  # NaN (no target) is not wide
+            mine[(goal[:, 2] == 0) & np.isin(rounds.labels[i], turns) & wide] = steer  # NaN is not 0 either
         mine[searching] *= search * (driven_search if rounds.driven[i] else 1.0)
         if rounds.mirrored[i]:
             mine[searching] = 0.0
@@ -543,6 +546,9 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         raise ValueError(f"--search-weight is a weight > 0 (1: every frame alike), got {cfg.search_weight}")
     if cfg.steer_weight <= 0:
         raise ValueError(f"--steer-weight is a weight > 0 (1: every frame alike), got {cfg.steer_weight}")
+    if not 0 <= cfg.steer_from_deg < 180 or (cfg.steer_from_deg and cfg.steer_weight == 1):
+        raise ValueError(f"--steer-from-deg is an angle in [0, 180) degrees that narrows --steer-weight (not 1), "
+                         f"got {cfg.steer_from_deg} with --steer-weight {cfg.steer_weight}")  # fmt: skip
     turns = tuple(i for i, name in enumerate(spec.action_names) if name in TURNS)
     goals = (cfg.aux_goal > 0 or cfg.unseen_weight != 1 or cfg.dagger_search_weight != 1 or cfg.steer_weight != 1
              or cfg.search_weight != 1 or cfg.mirror)  # fmt: skip
@@ -590,7 +596,8 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
             if cfg.code_dropout:  # inverted dropout: the expected code is the one play reads
                 x = x * (torch.rand(x.shape, generator=hide) >= cfg.code_dropout) / (1 - cfg.code_dropout)
             weights = frame_weights(train_set, perm[i : i + cfg.batch_size], y.shape[1], cfg.unseen_weight,
-                                    cfg.dagger_search_weight, cfg.steer_weight, turns, cfg.search_weight)  # fmt: skip
+                                    cfg.dagger_search_weight, cfg.steer_weight, turns, cfg.search_weight,
+                                    cfg.steer_from_deg)  # fmt: skip
             losses, aux = member_losses(module, x.to(device), y.to(device), None if g is None else g.to(device),
                                         heads, cfg.aux_goal, shown.to(device),
                                         None if weights is None else weights.to(device))  # fmt: skip

@@ -560,6 +560,14 @@ def test_the_teachers_turns_towards_a_target_in_view_can_count_more(cue: tuple[P
     # in view and turning: weighted; forward in view, turning out of view or while searching: not
     weights = frame_weights(rounds, index, 4, 5.0, 0.5, 3.0, (0, 1))
     assert weights is not None and weights.tolist() == [[3, 1, 5, 1], [0.5, 3, 1, 1], [5, 1, 1, 1]]
+    # from 10 degrees off: the turns to a target 0.1 rad (5.7 degrees) off count once; from 5, three times
+    wide = (2.0, 0.3, 0.0)  # 17 degrees off, in view
+    rounds.goals[1][2] = wide
+    rounds.labels[1][2] = 1
+    weights = frame_weights(rounds, index, 4, 5.0, 0.5, 3.0, (0, 1), steer_from_deg=10.0)
+    assert weights is not None and weights.tolist() == [[1, 1, 5, 1], [0.5, 1, 3, 1], [5, 1, 1, 1]]
+    weights = frame_weights(rounds, index, 4, 1.0, 1.0, 3.0, (0, 1), steer_from_deg=5.0)
+    assert weights is not None and weights.tolist() == [[3, 1, 1, 1], [1, 3, 3, 1], [1, 1, 1, 1]]
 
     encoder, _, _ = cue
     cue_dataset(tmp_path / "goals", 20, seed=3, goals=True)  # frame 0: the target in view, the label a turn or not
@@ -570,6 +578,8 @@ def test_the_teachers_turns_towards_a_target_in_view_can_count_more(cue: tuple[P
     assert load_model(tmp_path / "t5.0.st")[1].training["config"]["steer_weight"] == 5.0
     with pytest.raises(ValueError, match="--steer-weight is a weight > 0"):
         train(TrainConfig(out=str(tmp_path / "x.st"), steer_weight=0.0, **common))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="--steer-from-deg is an angle"):  # it narrows a weight, none here
+        train(TrainConfig(out=str(tmp_path / "x.st"), steer_from_deg=10.0, **common))  # type: ignore[arg-type]
     assert not (tmp_path / "x.st").exists()
 
 
