@@ -100,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--steer-weight", type=float, default=d.steer_weight, metavar="W",
                        help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
                        "turns towards a target in view (data collected with --goal), where a target is off the "
-                       "heading: few frames, where a late turn loses it (default 1: every frame alike)")  # fmt: skip
+                       "heading: few frames (default 1: every frame alike)")  # fmt: skip
     train.add_argument("--steer-from-deg", type=float, default=d.steer_from_deg, metavar="DEG",
                        help="with --steer-weight: only where the teacher's target is at least DEG degrees off the "
                        "heading (default 0: every turn; the teacher turns from 3): 10 leaves out the late turns, "

@@ -22,11 +22,11 @@ command; `train.train` hands a recurrent network to `train_recurrent`):
   network's in a third), and they are where the memory must steer;
 - with `--steer-weight W` (data collected with `--goal`) it counts W times on the frames where the teacher
   turns towards a target in view (its label a turn, its frames unseen 0): the frames where a disk is 3
-  degrees or more off the heading, 5 % of the frames of its demonstrations (13 % of those in view), where
-  a network that has not learnt them goes on forward and loses the disk (eat_disks' shipped model: 29-43 %
-  wrong where the disk is 3-10 degrees off, against 0.5 % where it is straight ahead); `--steer-from-deg D`
-  keeps only the turns to a target at least D degrees off (the wide turns, where eat_disks' network loses
-  its disks: the teacher making those turns gives it +3.0 points, making the late ones -0.9);
+  degrees or more off the heading, 5 % of the frames of its demonstrations (13 % of those in view; eat_disks'
+  shipped model: 29-43 % wrong where the disk is 3-10 degrees off, against 0.5 % where it is straight
+  ahead, though those late turns cost it no disks: RESULTS.md); `--steer-from-deg D` keeps only the turns
+  to a target at least D degrees off (the wide turns: the teacher making them in the network's rounds gives
+  eat_disks' network +3.0 points, making the late ones -0.9);
 - with `--mirror` (data collected with `--goal`) every training round is also learnt mirrored left to right
   (frames flipped, turns swapped, bearings negated; its frames' codes are the frozen encoder's of the flipped
   frames, kept in the code cache beside the others): the teacher's search turns left, so that a target
