@@ -29,7 +29,7 @@ from prediction_server.modelfile import load_model
 from prediction_server.networks import mean_policy
 from prediction_server.preprocess import resolve_precision
 from prediction_server.train_recurrent import _shard_codes
-from simulator_server.config import ACTIONS
+from simulator_server.config import ACTIONS, TURN_LEFT, TURN_RIGHT
 from simulator_server.env import NavigationEnv
 
 WIDE_DEG = 20.0  # a turn to a disk at least this far off (the frame is 60 degrees wide: near its edge)
@@ -45,14 +45,15 @@ def play(seed: int) -> tuple[np.ndarray, list[int], list[dict[str, object] | Non
     frames, actions, notes = [], [], []
     searched = False  # whether the teacher searched at the frame before
     while True:
-        teacher, task, world = env.teacher, env.task, env.world
-        assert teacher is not None and task is not None
-        action, goal = teacher.plan()
         note = None
-        where = info.get("teacher_goal")
-        if goal is not None and where and where["in_view"] and action in (2, 3):
+        where = info.get("teacher_goal")  # the teacher's plan for this frame, as the env's info gives it
+        if where and where["in_view"] and info["teacher_action"] in (TURN_LEFT, TURN_RIGHT):
             off = math.degrees(float(where["bearing"]))
             if abs(off) >= WIDE_DEG:
+                teacher, task, world = env.teacher, env.task, env.world
+                assert teacher is not None and task is not None
+                goal = teacher.plan()[1]  # its target's position (a pure query), which the info does not hold
+                assert goal is not None
                 others = [teacher.bearing(t.position) for t in task.targets()
                           if not np.array_equal(t.position, goal)
                           and world.visible(t.position, t.half_width, t.on_floor)]  # fmt: skip
@@ -75,8 +76,7 @@ def main(path: str, rounds: int) -> None:
     """Play, score and print the table (see the module docstring)."""
     module, spec, _ = load_model(path)
     precision = resolve_precision(spec.training["config"].get("precision", "auto"), "cpu")
-    index = {name: spec.action_names.index(name) for name in spec.action_names}
-    to_model = [index.get(name, -100) for name in ACTIONS]
+    to_model = [spec.action_names.index(a) if a in spec.action_names else -100 for a in ACTIONS]  # env id → model's
     counts: Counter[tuple[str, bool, str]] = Counter()
     module.eval()
     for seed in range(TEST.start, TEST.start + rounds):
