@@ -112,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--mirror", action="store_true",
                        help="a recurrent network: also learn every training round mirrored left to right (frames "
                        "flipped, turns swapped; data collected with --goal: the mirrored rounds' search frames, "
-                       "where the teacher always turns left, are left out of the loss)")  # fmt: skip
+                       "where the teacher always turns left, are left out of the loss); a frame network: learn a "
+                       "random half of each epoch's frames mirrored, never those where the teacher searches (data "
+                       "collected with --goal; without it, any frame)")  # fmt: skip
     train.add_argument("--dagger-search-weight", type=float, default=d.dagger_search_weight, metavar="W",
                        help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
                        "heads for no target (it searches) in rounds another policy drove (source dagger; data "
@@ -127,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "recorded in the model file")  # fmt: skip
     train.add_argument("--encoder-only", action="store_true",
                        help="a recurrent network: take only the encoder from --init, even from a model of the same "
-                       "network (its memory starts fresh)")  # fmt: skip
+                       "network (its memory starts fresh); a frame network (--network): take --init's encoder (a "
+                       "frame or recurrent model's) and train it, its output layer new")  # fmt: skip
     add_json_flag(train)
 
     ensemble = sub.add_parser("ensemble", help="one model of several recurrent models on one frozen encoder, "

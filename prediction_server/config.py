@@ -32,13 +32,13 @@ class TrainConfig:
     device: str = "auto"  # "cpu", "cuda", or "auto" (CUDA where present); under torchrun, one device per rank
     code_cache: str | None = None  # a recurrent network's frozen-encoder codes per shard, kept and reused here
     aux_goal: float = 0.0  # a recurrent network: weight of the auxiliary target, the teacher's target (`goal`)
-    encoder_only: bool = False  # a recurrent network: take only the encoder from --init, even of the same network
+    encoder_only: bool = False  # take only the encoder from --init (a recurrent network: even of the same network)
     action_dropout: float = 0.0  # a network reading the previous action: chance it is hidden at a training frame
     unseen_weight: float = 1.0  # a recurrent network: loss weight of frames whose teacher's target is out of view
     steer_weight: float = 1.0  # a recurrent network: loss weight of frames where the teacher turns to a target in view
     steer_from_deg: float = 0.0  # and only where that target is at least this far off the heading (degrees)
     search_weight: float = 1.0  # a recurrent network: loss weight of frames where the teacher searches
-    mirror: bool = False  # a recurrent network: also learn every training round mirrored left to right
+    mirror: bool = False  # also learn every training round (a frame network: half its frames) mirrored left to right
     dagger_search_weight: float = 1.0  # a recurrent network: loss weight where the teacher searches, in DAgger rounds
     code_dropout: float = 0.0  # a recurrent network: chance each number of a frozen code is dropped in training
     memory: int | None = None  # a recurrent network: units of each GRU (default: the network's, 128)

@@ -28,7 +28,7 @@ from prediction_server.modelfile import ModelSpec, load_model
 from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS
 from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context, resolve_precision
-from prediction_server.train_recurrent import recurrent, train_recurrent
+from prediction_server.train_recurrent import MIRRORED, encoder_from, recurrent, train_recurrent
 from protocol.dataset import DatasetError, Samples, load_dataset, read_manifest, same_world
 
 
@@ -70,6 +70,15 @@ def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module,
     if recurrent(cfg.network):  # its encoder (or all of it) is read from --init by `train_recurrent`
         spec = ModelSpec(cfg.network, hyper, input_shape, DEFAULT_ACTIONS)  # type: ignore[arg-type]
         return spec.build(), spec, None, None
+    if cfg.encoder_only:  # a new frame network on --init's encoder (a frame or recurrent model's), all trained
+        if not cfg.init or not cfg.network:
+            raise ValueError("--encoder-only takes --init's encoder into a new --network: give both")
+        if cfg.memory is not None:
+            raise ValueError(f"--memory is for a recurrent network; {cfg.network} has no memory")
+        spec = ModelSpec(cfg.network, {}, input_shape, DEFAULT_ACTIONS)
+        module = spec.build()
+        version, world, _ = encoder_from(cfg.init, module, spec, encoder_only=True)
+        return module, spec, version, world
     init = load_model(cfg.init) if cfg.init else None
     if init is not None and recurrent(init[1].network) and not cfg.network:  # going on: `train_recurrent`
         spec = ModelSpec(init[1].network, hyper, input_shape, DEFAULT_ACTIONS)
@@ -135,11 +144,14 @@ def _dist(cfg: TrainConfig) -> Dist:
 
 def _epoch(cfg: TrainConfig, epoch: int, module: nn.Module, preprocess: Any, frames: torch.Tensor,
            labels: torch.Tensor, order: np.ndarray, optimizer: torch.optim.Optimizer, scheduler: Any,
-           dist: Dist | None = None) -> tuple[float, int, float]:  # fmt: skip
+           dist: Dist | None = None, flips: np.ndarray | None = None,
+           mirrored: torch.Tensor | None = None) -> tuple[float, int, float]:  # fmt: skip
     """One pass over `order` in global batches of `cfg.batch_size`, each split over the ranks (every rank
     holds the same `order`; the gradients are averaged by DDP, so a step is the step one process would take on
-    the whole batch). A last batch smaller than the number of ranks is left out. Mean training loss over
-    every rank's samples, samples seen by all ranks, seconds."""
+    the whole batch). A last batch smaller than the number of ranks is left out. With `flips` (bool, one per
+    entry of `order`) those samples are learnt mirrored left to right: the frame flipped, the label mapped by
+    `mirrored` (label → label, the turns swapped). Mean training loss over every rank's samples, samples seen by
+    all ranks, seconds."""
     dist = dist or Dist()
     module.train()
     loss_fn = nn.CrossEntropyLoss()
@@ -151,10 +163,15 @@ def _epoch(cfg: TrainConfig, epoch: int, module: nn.Module, preprocess: Any, fra
     for i in bar:
         batch = order[i : i + cfg.batch_size]
         idx = torch.from_numpy(np.array_split(batch, dist.world)[dist.rank])
-        x = preprocess(frames[idx]).contiguous(memory_format=torch.channels_last).to(dist.device)
+        x, y = preprocess(frames[idx]), labels[idx]
+        if flips is not None and mirrored is not None:
+            flip = torch.from_numpy(np.array_split(flips[i : i + cfg.batch_size], dist.world)[dist.rank])
+            x = torch.where(flip[:, None, None, None], x.flip(-1), x)
+            y = torch.where(flip, mirrored[y], y)
+        x = x.contiguous(memory_format=torch.channels_last).to(dist.device)
         with precision_context(cfg.precision, dist.device.type):
             logits = module(x)
-        loss = loss_fn(logits.float(), labels[idx].to(dist.device))
+        loss = loss_fn(logits.float(), y.to(dist.device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -209,11 +226,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if recurrent(spec.network):
         return train_recurrent(cfg, module, spec, dist.device, dist.world)
     weights = (cfg.unseen_weight, cfg.steer_weight, cfg.search_weight, cfg.dagger_search_weight)
-    flags = (cfg.aux_goal, cfg.encoder_only, cfg.action_dropout, cfg.code_dropout, cfg.mirror, cfg.steer_from_deg)
+    flags = (cfg.aux_goal, cfg.action_dropout, cfg.code_dropout, cfg.steer_from_deg)
     if any(flags) or weights != (1,) * 4:
-        raise ValueError(f"--aux-goal, --encoder-only, --action-dropout, --code-dropout, --unseen-weight, "
-                         f"--steer-weight, --steer-from-deg, --search-weight, --mirror and --dagger-search-weight "
-                         f"train a recurrent network's memory; {spec.network} has none")  # fmt: skip
+        raise ValueError(f"--aux-goal, --action-dropout, --code-dropout, --unseen-weight, --steer-weight, "
+                         f"--steer-from-deg, --search-weight and --dagger-search-weight train a recurrent network's "
+                         f"memory; {spec.network} has none")  # fmt: skip
     module = module.to(dist.device, memory_format=torch.channels_last)
     trained: nn.Module = module
     if dist.world > 1:
@@ -235,13 +252,20 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     optimizer, scheduler = make_optimizer(cfg, module.parameters(), cfg.epochs * steps_per_epoch)
     frames_t = torch.from_numpy(samples.frames)
     labels_t = torch.from_numpy(labels.astype(np.int64))
+    names = spec.action_names
+    heading = np.ones(len(labels), bool) if samples.goal is None else ~np.isnan(samples.goal[:, 0])
+    mirrored = torch.tensor([names.index(MIRRORED.get(a, a)) if MIRRORED.get(a, a) in names else k
+                             for k, a in enumerate(names)])  # fmt: skip
     history, best, best_epoch = [], float("inf"), -1
     summary: dict[str, Any] = {}
     board = _board(cfg.tensorboard) if dist.main else None
     for epoch in range(1, cfg.epochs + 1):
         order = train_idx[rng.permutation(len(train_idx))]  # the same on every rank: the same seed
+        flips = None
+        if cfg.mirror:  # half of each epoch's samples mirrored, never the teacher's search (a left spin)
+            flips = (rng.random(len(order)) < 0.5) & heading[order]
         loss, seen, seconds = _epoch(cfg, epoch, trained, preprocess, frames_t, labels_t, order, optimizer, scheduler,
-                                     dist)  # fmt: skip
+                                     dist, flips, mirrored)  # fmt: skip
         if not dist.main:
             continue  # rank 0 evaluates and saves; the next epoch's first all-reduce waits for it
         val_error = error_rate(module, preprocess, val_frames, val_labels, cfg.precision, device=dist.device)
@@ -259,7 +283,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             best, best_epoch = score, epoch
             fields = {"samples": int(len(train_idx)), "processes": dist.world, "val_samples": int(len(val_idx)),
                       "dropped_samples": dropped,
-                      "init": {"path": cfg.init, "version": init_version} if cfg.init else None}  # fmt: skip
+                      "init": {"path": cfg.init, "version": init_version,
+                               "taken": "encoder" if cfg.encoder_only else "all"} if cfg.init else None,
+                      "mirror": cfg.mirror}  # fmt: skip
             summary = save_best(cfg, module, spec, fields, row, history)
         row["saved"] = best_epoch == epoch
         if not cfg.quiet:

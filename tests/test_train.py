@@ -20,18 +20,21 @@ from protocol.dataset import NO_GOAL, DatasetError, DatasetWriter, read_manifest
 ACTIONS = ("forward", "backward", "turn_left", "turn_right")
 
 
-def toy_dataset(directory: Path, episodes: int, seed: int, world: dict | None = None) -> None:
-    """Separable frames: the bright region says the action (left half, right half, or a centre stripe)."""
+def toy_dataset(directory: Path, episodes: int, seed: int, world: dict | None = None,
+                actions: tuple[int, ...] = (0, 2, 3), searching: bool = False) -> None:  # fmt: skip
+    """Separable frames: the bright region says the action (left half, right half, or a centre stripe), drawn
+    from `actions`. With `searching` the data set records goals, every one `NO_GOAL` (the teacher searches)."""
     rng = np.random.default_rng(seed)
     with DatasetWriter(directory, action_names=ACTIONS, frame_shape=(90, 120, 3), shard_size=64,
-                       world=world) as writer:  # fmt: skip
+                       world=world, goals=searching) as writer:  # fmt: skip
         for episode in range(episodes):
             for step in range(12):
-                action = int(rng.choice([0, 2, 3]))
+                action = int(rng.choice(actions))
                 frame = rng.integers(0, 60, (90, 120, 3), dtype=np.uint8)
                 region = {2: np.s_[:, :50], 3: np.s_[:, 70:], 0: np.s_[:, 50:70]}[action]
                 frame[region] += 150
-                writer.add(frame, action, task="toy", source="demo", seed=seed, episode=episode, step=step)
+                writer.add(frame, action, task="toy", source="demo", seed=seed, episode=episode, step=step,
+                           goal=NO_GOAL if searching else None)  # fmt: skip
             writer.maybe_flush()
 
 
@@ -78,6 +81,38 @@ def test_init_starts_from_the_given_weights(toy: tuple[Path, Path], tmp_path: Pa
     for key, value in a.state_dict().items():
         torch.testing.assert_close(b.state_dict()[key], value)  # lr 0: nothing moved from the init
     assert spec.network == "small_cnn" and summary["init"]["version"] == version
+
+
+def test_a_frame_network_learns_mirrored_frames_and_takes_an_encoder_alone(toy: tuple[Path, Path],
+                                                                         tmp_path: Path) -> None:  # fmt: skip
+    toy_dataset(tmp_path / "left", 40, seed=5, actions=(0, 2))  # bright on the left or centre: no right turn
+    toy_dataset(tmp_path / "right", 8, seed=6, actions=(3,))  # bright on the right: turn_right
+    common = {"data": [str(tmp_path / "left")], "test": [str(tmp_path / "right")], "network": "small_cnn",
+              "epochs": 4, "batch_size": 32, "seed": 3, "quiet": True}  # fmt: skip
+    plain = train(TrainConfig(out=str(tmp_path / "plain.st"), **common))  # type: ignore[arg-type]
+    mirrored = train(TrainConfig(out=str(tmp_path / "mirror.st"), mirror=True, **common))  # type: ignore[arg-type]
+    assert plain["test_error"] == 1.0  # it never saw a right turn
+    assert mirrored["test_error"] <= 0.1  # the mirror of a left half is a right half
+    assert mirrored["mirror"] and not plain["mirror"] and mirrored["val_samples"] == plain["val_samples"]
+    toy_dataset(tmp_path / "search", 40, seed=5, actions=(0, 2), searching=True)  # the same, the teacher searching
+    searched = train(TrainConfig(**{**common, "data": [str(tmp_path / "search")], "out": str(tmp_path / "s.st"),
+                                    "mirror": True}))  # fmt: skip
+    assert searched["test_error"] == 1.0  # its search frames are never mirrored: a left spin stays a left spin
+
+    # --encoder-only: the encoder of --init (here the mirrored one), a new output layer, every weight trained
+    taken = train(TrainConfig(**{**common, "out": str(tmp_path / "taken.st"), "init": str(tmp_path / "mirror.st"),
+                                 "encoder_only": True, "lr": 0.0, "optimizer": "sgd", "epochs": 1}))  # fmt: skip
+    source, new = load_model(tmp_path / "mirror.st")[0].state_dict(), load_model(tmp_path / "taken.st")[0].state_dict()
+    for key, value in source.items():
+        same = torch.equal(new[key], value)
+        assert same == key.startswith(("features.", "head.1.")), key  # lr 0: the encoder as taken, the rest new
+    assert taken["init"]["taken"] == "encoder"
+    refused = {**common, "out": str(tmp_path / "x.st"), "init": str(tmp_path / "mirror.st"), "encoder_only": True}
+    with pytest.raises(ValueError, match="give both"):
+        train(TrainConfig(**{**refused, "network": ""}))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="no encoder"):
+        train(TrainConfig(**{**refused, "network": "paper_cnn"}))  # type: ignore[arg-type]
+    assert not (tmp_path / "x.st").exists()
 
 
 def test_a_killed_training_leaves_no_half_written_model(toy: tuple[Path, Path], tmp_path: Path) -> None:
