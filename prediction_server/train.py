@@ -144,12 +144,12 @@ def _dist(cfg: TrainConfig) -> Dist:
 
 def _epoch(cfg: TrainConfig, epoch: int, module: nn.Module, preprocess: Any, frames: torch.Tensor,
            labels: torch.Tensor, order: np.ndarray, optimizer: torch.optim.Optimizer, scheduler: Any,
-           dist: Dist | None = None, flips: np.ndarray | None = None,
+           dist: Dist | None = None, flips: torch.Tensor | None = None,
            mirrored: torch.Tensor | None = None) -> tuple[float, int, float]:  # fmt: skip
     """One pass over `order` in global batches of `cfg.batch_size`, each split over the ranks (every rank
     holds the same `order`; the gradients are averaged by DDP, so a step is the step one process would take on
     the whole batch). A last batch smaller than the number of ranks is left out. With `flips` (bool, one per
-    entry of `order`) those samples are learnt mirrored left to right: the frame flipped, the label mapped by
+    sample, as `labels`) the samples it marks are learnt mirrored left to right: the frame flipped, the label mapped by
     `mirrored` (label → label, the turns swapped). Mean training loss over every rank's samples, samples seen by
     all ranks, seconds."""
     dist = dist or Dist()
@@ -165,7 +165,7 @@ def _epoch(cfg: TrainConfig, epoch: int, module: nn.Module, preprocess: Any, fra
         idx = torch.from_numpy(np.array_split(batch, dist.world)[dist.rank])
         x, y = preprocess(frames[idx]), labels[idx]
         if flips is not None and mirrored is not None:
-            flip = torch.from_numpy(np.array_split(flips[i : i + cfg.batch_size], dist.world)[dist.rank])
+            flip = flips[idx]
             x = torch.where(flip[:, None, None, None], x.flip(-1), x)
             y = torch.where(flip, mirrored[y], y)
         x = x.contiguous(memory_format=torch.channels_last).to(dist.device)
@@ -252,18 +252,20 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     optimizer, scheduler = make_optimizer(cfg, module.parameters(), cfg.epochs * steps_per_epoch)
     frames_t = torch.from_numpy(samples.frames)
     labels_t = torch.from_numpy(labels.astype(np.int64))
-    names = spec.action_names
-    heading = np.ones(len(labels), bool) if samples.goal is None else ~np.isnan(samples.goal[:, 0])
-    mirrored = torch.tensor([names.index(MIRRORED.get(a, a)) if MIRRORED.get(a, a) in names else k
-                             for k, a in enumerate(names)])  # fmt: skip
+    flips = mirrored = heading = None
+    if cfg.mirror:  # the frames it may mirror: never the teacher's search (a left spin), where the data records it
+        heading = np.ones(len(labels), bool) if samples.goal is None else ~np.isnan(samples.goal[:, 0])
+        names = spec.action_names
+        mirrored = torch.tensor([names.index(b) if (b := MIRRORED.get(a, a)) in names else k
+                                 for k, a in enumerate(names)])  # fmt: skip
     history, best, best_epoch = [], float("inf"), -1
     summary: dict[str, Any] = {}
     board = _board(cfg.tensorboard) if dist.main else None
     for epoch in range(1, cfg.epochs + 1):
         order = train_idx[rng.permutation(len(train_idx))]  # the same on every rank: the same seed
-        flips = None
-        if cfg.mirror:  # half of each epoch's samples mirrored, never the teacher's search (a left spin)
-            flips = (rng.random(len(order)) < 0.5) & heading[order]
+        if heading is not None:  # half of each epoch's samples mirrored (the same draws on every rank)
+            flips = torch.zeros(len(labels), dtype=torch.bool)
+            flips[order] = torch.from_numpy((rng.random(len(order)) < 0.5) & heading[order])
         loss, seen, seconds = _epoch(cfg, epoch, trained, preprocess, frames_t, labels_t, order, optimizer, scheduler,
                                      dist, flips, mirrored)  # fmt: skip
         if not dist.main:
