@@ -362,6 +362,15 @@ NETWORKS: dict[str, NetworkSpec] = {
     "rgb_gru_fc": NetworkSpec(
         "rgb_gru_fc", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tune_fc": True}, True
     ),
+    # rgb_gru_track whose encoder's fc layer learns with the memory and the tracker (only the convolutions frozen)
+    "rgb_gru_track_fc": NetworkSpec(
+        "rgb_gru_track_fc",
+        RecurrentNet,
+        "rgb",
+        3,
+        {"hidden": 500, "memory": 128, "tracker": True, "tune_fc": True, "heads": 1},
+        True,
+    ),
     # three memories on one encoder, each trained on its own, acting by their average policy
     "rgb_gru_x3": NetworkSpec("rgb_gru_x3", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 3}, True),
     # paper_gru without its memory (the GRU from zeros at every frame): the control for what the memory adds

@@ -874,6 +874,27 @@ def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_tr
                           out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
 
 
+def test_a_tracker_network_can_train_its_encoders_fc_layer_with_the_memory(
+    cue: tuple[Path, Path, Path], rgb_encoder: Path, tmp_path: Path
+) -> None:
+    _, _, test = cue
+    cue_dataset(tmp_path / "goals", 60, seed=3, goals=True)
+    out = tmp_path / "track-fc.safetensors"
+    summary = train(TrainConfig(data=[str(tmp_path / "goals")], test=[str(test)], network="rgb_gru_track_fc",
+                                out=str(out), init=str(rgb_encoder), epochs=12, batch_size=8, lr=3e-3, seed=0,
+                                aux_goal=1.0, quiet=True))  # fmt: skip
+    assert summary["test_error"] <= 0.05 and summary["init"]["frozen"] == "convolutions"
+    assert summary["history"][-1]["val_bearing_deg"] < 12  # "ahead" every time is 34 deg off
+    net, _, _ = load_model(out)
+    source = load_model(rgb_encoder)[0].state_dict()
+    for key, value in net.state_dict().items():  # the convolutions stay; the fc layer learnt from where it was
+        if key.startswith("features."):
+            torch.testing.assert_close(value, source[key], rtol=0, atol=0)
+    assert not torch.equal(net.state_dict()["head.1.weight"], source["head.1.weight"])
+    assert net.code_size == 70 * 8 * 11 and net.state_size == 2 * 128 + 3 and "track_out.weight" in net.state_dict()
+    assert_served_as_played(out, load_frames(test)[0][:12])
+
+
 def test_a_tracker_can_also_learn_whether_the_teacher_heads_for_a_target(
     cue: tuple[Path, Path, Path], rgb_encoder: Path, tmp_path: Path
 ) -> None:
