@@ -48,10 +48,10 @@ def banded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tenso
     return torch.from_numpy(np.concatenate(codes)), torch.from_numpy(np.concatenate(bands))
 
 
-def probe(x: torch.Tensor, y: torch.Tensor, hidden: int, seed: int = 0) -> nn.Module:
-    """A band classifier (`hidden` 0: linear) fitted to codes `x` and bands `y`, bands weighted evenly."""
+def probe(x: torch.Tensor, y: torch.Tensor, hidden: int, seed: int = 0, n: int = len(BANDS)) -> nn.Module:
+    """A classifier of `n` classes (`BANDS`' by default; `hidden` 0: linear) fitted to codes `x` and classes `y`,
+    classes weighted evenly."""
     torch.manual_seed(seed)
-    n = len(BANDS)
     net: nn.Module = nn.Linear(x.shape[1], n) if hidden == 0 else nn.Sequential(
         nn.Linear(x.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, n))  # fmt: skip
     weight = 1.0 / torch.bincount(y, minlength=n).clamp(min=1).float()
