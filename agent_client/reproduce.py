@@ -59,6 +59,7 @@ RECURRENT_NETWORKS = (
     "rgb_gru_track",
     "rgb_gru_track_known",
     "rgb_gru_fc",
+    "rgb_gru_track_fc",
     "paper_gru_nomemory",
 )
 

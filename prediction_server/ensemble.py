@@ -34,8 +34,9 @@ def _members(module: RecurrentNet) -> list[dict[str, torch.Tensor]]:
 def ensemble_models(paths: list[str], out: str, dtype: str = "float32") -> dict[str, Any]:
     """Write to `out` the ensemble of the models at `paths` (the module docstring); returns its version, network,
     members and size. A `ValueError` names what does not fit: fewer than two files, a network without members
-    (a frame network, one without a memory, `rgb_gru_fc` whose encoder learnt), networks of different kinds,
-    hyperparameters other than `heads`, frames, actions or worlds that differ, or encoders that are not equal."""
+    (a frame network, one without a memory, `rgb_gru_fc` or `rgb_gru_track_fc`, whose encoder learnt), networks
+    of different kinds, hyperparameters other than `heads`, frames, actions or worlds that differ, or encoders
+    that are not equal."""
     if len(paths) < 2:
         raise ValueError(f"an ensemble is of two or more models, got {len(paths)}")
     loaded = [load_model(p) for p in paths]

@@ -362,13 +362,14 @@ NETWORKS: dict[str, NetworkSpec] = {
     "rgb_gru_fc": NetworkSpec(
         "rgb_gru_fc", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tune_fc": True}, True
     ),
-    # rgb_gru_track whose encoder's fc layer learns with the memory and the tracker (only the convolutions frozen)
+    # rgb_gru_track whose encoder's fc layer learns with the memory and the tracker (only the convolutions frozen;
+    # no `heads`, as rgb_gru_fc: members share one encoder, and this one's fc layer is its own)
     "rgb_gru_track_fc": NetworkSpec(
         "rgb_gru_track_fc",
         RecurrentNet,
         "rgb",
         3,
-        {"hidden": 500, "memory": 128, "tracker": True, "tune_fc": True, "heads": 1},
+        {"hidden": 500, "memory": 128, "tracker": True, "tune_fc": True},
         True,
     ),
     # three memories on one encoder, each trained on its own, acting by their average policy

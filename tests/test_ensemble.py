@@ -117,9 +117,12 @@ def test_an_ensemble_refuses_what_does_not_fit(tmp_path: Path) -> None:
             ensemble_models(paths, out)
     torch.manual_seed(0)
     save_model(tmp_path / "cnn.st", build_network("rgb_cnn"), ModelSpec("rgb_cnn", world=WORLD))
-    for other in (str(tmp_path / "cnn.st"), str(member_file(tmp_path / "fc.st", 1, network="rgb_gru_fc"))):
+    learnt = [str(member_file(tmp_path / f"{n}.st", 1, network=n)) for n in ("rgb_gru_fc", "rgb_gru_track_fc")]
+    for other in (str(tmp_path / "cnn.st"), *learnt):
         with pytest.raises(ValueError, match="recurrent networks with members"):
             ensemble_models([other, a], out)
+    with pytest.raises(ValueError, match="recurrent networks with members"):  # an fc layer each: no one encoder
+        ensemble_models([learnt[1], str(member_file(tmp_path / "fc2.st", 2, network="rgb_gru_track_fc"))], out)
     assert not Path(out).exists()
     # training on from an ensemble into a one-member network says what to do instead
     ensemble_models([a, str(member_file(tmp_path / "b.st", 2))], str(tmp_path / "ab.st"))
