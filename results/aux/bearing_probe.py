@@ -14,6 +14,7 @@ matrix (rows: true band). The frames' own codes only, no memory: what one frame 
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -66,6 +67,29 @@ def probe(x: torch.Tensor, y: torch.Tensor, hidden: int, seed: int = 0, n: int =
     return net
 
 
+def confusions(
+    xt: torch.Tensor, yt: torch.Tensor, xv: torch.Tensor, yv: torch.Tensor, n: int
+) -> Iterator[tuple[int, np.ndarray]]:
+    """Standardise `xt` and `xv` in place by `xt`'s mean and spread, then for a linear probe and one of 256
+    hidden units (`probe`, `n` classes, fitted to `xt`, `yt`) yield the hidden units (0: linear) and its
+    confusion matrix on `xv`, `yv` (n × n ints; rows: the true class)."""
+    mean, std = xt.mean(0), xt.std(0) + 1e-3
+    xt.sub_(mean).div_(std)
+    xv.sub_(mean).div_(std)
+    for hidden in (0, 256):
+        net = probe(xt, yt, hidden, n=n)
+        with torch.no_grad():
+            said = torch.cat([net(b).argmax(1) for b in xv.split(4096)])
+        matrix = np.zeros((n, n), int)
+        np.add.at(matrix, (yv.numpy(), said.numpy()), 1)
+        yield hidden, matrix
+
+
+def recalls(matrix: np.ndarray, names: Sequence[str], form: str = ".0%") -> str:
+    """Each class's recall in `matrix` (`confusions`'), as "NAME 85%, …" (`form`: the percentages' format)."""
+    return ", ".join(f"{c} {matrix[i, i] / max(matrix[i].sum(), 1):{form}}" for i, c in enumerate(names))
+
+
 def main(path: str) -> None:
     """Print the band counts, then each probe's recall and confusions on the held-out rounds."""
     module, spec, _ = load_model(path)
@@ -74,19 +98,11 @@ def main(path: str) -> None:
     rounds = encode_rounds(cfg["data"], module, spec, precision, torch.device("cpu"), cfg.get("code_cache"), True)
     train, val = split_rounds(len(rounds.codes), cfg["val_split"], np.random.default_rng(cfg["seed"]))
     (xt, yt), (xv, yv) = banded(rounds, train), banded(rounds, val)
-    mean, std = xt.mean(0), xt.std(0) + 1e-3
-    xt, xv = (xt - mean) / std, (xv - mean) / std
     n = len(BANDS)
     print(f"frames by band {list(BANDS)}: training {np.bincount(yt, minlength=n).tolist()}, "
           f"validation {np.bincount(yv, minlength=n).tolist()}")  # fmt: skip
-    for hidden in (0, 256):
-        net = probe(xt, yt, hidden)
-        with torch.no_grad():
-            said = net(xv).argmax(1)
-        matrix = np.zeros((n, n), int)
-        np.add.at(matrix, (yv.numpy(), said.numpy()), 1)
-        recall = ", ".join(f"{b} {matrix[i, i] / max(matrix[i].sum(), 1):.0%}" for i, b in enumerate(BANDS))
-        print(f"\n{'linear' if hidden == 0 else f'{hidden} hidden units'}: recall {recall}")
+    for hidden, matrix in confusions(xt, yt, xv, yv, n):
+        print(f"\n{'linear' if hidden == 0 else f'{hidden} hidden units'}: recall {recalls(matrix, BANDS)}")
         print(matrix)
 
 

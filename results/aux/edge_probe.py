@@ -7,7 +7,7 @@ recorded with `--goal` (the teacher's target at every frame). Each frame gets a 
 view (never out of view) 20° or more off to the right, under 20° to the right, under 20° to the left, 20° or
 more to the left, or no target in view (searching, or heading for one out of view). The rounds are split
 80 / 20 by a seeded permutation (seed 0); a linear probe and a one-hidden-layer probe (256 units; classes
-weighted evenly, 30 epochs of Adam, `bearing_probe.probe`) are fitted on the training rounds' frames and scored
+weighted evenly, 30 epochs of Adam, `bearing_probe.confusions`) are fitted on the training rounds' frames and scored
 on the others', twice: on the code the memory reads (500 numbers: the encoder's fc layer + ReLU) and on the
 convolutions' output it is made from (70 × 8 × 11, what `rgb_gru_fc` reads). If the convolutions tell the
 edge and the code does not, the fc layer drops it; if neither, the convolutions do not see it. CACHE (optional)
@@ -20,7 +20,7 @@ import sys
 
 import numpy as np
 import torch
-from bearing_probe import probe  # results/aux/bearing_probe.py: this script's folder is on sys.path
+from bearing_probe import confusions, recalls  # results/aux/bearing_probe.py: this script's folder is on sys.path
 
 from prediction_server.modelfile import load_model
 from prediction_server.networks import build_network
@@ -50,18 +50,11 @@ def report(name: str, rounds: Rounds) -> None:
     order = np.random.default_rng(0).permutation(len(rounds.codes))
     cut = int(0.8 * len(order))
     (xt, yt), (xv, yv) = classes(rounds, order[:cut]), classes(rounds, order[cut:])
-    mean, std = xt.mean(0), xt.std(0) + 1e-3
-    xt, xv = (xt - mean) / std, (xv - mean) / std
     n = len(CLASSES)
     print(f"\n{name} ({xt.shape[1]} numbers a frame): frames by class {list(CLASSES)}: training "
           f"{np.bincount(yt, minlength=n).tolist()}, held out {np.bincount(yv, minlength=n).tolist()}")  # fmt: skip
-    for hidden in (0, 256):
-        net = probe(xt, yt, hidden, n=n)
-        with torch.no_grad():
-            said = torch.cat([net(b).argmax(1) for b in xv.split(4096)])
-        matrix = np.zeros((n, n), int)
-        np.add.at(matrix, (yv.numpy(), said.numpy()), 1)
-        recall = ", ".join(f"{c} {matrix[i, i] / max(matrix[i].sum(), 1):.1%}" for i, c in enumerate(CLASSES))
+    for hidden, matrix in confusions(xt, yt, xv, yv, n):
+        recall = recalls(matrix, CLASSES, ".1%")
         print(f"  {'linear' if hidden == 0 else f'{hidden} hidden units'}: recall {recall}")
         print("  " + str(matrix).replace("\n", "\n  "))
 
