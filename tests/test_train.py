@@ -804,6 +804,18 @@ def test_a_memory_reads_the_actions_performed_where_the_data_records_them(rgb_en
     assert sequence_error(net, rounds)[0] >= 0.4
 
 
+def only_the_fc_layer_learnt(out: Path, encoder: Path) -> tuple[Any, Any]:
+    """The network and spec at `out`, once the network is checked to hold `encoder`'s convolutions bit for bit
+    and an fc layer that learnt from where `encoder`'s was (`tune_fc`)."""
+    net, spec, _ = load_model(out)
+    source = load_model(encoder)[0].state_dict()
+    for key, value in net.state_dict().items():
+        if key.startswith("features."):
+            torch.testing.assert_close(value, source[key], rtol=0, atol=0)
+    assert not torch.equal(net.state_dict()["head.1.weight"], source["head.1.weight"])
+    return net, spec
+
+
 def test_a_memory_can_train_its_encoders_fc_layer_too(cue: tuple[Path, Path, Path], rgb_encoder: Path,
                                                       tmp_path: Path) -> None:  # fmt: skip
     from prediction_server.inference import Model
@@ -814,12 +826,7 @@ def test_a_memory_can_train_its_encoders_fc_layer_too(cue: tuple[Path, Path, Pat
               "lr": 3e-3, "seed": 0, "code_cache": str(cache), "quiet": True}  # fmt: skip
     summary = train(TrainConfig(network="rgb_gru_fc", out=str(out), **common))  # type: ignore[arg-type]
     assert summary["test_error"] <= 0.05 and summary["init"] == {**summary["init"], "frozen": "convolutions"}
-    net, spec, _ = load_model(out)
-    source = load_model(rgb_encoder)[0].state_dict()
-    for key, value in net.state_dict().items():  # the convolutions stay; the fc layer learnt from where it was
-        if key.startswith("features."):
-            torch.testing.assert_close(value, source[key], rtol=0, atol=0)
-    assert not torch.equal(net.state_dict()["head.1.weight"], source["head.1.weight"])
+    net, spec = only_the_fc_layer_learnt(out, rgb_encoder)
     assert net.code_size == 70 * 8 * 11 and net.state_size == 128
     # its codes (the convolutions' output) are kept apart from rgb_gru's of the same encoder in one cache
     train(TrainConfig(network="rgb_gru", out=str(tmp_path / "plain.st"), **{**common, "epochs": 1}))  # type: ignore[arg-type]
@@ -885,12 +892,7 @@ def test_a_tracker_network_can_train_its_encoders_fc_layer_with_the_memory(
                                 aux_goal=1.0, quiet=True))  # fmt: skip
     assert summary["test_error"] <= 0.05 and summary["init"]["frozen"] == "convolutions"
     assert summary["history"][-1]["val_bearing_deg"] < 12  # "ahead" every time is 34 deg off
-    net, _, _ = load_model(out)
-    source = load_model(rgb_encoder)[0].state_dict()
-    for key, value in net.state_dict().items():  # the convolutions stay; the fc layer learnt from where it was
-        if key.startswith("features."):
-            torch.testing.assert_close(value, source[key], rtol=0, atol=0)
-    assert not torch.equal(net.state_dict()["head.1.weight"], source["head.1.weight"])
+    net, _ = only_the_fc_layer_learnt(out, rgb_encoder)
     assert net.code_size == 70 * 8 * 11 and net.state_size == 2 * 128 + 3 and "track_out.weight" in net.state_dict()
     assert_served_as_played(out, load_frames(test)[0][:12])
 
