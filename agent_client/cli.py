@@ -13,15 +13,14 @@ import signal
 import sys
 import threading
 from contextlib import ExitStack
+from typing import Any
 
 from agent_client.active import STRATEGIES, ActiveConfig
 from agent_client.launcher import LaunchError, Stack
 from agent_client.links import TIMEOUT_ENV
-from agent_client.lockstep import TEACHER_PHASES
 from agent_client.policy import ARGMAX, Policy
-from agent_client.reproduce import EXPERIMENTS, SCALES
 from agent_client.seeds import DEMO, EVAL, TRAIN
-from protocol.cli import add_json_flag, command_line, emit, run_command
+from protocol.cli import add_json_flag, command_line, emit, forward_moved, program_parser, run_command
 from protocol.dataset import DatasetError
 
 
@@ -36,29 +35,60 @@ def _policy(value: str) -> Policy:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+SIM_ENV, PREDICTOR_ENV = "ACTIVENAV_SIM", "ACTIVENAV_PREDICTOR"
+
+
+def connection_options(p: argparse.ArgumentParser, predictor: bool = True, model: bool = True) -> None:
+    """The shared connection options, in one group (`--sim`, `--predictor`; `--timeout` is the program's), each
+    also read from its environment variable; `--model` for a predictor started locally."""
+    g = p.add_argument_group("connection (each also from its environment variable)")
+    g.add_argument("--sim", default=os.environ.get(SIM_ENV) or None, metavar="HOST:PORT,...",
+                   help=f"simulator address(es) (${SIM_ENV}; default: start one locally)")  # fmt: skip
+    if predictor:
+        g.add_argument("--predictor", default=os.environ.get(PREDICTOR_ENV) or None, metavar="HOST:PORT",
+                       help=f"prediction server (${PREDICTOR_ENV}; default: start one on --model)")  # fmt: skip
+    if model:
+        p.add_argument("--model", help="model file for a locally started predictor (default: the task's shipped "
+                       "models/TASK.safetensors)")  # fmt: skip
+
+
+def evaluate_options(e: argparse.ArgumentParser) -> None:
+    """`evaluate`'s options (the research wing's analysis evaluation adds its own to them)."""
+    e.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
+    e.add_argument("--rounds", type=int, default=100, help="rounds the network plays (and the teacher, same seeds)")
+    e.add_argument("--seed", type=int, default=EVAL.start, help="round r plays seed SEED + r")
+    e.add_argument("--agents", type=int, default=16,
+                   help="rounds played at once, in lock-step as one vector per simulator (one batched prediction "
+                   "a tick)")  # fmt: skip
+    e.add_argument("--time-limit-fraction", type=float, default=1.0,
+                   help="play each round for this fraction of the task's time limit")  # fmt: skip
+    e.add_argument("--sweep", help="comma-separated fractions: write the success-vs-time-limit curve")
+    e.add_argument("--teacher", choices=["memory", "visual"], default="memory",
+                   help="the teacher that plays the same seeds for comparison")  # fmt: skip
+    policy_option(e)
+    e.add_argument("--out", default=None, help="per-round JSON lines (default runs/eval-TASK.jsonl)")
+    e.add_argument("--resume", action="store_true", help="continue the rounds in --out")
+    connection_options(e)
+
+
+def policy_option(p: argparse.ArgumentParser) -> None:
+    """`--policy`: how the network's output becomes an action."""
+    p.add_argument("--policy", type=_policy, default=ARGMAX, metavar="POLICY",
+                   help="how the network's output becomes an action: argmax (the paper's), sample (a draw from it, "
+                   "seeded by the round's seed) or sample:T (at temperature T)")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used by tests that check docker-compose.yml against it)."""
-    parser = argparse.ArgumentParser(prog="agent-client", description="Collect demonstrations, evaluate, and "
-                                     "run active learning against ActiveNav servers.")  # fmt: skip
+    parser = program_parser("agent-client", "Collect demonstrations, evaluate, and run active learning against "
+                            "ActiveNav servers.")  # fmt: skip
     parser.add_argument(
         "--timeout",
         type=float,
         metavar="S",
-        help="seconds to wait for one reply from a server (default $ACTIVENAV_TIMEOUT, else 60)",
+        help=f"seconds to wait for one reply from a server (default ${TIMEOUT_ENV}, else 60)",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    def policy_option(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--policy", type=_policy, default=ARGMAX, metavar="POLICY",
-                       help="how the network's output becomes an action: argmax (default, the paper's), sample (a "
-                       "draw from it, seeded by the round's seed) or sample:T (at temperature T)")  # fmt: skip
-
-    def servers(p: argparse.ArgumentParser, predictor: bool) -> None:
-        p.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
-        if predictor:
-            p.add_argument("--predictor", help="prediction server host:port (default: start one with --model)")
-            p.add_argument("--model", help="model file for a locally started predictor (default: the task's shipped "
-                           "models/TASK.safetensors)")  # fmt: skip
 
     c = sub.add_parser("collect", help="the teacher drives; store frames and actions as a data set")
     c.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
@@ -85,48 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--goal", action="store_true",
                    help="store each frame's teacher target too (distance, bearing, frames unseen: the data set's "
                    "goal field, which `prediction-server train --aux-goal` learns from); ~6 %% slower")  # fmt: skip
-    servers(c, predictor=False)
+    connection_options(c, predictor=False, model=False)
 
     e = sub.add_parser("evaluate", help="the network drives; success rate against the teacher on the same seeds")
-    e.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
-    e.add_argument("--rounds", type=int, default=100, help="rounds the network plays (and the teacher, same seeds)")
-    e.add_argument("--seed", type=int, default=EVAL.start, help="round r plays seed SEED + r")
-    e.add_argument(
-        "--agents",
-        type=int,
-        default=16,
-        help="rounds played at once, in lock-step as one vector per simulator (one batched prediction a tick)",
-    )
-    e.add_argument("--time-limit-fraction", type=float, default=1.0,
-                   help="play each round for this fraction of the task's time limit (default 1)")  # fmt: skip
-    e.add_argument("--sweep", help="comma-separated fractions: write the success-vs-time-limit curve")
-    e.add_argument("--teacher", choices=["memory", "visual"], default="memory",
-                   help="the teacher that plays the same seeds for comparison")  # fmt: skip
-    policy_option(e)
-    e.add_argument("--shadow", action="store_true",
-                   help="the teacher also labels the network's own frames (never acting there): how often the "
-                   "network acts as the teacher would, while it heads for a target and while it searches; and "
-                   "where each side's frames went (searching, heading for a target in view or out of it) and "
-                   "when each point came, the network's rounds against the teacher's")  # fmt: skip
-    e.add_argument("--teacher-acts", metavar="PHASES", default="",
-                   help="comma-separated phases of the teacher (" + ", ".join(TEACHER_PHASES) + ") in which the "
-                   "teacher acts in the network's rounds instead of the network (implies --shadow): what the "
-                   "network would score if it played as the teacher there; in_view is in_view_turn (where the "
-                   "teacher turns) and in_view_forward together, in_view_turn is in_view_turn_small (its target "
-                   "under 10 degrees off the heading) and in_view_turn_wide together, and in_view_turn_onset "
-                   "is the first frame of each of its turns in view")  # fmt: skip
-    e.add_argument("--teacher-from", metavar="JSONL",
-                   help="take the teacher's rounds from an earlier evaluation's per-round file of these seeds "
-                   "(same task, world, time limit and teacher) instead of playing them again (about half the "
-                   "simulator's frames); the teacher still plays the first --agents rounds, which must match the "
-                   "file")  # fmt: skip
-    e.add_argument("--out", default=None, help="per-round JSON lines (default runs/eval-TASK.jsonl)")
-    e.add_argument("--resume", action="store_true", help="continue the rounds in --out")
-    servers(e, predictor=True)
+    evaluate_options(e)
 
     a = sub.add_parser("active", help="active learning (the paper's Algorithm 1) with fine-tuning and hot swap")
     a.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
-    a.add_argument("--model", required=True, help="the starting model")
+    a.add_argument("--init", "--model", dest="init", required=True, help="the starting model")
     a.add_argument("--data", required=True, help="the original demonstration data set")
     ad = ActiveConfig(task="", data="", run_dir="")
     a.add_argument("--beta", type=float, default=ad.beta,
@@ -155,9 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--seed", type=int, default=ad.seed,
                    help="run seed 0..99: picks the acting rounds and the training seed")  # fmt: skip
     a.add_argument("--out", default=None, help="run directory (default runs/active-TASK-STRATEGY); reruns resume")
-    a.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
-    a.add_argument("--predictor", help="prediction server host:port (default: start one on --model); it must read "
-                   "models from --models-dir")  # fmt: skip
+    connection_options(a, model=False)
     a.add_argument("--models-dir", help="the --predictor's models directory, holding --out (default: --out)")
 
     u = sub.add_parser("up", help="start the simulator and prediction servers locally until Ctrl-C")
@@ -185,8 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--seed", type=int, default=DEMO.start, help="without --seeds: evaluated round r plays SEED + r")
     w.add_argument("--beta", type=float, default=ad.beta, help="the entropy threshold drawn on the panel")
     w.add_argument("--out", help="output directory (default runs/watch-TASK): watch.webm, watch.mp4, report.html")
-    w.add_argument("--sim", help="simulator address(es) host:port,... (default: start one locally)")
-    w.add_argument("--predictor", help="prediction server host:port (default: start one on --model)")
+    connection_options(w, model=False)
     policy_option(w)
 
     k = sub.add_parser("soak", help="N agents for M minutes against one simulator and predictor: errors, latency, RSS")
@@ -204,16 +197,6 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rounds", type=int, default=200, help="evaluation rounds measured")
     b.add_argument("--seconds", type=float, default=3.0, help="time for the in-process CNN measurement")
 
-    r = sub.add_parser("reproduce", help="the paper's tables and figures, one command each (resumable)")
-    r.add_argument("experiment", choices=[*EXPERIMENTS, "all"], help="what to reproduce (all: every one, in order)")
-    r.add_argument("--scale", choices=sorted(SCALES), default="paper",
-                   help="paper: the paper's protocol; quick: every step end to end in small numbers")  # fmt: skip
-    r.add_argument("--out", default=None, help="workspace directory shared by the experiments (default runs/SCALE)")
-    r.add_argument("--resume", action="store_true", help="continue the workspace: only what is missing runs")
-    r.add_argument("--report", action="store_true",
-                   help="run nothing: write the outputs from the finished steps (fig8: its finished runs)")  # fmt: skip
-    r.add_argument("--export", metavar="DIR", help="then copy the workspace without its data sets and models to DIR "
-                   "(small enough to commit; a copy resumes with --out DIR --resume)")  # fmt: skip
     m = sub.add_parser("compare", help="evaluations on the same seeds, round by round against the first")
     m.add_argument("base", help="the base evaluation's per-round JSON lines (evaluate --out)")
     m.add_argument("others", nargs="+", metavar="other", help="evaluations of the same seeds to compare with it")
@@ -222,13 +205,19 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="compare on the seeds every file holds (default: files of other seeds are refused)",
     )
-    for command in (c, e, a, d, w, k, b, r, m):
+    for command in (c, e, a, d, w, k, b, m):
         add_json_flag(command)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: a user error is one line on stderr and exit code 1 (`protocol.cli`)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["evaluate"] and any(a.split("=")[0] in RESEARCH_EVALUATE for a in argv):
+        argv[0] = "evaluate --shadow"  # the options moved with the analyses they ask for
+    forwarded = forward_moved("agent-client", argv, MOVED)
+    if forwarded is not None:
+        return forwarded
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.timeout is not None:  # for every link of this command, and the processes it starts
@@ -259,6 +248,14 @@ def _model_or_shipped(model: str | None, task: str = "reach_flag") -> str:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    emit(evaluate_command(args), args.json)
+    return 0
+
+
+def evaluate_command(args: argparse.Namespace, **analysis: Any) -> dict[str, Any]:
+    """`evaluate` with `evaluate_options`' arguments: play, print the summary, write the rounds, the sweep and the
+    page; the summary. `analysis` goes to `agent_client.evaluate.evaluate` as it is (the research wing's
+    evaluation passes its shadow and teacher options there)."""
     from agent_client.demo import serving
     from agent_client.evaluate import evaluate, load_records, success_curve
     from agent_client.plots import plot_lines, write_csv
@@ -275,9 +272,8 @@ def _evaluate(args: argparse.Namespace) -> int:
             predictor = predictor or local.predictor
         fraction = 1.0 if args.sweep else args.time_limit_fraction
         summary = evaluate(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed, agents=args.agents,
-                           time_limit_fraction=fraction, teacher=args.teacher, policy=args.policy,
-                           shadow=args.shadow, out=out, resume=args.resume, teacher_from=args.teacher_from,
-                           teacher_acts=frozenset(p for p in args.teacher_acts.split(",") if p))  # fmt: skip
+                           time_limit_fraction=fraction, teacher=args.teacher, policy=args.policy, out=out,
+                           resume=args.resume, **analysis)  # fmt: skip
         model = serving(predictor)
     _print_summary(summary)
     base = os.path.splitext(out)[0]
@@ -293,8 +289,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     summary["report"] = evaluation_page(base + ".html", summary, model, command_line(), out,
                                         base + "-sweep.png" if args.sweep else None)  # fmt: skip
     print(f"report: {summary['report']}")
-    emit(summary, args.json)
-    return 0
+    return summary
 
 
 def _print_summary(s: dict) -> None:
@@ -309,39 +304,6 @@ def _print_summary(s: dict) -> None:
     else:
         print(f"{s['task']}: {s['disks_eaten']} disks in {s['rounds']} rounds ({s['disks_per_round']:.2f}/round); "
               f"teacher {s['teacher_disks_eaten']}; policy {s['policy']}")  # fmt: skip
-    if "shadow" in s:
-        sh = s["shadow"]
-        parts = [f"the teacher's action in {sh['agreement'] * 100:.1f}% of its {sh['frames']} frames"]
-        for key, what in (("agreement_heading", "heading for a target"), ("agreement_searching", "searching")):
-            if sh[key] is not None:
-                parts.append(f"{sh[key] * 100:.1f}% while the teacher was {what}")
-        print(f"shadow: the network took {'; '.join(parts)} (searching: {sh['search_fraction'] * 100:.1f}% of frames)")
-        if "teacher_acted" in sh:
-            print(f"  the teacher acted instead ({s['teacher_acts']}) in {sh['teacher_acted'] * 100:.1f}% of frames")
-        for phase, kinds in sh["disagreements"].items():
-            top = ", ".join(f"{k} {v * 100:.1f}%" for k, v in list(kinds.items())[:4])
-            print(f"  disagreements while {phase} (teacher>network, of those frames): {top}")
-        if sh.get("by_view"):
-            print("  heading, by the teacher's target in view or frames unseen (share of heading frames, agreement, "
-                  "share of the heading disagreements):")  # fmt: skip
-            for row in sh["by_view"]:
-                print(f"    {row['view']:<14} {row['share'] * 100:5.1f}%  {row['agreement'] * 100:5.1f}%  "
-                      f"{row['of_disagreements'] * 100:5.1f}%")  # fmt: skip
-        if sh.get("by_goal"):
-            print("  heading, by the teacher's target (distance, in view or frames unseen: share of heading frames, "
-                  "agreement):")  # fmt: skip
-            for row in sh["by_goal"]:
-                share, agree = row["share"] * 100, row["agreement"] * 100
-                print(f"    {row['distance_m']:>4} m, {row['view']:<14} {share:5.1f}%  {agree:5.1f}%")
-        if sh.get("time_by_phase"):
-            print("  frames per round, network / teacher on the same seeds, by the teacher's score (searching, "
-                  "heading in view, heading out of view; median frames to each point):")  # fmt: skip
-            for row in sh["time_by_phase"]:
-                net, ref = row["net"], row["teacher"]
-                cells = "  ".join(f"{net[k]:5.1f} / {ref[k]:5.1f}" for k in ("searching", "in_view", "unseen"))
-                gaps = " / ".join("-" if g is None else f"{g:g}" for g in (net["median_gap"], ref["median_gap"]))
-                print(f"    {row['teacher_score_bin']:>4}: {row['rounds']:4d} rounds, score {net['score']} / "
-                      f"{ref['score']}  {cells}  gap {gaps}")  # fmt: skip
 
 
 def _active(args: argparse.Namespace) -> int:
@@ -360,10 +322,10 @@ def _active(args: argparse.Namespace) -> int:
         if not sims or not predictor:
             # a predictor started here reads new models from the run directory (its --models-dir)
             local = stack.enter_context(
-                Stack(None if predictor else args.model, predictor_args=["--models-dir", run_dir])
+                Stack(None if predictor else args.init, predictor_args=["--models-dir", run_dir])
             )
             sims, predictor = sims or [local.simulator], predictor or local.predictor
-        curve = run_active(cfg, sims[0], predictor, args.model, models_dir=args.models_dir if args.predictor else None)
+        curve = run_active(cfg, sims[0], predictor, args.init, models_dir=args.models_dir if args.predictor else None)
     for row in curve:
         print(f"iteration {row['iteration']}: labels {row['labels']}, queried {row['queried']}, "
               f"success {row['success_rate']}, test error {row['test_error']}")  # fmt: skip
@@ -439,26 +401,6 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reproduce(args: argparse.Namespace) -> int:
-    from agent_client.reproduce import reproduce
-
-    experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
-    out = args.out or os.path.join("runs", f"reproduce-{args.scale}")
-    results = reproduce(experiments, scale=args.scale, out=out, resume=args.resume, report_only=args.report)
-    for name, result in results.items():
-        print(f"{name}: {result['outputs']}/{name}.md ({result['wall_s'] / 60:.1f} min of steps; "
-              f"{result['this_run_s']:.0f} s this run)")  # fmt: skip
-    summary: dict = {name: {k: r[k] for k in ("outputs", "wall_s", "this_run_s")} for name, r in results.items()}
-    if args.export:
-        from agent_client.reproduce import export_workspace
-
-        files = export_workspace(out, args.export)
-        print(f"exported {len(files)} files to {args.export}")
-        summary["exported"] = {"to": args.export, "files": len(files)}
-    emit(summary, args.json)
-    return 0
-
-
 def _compare(args: argparse.Namespace) -> int:
     from agent_client.compare import compare, describe
     from agent_client.evaluate import load_records
@@ -478,7 +420,11 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo,
-            "watch": _watch, "soak": _soak, "bench": _bench, "reproduce": _reproduce, "compare": _compare}  # fmt: skip
+            "watch": _watch, "soak": _soak, "bench": _bench, "compare": _compare}  # fmt: skip
+# commands that moved, kept for one release (CHANGELOG): each runs its new form
+MOVED = {"reproduce": ("activenav-research", "reproduce"),
+         "evaluate --shadow": ("activenav-research", "evaluate")}  # fmt: skip
+RESEARCH_EVALUATE = ("--shadow", "--teacher-acts", "--teacher-from")  # `activenav-research evaluate`'s own
 
 
 if __name__ == "__main__":

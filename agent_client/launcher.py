@@ -14,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -160,6 +161,14 @@ class Stack:
         self.stop()
 
 
+def write_recipe(path: str, table: dict[str, Any]) -> str:
+    """Write `table` (recipe fields with str, int, float or bool values) as a recipe file's `[train]` table; its
+    path. JSON's scalars are TOML's."""
+    with open(path, "w") as fh:
+        fh.write("[train]\n" + "".join(f"{key} = {json.dumps(value)}\n" for key, value in table.items()))
+    return path
+
+
 def train_model(
     data: Sequence[str],
     out: str,
@@ -172,12 +181,14 @@ def train_model(
     extra: Sequence[str] = (),
     progress: bool = False,
     code_cache: str | None = None,
+    recipe: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train with `prediction-server train` as a separate process (the agent wing never imports torch).
 
     Returns the summary of its last stdout line (version, best_epoch, val_error, test_error); a failed run
     is a `RuntimeError` carrying the end of what it printed. With `progress`, its bar and epoch lines show
-    on stderr.
+    on stderr. `recipe` (and `code_cache`, a recurrent network's encoder codes kept in that directory) are
+    recipe fields (docs/recipes.md), handed over as a recipe file that lives as long as the run.
     """
     argv = [sys.executable, "-m", "prediction_server.cli", "train", "--out", out, "--epochs", str(epochs),
             "--seed", str(seed)]  # fmt: skip
@@ -189,10 +200,12 @@ def train_model(
         argv += ["--init", init]
     if network:
         argv += ["--network", network]
-    if code_cache:  # a recurrent network's encoder codes (`prediction-server train --code-cache`)
-        argv += ["--code-cache", code_cache]
+    table = {**(recipe or {}), **({"code_cache": code_cache} if code_cache else {})}
     argv += [*extra] if progress else [*extra, "--quiet"]
-    result = subprocess.run(argv, stdout=subprocess.PIPE, stderr=None if progress else subprocess.PIPE, text=True)
+    with tempfile.TemporaryDirectory(prefix="activenav-recipe-") as tmp:
+        if table:
+            argv += ["--recipe", write_recipe(os.path.join(tmp, "recipe.toml"), table)]
+        result = subprocess.run(argv, stdout=subprocess.PIPE, stderr=None if progress else subprocess.PIPE, text=True)
     lines = result.stdout.strip().splitlines()
     if progress:
         for line in lines[:-1]:

@@ -6,6 +6,8 @@
   stderr, `PROG COMMAND: what went wrong`, and exit code 1 (`run_command`); Ctrl-C is exit code 130.
   Library code raises exceptions (`ValueError`, `OSError`, the data-set and model-file errors) and never
   `SystemExit`; only this wrapper turns them into an exit code.
+- Every parser is a `Parser`: `--version`, and the default of every option shown in `--help`.
+- A command that moved keeps working for one release: `forward_moved` runs its new form and says so.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import argparse
 import json
 import os
 import shlex
+import subprocess
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -25,7 +28,56 @@ USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, ProtocolErr
 
 
 PROGRAMS = {"simulator_server": "simulator-server", "prediction_server": "prediction-server",
-            "agent_client": "agent-client"}  # fmt: skip
+            "agent_client": "agent-client", "activenav_research": "activenav-research"}  # fmt: skip
+
+
+def version() -> str:
+    """The installed distribution's version (`activenav`), or the source tree's when it is not installed."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
+
+    try:
+        return installed("activenav")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+class DefaultsFormatter(argparse.HelpFormatter):
+    """Shows each option's default after its help, unless the help already names it (or there is none)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = "default" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings
+        return text if shown else f"{text} (default: %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    """An `ArgumentParser` with the one convention: `DefaultsFormatter`; its subcommands are `Parser`s too."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", DefaultsFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def program_parser(prog: str, description: str) -> Parser:
+    """The top-level parser of a console script, with `--version`."""
+    parser = Parser(prog=prog, description=description)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
+    return parser
+
+
+def forward_moved(prog: str, argv: list[str], moved: dict[str, tuple[str, ...]]) -> int | None:
+    """If `argv` starts with a command that moved (`moved`: old name → the new command line's head, e.g.
+    `("activenav-research", "teacher-ablations")`), say its new name on stderr and run the new form with the
+    rest of `argv` in a child process (never an import: the new home may be a package this one must not
+    import); its exit code. None when the command did not move."""
+    if not argv or argv[0] not in moved:
+        return None
+    new = moved[argv[0]]
+    print(f"{prog} {argv[0]} is deprecated and will be removed in the next release; use: {' '.join(new)}",
+          file=sys.stderr, flush=True)  # fmt: skip
+    module = {v: k for k, v in PROGRAMS.items()}[new[0]]
+    return subprocess.call([sys.executable, "-m", f"{module}.cli", *new[1:], *argv[1:]])
 
 
 def command_line(argv: list[str] | None = None) -> str:

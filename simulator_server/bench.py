@@ -161,14 +161,41 @@ def _vector_rate(envs: Any, seconds: float) -> float:
 
 
 def _remote_vector_client(args: tuple[list[int], str, float, int]) -> float:
+    """Environment steps/s of one vector of `num_envs` spread over the servers on `ports`, through the protocol's
+    `reset_many` / `step_many` (one message per server a step, and one `reset_many` per server with an ended
+    round: the next-step auto-reset an agent's `RemoteVecEnv` does), random actions, resets counted."""
     ports, task, seconds, num_envs = args
-    from agent_client.remote_vec_env import RemoteVecEnv
+    from protocol import Client
 
-    envs = RemoteVecEnv([f"127.0.0.1:{port}" for port in ports], task, num_envs)
+    clients = [Client("127.0.0.1", port, name="bench") for port in ports]
+    shares = [range(i, num_envs, len(ports)) for i in range(len(ports))]
+    rng = np.random.default_rng(0)
+    seed = 0
     try:
-        return _vector_rate(envs, seconds)
+        for client, share in zip(clients, shares, strict=True):
+            client.request("reset_many", task=task, seeds=[seed + i for i in share])
+        seed += num_envs
+
+        def step() -> tuple[int, float]:
+            nonlocal seed
+            actions = [ACTIONS[a] for a in rng.choice(4, num_envs, p=POLICY)]
+            ids = [
+                c.send("step_many", actions=[actions[i] for i in share])
+                for c, share in zip(clients, shares, strict=True)
+            ]
+            for client, request_id in zip(clients, ids, strict=True):
+                r = client.receive(request_id)
+                ended = [i for i, (te, tr) in enumerate(zip(r["terminated"], r["truncated"], strict=True)) if te or tr]
+                if ended:
+                    client.request("reset_many", task=task, seeds=list(range(seed, seed + len(ended))), indices=ended)
+                    seed += len(ended)
+            return num_envs, 0.0
+
+        rate, _ = _windows(step, seconds, count_resets=True)
+        return rate
     finally:
-        envs.close()
+        for client in clients:
+            client.close()
 
 
 @contextlib.contextmanager
@@ -188,7 +215,7 @@ def served(workers: int = 1) -> Iterator[tuple[str, int]]:
 
 def over_tcp(task: str, seconds: float, clients: int, workers: int, vector_envs: int = 0) -> float:
     """Total steps/s over TCP with `clients` client processes against a server with `workers` processes;
-    each client a `RemoteVecEnv` of `vector_envs` environments (auto-resets counted) if given."""
+    each client a vector of `vector_envs` environments (`reset_many` / `step_many`) (auto-resets counted) if given."""
     with served(workers) as (_, port), mp.get_context("spawn").Pool(clients) as pool:
         if vector_envs:
             rates = pool.map(_remote_vector_client, [([port], task, seconds, vector_envs)] * clients)
@@ -198,7 +225,7 @@ def over_tcp(task: str, seconds: float, clients: int, workers: int, vector_envs:
 
 
 def over_tcp_spread(task: str, seconds: float, servers: int, vector_envs: int = 16) -> float:
-    """Steps/s of one `RemoteVecEnv` of `vector_envs` environments spread over `servers` simulator processes
+    """Steps/s of one vector of `vector_envs` environments (`step_many`) spread over `servers` simulator processes
     (one session each, stepped at the same time), auto-resets counted, the client in its own process."""
     with contextlib.ExitStack() as stack, mp.get_context("spawn").Pool(1) as pool:
         ports = [stack.enter_context(served(1))[1] for _ in range(servers)]

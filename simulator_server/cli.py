@@ -1,5 +1,4 @@
-"""`simulator-server`: serve sessions over TCP, benchmark, measure time limits and flawed teachers, save example
-frames."""
+"""`simulator-server`: serve sessions over TCP, benchmark, measure the teachers' time limits, save example frames."""
 
 from __future__ import annotations
 
@@ -10,7 +9,7 @@ import subprocess
 import sys
 from typing import Any
 
-from protocol.cli import add_json_flag, emit, run_command
+from protocol.cli import add_json_flag, emit, forward_moved, program_parser, run_command
 from protocol.server import DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 from simulator_server.config import DEFAULT_MAX_ENVIRONMENTS, CameraConfig, WorldConfig, replace_nested
 from simulator_server.tasks import TASKS
@@ -47,7 +46,7 @@ def _config(args: argparse.Namespace) -> WorldConfig:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used by tests that check docker-compose.yml against it)."""
-    parser = argparse.ArgumentParser(prog="simulator-server", description="The ActiveNav first-person simulator.")
+    parser = program_parser("simulator-server", "The ActiveNav first-person simulator.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     serve = sub.add_parser("serve", help="serve one environment per TCP connection")
@@ -74,53 +73,24 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     _add_camera(serve)
 
-    fair = sub.add_parser("fairness", help="a bystander's step latency while another connection pipelines work")
-    fair.add_argument("--rounds", type=int, default=3, help="rounds of each attack (the median is reported)")
-    add_json_flag(fair)
-
     bench = sub.add_parser("bench", help="steps/s in-process and over TCP")
     bench.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
     bench.add_argument("--tasks", default=",".join(TASKS), help="comma-separated tasks")
     add_json_flag(bench)
     bench.add_argument("--no-tcp", action="store_true", help="in-process figures only")
+    bench.add_argument("--fairness", action="store_true",
+                       help="instead: a bystander's step latency while another connection pipelines work")  # fmt: skip
+    bench.add_argument("--rounds", type=int, default=3, help="with --fairness: rounds of each attack (the median "
+                       "is reported)")  # fmt: skip
 
     limits = sub.add_parser("time-limits", help="run the teacher on seeded rounds; print success and longest round")
     limits.add_argument("--rounds", type=int, default=1000, help="rounds per task and teacher")
-    limits.add_argument("--first-seed", type=int, default=0, help="round r plays seed FIRST_SEED + r")
+    limits.add_argument("--seed", "--first-seed", dest="seed", type=int, default=0, help="round r plays seed SEED + r")
     limits.add_argument("--tasks", default=",".join(TASKS), help="comma-separated tasks")
     limits.add_argument("--modes", default=",".join(TEACHER_MODES), help="comma-separated teacher modes")
     limits.add_argument("--limit", type=int, default=5000, help="frames allowed while measuring")
     limits.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     add_json_flag(limits)
-
-    vis = sub.add_parser("visibility", help="fraction of teacher frames in which the task's floor marks show")
-    vis.add_argument("--rounds", type=int, default=1000, help="rounds per task and teacher")
-    vis.add_argument("--first-seed", type=int, default=0, help="round r plays seed FIRST_SEED + r")
-    vis.add_argument("--tasks", default="follow_line,eat_disks", help="tasks with floor marks")
-    vis.add_argument("--modes", default="memory", help="comma-separated teacher modes")
-    vis.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
-    add_json_flag(vis)
-
-    abl = sub.add_parser(
-        "teacher-ablations",
-        help="the memory teacher with chosen flaws (other search luck, slips, a short memory, worse eyes, an "
-        "oracle's knowledge) on seeded rounds, each against the flawless teacher on the same seeds",
-    )
-    abl.add_argument("--task", default="eat_disks", help="the task (default eat_disks)")
-    abl.add_argument("--rounds", type=int, default=1000, help="rounds per variant")
-    abl.add_argument("--first-seed", type=int, default=1_000_000,
-                     help="round r plays seed FIRST_SEED + r (default 1000000: the evaluations' rounds)")  # fmt: skip
-    abl.add_argument("--variants", default=None,
-                     help="comma-separated flaws, each search:K, slip:E, forget:K, rows:N, oracle, joined by + "
-                     "(default: a sweep of each)")  # fmt: skip
-    abl.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
-    abl.add_argument("--out", default=None, help="append every round to this JSON-lines file")
-    abl.add_argument("--resume", action="store_true", help="continue --out, playing only the rounds it lacks")
-    abl.add_argument("--png", default=None, help="draw each variant's score ratio and interval to this PNG")
-    abl.add_argument("--agreement", action="store_true",
-                     help="the flawless teacher shadows each round: how often the variant took its action "
-                     "(about twice the time)")  # fmt: skip
-    add_json_flag(abl)
 
     frames = sub.add_parser(
         "frames",
@@ -241,7 +211,7 @@ def _time_limits(args: argparse.Namespace) -> int:
     results = []
     for task in _tasks(args.tasks):
         for mode in _modes(args.modes):
-            summary = measure(task, mode, args.rounds, args.first_seed, args.limit, args.workers)
+            summary = measure(task, mode, args.rounds, args.seed, args.limit, args.workers)
             results.append(summary)
             print(
                 f"{task:22s} {mode:7s} success {summary['success_rate'] * 100:6.2f}%"
@@ -254,35 +224,7 @@ def _time_limits(args: argparse.Namespace) -> int:
     return 0
 
 
-def _visibility(args: argparse.Namespace) -> int:
-    from simulator_server.timelimits import measure_visibility
-
-    results = []
-    for task in _tasks(args.tasks):
-        for mode in _modes(args.modes):
-            r = measure_visibility(task, mode, args.rounds, args.first_seed, args.workers)
-            results.append(r)
-            print(f"{task:22s} {mode:7s} marks in view in {r['fraction'] * 100:6.2f}% of {r['frames']} teacher frames"
-                  f"  (worst round: seed {r['worst_round']['seed']}, {r['worst_round']['fraction'] * 100:.1f}%)",
-                  flush=True)  # fmt: skip
-    emit({"results": results}, args.json)
-    return 0
-
-
-def _teacher_ablations(args: argparse.Namespace) -> int:
-    from simulator_server.ablations import DEFAULT_VARIANTS, markdown, plot, run
-
-    variants = (args.variants or DEFAULT_VARIANTS).split(",")
-    summary = run(args.task, variants, rounds=args.rounds, first_seed=args.first_seed, workers=args.workers,
-                  out=args.out, resume=args.resume, agreement=args.agreement)  # fmt: skip
-    print(markdown(summary), flush=True)
-    if args.png:
-        plot(summary, args.png)
-    emit(summary, args.json)
-    return 0
-
-
-def _names(value: str, known: Any, what: str) -> list[str]:
+def names(value: str, known: Any, what: str) -> list[str]:
     """A comma-separated list of names, each one of `known` (a clear `ValueError` otherwise)."""
     names = [n.strip() for n in value.split(",") if n.strip()]
     unknown = [n for n in names if n not in known]
@@ -292,14 +234,16 @@ def _names(value: str, known: Any, what: str) -> list[str]:
 
 
 def _tasks(value: str) -> list[str]:
-    return _names(value, TASKS, "task")
+    return names(value, TASKS, "task")
 
 
 def _modes(value: str) -> list[str]:
-    return _names(value, TEACHER_MODES, "teacher mode")
+    return names(value, TEACHER_MODES, "teacher mode")
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.fairness:
+        return _fairness(args)
     from simulator_server.bench import main as bench_main
 
     emit(bench_main(args), args.json)
@@ -321,14 +265,20 @@ def _fairness(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"serve": _serve, "bench": _bench, "fairness": _fairness, "time-limits": _time_limits,
-            "visibility": _visibility, "teacher-ablations": _teacher_ablations, "frames": _frames}  # fmt: skip
+COMMANDS = {"serve": _serve, "bench": _bench, "time-limits": _time_limits, "frames": _frames}
+# commands that moved, kept for one release (CHANGELOG): each runs its new form
+MOVED = {"fairness": ("simulator-server", "bench", "--fairness"),
+         "visibility": ("activenav-research", "visibility"),
+         "teacher-ablations": ("activenav-research", "teacher-ablations")}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: a user error is one line on stderr and exit code 1 (`protocol.cli`)."""
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
+    forwarded = forward_moved("simulator-server", argv, MOVED)
+    if forwarded is not None:
+        return forwarded
     args = parser.parse_args(argv)
     args.argv = argv  # `serve --workers` hands its own arguments to its workers
     if args.command is None:

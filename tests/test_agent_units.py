@@ -116,7 +116,7 @@ def test_the_ratio_interval_brackets_the_ratio_and_narrows() -> None:
 
 
 def test_by_teacher_length_groups_rounds_by_the_teachers_frames_on_the_same_seed() -> None:
-    from agent_client.reproduce import by_teacher_length
+    from activenav_research.reproduce import by_teacher_length
 
     def record(
         seed: int, success: bool, teacher_frames: int | None = None, teacher_success: bool = True
@@ -144,10 +144,12 @@ def test_mcnemar_p_known_values() -> None:
 
 
 def test_the_recipes_know_the_registrys_recurrent_networks() -> None:
-    from agent_client.reproduce import RECURRENT_NETWORKS, Recipe
-    from prediction_server.networks import NETWORKS
+    from activenav_research.reproduce import Recipe
+    from prediction_server.networks import NETWORKS, recurrent
 
-    assert set(RECURRENT_NETWORKS) == {name for name, spec in NETWORKS.items() if spec.recurrent}
+    # each network says itself whether it trains on rounds: no list of names kept by hand
+    assert {name for name in NETWORKS if not recurrent(name)} == {"paper_cnn", "rgb_cnn", "small_cnn"}
+    assert Recipe("eat_disks", network="paper_gru", keep=1.0).recurrent and not Recipe("eat_disks").recurrent
     with pytest.raises(ValueError, match="whole rounds"):
         Recipe("eat_disks", network="paper_gru")
     recipe = Recipe("eat_disks", frames_multiple=10, network="paper_gru", keep=1.0)

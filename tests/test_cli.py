@@ -12,13 +12,15 @@ from pathlib import Path
 import pytest
 import torch
 
+from activenav_research.cli import build_parser as research_parser
 from agent_client.cli import build_parser as agent_parser
 from prediction_server.cli import build_parser as predictor_parser
 from simulator_server.cli import build_parser as simulator_parser
 
-PARSERS = {"agent-client": agent_parser, "simulator-server": simulator_parser, "prediction-server": predictor_parser}
+PARSERS = {"agent-client": agent_parser, "simulator-server": simulator_parser, "prediction-server": predictor_parser,
+           "activenav-research": research_parser}  # fmt: skip
 MODULES = {"agent-client": "agent_client.cli", "simulator-server": "simulator_server.cli",
-           "prediction-server": "prediction_server.cli"}  # fmt: skip
+           "prediction-server": "prediction_server.cli", "activenav-research": "activenav_research.cli"}  # fmt: skip
 
 
 def run(prog: str, *argv: str, timeout: float = 50) -> subprocess.CompletedProcess[str]:
@@ -49,7 +51,7 @@ CUDA = torch.cuda.is_available()
         ("simulator-server", ["serve", "--workers", "2", "--time-limit", "fly=30"], "unknown task 'fly'"),
         ("simulator-server", ["serve", "--time-limit", "reach_flag=0"], "at least 1 frame"),
         ("simulator-server", ["serve", "--time-limit", "reach_flag"], "TASK=FRAMES"),
-        ("simulator-server", ["teacher-ablations", "--variants", "slip:2", "--rounds", "1"], "teacher flaw 'slip:2'"),
+        ("activenav-research", ["teacher-ablations", "--variants", "slip:2", "--rounds", "1"], "teacher flaw 'slip:2'"),
         (
             "agent-client",
             ["collect", "--task", "reach_flag", "--frames", "1", "--out", "/tmp/x", "--sim", "127.0.0.1:1"],
@@ -78,3 +80,52 @@ def test_the_summary_is_the_last_stdout_line_and_the_json_file(tmp_path: Path) -
     assert done.returncode == 0, done.stderr
     last = json.loads(done.stdout.strip().splitlines()[-1])
     assert last == json.loads(out.read_text()) and last["network"] == "small_cnn" and len(last["version"]) == 12
+
+
+CONNECTION = {"--sim", "--predictor", "--timeout"}  # shared by every agent command; not counted
+
+
+def options(prog: str, command: str) -> list[str]:
+    """The options `PROG COMMAND --help` lists, counted as the house rule says: less -h, --json, --version and
+    the shared connection options."""
+    (sub,) = (a for a in PARSERS[prog]()._actions if isinstance(a, argparse._SubParsersAction))
+    listed = [a for a in sub.choices[command]._actions if a.option_strings and a.help != argparse.SUPPRESS]
+    return [a.option_strings[-1] for a in listed if not {"-h", "--json", "--version"} & set(a.option_strings)
+            and not CONNECTION & set(a.option_strings)]  # fmt: skip
+
+
+def test_the_main_commands_fit_on_a_screen() -> None:
+    assert len(options("prediction-server", "train")) <= 15, options("prediction-server", "train")
+    assert len(options("agent-client", "evaluate")) <= 12, options("agent-client", "evaluate")
+    (sub,) = (a for a in simulator_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == {"serve", "bench", "frames", "time-limits"}
+
+
+@pytest.mark.parametrize("prog", sorted(PARSERS))
+def test_every_cli_has_a_version_and_shows_every_default(prog: str) -> None:
+    done = run(prog, "--version")
+    assert done.returncode == 0 and done.stdout.startswith(f"{prog} "), done.stderr
+    (sub,) = (a for a in PARSERS[prog]()._actions if isinstance(a, argparse._SubParsersAction))
+    for command, parser in sub.choices.items():
+        text = parser.format_help()
+        for a in parser._actions:
+            if a.option_strings and a.help != argparse.SUPPRESS and a.default not in (None, False, argparse.SUPPRESS):
+                assert "default" in (parser._get_formatter()._expand_help(a)), f"{prog} {command} {a.option_strings}"
+        assert "default" in text or command in ("serve",), f"{prog} {command}"
+
+
+@pytest.mark.parametrize(
+    ("prog", "argv", "new"),
+    [
+        ("agent-client", ["reproduce", "--help"], "activenav-research reproduce"),
+        ("simulator-server", ["teacher-ablations", "--help"], "activenav-research teacher-ablations"),
+        ("simulator-server", ["visibility", "--help"], "activenav-research visibility"),
+        ("simulator-server", ["fairness", "--help"], "simulator-server bench --fairness"),
+        ("agent-client", ["evaluate", "--task", "reach_flag", "--shadow", "--help"], "activenav-research evaluate"),
+    ],
+)
+def test_a_moved_command_still_runs_and_names_its_new_form(prog: str, argv: list[str], new: str) -> None:
+    done = run(prog, *argv)
+    assert done.returncode == 0, done.stderr
+    assert f"use: {new}" in done.stderr and "deprecated" in done.stderr
+    assert f"usage: {new.split(' --')[0]}" in " ".join(done.stdout.split())

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_client.cli import main
-from agent_client.reproduce import SCALES, Workspace, export_workspace
+from activenav_research.cli import main
+from activenav_research.reproduce import SCALES, Workspace, export_workspace
 from agent_client.seeds import ACTIVE, TABLE, active_seed
 
 # a quick experiment starts servers and several training processes: `search` takes 146 s on a quiet 2-core AVX2

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simulator_server.ablations import STEERING, FlawedTeacher, Flaws, markdown, play_round, plot, run
+from activenav_research.teacher_ablations import STEERING, FlawedTeacher, Flaws, markdown, play_round, plot, run
 from simulator_server.env import NavigationEnv
 
 SEEDS = range(1_000_000, 1_000_004)

@@ -1,4 +1,4 @@
-"""`simulator-server teacher-ablations`: what each kind of flaw in a copy of the teacher costs.
+"""`activenav-research teacher-ablations`: what each kind of flaw in a copy of the teacher costs.
 
 A network that imitates the memory teacher is a flawed copy of it. Playing the teacher itself with chosen
 flaws, on the same seeds as an evaluation, prices each flaw in the evaluation's own unit — the score (disks)
@@ -20,7 +20,7 @@ Flaws combine with `+` (`forget:50+slip:0.05`). Rounds are seeded as an evaluati
 FIRST_SEED + r) and need no pixels. `--out FILE` appends each round as a JSON line as it finishes, and
 `--resume` plays only the rounds that file lacks; `--png FILE` draws the ratios. `--agreement` also has the
 flawless teacher shadow every round and counts the frames where the variant took its action: the figure
-`agent-client evaluate --shadow` gives for a network, calibrated on copies whose flaws are known.
+`activenav-research evaluate --shadow` gives for a network, calibrated on copies whose flaws are known.
 """
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ def play_round(task: str, variant: str, seed: int, agreement: bool = False) -> A
 
     With `agreement` the flawless teacher shadows the round (it sees every frame, draws from its own copy of
     the round's generator, never acts) and `agree` counts the frames where the action taken was its action:
-    `agree / frames` is what `agent-client evaluate --shadow` reports for a network.
+    `agree / frames` is what `activenav-research evaluate --shadow` reports for a network.
     """
     from agent_client.lockstep import goal_key  # the shadow's own bins
 

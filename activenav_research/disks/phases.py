@@ -1,8 +1,8 @@
 """Where a network's frames go against its teacher's own, round by round (eat_disks, `evaluate --shadow`).
 
-    python results/aux/phases.py EVAL.jsonl
+    python -m activenav_research.disks.phases EVAL.jsonl
 
-EVAL: an `agent-client evaluate --shadow --out` per-round file where the teacher played its rounds (not
+EVAL: an `activenav-research evaluate --shadow --out` per-round file where the teacher played its rounds (not
 `--teacher-from`): each round has the network's frames by the teacher's phase (`shadow`) and the teacher's own
 (`teacher_shadow`). Prints, by the teacher's score of the round (`evaluate.by_teacher_score`): the rounds,
 each side's disks, and each side's frames a round searching (the teacher knows no disk), heading for a disk

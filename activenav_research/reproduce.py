@@ -1,4 +1,4 @@
-"""`agent-client reproduce EXPERIMENT`: the paper's tables and figures, one command each.
+"""`activenav-research reproduce EXPERIMENT`: the paper's tables and figures, one command each.
 
 Experiments (each writes `EXP.csv`, `EXP.md`, `EXP.png` and `summary.json` under `OUT/EXP/`; every run
 rewrites `OUT/report.html`, one page with every finished experiment):
@@ -45,23 +45,9 @@ from agent_client.policy import ARGMAX, Policy
 from agent_client.report import Report, percent
 from agent_client.seeds import EVAL, TEST, TRAIN
 from agent_client.stats import mcnemar_p, ratio_interval, wilson_interval
+from prediction_server.networks import NETWORKS, recurrent
 from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.dataset import read_manifest
-
-# The recurrent networks of `prediction_server.networks` (the agent wing does not import torch; a test checks
-# this against the registry): they train on whole rounds, their encoder the table's model's, frozen
-# (`paper_gru_nomemory` too: paper_gru's layers without the memory, the control for what it adds).
-RECURRENT_NETWORKS = (
-    "paper_gru",
-    "rgb_gru",
-    "rgb_gru_x3",
-    "rgb_gru_act",
-    "rgb_gru_track",
-    "rgb_gru_track_known",
-    "rgb_gru_fc",
-    "rgb_gru_track_fc",
-    "paper_gru_nomemory",
-)
 
 
 @dataclass(frozen=True)
@@ -108,7 +94,7 @@ class Recipe:
     @property
     def recurrent(self) -> bool:
         """Whether its network carries a memory (and trains on whole rounds from the table's encoder)."""
-        return self.network in RECURRENT_NETWORKS
+        return recurrent(self.network)  # the network says so itself
 
     @property
     def retrains(self) -> bool:
@@ -491,7 +477,7 @@ class Workspace:
 
         def make() -> dict[str, Any]:
             # a recurrent network's frozen-encoder codes are kept in the workspace (not a setting: the same model)
-            cache = self.path("cache", "codes") if network in RECURRENT_NETWORKS else None
+            cache = self.path("cache", "codes") if recurrent(network) else None
             summary = train_model([self.file(d) for d in data], out, network=network, epochs=epochs, seed=seed,
                                   test=[self.file(t) for t in test], init=self.file(init) if init else None,
                                   extra=extra, progress=self.progress, code_cache=cache)  # fmt: skip
@@ -1257,7 +1243,8 @@ def recipes(ws: Workspace) -> dict[str, Any]:
         f"{s.eval_rounds} evaluation rounds; each row changes table2's (table3's) paper_cnn on 1x the memory "
         "teacher's frames, training seed 0, argmax policy: the teacher, the number of frames, the network, the "
         "seed, or the policy (a row that changes only the policy plays the table's own model). A recurrent "
-        f"network ({', '.join(RECURRENT_NETWORKS)}; the last has no memory, a control) keeps every frame of its "
+        f"network ({', '.join(n for n in NETWORKS if recurrent(n))}; paper_gru_nomemory has no memory, a control) "
+        "keeps every frame of its "
         "rounds and takes the table's model as its encoder (or the row's named encoder recipe's model), frozen; "
         f"its memory and outputs train {s.recurrent_epochs} epochs "
         f"({' '.join(s.recurrent_args)}; rounds a step), its test error is per frame over whole test rounds. "

@@ -1,6 +1,6 @@
 """What the room holds where a network errs at a wide turn of its teacher (eat_disks, the teacher's own rounds).
 
-    python results/aux/edge_frames.py MODEL [ROUNDS]
+    python -m activenav_research.disks.edge_frames MODEL [ROUNDS]
 
 Plays ROUNDS (default 80) of the memory teacher's rounds in-process, from the first test seed (500,000 on:
 the test data set's rounds, never trained on), the teacher driving every frame, then runs MODEL (a
@@ -28,7 +28,7 @@ from agent_client.seeds import TEST
 from prediction_server.modelfile import load_model
 from prediction_server.networks import mean_policy
 from prediction_server.preprocess import resolve_precision
-from prediction_server.train_recurrent import _shard_codes
+from prediction_server.train_recurrent import shard_codes
 from simulator_server.config import ACTIONS, TURN_LEFT, TURN_RIGHT
 from simulator_server.env import NavigationEnv
 
@@ -81,7 +81,7 @@ def main(path: str, rounds: int) -> None:
     module.eval()
     for seed in range(TEST.start, TEST.start + rounds):
         frames, actions, notes = play(seed)
-        codes = _shard_codes(frames, module, spec, precision, torch.device("cpu"))
+        codes = shard_codes(frames, module, spec, precision, torch.device("cpu"))
         performed = torch.tensor([[to_model[a] for a in actions]])
         with torch.inference_mode():
             logits, _, _ = module.member_outputs(torch.from_numpy(codes.astype(np.float32))[None], actions=performed)

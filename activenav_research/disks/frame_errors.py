@@ -1,6 +1,6 @@
 """A recurrent model's errors on its held-out rounds, frame by frame, by where its teacher's target is.
 
-    python results/aux/frame_errors.py MODEL [MODEL ...]
+    python -m activenav_research.disks.frame_errors MODEL [MODEL ...]
 
 For each MODEL (a recurrent model trained on data collected with `--goal`), takes the validation rounds its
 training held out (its metadata's data sets, seed and `val_split`: the same rounds), plays each from a zero
@@ -18,12 +18,12 @@ import sys
 
 import numpy as np
 import torch
-from sides import off_band, unseen_band  # results/aux/sides.py: this script's folder is on sys.path
 
+from activenav_research.disks.sides import off_band, unseen_band
 from prediction_server.modelfile import load_model
 from prediction_server.networks import feeds_argmax, mean_policy
 from prediction_server.preprocess import resolve_precision
-from prediction_server.train_recurrent import _padded, encode_rounds, split_rounds
+from prediction_server.train_recurrent import encode_rounds, padded, split_rounds
 
 
 def phase(distance: float, bearing: float, unseen: float) -> str:
@@ -52,7 +52,7 @@ def confusions(path: str) -> tuple[dict[str, np.ndarray], tuple[str, ...]]:
     with torch.inference_mode():
         for start in range(0, len(held.codes), 32):
             index = np.arange(start, min(start + 32, len(held.codes)))
-            x, _, performed, _ = _padded(held, index)
+            x, _, performed, _ = padded(held, index)
             logits, _, _ = module.member_outputs(x, actions=performed)
             said = mean_policy(logits).argmax(-1).numpy()
             for row, i in enumerate(index):

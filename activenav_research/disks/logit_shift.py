@@ -1,6 +1,6 @@
 """A recurrent model with its policy's logits shifted: a decision rule moved, the network unchanged.
 
-    python results/aux/logit_shift.py MODEL OUT ACTION=SHIFT [ACTION=SHIFT ...]
+    python -m activenav_research.disks.logit_shift MODEL OUT ACTION=SHIFT [ACTION=SHIFT ...]
 
 Writes OUT: MODEL with SHIFT added to the bias of every member's policy output for ACTION (for example
 `forward=-1`: forward is taken only where its logit leads the others' by more than 1; its probability's odds
@@ -16,7 +16,7 @@ import sys
 import torch
 
 from prediction_server.modelfile import load_model, save_model
-from prediction_server.train_recurrent import recurrent
+from prediction_server.networks import recurrent
 
 
 def shift(model: str, out: str, shifts: dict[str, float]) -> str:

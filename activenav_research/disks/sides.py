@@ -1,6 +1,6 @@
 """Which way a network turns, against its teacher, by the side its teacher's target is on (eat_disks).
 
-    python results/aux/sides.py MODEL [ROUNDS]
+    python -m activenav_research.disks.sides MODEL [ROUNDS]
 
 Plays the first ROUNDS (default 40) of table3's rounds (seeds 1,000,000 on) with MODEL, one at a time on a
 local stack, the memory teacher labelling each frame (never acting; `evaluate --shadow` counts the same frames

@@ -1,6 +1,6 @@
 """Does a disk at the frame's edge reach the frozen encoder's code, or only its convolutions? A probe.
 
-    python results/aux/edge_probe.py MODEL DATA [CACHE]
+    python -m activenav_research.disks.edge_probe MODEL DATA [CACHE]
 
 MODEL is a recurrent model on a frozen encoder (its `features.*` and fc layer `head.1.*`); DATA a data set
 recorded with `--goal` (the teacher's target at every frame). Each frame gets a class: the teacher's target in
@@ -20,8 +20,8 @@ import sys
 
 import numpy as np
 import torch
-from bearing_probe import confusions, recalls  # results/aux/bearing_probe.py: this script's folder is on sys.path
 
+from activenav_research.disks.bearing_probe import confusions, recalls
 from prediction_server.modelfile import load_model
 from prediction_server.networks import build_network
 from prediction_server.preprocess import resolve_precision

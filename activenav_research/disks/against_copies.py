@@ -1,9 +1,9 @@
 """A network's evaluation against flawless copies of its teacher, round by round (eat_disks).
 
-    python results/aux/against_copies.py EVAL.jsonl[,EVAL2.jsonl ...] COPIES.jsonl [COPIES2.jsonl ...]
+    python -m activenav_research.disks.against_copies EVAL.jsonl[,EVAL2.jsonl ...] COPIES.jsonl [COPIES2.jsonl ...]
 
 EVAL: `agent-client evaluate --out` per-round files (their `teacher_score` is the teacher on the same seed);
-COPIES: `simulator-server teacher-ablations --variants search:1,search:2,search:3 --out` per-round files on
+COPIES: `activenav-research teacher-ablations --variants search:1,search:2,search:3 --out` per-round files on
 the same seeds (`none`, the flawless teacher, must equal the evaluations' teacher round for round). Prints,
 in points of the teacher's disks with a percentile bootstrap over the rounds (4,000 resamples, seed 0): the
 network's ratio, each copy's, the network minus each copy and minus the copies' mean a round, the rounds
@@ -19,10 +19,10 @@ from collections import defaultdict
 
 import numpy as np
 
+from activenav_research.teacher_ablations import AblationRound
 from agent_client.compare import by_seed
 from agent_client.evaluate import load_records
 from agent_client.stats import ratio_interval
-from simulator_server.ablations import AblationRound
 
 
 def main(evals: list[str], copy_files: list[str]) -> None:

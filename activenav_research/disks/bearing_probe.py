@@ -1,6 +1,6 @@
 """Does a recurrent model's frozen encoder see how far off the heading a disk in view is? A probe.
 
-    python results/aux/bearing_probe.py MODEL
+    python -m activenav_research.disks.bearing_probe MODEL
 
 Takes the rounds MODEL trained on (its metadata's data sets, recorded with `--goal`; codes from its
 `--code-cache`), keeps the frames where the teacher heads for a target in view less than 20° off, and bins
@@ -18,9 +18,9 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
-from sides import OFF_EDGES_DEG, off_band  # results/aux/sides.py: this script's folder is on sys.path
 from torch import nn
 
+from activenav_research.disks.sides import OFF_EDGES_DEG, off_band
 from prediction_server.modelfile import load_model
 from prediction_server.preprocess import resolve_precision
 from prediction_server.train_recurrent import Rounds, encode_rounds, split_rounds
