@@ -5,15 +5,17 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from typing import Any
 
-from prediction_server.config import PRECISIONS, TrainConfig
-from protocol.cli import add_json_flag, emit, run_command
+from prediction_server.config import COMMAND_LINE, DEVICES, PRECISIONS, TrainConfig, device_name, recipe_fields
+from prediction_server.plugins import import_modules
+from protocol.cli import add_json_flag, emit, program_parser, run_command
 from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used by tests that check docker-compose.yml against it)."""
-    parser = argparse.ArgumentParser(prog="prediction-server", description="Serve and train navigation networks.")
+    parser = program_parser("prediction-server", "Serve and train navigation networks.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     serve = sub.add_parser("serve", help="serve a model to many agents with dynamic batching")
@@ -35,7 +37,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="inference precision (default auto: bf16 where the CPU or GPU runs it natively, else fp32)",
     )
-    serve.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N, or auto (CUDA where present)")
+    serve.add_argument(
+        "--device", type=device_name, default="cpu", metavar="|".join(DEVICES), help="auto: CUDA where present"
+    )
+    serve.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                       help="import MODULE first (it may register networks; repeatable)")  # fmt: skip
     serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
                        help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
     serve.add_argument(
@@ -45,92 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"most connections at once; one more is refused (default {DEFAULT_MAX_CONNECTIONS})",
     )
 
-    train = sub.add_parser("train", help="train (or fine-tune) a network on demonstration data sets")
-    train.add_argument("--data", action="append", required=True, help="data set directory (repeatable)")
-    train.add_argument("--test", action="append", default=[], help="held-out data set for the test error")
-    train.add_argument("--network", help="network name (default paper_cnn, or the --init model's)")
-    train.add_argument("--out", required=True, help="model file to write (atomically, best epoch)")
-    train.add_argument("--init", help="start from this model's weights (fine-tuning); a recurrent network "
-                       "(paper_gru, rgb_gru) takes a trained paper_cnn's / rgb_cnn's encoder, frozen")  # fmt: skip
-    d = TrainConfig(data=[], out="")
-    train.add_argument("--epochs", type=int, default=d.epochs, help=f"passes over the data (default {d.epochs})")
-    train.add_argument(
-        "--batch-size",
-        type=int,
-        default=d.batch_size,
-        help=f"samples a step; rounds a step for a recurrent network (default {d.batch_size})",
-    )
-    train.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr:g})")
-    train.add_argument("--optimizer", choices=["adam", "sgd"], default=d.optimizer, help="optimizer (the paper: sgd)")
-    train.add_argument("--momentum", type=float, default=d.momentum, help="SGD momentum (the paper: 0)")
-    train.add_argument("--schedule", choices=["cosine", "constant"], default=d.schedule,
-                       help="learning-rate schedule (cosine decays to 0 over the epochs)")  # fmt: skip
-    train.add_argument("--seed", type=int, default=d.seed, help="seed of weights, split and order")
-    train.add_argument("--val-split", type=float, default=d.val_split,
-                       help=f"fraction of episodes held out for validation (default {d.val_split:g})")  # fmt: skip
-    train.add_argument("--precision", choices=PRECISIONS, default=d.precision,
-                       help="autocast precision (default auto: bf16 where native, else fp32)")  # fmt: skip
-    train.add_argument("--threads", type=int, default=d.threads, help="torch threads (default: all cores)")
-    train.add_argument("--weights-dtype", choices=["float32", "float16", "bfloat16"], default=d.weights_dtype,
-                       help="dtype of the saved weights (default float32)")  # fmt: skip
-    train.add_argument("--quiet", action="store_true", help="no progress bar or per-epoch lines")
-    train.add_argument(
-        "--device",
-        choices=["auto", "cpu", "cuda"],
-        default=d.device,
-        help="auto: CUDA where present; under torchrun each rank uses its LOCAL_RANK's GPU",
-    )
-    train.add_argument("--tensorboard", metavar="DIR", help="also write TensorBoard event files to DIR (train loss, "
-                       "validation and test error, samples/s, learning rate); needs the tensorboard extra")  # fmt: skip
-    train.add_argument("--code-cache", metavar="DIR", help="a recurrent network: keep the frozen encoder's codes of "
-                       "each data-set shard in DIR and reuse them (keyed by shard, encoder weights, precision, "
-                       "threads and torch version)")  # fmt: skip
-    train.add_argument("--aux-goal", type=float, default=d.aux_goal, metavar="WEIGHT",
-                       help="a recurrent network: also fit, from its memory, where the teacher's target is (bearing "
-                       "and distance, from data collected with --goal; also while it is out of view), with this "
-                       "weight beside the policy's loss; the extra layer is not saved (default 0: off)")  # fmt: skip
-    train.add_argument("--action-dropout", type=float, default=d.action_dropout, metavar="P",
-                       help="a network that reads the previous action (rgb_gru_act, rgb_gru_track): in training, "
-                       "hide it (feed zeros) at each frame with probability P, so that the policy cannot lean on it "
-                       "alone and copy its last action (default 0)")  # fmt: skip
-    train.add_argument("--unseen-weight", type=float, default=d.unseen_weight, metavar="W",
-                       help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
-                       "heads for a target out of view (data collected with --goal), which its demonstrations hold "
-                       "few of (default 1: every frame alike)")  # fmt: skip
-    train.add_argument("--steer-weight", type=float, default=d.steer_weight, metavar="W",
-                       help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
-                       "turns towards a target in view (data collected with --goal), where a target is off the "
-                       "heading: few frames (default 1: every frame alike)")  # fmt: skip
-    train.add_argument("--steer-from-deg", type=float, default=d.steer_from_deg, metavar="DEG",
-                       help="with --steer-weight: only where the teacher's target is at least DEG degrees off the "
-                       "heading (default 0: every turn; the teacher turns from 3): 10 leaves out the late turns, "
-                       "which cost eat_disks' network no disks, and keeps the wide ones, which do")  # fmt: skip
-    train.add_argument("--search-weight", type=float, default=d.search_weight, metavar="W",
-                       help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
-                       "heads for no target (it searches; data collected with --goal); with --mirror, 2 keeps "
-                       "search and heading in the balance they have without it (default 1)")  # fmt: skip
-    train.add_argument("--mirror", action="store_true",
-                       help="a recurrent network: also learn every training round mirrored left to right (frames "
-                       "flipped, turns swapped; data collected with --goal: the mirrored rounds' search frames, "
-                       "where the teacher always turns left, are left out of the loss); a frame network: learn a "
-                       "random half of each epoch's frames mirrored, never those where the teacher searches (data "
-                       "collected with --goal; without it, any frame)")  # fmt: skip
-    train.add_argument("--dagger-search-weight", type=float, default=d.dagger_search_weight, metavar="W",
-                       help="a recurrent network: weight the policy's loss W times on the frames where the teacher "
-                       "heads for no target (it searches) in rounds another policy drove (source dagger; data "
-                       "with --goal); 0 leaves those labels out, the frames still feed the memory "
-                       "(default 1)")  # fmt: skip
-    train.add_argument("--code-dropout", type=float, default=d.code_dropout, metavar="P",
-                       help="a recurrent network: in training, drop each number of the frozen encoder's output "
-                       "with probability P (the rest scaled by 1 / (1 - P)), against a memory that overfits its "
-                       "rounds; play and the errors read every number (default 0: off)")  # fmt: skip
-    train.add_argument("--memory", type=int, default=d.memory, metavar="UNITS",
-                       help="a new recurrent network: units of its memory, each GRU's (default: the network's, 128); "
-                       "recorded in the model file")  # fmt: skip
-    train.add_argument("--encoder-only", action="store_true",
-                       help="a recurrent network: take only the encoder from --init, even from a model of the same "
-                       "network (its memory starts fresh); a frame network (--network): take --init's encoder (a "
-                       "frame or recurrent model's) and train it, its output layer new")  # fmt: skip
+    train = sub.add_parser("train", help="train (or fine-tune) a network on demonstration data sets",
+                           description="Train a network; every knob beyond these options is a recipe's "
+                           "(--recipe FILE, docs/recipes.md). A recurrent network trains on whole rounds from "
+                           "--init's encoder, frozen.")  # fmt: skip
+    train_options(train)
     add_json_flag(train)
 
     ensemble = sub.add_parser("ensemble", help="one model of several recurrent models on one frozen encoder, "
@@ -156,6 +81,94 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Deprecated(argparse.Action):
+    """An option that moved into recipes: still taken for one release, and recorded so that `_train` says so."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:  # fmt: skip
+        setattr(namespace, self.dest, True if self.nargs == 0 else values)
+        namespace.deprecated = [*getattr(namespace, "deprecated", []), (option_string, self.dest)]
+
+
+def train_options(train: argparse.ArgumentParser) -> None:
+    """`train`'s options: the main path's (`config.COMMAND_LINE`, `--recipe`, `--import`), each absent from the
+    namespace unless given (so that a recipe's value holds where the command line says nothing); and, hidden,
+    the recipe fields' old options."""
+    d = TrainConfig(data=[], out="")
+    given = argparse.SUPPRESS
+    data = train.add_argument_group("data and model")
+    data.add_argument("--data", action="append", required=True, default=given, help="data set directory (repeatable)")
+    data.add_argument("--test", action="append", default=given, help="held-out data set for the test error")
+    data.add_argument("--network", default=given, help="network name (default: paper_cnn, or the --init model's)")
+    data.add_argument("--init", default=given, help="start from this model's weights (fine-tuning); a recurrent "
+                      "network takes a trained frame network's encoder, frozen")  # fmt: skip
+    data.add_argument("--out", required=True, default=given, help="model file to write (atomically, best epoch)")
+    data.add_argument(
+        "--recipe",
+        default=given,
+        metavar="FILE",
+        help="a TOML recipe of the other knobs (docs/recipes.md); the options here override it",
+    )
+    data.add_argument("--import", dest="imports", action="append", default=given, metavar="MODULE",
+                      help="import MODULE first (it may register networks; repeatable)")  # fmt: skip
+    run = train.add_argument_group("training")
+    run.add_argument("--epochs", type=int, default=given, help=f"passes over the data (default {d.epochs})")
+    run.add_argument(
+        "--batch-size",
+        type=int,
+        default=given,
+        help=f"samples a step; rounds a step for a recurrent network (default {d.batch_size})",
+    )
+    run.add_argument("--lr", type=float, default=given, help=f"learning rate (default {d.lr:g})")
+    run.add_argument("--seed", type=int, default=given, help=f"seed of weights, split and order (default {d.seed})")
+    run.add_argument("--precision", choices=PRECISIONS, default=given,
+                     help="autocast precision (default auto: bf16 where native, else fp32)")  # fmt: skip
+    run.add_argument(
+        "--device",
+        type=device_name,
+        default=given,
+        metavar="|".join(DEVICES),
+        help="default auto: CUDA where present; under torchrun each rank uses its LOCAL_RANK's GPU",
+    )
+    out = train.add_argument_group("output")
+    out.add_argument(
+        "--tensorboard",
+        metavar="DIR",
+        default=given,
+        help="also write TensorBoard event files to DIR "
+        "(train loss, validation and test error, samples/s, learning rate); needs the tensorboard extra",
+    )
+    out.add_argument("--quiet", action="store_true", default=given, help="no progress bar or per-epoch lines")
+    for name, f in recipe_fields().items():
+        if name in COMMAND_LINE:
+            continue
+        flag = "--" + name.replace("_", "-")
+        boolean = f.type in (bool, "bool")
+        train.add_argument(flag, dest=name, action=Deprecated, nargs=0 if boolean else None, default=given,
+                           type=None if boolean else _field_type(name), help=argparse.SUPPRESS)  # fmt: skip
+
+
+def _field_type(name: str) -> Any:
+    from prediction_server.recipe import value_types
+
+    return value_types(name)[0]
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The `TrainConfig` of a parsed `train` command line: the defaults, then the recipe, then the options given."""
+    from prediction_server.recipe import check_recipe, read_recipe
+
+    given = {k: v for k, v in vars(args).items() if k not in ("command", "json", "imports", "deprecated", "recipe")}
+    recipe = read_recipe(args.recipe) if getattr(args, "recipe", None) else {}
+    for option, name in getattr(args, "deprecated", []):
+        value = str(given[name]).lower() if isinstance(given[name], bool) else repr(given[name])
+        print(f"prediction-server train: {option} is deprecated and will be removed in the next release; write "
+              f"`{name} = {value}` in the [train] table of a --recipe file (docs/recipes.md)",
+              file=sys.stderr, flush=True)  # fmt: skip
+    check_recipe({k: v for k, v in given.items() if k in recipe_fields() and k not in COMMAND_LINE}, "command line")
+    return TrainConfig(**{**recipe, **given})
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: a user error is one line on stderr and exit code 1 (`protocol.cli`)."""
     parser = build_parser()
@@ -171,10 +184,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from prediction_server.train import TrainConfig, train
+    from prediction_server.train import train
 
-    fields = {k: v for k, v in vars(args).items() if k not in ("command", "json")}
-    summary = train(TrainConfig(**fields))
+    import_modules(getattr(args, "imports", []))
+    summary = train(train_config(args))
     if "rank" in summary:  # a torchrun rank other than 0: rank 0 reports
         return 0
     emit({k: summary.get(k) for k in ("version", "best_epoch", "val_error", "test_error")}, args.json)
@@ -217,6 +230,8 @@ def _bench(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace) -> int:
     from prediction_server.server import PredictionServer
+
+    import_modules(args.imports)
 
     models_dir = args.models_dir or os.path.dirname(os.path.abspath(args.model))
     server = PredictionServer(

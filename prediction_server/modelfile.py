@@ -133,7 +133,9 @@ def _read_bytes(path: Path, max_bytes: int) -> bytes:
 def _spec(path: Path, meta: dict[str, Any]) -> ModelSpec:
     """The spec a file's metadata describes, every field checked before anything is allocated."""
     if meta.get("network") not in NETWORKS:
-        raise ModelFileError(f"{path} names network {meta.get('network')!r}, unknown here; known: {sorted(NETWORKS)}")
+        raise ModelFileError(f"{path} names network {meta.get('network')!r}, which is not registered here: start "
+                             f"the command with --import MODULE, the module that registers it (register_network); "
+                             f"registered: {', '.join(sorted(NETWORKS))}")  # fmt: skip
     shape = meta.get("input_shape")
     if (not isinstance(shape, list) or len(shape) != 2
             or not all(isinstance(v, int) and 8 <= v <= MAX_INPUT_SIDE for v in shape)):  # fmt: skip

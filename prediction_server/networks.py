@@ -330,24 +330,21 @@ class NetworkSpec:
     preprocessing: str
     channels: int
     defaults: dict[str, Any]
-    recurrent: bool = False  # trains on whole rounds from a frozen encoder (`train_recurrent`); see `state_size`
 
 
 NETWORKS: dict[str, NetworkSpec] = {
     "paper_cnn": NetworkSpec("paper_cnn", PaperCNN, "luminance", 1, {"hidden": 500}),
     "rgb_cnn": NetworkSpec("rgb_cnn", PaperCNN, "rgb", 3, {"hidden": 500}),
     "small_cnn": NetworkSpec("small_cnn", SmallCNN, "luminance", 1, {"hidden": 128}),
-    "paper_gru": NetworkSpec(
-        "paper_gru", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128, "heads": 1}, True
-    ),
-    "rgb_gru": NetworkSpec("rgb_gru", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 1}, True),
+    "paper_gru": NetworkSpec("paper_gru", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128, "heads": 1}),
+    "rgb_gru": NetworkSpec("rgb_gru", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 1}),
     # rgb_gru whose memory also reads the action taken at the frame before (its own argmax, playing)
     "rgb_gru_act": NetworkSpec(
-        "rgb_gru_act", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "last_action": True, "heads": 1}, True
+        "rgb_gru_act", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "last_action": True, "heads": 1}
     ),
     # rgb_gru beside a tracker of the teacher's target that reads the previous action (trained by --aux-goal)
     "rgb_gru_track": NetworkSpec(
-        "rgb_gru_track", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tracker": True, "heads": 1}, True
+        "rgb_gru_track", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tracker": True, "heads": 1}
     ),
     # rgb_gru_track whose tracker also says whether the teacher heads for a target (searching: none)
     "rgb_gru_track_known": NetworkSpec(
@@ -356,12 +353,9 @@ NETWORKS: dict[str, NetworkSpec] = {
         "rgb",
         3,
         {"hidden": 500, "memory": 128, "tracker": True, "track_known": True, "heads": 1},
-        True,
     ),
     # rgb_gru whose encoder's fc layer learns with the memory (only the convolutions frozen)
-    "rgb_gru_fc": NetworkSpec(
-        "rgb_gru_fc", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tune_fc": True}, True
-    ),
+    "rgb_gru_fc": NetworkSpec("rgb_gru_fc", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "tune_fc": True}),
     # rgb_gru_track whose encoder's fc layer learns with the memory and the tracker (only the convolutions frozen;
     # no `heads`, as rgb_gru_fc: members share one encoder, and this one's fc layer is its own)
     "rgb_gru_track_fc": NetworkSpec(
@@ -370,15 +364,53 @@ NETWORKS: dict[str, NetworkSpec] = {
         "rgb",
         3,
         {"hidden": 500, "memory": 128, "tracker": True, "tune_fc": True},
-        True,
     ),
     # three memories on one encoder, each trained on its own, acting by their average policy
-    "rgb_gru_x3": NetworkSpec("rgb_gru_x3", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 3}, True),
+    "rgb_gru_x3": NetworkSpec("rgb_gru_x3", RecurrentNet, "rgb", 3, {"hidden": 500, "memory": 128, "heads": 3}),
     # paper_gru without its memory (the GRU from zeros at every frame): the control for what the memory adds
     "paper_gru_nomemory": NetworkSpec(
-        "paper_gru_nomemory", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128, "remember": False}, True
+        "paper_gru_nomemory", RecurrentNet, "luminance", 1, {"hidden": 500, "memory": 128, "remember": False}
     ),
 }
+
+
+def register_network(name: str, build: Callable[..., nn.Module], *, preprocessing: str = "luminance",
+                     defaults: dict[str, Any] | None = None, replace: bool = False) -> NetworkSpec:  # fmt: skip
+    """Register a network by name, so that `prediction-server train --network NAME` trains it, a model file
+    naming it loads and `serve` serves it (the module imported with `--import MODULE`). The contract
+    (docs/networks.md):
+
+    - `build(channels=, height=, width=, outputs=, **defaults)` returns a fresh `nn.Module` whose
+      `forward(x)` maps frames (N, channels, height, width) float32 (`preprocessing`'s output: "luminance",
+      1 channel, or "rgb", 3, each in [0, 1]) to logits (N, outputs), in the model file's action order;
+    - a network with a memory has `state_size` > 0, `forward(x, state)` → (logits, next state) with state
+      (N, state_size) float32, zeros at a round's first frame, and trains on whole rounds from a frozen
+      encoder (`RecurrentNet`'s `encode` and `sequence`);
+    - `defaults` are its hyperparameters, recorded in every model file of it.
+
+    A name taken is a `ValueError` unless `replace`. Returns the spec."""
+    if preprocessing not in CHANNELS:
+        raise ValueError(f"preprocessing {preprocessing!r} is none of {sorted(CHANNELS)}")
+    if name in NETWORKS and not replace:
+        raise ValueError(f"network {name!r} is registered already; pass replace=True to replace it")
+    spec = NetworkSpec(name, build, preprocessing, CHANNELS[preprocessing], dict(defaults or {}))
+    NETWORKS[name] = spec
+    return spec
+
+
+def recurrent(name: str | None) -> bool:
+    """Whether the network `name` trains on whole rounds from a frozen encoder (`train_recurrent`): it says so
+    itself, by being a `RecurrentNet` (a memory's `state_size`, or its layers without one)."""
+    if name not in NETWORKS:
+        return False
+    spec = NETWORKS[name]
+    if spec.name not in _RECURRENT:
+        _RECURRENT[spec.name] = isinstance(build_network(spec.name), RecurrentNet)
+    return _RECURRENT[spec.name]
+
+
+_RECURRENT: dict[str, bool] = {}  # by name, as `recurrent` found it
+CHANNELS = {"luminance": 1, "rgb": 3}  # each preprocessing's channels (`preprocess.py`)
 
 
 def build_network(

@@ -22,13 +22,13 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from prediction_server.config import TrainConfig
+from prediction_server.config import TrainConfig, recurrent_fields
 from prediction_server.epochs import epoch_row, save_best
 from prediction_server.modelfile import ModelSpec, load_model
-from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS
+from prediction_server.networks import DEFAULT_ACTIONS, NETWORKS, recurrent
 from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context, resolve_precision
-from prediction_server.train_recurrent import MIRRORED, encoder_from, recurrent, train_recurrent
+from prediction_server.train_recurrent import MIRRORED, encoder_from, train_recurrent
 from protocol.dataset import DatasetError, Samples, load_dataset, read_manifest, same_world
 
 
@@ -225,12 +225,12 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     spec.world = world
     if recurrent(spec.network):
         return train_recurrent(cfg, module, spec, dist.device, dist.world)
-    weights = (cfg.unseen_weight, cfg.steer_weight, cfg.search_weight, cfg.dagger_search_weight)
-    flags = (cfg.aux_goal, cfg.action_dropout, cfg.code_dropout, cfg.steer_from_deg)
-    if any(flags) or weights != (1,) * 4:
-        raise ValueError(f"--aux-goal, --action-dropout, --code-dropout, --unseen-weight, --steer-weight, "
-                         f"--steer-from-deg, --search-weight and --dagger-search-weight train a recurrent network's "
-                         f"memory; {spec.network} has none")  # fmt: skip
+    memory_only = [
+        name for name in recurrent_fields() if getattr(cfg, name) != TrainConfig.__dataclass_fields__[name].default
+    ]
+    if memory_only:
+        raise ValueError(f"{', '.join(memory_only)}: recipe fields of a recurrent network's trainer; "
+                         f"{spec.network} has no memory")  # fmt: skip
     module = module.to(dist.device, memory_format=torch.channels_last)
     trained: nn.Module = module
     if dist.world > 1:

@@ -84,7 +84,7 @@ from tqdm import tqdm
 from prediction_server.config import TrainConfig
 from prediction_server.epochs import epoch_row, save_best
 from prediction_server.modelfile import ModelSpec, load_model
-from prediction_server.networks import GOAL_OUTPUTS, NETWORKS, feeds_argmax, mean_policy
+from prediction_server.networks import GOAL_OUTPUTS, feeds_argmax, mean_policy
 from prediction_server.optim import make_optimizer
 from prediction_server.preprocess import PREPROCESSING, precision_context
 from protocol.atomicfile import atomic_write
@@ -204,7 +204,7 @@ def encoder_digest(module: nn.Module, spec: ModelSpec, precision: str, device: t
     return h.hexdigest()
 
 
-def _shard_codes(frames: np.ndarray, module: nn.Module, spec: ModelSpec, precision: str,
+def shard_codes(frames: np.ndarray, module: nn.Module, spec: ModelSpec, precision: str,
                  device: torch.device, mirror: bool = False) -> np.ndarray:  # fmt: skip
     """The frames' codes (N, code) float16 through `module.encode` (with `mirror`, of the frames flipped left
     to right)."""
@@ -269,7 +269,7 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
                 path = os.path.join(cache, f"codes-{name}.npy")
             z = _cached(path, len(y), getattr(module, "code_size", 0))
             if z is None:
-                z = _shard_codes(shard.frames, module, spec, precision, device, mirror)
+                z = shard_codes(shard.frames, module, spec, precision, device, mirror)
                 if path:
                     buffer = io.BytesIO()
                     np.save(buffer, z, allow_pickle=False)
@@ -316,7 +316,7 @@ def _cached(path: str, frames: int, code_size: int) -> np.ndarray | None:
     return z if z.shape == (frames, code_size) and z.dtype == np.float16 else None
 
 
-def _padded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+def padded(rounds: Rounds, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Codes (B, T, code) float32, labels (B, T), the actions performed (B, T; the labels where the rounds do
     not record them) and with goals their `goal_targets` (B, T, 4; NaN: none) of the rounds at `index`, padded
     to the longest (labels and actions -100, targets NaN)."""
@@ -397,7 +397,7 @@ def sequence_error(module: nn.Module, rounds: Rounds | None, batch: int = 32,
     with torch.inference_mode():
         for start in range(0, len(rounds.codes), batch):
             index = np.arange(start, min(start + batch, len(rounds.codes)))
-            x, y, performed, g = _padded(rounds, index)
+            x, y, performed, g = padded(rounds, index)
             logits, memories, _ = module.member_outputs(x, actions=performed)
             mean = mean_policy(logits)
             mask = y >= 0
@@ -589,7 +589,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         bar = tqdm(range(0, len(perm), cfg.batch_size), desc=f"epoch {epoch}/{cfg.epochs}", unit="batch",
                    leave=False, disable=cfg.quiet)  # fmt: skip
         for i in bar:
-            x, y, performed, g = _padded(train_set, perm[i : i + cfg.batch_size])
+            x, y, performed, g = padded(train_set, perm[i : i + cfg.batch_size])
             shown = performed
             if cfg.action_dropout:  # a hidden action at frame t is a zero input at t + 1
                 shown = performed.masked_fill(torch.rand(y.shape, generator=hide) < cfg.action_dropout, -100)
@@ -649,9 +649,3 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
             print(json.dumps(row), flush=True)
     summary["history"] = history
     return summary
-
-
-def recurrent(name: str | None) -> bool:
-    """Whether the network `name` trains here: on whole rounds, its encoder frozen (the networks with a memory,
-    and `paper_gru_nomemory`, which has their layers without it)."""
-    return name in NETWORKS and NETWORKS[name].recurrent

@@ -1,0 +1,26 @@
+"""`--import MODULE`: the modules a user names to register their own networks before a command runs.
+
+This is explicit trust, as `python -m` is: a module is imported only because the command line names it, never
+because a model file names a network. MODULE is found on `sys.path` plus the current directory.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from collections.abc import Iterable
+
+
+def import_modules(names: Iterable[str]) -> list[str]:
+    """Import each module named (the current directory first on the path, as `python -m` has it); the names
+    imported. A module that is not found or fails to import is a `ValueError` naming it and why."""
+    names = list(names)
+    if names and os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except Exception as exc:  # a plug-in's own error, whatever it is, is the user's to read
+            raise ValueError(f"--import {name}: {type(exc).__name__}: {exc}") from exc
+    return names
