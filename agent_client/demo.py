@@ -32,10 +32,20 @@ from protocol.cli import command_line
 SHIPPED = "models/{task}.safetensors"
 
 
+MODELS_ENV = "ACTIVENAV_MODELS"  # a directory of the shipped models, for an install without the checkout
+
+
 def shipped_model(task: str = "reach_flag") -> str:
-    """The task's shipped model: `models/TASK.safetensors` in the working directory, else beside the installed
-    package; a `LaunchError` naming the path when there is none."""
+    """The task's shipped model: `$ACTIVENAV_MODELS/TASK.safetensors` where that variable names a directory (a
+    non-editable install), else `models/TASK.safetensors` in the working directory, else beside the installed
+    package; a `LaunchError` naming the paths when there is none."""
     relative = SHIPPED.format(task=task)
+    directory = os.environ.get(MODELS_ENV)
+    if directory:
+        named = os.path.join(directory, os.path.basename(relative))
+        if os.path.exists(named):
+            return named
+        raise LaunchError(f"${MODELS_ENV} is {directory}, which holds no {os.path.basename(relative)}")
     if os.path.exists(relative):
         return relative
     beside = Path(__file__).resolve().parent.parent / relative

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -299,3 +300,14 @@ def test_compare_pairs_rounds_by_seed_in_points_of_the_teachers_score(tmp_path) 
     assert main(["compare", files[0], str(tmp_path / "missing.jsonl")]) == 1
     (tmp_path / "bad.jsonl").write_text('{"round": 0}\n')
     assert main(["compare", files[0], str(tmp_path / "bad.jsonl")]) == 1
+
+
+def test_the_shipped_models_are_found_through_activenav_models(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from agent_client.demo import MODELS_ENV, shipped_model
+    from agent_client.launcher import LaunchError
+
+    (tmp_path / "eat_disks.safetensors").write_bytes(b"x")
+    monkeypatch.setenv(MODELS_ENV, str(tmp_path))
+    assert shipped_model("eat_disks") == str(tmp_path / "eat_disks.safetensors")
+    with pytest.raises(LaunchError, match=r"holds no reach_flag\.safetensors"):
+        shipped_model("reach_flag")

@@ -290,3 +290,16 @@ def test_recipes_report_only_needs_a_finished_row(tmp_path: Path, capsys: pytest
     assert main(["reproduce", "recipes", "--scale", "quick", "--out", str(tmp_path / "empty"), "--report"]) == 1
     assert "recipes has no finished row yet" in capsys.readouterr().err
     assert not (tmp_path / "empty" / "recipes").exists()
+
+
+@pytest.mark.parametrize("experiment", ["table2", "table3"])
+def test_the_committed_paper_workspace_gives_its_committed_figures(experiment: str, tmp_path: Path) -> None:
+    # the paper-scale tables, re-read from the committed workspace (nothing re-made): the same markdown
+    import shutil
+
+    committed = Path(__file__).resolve().parents[1] / "results" / "reproduce-paper"
+    copy = tmp_path / "ws"
+    shutil.copytree(committed, copy)
+    assert main(["reproduce", experiment, "--scale", "paper", "--out", str(copy), "--resume", "--report"]) == 0
+    made = (copy / experiment / f"{experiment}.md").read_text()
+    assert made == (committed / experiment / f"{experiment}.md").read_text()

@@ -427,7 +427,8 @@ def test_merge_infos_builds_what_gymnasiums_add_info_builds() -> None:
 
 
 def test_marks_in_view_are_counted_from_the_renderer() -> None:
-    from simulator_server.timelimits import marks_in_view, measure
+    from activenav_research.visibility import marks_in_view
+    from simulator_server.timelimits import measure
 
     frames, shown = marks_in_view("follow_line", "memory", 3)
     assert frames > 50 and shown == frames  # the band is in every frame of the teacher's round
