@@ -405,7 +405,8 @@ def recurrent(name: str | None) -> bool:
         return False
     spec = NETWORKS[name]
     if spec.name not in _RECURRENT:
-        _RECURRENT[spec.name] = isinstance(build_network(spec.name), RecurrentNet)
+        with torch.random.fork_rng(devices=[]):  # a throwaway build must not move the caller's seeded draws
+            _RECURRENT[spec.name] = isinstance(build_network(spec.name), RecurrentNet)
     return _RECURRENT[spec.name]
 
 

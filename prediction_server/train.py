@@ -229,7 +229,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         name for name in recurrent_fields() if getattr(cfg, name) != TrainConfig.__dataclass_fields__[name].default
     ]
     if memory_only:
-        raise ValueError(f"{', '.join(memory_only)}: recipe fields of a recurrent network's trainer; "
+        raise ValueError(f"{', '.join(memory_only)}: recipe fields only the recurrent trainer reads; "
                          f"{spec.network} has no memory")  # fmt: skip
     module = module.to(dist.device, memory_format=torch.channels_last)
     trained: nn.Module = module

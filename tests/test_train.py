@@ -319,7 +319,9 @@ def test_code_dropout_drops_codes_in_training_only_each_from_the_seed(cue: tuple
     once = {"data": [str(data)], "epochs": 1, "batch_size": 8, "quiet": True}
     with pytest.raises(ValueError, match=r"--code-dropout is a probability in \[0, 1\), got 1.0"):
         train(TrainConfig(network="paper_gru", init=str(encoder), code_dropout=1.0, out=str(tmp_path / "x.st"), **once))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="--dagger-search-weight train a recurrent network's memory"):
+    with pytest.raises(
+        ValueError, match="code_dropout: recipe fields only the recurrent trainer reads; paper_cnn has no memory"
+    ):
         train(TrainConfig(code_dropout=0.2, out=str(tmp_path / "y.st"), **once))  # type: ignore[arg-type]
     assert not any((tmp_path / name).exists() for name in ("x.st", "y.st"))
 
@@ -501,7 +503,9 @@ def test_the_auxiliary_target_teaches_the_memory_where_a_target_out_of_view_is(
     with pytest.raises(DatasetError, match="collect it with --goal"):
         train(TrainConfig(data=[str(data)], network="paper_gru", init=str(encoder), aux_goal=1.0,
                           out=str(tmp_path / "x.safetensors"), epochs=1, quiet=True))  # fmt: skip
-    with pytest.raises(ValueError, match="has none"):
+    with pytest.raises(
+        ValueError, match="aux_goal: recipe fields only the recurrent trainer reads; paper_cnn has no memory"
+    ):
         train(TrainConfig(data=[str(tmp_path / "goals")], network="paper_cnn", aux_goal=1.0,
                           out=str(tmp_path / "x.safetensors"), epochs=1, quiet=True))  # fmt: skip
     with pytest.raises(ValueError, match="weight >= 0 for a network with a memory"):
@@ -543,7 +547,9 @@ def test_the_frames_whose_target_is_out_of_view_can_count_more(cue: tuple[Path, 
                           out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
     with pytest.raises(ValueError, match="is a weight > 0"):
         train(TrainConfig(out=str(tmp_path / "x.st"), **{**common, "epochs": 1}, unseen_weight=0.0))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="--dagger-search-weight train a recurrent network's memory; paper_cnn has"):
+    with pytest.raises(
+        ValueError, match="unseen_weight: recipe fields only the recurrent trainer reads; paper_cnn has no memory"
+    ):
         train(TrainConfig(data=[str(tmp_path / "goals")], network="paper_cnn", unseen_weight=5.0,
                           out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
     assert not (tmp_path / "x.st").exists()
