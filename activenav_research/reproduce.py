@@ -1368,8 +1368,8 @@ def results_page(ws: Workspace) -> str:
         steps.append({"step": name, "minutes": round(step["wall_s"] / 60, 1), "result": json.dumps(detail)})
     report.heading("Steps").table(steps)
     report.heading("Commands").code(
-        [f"agent-client reproduce {e} --scale {ws.scale.name} --out {shown} --resume" for e in EXPERIMENTS]
-        + [f"agent-client reproduce all --scale {ws.scale.name} --out {shown} --report  # the outputs only"]
+        [f"activenav-research reproduce {e} --scale {ws.scale.name} --out {shown} --resume" for e in EXPERIMENTS]
+        + [f"activenav-research reproduce all --scale {ws.scale.name} --out {shown} --report  # the outputs only"]
     )
     return report.write(os.path.join(ws.root, "report.html"))
 

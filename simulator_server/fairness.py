@@ -1,4 +1,4 @@
-"""`simulator-server fairness`: does one greedy connection hold everyone else up?
+"""`simulator-server bench --fairness`: does one greedy connection hold everyone else up?
 
 Starts `simulator-server serve` (one process), then measures a bystander session that steps one request at a
 time (send, wait for the reply, send the next), first alone and then while an attacker connection pipelines

@@ -1,4 +1,4 @@
-"""`agent-client reproduce ... --scale quick`: every experiment end to end with real servers, outputs checked
+"""`activenav-research reproduce ... --scale quick`: every experiment end to end with real servers, outputs checked
 for shape and sanity (columns, real numbers, intervals around their rates, curves monotone where they must
 be, equal label budgets) — not for the headline values, which need the paper scale.
 
