@@ -186,8 +186,8 @@ def encoder_from(init: str, module: nn.Module, spec: ModelSpec,
 
 
 def frozen_keys(module: nn.Module) -> tuple[str, ...]:
-    """The names (prefixes) of the parameters that training leaves as `--init` gave them: the encoder, or with
-    `tune_fc` its convolutions alone."""
+    """The names (prefixes) of the parameters that training leaves as `--init` gave them: what the network's
+    encoder part says (the encoder, or an encoder whose fc layer learns: its convolutions alone)."""
     return tuple(getattr(module, "frozen", ENCODER_KEYS))
 
 
@@ -355,7 +355,7 @@ def aux_heads(module: nn.Module) -> nn.ModuleList:
     """One linear layer per member, from its memory's outputs to `goal_targets` (not part of the model); a
     `tracker` network's own `track_out` of each member, on its tracker's outputs (part of the model, which the
     policy reads)."""
-    if getattr(module, "tracker", False):
+    if bool(getattr(module, "tracker_part", None)):
         return nn.ModuleList(module.track_outs())
     return nn.ModuleList(nn.Linear(module.memory, GOAL_OUTPUTS) for _ in range(module.heads))
 
@@ -534,7 +534,7 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
         raise ValueError(f"--aux-goal is a weight >= 0 for a network with a memory, got {cfg.aux_goal} for "
                          f"{spec.network}")  # fmt: skip
     reads_actions = feeds_argmax(module)  # and in training, the actions performed (`taken`, else the labels)
-    if getattr(module, "tracker", False) and not cfg.aux_goal:
+    if bool(getattr(module, "tracker_part", None)) and not cfg.aux_goal:
         raise ValueError(f"{spec.network}'s tracker learns only from --aux-goal (a weight > 0, on data collected "
                          "with --goal)")  # fmt: skip
     if cfg.unseen_weight <= 0:
@@ -634,15 +634,15 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
                     "path": cfg.init,
                     "version": init_version,
                     "taken": taken,
-                    "frozen": "convolutions" if getattr(module, "tune_fc", False) else "encoder",
+                    "frozen": "encoder" if frozen_keys(module) == ENCODER_KEYS else "convolutions",
                 },
             }
             if heads is not None:
                 targets = "sin, cos of bearing; distance / 4 m, <= 8 m"
-                if getattr(module, "track_known", False):
+                if any(t.out_features > GOAL_OUTPUTS for t in getattr(module, "track_outs", list)()):
                     targets += "; whether there is a target (logit)"
                 fields["aux_goal"] = {"weight": cfg.aux_goal, "targets": targets,
-                                      "saved": bool(getattr(module, "tracker", False))}  # fmt: skip
+                                      "saved": bool(bool(getattr(module, "tracker_part", None)))}  # fmt: skip
             summary = save_best(cfg, module, spec, fields, row, history)
         row["saved"] = best_epoch == epoch
         if not cfg.quiet:

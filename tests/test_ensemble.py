@@ -1,4 +1,4 @@
-"""`prediction-server ensemble`: separately trained memories on one frozen encoder, played as one model."""
+"""`activenav-research ensemble`: separately trained memories on one frozen encoder, played as one model."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from prediction_server.cli import main as prediction_main
-from prediction_server.ensemble import ensemble_models
+from activenav_research.cli import main as research_main
+from activenav_research.ensemble import ensemble_models
 from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.networks import DEFAULT_ACTIONS, build_network
 from prediction_server.train_recurrent import encoder_from
@@ -100,7 +100,7 @@ def test_an_ensemble_of_ensembles_and_of_plain_memories(tmp_path: Path) -> None:
     plain = [member_file(tmp_path / f"g{s}.st", s, network="rgb_gru") for s in (1, 2)]
     ensemble_models([str(p) for p in plain], str(tmp_path / "g.st"))
     net, spec, _ = load_model(tmp_path / "g.st")
-    assert spec.network == "rgb_gru" and net.heads == 2 and net.state_size == 256
+    assert spec.network == "rgb_gru_ensemble" and net.heads == 2 and net.state_size == 256
 
 
 def test_an_ensemble_refuses_what_does_not_fit(tmp_path: Path) -> None:
@@ -119,26 +119,28 @@ def test_an_ensemble_refuses_what_does_not_fit(tmp_path: Path) -> None:
     save_model(tmp_path / "cnn.st", build_network("rgb_cnn"), ModelSpec("rgb_cnn", world=WORLD))
     learnt = [str(member_file(tmp_path / f"{n}.st", 1, network=n)) for n in ("rgb_gru_fc", "rgb_gru_track_fc")]
     for other in (str(tmp_path / "cnn.st"), *learnt):
-        with pytest.raises(ValueError, match="recurrent networks with members"):
+        with pytest.raises(ValueError, match="members share one frozen encoder"):
             ensemble_models([other, a], out)
-    with pytest.raises(ValueError, match="recurrent networks with members"):  # an fc layer each: no one encoder
+    with pytest.raises(ValueError, match="members share one frozen encoder"):  # an fc layer each: no one encoder
         ensemble_models([learnt[1], str(member_file(tmp_path / "fc2.st", 2, network="rgb_gru_track_fc"))], out)
     assert not Path(out).exists()
-    # training on from an ensemble into a one-member network says what to do instead
+    # an ensemble gives a one-member network its encoder, as any other recurrent network does; going on with
+    # the same ensemble network of another size says what to do instead
     ensemble_models([a, str(member_file(tmp_path / "b.st", 2))], str(tmp_path / "ab.st"))
     spec = ModelSpec("rgb_gru_track", {}, (90, 120), DEFAULT_ACTIONS)
+    assert encoder_from(str(tmp_path / "ab.st"), spec.build(), spec)[2] == "encoder"
+    bigger = ModelSpec("rgb_gru_track_ensemble", {"heads": 3}, (90, 120), DEFAULT_ACTIONS)
     with pytest.raises(ValueError, match=r"of 2 members .* --encoder-only"):
-        encoder_from(str(tmp_path / "ab.st"), spec.build(), spec)
-    assert encoder_from(str(tmp_path / "ab.st"), spec.build(), spec, encoder_only=True)[2] == "encoder"
+        encoder_from(str(tmp_path / "ab.st"), bigger.build(), bigger)
 
 
 def test_the_ensemble_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     a, b = member_file(tmp_path / "a.st", 1), member_file(tmp_path / "b.st", 2)
     out, report = tmp_path / "ab.st", tmp_path / "ab.json"
-    assert prediction_main(["ensemble", str(a), str(b), "--out", str(out), "--json", str(report)]) == 0
+    assert research_main(["ensemble", str(a), str(b), "--out", str(out), "--json", str(report)]) == 0
     summary = json.loads(report.read_text())
     assert summary["heads"] == 2 and summary["members"] == [load_model(p)[2] for p in (a, b)]
     assert load_model(out)[2] == summary["version"] and summary["bytes"] == out.stat().st_size
-    assert "rgb_gru_track of 2 members" in capsys.readouterr().out
-    assert prediction_main(["ensemble", str(a), "--out", str(tmp_path / "x.st")]) == 1
+    assert "rgb_gru_track_ensemble of 2 members" in capsys.readouterr().out
+    assert research_main(["ensemble", str(a), "--out", str(tmp_path / "x.st")]) == 1
     assert "two or more models" in capsys.readouterr().err

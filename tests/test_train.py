@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+import activenav_research.networks  # noqa: F401  (the wing's networks: ablations trained here as the product's)
 from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.train import TrainConfig, train
 from protocol.dataset import NO_GOAL, DatasetError, DatasetWriter, read_manifest
@@ -934,5 +935,5 @@ def test_a_tracker_can_also_learn_whether_the_teacher_heads_for_a_target(
     assert summary["test_error"] <= 0.05 and "whether there is a target" in summary["aux_goal"]["targets"]
     assert last["val_known_error"] < 0.1  # about a third of the rounds search: guessing one answer is ~33 % off
     assert_served_as_played(out, load_frames(test)[0][:12])
-    with pytest.raises(ValueError, match="needs tracker=True"):
-        RecurrentNet(3, track_known=True)
+    with pytest.raises(KeyError, match="no tracker part 'nope'"):
+        RecurrentNet(3, tracker="nope")

@@ -1,9 +1,11 @@
-"""One model of several recurrent models trained on one frozen encoder: an ensemble acting by their average policy.
+"""`activenav-research ensemble`: one model of several recurrent models trained on one frozen encoder, acting by
+their average policy.
 
 `ensemble_models` reads two or more model files of one recurrent network (`rgb_gru`, `rgb_gru_act`,
 `rgb_gru_track`, ... with their memory) whose frozen encoder is the same, bit for bit, as `train --init
-MODEL --encoder-only` leaves it, and writes one file of that network with `heads` = all their members: the
-encoder once, each model's memory (and tracker) as a member, its weights unchanged. The result acts by the
+MODEL --encoder-only` leaves it, and writes one file of the network `NAME_ensemble`
+(`activenav_research.networks`, served with `--import activenav_research.networks`) with `heads` = all their
+members: the encoder once, each model's memory (and tracker) as a member, its weights unchanged. The result acts by the
 members' average policy (log of the mean of their softmaxes) and, where the network reads the previous action,
 feeds every member the one action taken: the argmax of that average. Each member alone is what its own file
 was; together they are a deep ensemble, whose frame errors are not the same frames'. Nothing is trained.
@@ -16,10 +18,16 @@ from typing import Any
 
 import torch
 
+from activenav_research.networks import ENSEMBLES
 from prediction_server.modelfile import ModelSpec, load_model, save_model
 from prediction_server.networks import NETWORKS, RecurrentNet
 from prediction_server.train_recurrent import frozen_keys
 from protocol.cli import command_line
+
+
+def base_of(name: str) -> str:
+    """The network whose members an ensemble network `name` holds (`name` itself for a one-member network)."""
+    return getattr(NETWORKS[name].build, "base", name) if name in NETWORKS else name
 
 
 def _members(module: RecurrentNet) -> list[dict[str, torch.Tensor]]:
@@ -41,11 +49,10 @@ def ensemble_models(paths: list[str], out: str, dtype: str = "float32") -> dict[
         raise ValueError(f"an ensemble is of two or more models, got {len(paths)}")
     loaded = [load_model(p) for p in paths]
     first_module, first, _ = loaded[0]
-    name = first.network
-    if "heads" not in NETWORKS[name].defaults or not isinstance(first_module, RecurrentNet):
-        kinds = sorted(n for n, s in NETWORKS.items() if "heads" in s.defaults)
-        raise ValueError(f"{paths[0]} is a {name}: an ensemble is made of recurrent networks with members "
-                         f"(heads); these are {kinds}")  # fmt: skip
+    name = base_of(first.network)
+    if name not in ENSEMBLES or not isinstance(first_module, RecurrentNet):
+        raise ValueError(f"{paths[0]} is a {first.network}: an ensemble is made of recurrent networks whose "
+                         f"members share one frozen encoder; these are {sorted(ENSEMBLES)}")  # fmt: skip
     defaults = NETWORKS[name].defaults  # a hyperparameter given as its default is the same network
 
     def shape_of(spec: ModelSpec) -> dict[str, Any]:
@@ -56,7 +63,7 @@ def ensemble_models(paths: list[str], out: str, dtype: str = "float32") -> dict[
     members: list[dict[str, torch.Tensor]] = []
     for path, (module, spec, _) in zip(paths, loaded, strict=True):
         mine = shape_of(spec)
-        if spec.network != name or mine != shape:
+        if base_of(spec.network) != name or mine != shape:
             raise ValueError(f"{path} is a {spec.network} {mine}, {paths[0]} a {name} {shape}: one network only")
         if tuple(spec.input_shape) != tuple(first.input_shape) or spec.action_names != first.action_names:
             raise ValueError(f"{path} takes frames {spec.input_shape} and acts {spec.action_names}; {paths[0]} "
@@ -83,7 +90,8 @@ def ensemble_models(paths: list[str], out: str, dtype: str = "float32") -> dict[
             for p, (m, s, v) in zip(paths, loaded, strict=True)
         ],
     }
-    spec = ModelSpec(name, {**first.hyperparameters, "heads": len(members)}, first.input_shape,
+    hyperparameters = {k: v for k, v in first.hyperparameters.items() if k != "heads"}
+    spec = ModelSpec(ENSEMBLES[name], {**hyperparameters, "heads": len(members)}, first.input_shape,
                      first.action_names, training, first.world)  # fmt: skip
     result = spec.build()
     weights = dict(encoder)
@@ -91,5 +99,5 @@ def ensemble_models(paths: list[str], out: str, dtype: str = "float32") -> dict[
         weights.update({f"members.{i}.{k}": v for k, v in member.items()})
     result.load_state_dict(weights)  # strict: every weight of the ensemble is one of its members'
     version = save_model(out, result, spec, dtype)
-    return {"model": out, "version": version, "network": name, "heads": len(members),
+    return {"model": out, "version": version, "network": ENSEMBLES[name], "heads": len(members),
             "members": [m["version"] for m in training["ensemble"]], "bytes": os.path.getsize(out)}  # fmt: skip
