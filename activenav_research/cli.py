@@ -12,8 +12,8 @@ from protocol.cli import add_json_flag, emit, program_parser, run_command
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `activenav-research`."""
     from activenav_research.reproduce import EXPERIMENTS, SCALES
+    from activenav_research.shadow import TEACHER_PHASES
     from agent_client.cli import evaluate_options
-    from agent_client.lockstep import TEACHER_PHASES
     from simulator_server.tasks import TASKS
     from simulator_server.teacher import TEACHER_MODES
 
@@ -81,6 +81,16 @@ def build_parser() -> argparse.ArgumentParser:
                    "file")  # fmt: skip
     add_json_flag(ev)
 
+    ensemble = sub.add_parser("ensemble", help="one model of several recurrent models on one frozen encoder, "
+                              "acting by their average policy (nothing is trained)")  # fmt: skip
+    ensemble.add_argument("models", nargs="+", metavar="MODEL", help="two or more model files of one recurrent "
+                          "network, trained on the same frozen encoder (train --init M --encoder-only)")  # fmt: skip
+    ensemble.add_argument("--out", required=True, help="model file to write (network NAME_ensemble: serve it with "
+                          "--import activenav_research.networks)")  # fmt: skip
+    ensemble.add_argument("--weights-dtype", choices=["float32", "float16", "bfloat16"], default="float32",
+                          help="dtype of the saved weights (default float32: each member's own)")  # fmt: skip
+    add_json_flag(ensemble)
+
     vis = sub.add_parser("visibility", help="fraction of teacher frames in which the task's floor marks show")
     vis.add_argument("--rounds", type=int, default=1000, help="rounds per task and teacher")
     vis.add_argument("--seed", "--first-seed", dest="seed", type=int, default=0, help="round r plays seed SEED + r")
@@ -123,10 +133,15 @@ def _teacher_ablations(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from functools import partial
+
+    from activenav_research.shadow import evaluate_with_analysis
     from agent_client.cli import evaluate_command
 
+    args.imports = [*args.imports, "activenav_research.networks"]  # the wing's networks, served locally
     acts = frozenset(p for p in args.teacher_acts.split(",") if p)
-    summary = evaluate_command(args, shadow=args.shadow, teacher_from=args.teacher_from, teacher_acts=acts)
+    play = partial(evaluate_with_analysis, shadow=args.shadow, teacher_from=args.teacher_from, teacher_acts=acts)
+    summary = evaluate_command(args, play)
     if "shadow" in summary:
         print_shadow(summary)
     emit(summary, args.json)
@@ -169,6 +184,16 @@ def print_shadow(s: dict) -> None:
                   f"{ref['score']}  {cells}  gap {gaps}")  # fmt: skip
 
 
+def _ensemble(args: argparse.Namespace) -> int:
+    from activenav_research.ensemble import ensemble_models
+
+    summary = ensemble_models(args.models, args.out, args.weights_dtype)
+    print(f"{args.out}: {summary['network']} of {summary['heads']} members, version {summary['version']}, "
+          f"{summary['bytes'] / 1e6:.1f} MB")  # fmt: skip
+    emit(summary, args.json)
+    return 0
+
+
 def _visibility(args: argparse.Namespace) -> int:
     from activenav_research.visibility import measure_visibility
     from simulator_server.cli import names
@@ -187,8 +212,8 @@ def _visibility(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"reproduce": _reproduce, "evaluate": _evaluate, "teacher-ablations": _teacher_ablations,
-            "visibility": _visibility}  # fmt: skip
+COMMANDS = {"reproduce": _reproduce, "evaluate": _evaluate, "ensemble": _ensemble,
+            "teacher-ablations": _teacher_ablations, "visibility": _visibility}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -198,10 +223,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    from prediction_server.modelfile import ModelFileError
     from protocol.dataset import DatasetError
 
     return run_command("activenav-research", args.command, lambda: COMMANDS[args.command](args),
-                       errors=(DatasetError,))  # fmt: skip
+                       errors=(DatasetError, ModelFileError))  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -133,7 +133,7 @@ class AblationRound:
     slips: int
     agree: int | None = None  # with `agreement`: frames whose action is the flawless teacher's for that state
     # with `agreement`: the frames where the flawless teacher heads for a target, by that target
-    # (`agent_client.lockstep.goal_key`, the counts `evaluate --shadow` keeps for a network)
+    # (`activenav_research.shadow.goal_key`, the counts `evaluate --shadow` keeps for a network)
     goals: dict[str, int] | None = None
 
 
@@ -144,7 +144,7 @@ def play_round(task: str, variant: str, seed: int, agreement: bool = False) -> A
     the round's generator, never acts) and `agree` counts the frames where the action taken was its action:
     `agree / frames` is what `activenav-research evaluate --shadow` reports for a network.
     """
-    from agent_client.lockstep import goal_key  # the shadow's own bins
+    from activenav_research.shadow import goal_key  # the shadow's own bins
 
     flaws = Flaws.parse(variant)
     env = NavigationEnv(task, teacher="memory", render=False)
@@ -236,7 +236,7 @@ def summarise(task: str, names: list[str], results: list[AblationRound], first_s
               rounds: int) -> dict[str, Any]:  # fmt: skip
     """Each variant against `none` on the same seeds: score (and success) totals, their ratio with a paired
     bootstrap interval, and how many rounds it scored more / fewer."""
-    from agent_client.evaluate import by_goal, by_view  # a network's shadow split, for the copies
+    from activenav_research.shadow import by_goal, by_view  # a network's shadow split, for the copies
     from agent_client.stats import ratio_interval, wilson_interval  # the evaluations' own intervals
 
     by = {(r.variant, r.seed): r for r in results}

@@ -18,7 +18,6 @@ from agent_client.evaluate import RoundRecord, summarise
 from agent_client.stats import mcnemar_p
 
 RESAMPLES = 4000
-SHADOW_KEYS = ("frames", "agreement", "agreement_heading", "agreement_searching", "by_view")
 
 
 def by_seed(records: list[RoundRecord], name: str) -> dict[int, RoundRecord]:
@@ -106,8 +105,6 @@ def compare(files: dict[str, list[RoundRecord]], common: bool = False) -> dict[s
     for name, records in files.items():
         summary = summarise(records, "", not scored, 0)
         del summary["task"], summary["time_limit"]
-        if "shadow" in summary:  # the agreements; `evaluate --json` has the rest
-            summary["shadow"] = {k: summary["shadow"][k] for k in SHADOW_KEYS}
         summary["zero_score_rounds"] = sum(r.score == 0 for r in records) if scored else None
         row: dict[str, Any] = {"file": name, "summary": summary}
         if name != names[0]:
@@ -133,8 +130,6 @@ def describe(result: dict[str, Any]) -> list[str]:
             low, high = s["success_ci95"]
             text = f"success {s['success_rate'] * 100:.1f} % ({low * 100:.1f}-{high * 100:.1f} %)"
         text += f", collisions a round {s['collisions_per_round']:.2f}"
-        if "shadow" in s and s["shadow"]["agreement_heading"] is not None:
-            text += f", heading agreement {s['shadow']['agreement_heading'] * 100:.1f} %"
         if p is None:
             lines.append(f"{row['file']} (base): {text}")
             continue

@@ -18,7 +18,6 @@ goes out with the slot's frame and comes back with its answer, and a new round s
 
 from __future__ import annotations
 
-import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,99 +29,48 @@ from agent_client.links import Memory, PredictorLink, SimLink, SimVecLink
 from agent_client.policy import ARGMAX, Policy
 from protocol.dataset import NO_GOAL
 
-SHADOW_COUNTS = ("frames", "agree", "search_frames", "search_agree")
-GOAL_BINS_M = (2.0, 4.0, 6.0, 8.0)  # `shadow`'s distance bins of the teacher's target: 0-2, 2-4, 4-6, 6-8, 8+ m
-UNSEEN_BINS = (11, 26, 51)  # and of the frames it has been out of view: 1-10, 11-25, 26-50, 51+
-# the teacher's phases of a frame (`_Slot.teacher_phases`), where `play_rounds(teacher_acts=)` lets the teacher act;
-# `in_view` is `in_view_turn` (the teacher's label turns) and `in_view_forward` (it goes forward) together, and
-# `in_view_turn` is `in_view_turn_small` (its target under `SMALL_TURN_DEG` off the heading) and `_wide`;
-# `in_view_turn_onset` is a turn's first frame (the teacher's label at the frame before was not this turn)
-TEACHER_PHASES = ("searching", "in_view", "in_view_turn", "in_view_forward", "in_view_turn_small",
-                  "in_view_turn_wide", "in_view_turn_onset", "unseen_1-10", "unseen_11-25", "unseen_26-50",
-                  "unseen_51+", "unseen_never")  # fmt: skip
-SMALL_TURN_DEG = 10.0  # a turn to a target less off than this is `in_view_turn_small` (the teacher turns from 3°)
-
-
-def _bin(value: float, edges: tuple[float, ...], low: float, last: float = 0) -> str:
-    """The bin of `value` between `edges`, from `low`: "0-2" (0 ≤ value < 2), …, "8+"; a bin's name ends
-    at `edge - last` (1 for counts: "1-10" is 1 ≤ value < 11)."""
-    for edge in edges:
-        if value < edge:
-            return f"{low:g}-{edge - last:g}"
-        low = edge
-    return f"{low:g}+"
-
-
-def goal_key(goal: dict[str, Any]) -> str:
-    """The `shadow` count of a teacher's target (`teacher_goal`): "goal:6-8:in_view", or with the frames
-    since it showed "goal:2-4:unseen_11-25" ("unseen_never": it never showed in this round)."""
-    return f"goal:{_bin(goal['distance'], GOAL_BINS_M, 0.0)}:{goal_view(goal)}"
-
-
-def goal_view(goal: dict[str, Any]) -> str:
-    """Whether a teacher's target (`teacher_goal`) shows in the frame, or for how many frames it has not:
-    "in_view", "unseen_1-10", …, "unseen_never" (it never showed in this round)."""
-    if goal["in_view"]:
-        return "in_view"
-    unseen = goal.get("unseen_frames")
-    return "unseen_never" if unseen is None else f"unseen_{_bin(unseen, UNSEEN_BINS, 1, last=1)}"
-
 
 class PredictorLost(RuntimeError):
     """The prediction server went away during the run."""
 
 
+class Watcher:
+    """What an analysis sees of the rounds `play_rounds` plays (the research wing's shadow is one): each round's
+    start and every frame's info, the action about to be performed on each frame, which it may replace (the
+    teacher's, say), and each round's end. Slot `i` is one environment of the vector; `phase` is "net" (the
+    network's round) or "teacher" (the teacher's, on the same seed). This one watches nothing."""
+
+    labels = False  # whether every round is played labelled, with the teacher's target (`teacher_goal`)
+
+    def started(self, i: int, phase: str, info: dict[str, Any]) -> None:
+        """Slot `i` starts a round (its first frame's `info`), or starts it over after a reconnect."""
+
+    def acting(self, i: int, phase: str, action: str) -> str:
+        """The action chosen for slot `i`'s frame; returns the one performed (only a network's can change)."""
+        return action
+
+    def stepped(self, i: int, info: dict[str, Any]) -> None:
+        """Slot `i`'s round went on to a frame whose info is `info`."""
+
+    def finished(self, i: int, info: dict[str, Any]) -> dict[str, Any]:
+        """Slot `i`'s round ended with `info`; returns the info to report (the watcher may add its fields)."""
+        return info
+
+
+WATCH_NOTHING = Watcher()
+
+
 @dataclass
 class _Slot:
+    """One environment of the vector: the job it plays and where it stands."""
+
     job: tuple[int, int]  # (round index, seed)
     phase: str = "net"  # "net", then "teacher", then the slot takes the next job
-    label: str | None = None  # the teacher's action for the current frame (teacher rounds)
-    previous_label: str | None = None  # and for the frame before (None at a round's first frame)
+    label: str | None = None  # the teacher's action for the current frame (teacher rounds, labelled rounds)
     net_info: dict[str, Any] = field(default_factory=dict)
     rng: np.random.Generator | None = None  # the policy's draws for the network's round (None: argmax)
     memory: Memory | None = None  # a recurrent model's state after the round's last frame (None: none yet)
-    searching: bool = False  # the teacher knows no target for the current frame (labelled rounds)
-    goal: dict[str, Any] | None = None  # the target the teacher heads for (`teacher_goal`; labelled rounds)
-    shadow: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SHADOW_COUNTS, 0))  # `play_rounds`' shadow
-    scored_at: list[int] = field(default_factory=list)  # the frame of each point of the round's score (`shadow`)
     taken: str | None = None  # the action performed at the last frame where it was not the model's answer
-
-    def read_label(self, info: dict[str, Any], first: bool = False) -> None:
-        """Take the teacher's label for the slot's current frame from its info (None in unlabelled rounds);
-        the label it replaces becomes `previous_label` (None at a round's `first` frame)."""
-        self.previous_label = None if first else self.label
-        self.label, self.searching = info.get("teacher_action"), bool(info.get("teacher_searching"))
-        self.goal = info.get("teacher_goal")
-
-    def teacher_phases(self) -> tuple[str, ...]:
-        """The `TEACHER_PHASES` of the current frame (labelled rounds): `searching`, or heading for a target
-        `in_view` or out of view (`unseen_1-10`, …, `unseen_never`: `goal_view`), in view also whether the
-        teacher's label turns (`in_view_turn`) or goes forward (`in_view_forward`), a turn's angle to the target
-        (`in_view_turn_small`: under `SMALL_TURN_DEG`; `in_view_turn_wide`) and whether it starts there
-        (`in_view_turn_onset`: the label at the frame before was not this turn); none without a label."""
-        if self.searching:
-            return ("searching",)
-        phase = None if self.goal is None else goal_view(self.goal)
-        if phase != "in_view":
-            return () if phase is None else (phase,)
-        if self.label == "forward":
-            return phase, "in_view_forward"
-        assert self.goal is not None
-        small = abs(math.degrees(self.goal["bearing"])) < SMALL_TURN_DEG
-        onset = ("in_view_turn_onset",) if self.previous_label != self.label else ()
-        return phase, "in_view_turn", "in_view_turn_small" if small else "in_view_turn_wide", *onset
-
-    def read_score(self, info: dict[str, Any]) -> None:
-        """Note the frame (`info["frames"]`) once for each point the round's score rose by in this step."""
-        self.scored_at += [int(info["frames"])] * max(0, int(info["score"]) - len(self.scored_at))
-
-    def finish(self, info: dict[str, Any]) -> dict[str, Any]:
-        """The round's final `info` with its `shadow` counts and `scored_at` frames, ready for the next round
-        on this slot (the teacher's, on the same seed, or a new job's)."""
-        self.read_score(info)
-        info = {**info, "shadow": self.shadow, "scored_at": self.scored_at}
-        self.shadow, self.scored_at = dict.fromkeys(SHADOW_COUNTS, 0), []
-        return info
 
 
 def play_rounds(
@@ -137,35 +85,19 @@ def play_rounds(
     teacher: str = "memory",
     teacher_rounds: bool = True,
     policy: Policy = ARGMAX,
-    shadow: bool = False,
-    teacher_acts: frozenset[str] = frozenset(),
+    watcher: Watcher = WATCH_NOTHING,
 ) -> int:
     """Play jobs from `take()` (None: no more) in `slots` lock-step rounds until none is left; the network
-    acts by `policy`, except in the frames of the teacher's phases `teacher_acts` (`TEACHER_PHASES`, with
-    `shadow`), where the teacher's label is performed instead (`shadow`'s `teacher_acted` counts them; the
-    counts of agreement are the network's own choices). A model whose state carries the action taken is
+    acts by `policy` (unless `watcher` replaces an action). A model whose state carries the action taken is
     told the one performed wherever it was not its answer (`PredictorLink.predict_batch`'s `taken`).
 
     For each job, `done(round, seed, net_info, teacher_info)` gets the final infos of the network's round
     and of the teacher's round on the same seed (None with `teacher_rounds=False`: only the network plays,
-    for curve points whose teacher figures are known). With `shadow` the teacher labels the network's own
-    frames too (it never acts there) and `net_info["shadow"]` counts them: `frames`, `agree` (the network
-    took the teacher's action), the same two over the frames where the teacher was `searching`
-    (`search_frames`, `search_agree`), each kind of disagreement (`heading:forward>turn_left`: the
-    teacher, heading for a target, would have gone forward where the network turned left; `searching:...`),
-    and the frames where the teacher heads for a target by its distance and view (`goal_key`:
-    `goal:6-8:in_view`, 6 to 8 m away and in the frame; `goal:6-8:unseen_1-10`, out of view for 1 to 10
-    frames; with `:agree` those where the network agreed). The teacher's own round is counted the same way in
-    `teacher_info["shadow"]` (its every frame agrees: it is the teacher's time by phase that tells), and each
-    info's `scored_at` lists the frame at which each point of the score came (a disk eaten).
+    for curve points whose teacher figures are known), as `watcher.finished` returns them.
     Returns the simulator frames played. A dropped simulator session is reconnected and the rounds in flight
     start over (a second drop before the next successful step is raised); a lost predictor raises
     `PredictorLost`.
     """
-    unknown = sorted(teacher_acts - set(TEACHER_PHASES))
-    if unknown or (teacher_acts and not shadow):
-        raise ValueError(f"teacher_acts takes phases of {', '.join(TEACHER_PHASES)}, with shadow (the teacher's "
-                         f"labels); got {', '.join(sorted(teacher_acts))}, shadow={shadow}")  # fmt: skip
     active: dict[int, _Slot] = {}
     for i in range(slots):
         job = take()
@@ -176,7 +108,7 @@ def play_rounds(
         return 0
     n = len(active)
     frames_played = 0
-    frames = _reset_vector(sim, task, active, n, time_limit, teacher, shadow)
+    frames = _reset_vector(sim, task, active, n, time_limit, teacher, watcher)
     retried = False
     while active:
         nets = [i for i, s in active.items() if s.phase == "net"]
@@ -189,26 +121,20 @@ def play_rounds(
                 raise PredictorLost(str(exc)) from None
             for i, result in zip(nets, results, strict=True):
                 slot = active[i]
-                actions[i] = policy.act(result, slot.rng)
+                action = watcher.acting(i, "net", policy.act(result, slot.rng))
                 slot.memory = result.get("memory")
-                if shadow:
-                    _tally(slot, actions[i])
-                if teacher_acts and slot.label is not None and not teacher_acts.isdisjoint(slot.teacher_phases()):
-                    actions[i] = slot.label
-                    slot.shadow["teacher_acted"] = slot.shadow.get("teacher_acted", 0) + 1
-                slot.taken = actions[i] if actions[i] != result["action"] else None
+                slot.taken = action if action != result["action"] else None
+                actions[i] = action
         for i, slot in active.items():
             if slot.phase == "teacher":
                 actions[i] = slot.label
-                if shadow:
-                    _tally(slot, slot.label)
+                watcher.acting(i, "teacher", slot.label)  # type: ignore[arg-type]
         result = step_or_reconnect(sim, actions, retried)
         retried = result is None
         if result is None:  # the rounds in flight start over
             for slot in active.values():
                 slot.phase, slot.rng, slot.memory, slot.taken = "net", policy.rng(slot.job[1]), None, None
-                slot.shadow, slot.scored_at = dict.fromkeys(SHADOW_COUNTS, 0), []
-            frames = _reset_vector(sim, task, active, n, time_limit, teacher, shadow)
+            frames = _reset_vector(sim, task, active, n, time_limit, teacher, watcher)
             continue
         frames, _, terminated, truncated, infos = result
         frames_played += len(active)
@@ -217,12 +143,10 @@ def play_rounds(
             info = infos[i]
             assert info is not None
             if not (terminated[i] or truncated[i]):
-                slot.read_label(info)
-                if shadow:
-                    slot.read_score(info)
+                slot.label = info.get("teacher_action")
+                watcher.stepped(i, info)
                 continue
-            if shadow:
-                info = slot.finish(info)
+            info = watcher.finished(i, info)
             if slot.phase == "net" and teacher_rounds:
                 slot.net_info, slot.phase = info, "teacher"
                 restart[i] = slot
@@ -238,7 +162,7 @@ def play_rounds(
                 active[i] = restart[i] = _Slot(job, rng=policy.rng(job[1]))
         if restart:
             frames = frames.copy()
-            for i, frame in _restart(sim, task, restart, time_limit, teacher, shadow).items():
+            for i, frame in _restart(sim, task, restart, time_limit, teacher, watcher).items():
                 frames[i] = frame
     return frames_played
 
@@ -255,49 +179,35 @@ def step_or_reconnect(sim: SimVecLink, actions: list[str | None], retried: bool)
         return None
 
 
-def _tally(slot: _Slot, action: str) -> None:
-    """Count the network's `action` against the teacher's label for the same frame (`shadow`)."""
-    agree = int(action == slot.label)
-    slot.shadow["frames"] += 1
-    slot.shadow["agree"] += agree
-    if slot.searching:
-        slot.shadow["search_frames"] += 1
-        slot.shadow["search_agree"] += agree
-    elif slot.goal is not None:  # heading: by how far the target is and how long since the frame showed it
-        key = goal_key(slot.goal)
-        slot.shadow[key] = slot.shadow.get(key, 0) + 1
-        slot.shadow[key + ":agree"] = slot.shadow.get(key + ":agree", 0) + agree
-    if not agree:  # which disagreement: "heading:forward>turn_left" is the teacher's forward, the network's left
-        key = f"{'searching' if slot.searching else 'heading'}:{slot.label}>{action}"
-        slot.shadow[key] = slot.shadow.get(key, 0) + 1
-
-
 def _reset_vector(
-    sim: SimVecLink, task: str, active: dict[int, _Slot], n: int, time_limit: int, teacher: str, shadow: bool
+    sim: SimVecLink, task: str, active: dict[int, _Slot], n: int, time_limit: int, teacher: str, watcher: Watcher
 ) -> np.ndarray:
     """Make the session's vector of `n` environments, every active slot's network round starting (labelled
-    with `shadow`); a retired slot's environment is a placeholder that is never stepped."""
+    where the watcher reads labels); a retired slot's environment is a placeholder that is never stepped."""
     seeds = [active[i].job[1] if i in active else 0 for i in range(n)]
-    frames, infos = sim.reset_many(task, seeds, teacher=teacher, time_limit=time_limit, label=shadow, goal=shadow)
+    labels = watcher.labels
+    frames, infos = sim.reset_many(task, seeds, teacher=teacher, time_limit=time_limit, label=labels, goal=labels)
     for i, slot in active.items():
-        slot.read_label(infos[i], first=True)
+        slot.label = infos[i].get("teacher_action")
+        watcher.started(i, "net", infos[i])
     return frames.copy()  # decoded frames are read-only views of the reply
 
 
 def _restart(sim: SimVecLink, task: str, slots: dict[int, _Slot], time_limit: int, teacher: str,
-             shadow: bool) -> dict[int, Any]:  # fmt: skip
-    """Start the rounds of `slots` (teacher rounds labelled, network rounds with `shadow`; with `shadow` both
-    know the teacher's target), one `reset_many` per kind; the new frame of each slot."""
+             watcher: Watcher) -> dict[int, Any]:  # fmt: skip
+    """Start the rounds of `slots` (teacher rounds labelled, network rounds where the watcher reads labels; then
+    both know the teacher's target), one `reset_many` per kind; the new frame of each slot."""
     out: dict[int, Any] = {}
     for phase in ("net", "teacher"):
         group = sorted(i for i, s in slots.items() if s.phase == phase)
         if not group:
             continue
         frames, infos = sim.reset_many(task, [slots[i].job[1] for i in group], indices=group, teacher=teacher,
-                                       label=phase == "teacher" or shadow, goal=shadow,
+                                       label=phase == "teacher" or watcher.labels, goal=watcher.labels,
                                        time_limit=time_limit)  # fmt: skip
         for j, i in enumerate(group):
-            slots[i].read_label(infos[j], first=True)
+            slots[i].label = infos[j].get("teacher_action")
+            watcher.started(i, phase, infos[j])
             out[i] = frames[j]
     return out
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -164,7 +165,7 @@ def test_the_recipes_know_the_registrys_recurrent_networks() -> None:
 
 
 def test_the_shadows_target_bins_name_distance_and_frames_unseen() -> None:
-    from agent_client.lockstep import goal_key
+    from activenav_research.shadow import goal_key
 
     def key(distance: float, unseen: int | None) -> str:
         return goal_key({"distance": distance, "in_view": unseen == 0, "unseen_frames": unseen})
@@ -181,15 +182,15 @@ def test_the_shadows_target_bins_name_distance_and_frames_unseen() -> None:
 def test_a_frames_teacher_phases_split_its_turns_in_view_by_angle_and_onset() -> None:
     import math
 
-    from agent_client.lockstep import TEACHER_PHASES, _Slot
+    from activenav_research.shadow import TEACHER_PHASES, SlotView
 
-    slot = _Slot((0, 1))
+    slot = SlotView()
 
     def phases(label: str, degrees: float = 0.0, in_view: bool = True, first: bool = False) -> tuple[str, ...]:
         goal = {"distance": 3.0, "bearing": math.radians(degrees), "in_view": in_view,
                 "unseen_frames": 0 if in_view else 4}  # fmt: skip
-        slot.read_label({"teacher_action": label, "teacher_goal": goal}, first=first)
-        return slot.teacher_phases()
+        slot.read({"teacher_action": label, "teacher_goal": goal}, first=first)
+        return slot.phases()
 
     assert phases("turn_left", 9.9, first=True) == ("in_view", "in_view_turn", "in_view_turn_small",
                                                     "in_view_turn_onset")  # fmt: skip
@@ -199,8 +200,8 @@ def test_a_frames_teacher_phases_split_its_turns_in_view_by_angle_and_onset() ->
     assert phases("turn_right", -4.0) == ("in_view", "in_view_turn", "in_view_turn_small", "in_view_turn_onset")
     assert phases("turn_right", -4.0, in_view=False) == ("unseen_1-10",)  # out of view: no turn phases
     assert phases("turn_right", -3.5, first=True)[-1] == "in_view_turn_onset"  # a round's first frame starts one
-    slot.read_label({"teacher_action": "turn_left", "teacher_searching": True})
-    assert slot.teacher_phases() == ("searching",)
+    slot.read({"teacher_action": "turn_left", "teacher_searching": True})
+    assert slot.phases() == ("searching",)
     assert {"in_view_turn_small", "in_view_turn_wide", "in_view_turn_onset"} <= set(TEACHER_PHASES)
 
 
@@ -208,8 +209,10 @@ def test_the_shadow_summary_splits_heading_frames_by_target() -> None:
     shadow = {"frames": 10, "agree": 6, "search_frames": 2, "search_agree": 1, "goal:2-4:in_view": 4,
               "goal:2-4:in_view:agree": 3, "goal:0-2:unseen_11-25": 1, "goal:0-2:unseen_11-25:agree": 0,
               "goal:2-4:unseen_51+": 2, "goal:2-4:unseen_51+:agree": 2, "goal:2-4:unseen_1-10": 1}  # fmt: skip
-    record = RoundRecord(0, 1, False, 500, 2, 0, False, 500, 3, "argmax", shadow)
-    rows = summarise([record], "eat_disks", False, 500)["shadow"]["by_goal"]
+    from activenav_research.shadow import shadow_summary
+
+    record = RoundRecord(0, 1, False, 500, 2, 0, False, 500, 3, "argmax", {"shadow": shadow})
+    rows = shadow_summary([record])["by_goal"]
     assert [(r["distance_m"], r["view"]) for r in rows] == [
         ("0-2", "unseen_11-25"), ("2-4", "in_view"), ("2-4", "unseen_1-10"), ("2-4", "unseen_51+")]  # fmt: skip
     assert [r["frames"] for r in rows] == [1, 4, 1, 2] and [r["share"] for r in rows] == [1 / 8, 4 / 8, 1 / 8, 2 / 8]
@@ -311,3 +314,17 @@ def test_the_shipped_models_are_found_through_activenav_models(tmp_path: Path, m
     assert shipped_model("eat_disks") == str(tmp_path / "eat_disks.safetensors")
     with pytest.raises(LaunchError, match=r"holds no reach_flag\.safetensors"):
         shipped_model("reach_flag")
+
+
+def test_a_per_round_file_of_before_keeps_its_analysis(tmp_path: Path) -> None:
+    from agent_client.evaluate import load_records
+
+    old = {"round": 0, "seed": 7, "success": True, "frames": 40, "score": 1, "collisions": 0, "teacher_success": True,
+           "teacher_frames": 38, "teacher_score": 1, "policy": "argmax", "shadow": {"frames": 40, "agree": 30},
+           "teacher_shadow": None, "scored_at": [40], "teacher_scored_at": None, "teacher_acts": None}  # fmt: skip
+    plain = {**old, "shadow": None, "scored_at": None}
+    path = tmp_path / "old.jsonl"
+    path.write_text(json.dumps(old) + "\n" + json.dumps(plain) + "\n")
+    first, second = load_records(str(path))
+    assert first.analysis == {"shadow": {"frames": 40, "agree": 30}, "scored_at": [40]} and second.analysis is None
+    assert (first.seed, first.teacher_frames, second.success) == (7, 38, True)

@@ -4,11 +4,11 @@
 
 EVAL: an `activenav-research evaluate --shadow --out` per-round file where the teacher played its rounds (not
 `--teacher-from`): each round has the network's frames by the teacher's phase (`shadow`) and the teacher's own
-(`teacher_shadow`). Prints, by the teacher's score of the round (`evaluate.by_teacher_score`): the rounds,
+(`teacher_shadow`). Prints, by the teacher's score of the round (`shadow.by_teacher_score`): the rounds,
 each side's disks, and each side's frames a round searching (the teacher knows no disk), heading for a disk
 in view and heading for one out of view, with the network minus the teacher a round and a percentile
 bootstrap 95 % interval over the rounds (4,000 resamples, seed 0); then each side's frames out of view by
-how long the disk had been out of view (`evaluate.phase_frames`), a round.
+how long the disk had been out of view (`shadow.phase_frames`), a round.
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ import sys
 
 import numpy as np
 
-from agent_client.evaluate import by_teacher_score, load_records, phase_frames
+from activenav_research.shadow import by_teacher_score, phase_frames, shadow_of
+from agent_client.evaluate import load_records
 
 PHASES = ("searching", "in_view", "unseen")
 UNSEEN = ("unseen_1-10", "unseen_11-25", "unseen_26-50", "unseen_51+", "unseen_never")
@@ -31,10 +32,11 @@ def interval(diffs: np.ndarray, rng: np.random.Generator) -> tuple[float, float]
 
 def main(path: str) -> None:
     """Print the comparison described in the module docstring."""
-    records = [r for r in load_records(path) if r.shadow and r.teacher_shadow]
+    records = [r for r in load_records(path) if shadow_of(r) and shadow_of(r, "teacher_shadow")]
     if not records:
         raise SystemExit(f"{path} has no round where both the network's and the teacher's frames were counted")
-    groups = [(name, [phase_frames(r.shadow) for r in group], [phase_frames(r.teacher_shadow) for r in group], group)
+    groups = [(name, [phase_frames(shadow_of(r)) for r in group],
+               [phase_frames(shadow_of(r, "teacher_shadow")) for r in group], group)
               for name, group in by_teacher_score(records)]  # fmt: skip
     rng = np.random.default_rng(0)
     print("teacher's disks | rounds | disks net/teacher | frames a round, net / teacher, net - teacher (95 % CI):")
