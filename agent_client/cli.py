@@ -12,6 +12,7 @@ import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from contextlib import ExitStack
 from typing import Any
 
@@ -50,6 +51,14 @@ def connection_options(p: argparse.ArgumentParser, predictor: bool = True, model
     if model:
         p.add_argument("--model", help="model file for a locally started predictor (default: the task's shipped "
                        "models/TASK.safetensors)")  # fmt: skip
+        p.add_argument(
+            "--import",
+            dest="imports",
+            action="append",
+            default=[],
+            metavar="MODULE",
+            help="a locally started predictor imports MODULE first (it registers the model's network)",
+        )
 
 
 def evaluate_options(e: argparse.ArgumentParser) -> None:
@@ -78,6 +87,148 @@ def policy_option(p: argparse.ArgumentParser) -> None:
                    "seeded by the round's seed) or sample:T (at temperature T)")  # fmt: skip
 
 
+def _collect_options(p: argparse.ArgumentParser) -> None:
+    """`collect`'s options."""
+    p.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
+    p.add_argument("--frames", type=int, required=True, help="at least this many frames (whole episodes)")
+    p.add_argument("--seed", type=int, default=TRAIN.start,
+                   help="episode i plays the round with seed SEED + i (test sets: from 500000)")  # fmt: skip
+    p.add_argument("--out", required=True, help="data set directory")
+    p.add_argument("--teacher", choices=["memory", "visual"], default="memory", help="the teacher that drives")
+    p.add_argument("--agents", type=int, default=16,
+                   help="episodes played at once, in lock-step (two vectors per simulator)")  # fmt: skip
+    p.add_argument("--resume", action="store_true", help="continue an existing data set")
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="probability of performing a random action instead of the teacher's (labels stay the "
+                   "teacher's): covers states off the teacher's path")  # fmt: skip
+    p.add_argument(
+        "--keep",
+        type=float,
+        default=1.0,
+        help="store each frame with this probability: the frames come from more, different rounds",
+    )
+    p.add_argument("--noise-run", type=int, default=1, metavar="FRAMES",
+                   help="each random action of --noise goes on for this many frames (runs of turns take targets out "
+                   "of view, and the teacher's labels turn back to them; default 1)")  # fmt: skip
+    p.add_argument("--goal", action="store_true",
+                   help="store each frame's teacher target too (distance, bearing, frames unseen: the data set's "
+                   "goal field, which a training recipe's `aux_goal` learns from); ~6 %% slower")  # fmt: skip
+    connection_options(p, predictor=False, model=False)
+
+
+def _active_options(p: argparse.ArgumentParser) -> None:
+    """`active`'s options."""
+    p.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
+    p.add_argument("--init", "--model", dest="init", required=True, help="the starting model")
+    p.add_argument("--data", required=True, help="the original demonstration data set")
+    ad = ActiveConfig(task="", data="", run_dir="")
+    p.add_argument("--beta", type=float, default=ad.beta,
+                   help=f"entropy threshold, natural log, at most ln 3 = 1.10 (default {ad.beta:g})")  # fmt: skip
+    p.add_argument("--iterations", type=int, default=ad.iterations, help=f"iterations (default {ad.iterations})")
+    p.add_argument("--labels-per-iteration", type=int, default=ad.labels_per_iteration,
+                   help=f"label budget per iteration, the same for every strategy (default "
+                   f"{ad.labels_per_iteration})")  # fmt: skip
+    p.add_argument("--max-frames-per-iteration", type=int, default=ad.max_frames_per_iteration,
+                   help="stop acting after this many frames, budget spent or not (default 20x the budget)")  # fmt: skip
+    p.add_argument("--agents", type=int, default=ad.agents, help="agents acting (and evaluating) in lock-step")
+    p.add_argument("--strategy", choices=list(STRATEGIES), default=ad.strategy,
+                   help="entropy (the paper), random at entropy's query rate, or dagger")  # fmt: skip
+    p.add_argument("--teacher", choices=["memory", "visual"], default=ad.teacher, help="the teacher that answers")
+    p.add_argument("--eval-rounds", type=int, default=ad.eval_rounds,
+                   help="evaluation rounds per curve point (the evaluation range's first seeds)")  # fmt: skip
+    p.add_argument("--epochs", type=int, default=ad.epochs, help="fine-tuning epochs per iteration")
+    p.add_argument("--test", help="held-out data set for the test error")
+    p.add_argument(
+        "--train-arg",
+        action="append",
+        default=[],
+        metavar="FLAG",
+        help="extra flag for the fine-tuning `prediction-server train`, e.g. --train-arg=--lr=3e-4",
+    )
+    p.add_argument("--seed", type=int, default=ad.seed,
+                   help="run seed 0..99: picks the acting rounds and the training seed")  # fmt: skip
+    p.add_argument("--out", default=None, help="run directory (default runs/active-TASK-STRATEGY); reruns resume")
+    connection_options(p, model=False)
+    p.add_argument("--models-dir", help="the --predictor's models directory, holding --out (default: --out)")
+
+
+def _up_options(p: argparse.ArgumentParser) -> None:
+    """`up`'s options."""
+    p.add_argument("--workers", type=int, default=1, help="simulator processes")
+    p.add_argument("--model", help="model for the predictor (default: the shipped one; 'none' for no predictor)")
+
+
+def _demo_options(p: argparse.ArgumentParser) -> None:
+    """`demo`'s options."""
+    p.add_argument("--task", default="reach_flag", help="task to show (its shipped model is models/TASK.safetensors)")
+    p.add_argument("--model", help="model file (default: the task's shipped model)")
+    p.add_argument("--rounds", type=int, default=50, help="evaluation rounds")
+    p.add_argument("--agents", type=int, default=16, help="rounds played at once, in lock-step")
+    p.add_argument("--seed", type=int, default=DEMO.start, help="round r plays seed SEED + r")
+    p.add_argument("--out", default="runs/demo", help="output directory (video, trajectories, rounds)")
+    p.add_argument("--from-scratch", action="store_true", help="collect, train and then evaluate")
+    policy_option(p)
+
+
+def _watch_options(p: argparse.ArgumentParser) -> None:
+    """`watch`'s options."""
+    ad = ActiveConfig(task="", data="", run_dir="")
+    p.add_argument("--task", default="reach_flag", help="task to watch")
+    p.add_argument("--model", help="model file (default: the task's shipped model)")
+    p.add_argument("--seeds", help="comma-separated round seeds to watch (default: picked from --rounds evaluated)")
+    p.add_argument("--rounds", type=int, default=20,
+                   help="without --seeds: rounds evaluated first (network only) to pick from")  # fmt: skip
+    p.add_argument("--count", type=int, default=3,
+                   help="without --seeds: rounds watched (the first failed one among them, if any)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=DEMO.start, help="without --seeds: evaluated round r plays SEED + r")
+    p.add_argument("--beta", type=float, default=ad.beta, help="the entropy threshold drawn on the panel")
+    p.add_argument("--out", help="output directory (default runs/watch-TASK): watch.webm, watch.mp4, report.html")
+    connection_options(p, model=False)
+    policy_option(p)
+
+
+def _soak_options(p: argparse.ArgumentParser) -> None:
+    """`soak`'s options."""
+    p.add_argument("--task", default="reach_flag", help="task the agents play")
+    p.add_argument("--model", help="model file (default: the task's shipped model)")
+    p.add_argument("--agents", type=int, default=8, help="agents, each in its own thread with its own connections")
+    p.add_argument("--minutes", type=float, default=10.0, help="how long")
+    connection_options(p, model=False)  # RSS is sampled where the servers are started here
+
+
+def _bench_options(p: argparse.ArgumentParser) -> None:
+    """`bench`'s options."""
+    p.add_argument("--task", default="reach_flag", help="task to evaluate")
+    p.add_argument("--model", help="model file (default: the task's shipped model)")
+    p.add_argument("--agents", type=int, default=16, help="lock-step agents (and the CNN's batch size)")
+    p.add_argument("--rounds", type=int, default=200, help="evaluation rounds measured")
+    p.add_argument("--seconds", type=float, default=3.0, help="time for the in-process CNN measurement")
+
+
+def _compare_options(p: argparse.ArgumentParser) -> None:
+    """`compare`'s options."""
+    p.add_argument("base", help="the base evaluation's per-round JSON lines (evaluate --out)")
+    p.add_argument("others", nargs="+", metavar="other", help="evaluations of the same seeds to compare with it")
+    p.add_argument(
+        "--common",
+        action="store_true",
+        help="compare on the seeds every file holds (default: files of other seeds are refused)",
+    )
+
+
+COMMAND_OPTIONS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
+    "collect": ("the teacher drives; store frames and actions as a data set", _collect_options),
+    "evaluate": ("the network drives; success rate against the teacher on the same seeds", evaluate_options),
+    "active": ("active learning (the paper's Algorithm 1) with fine-tuning and hot swap", _active_options),
+    "up": ("start the simulator and prediction servers locally until Ctrl-C", _up_options),
+    "demo": ("the whole system locally on the shipped model (the README's main job)", _demo_options),
+    "watch": ("annotated rounds of a model: its probabilities, entropy against β, the teacher", _watch_options),
+    "soak": ("N agents for M minutes against one simulator and predictor: errors, latency, RSS", _soak_options),
+    "bench": ("evaluation frames/s end to end against the CNN alone, in one run", _bench_options),
+    "compare": ("evaluations on the same seeds, round by round against the first", _compare_options),
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used by tests that check docker-compose.yml against it)."""
     parser = program_parser("agent-client", "Collect demonstrations, evaluate, and run active learning against "
@@ -89,124 +240,11 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"seconds to wait for one reply from a server (default ${TIMEOUT_ENV}, else 60)",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    c = sub.add_parser("collect", help="the teacher drives; store frames and actions as a data set")
-    c.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
-    c.add_argument("--frames", type=int, required=True, help="at least this many frames (whole episodes)")
-    c.add_argument("--seed", type=int, default=TRAIN.start,
-                   help="episode i plays the round with seed SEED + i (test sets: from 500000)")  # fmt: skip
-    c.add_argument("--out", required=True, help="data set directory")
-    c.add_argument("--teacher", choices=["memory", "visual"], default="memory", help="the teacher that drives")
-    c.add_argument("--agents", type=int, default=16,
-                   help="episodes played at once, in lock-step (two vectors per simulator)")  # fmt: skip
-    c.add_argument("--resume", action="store_true", help="continue an existing data set")
-    c.add_argument("--noise", type=float, default=0.0,
-                   help="probability of performing a random action instead of the teacher's (labels stay the "
-                   "teacher's): covers states off the teacher's path")  # fmt: skip
-    c.add_argument(
-        "--keep",
-        type=float,
-        default=1.0,
-        help="store each frame with this probability: the frames come from more, different rounds",
-    )
-    c.add_argument("--noise-run", type=int, default=1, metavar="FRAMES",
-                   help="each random action of --noise goes on for this many frames (runs of turns take targets out "
-                   "of view, and the teacher's labels turn back to them; default 1)")  # fmt: skip
-    c.add_argument("--goal", action="store_true",
-                   help="store each frame's teacher target too (distance, bearing, frames unseen: the data set's "
-                   "goal field, which `prediction-server train --aux-goal` learns from); ~6 %% slower")  # fmt: skip
-    connection_options(c, predictor=False, model=False)
-
-    e = sub.add_parser("evaluate", help="the network drives; success rate against the teacher on the same seeds")
-    evaluate_options(e)
-
-    a = sub.add_parser("active", help="active learning (the paper's Algorithm 1) with fine-tuning and hot swap")
-    a.add_argument("--task", required=True, help="task name (the simulator lists its tasks)")
-    a.add_argument("--init", "--model", dest="init", required=True, help="the starting model")
-    a.add_argument("--data", required=True, help="the original demonstration data set")
-    ad = ActiveConfig(task="", data="", run_dir="")
-    a.add_argument("--beta", type=float, default=ad.beta,
-                   help=f"entropy threshold, natural log, at most ln 3 = 1.10 (default {ad.beta:g})")  # fmt: skip
-    a.add_argument("--iterations", type=int, default=ad.iterations, help=f"iterations (default {ad.iterations})")
-    a.add_argument("--labels-per-iteration", type=int, default=ad.labels_per_iteration,
-                   help=f"label budget per iteration, the same for every strategy (default "
-                   f"{ad.labels_per_iteration})")  # fmt: skip
-    a.add_argument("--max-frames-per-iteration", type=int, default=ad.max_frames_per_iteration,
-                   help="stop acting after this many frames, budget spent or not (default 20x the budget)")  # fmt: skip
-    a.add_argument("--agents", type=int, default=ad.agents, help="agents acting (and evaluating) in lock-step")
-    a.add_argument("--strategy", choices=list(STRATEGIES), default=ad.strategy,
-                   help="entropy (the paper), random at entropy's query rate, or dagger")  # fmt: skip
-    a.add_argument("--teacher", choices=["memory", "visual"], default=ad.teacher, help="the teacher that answers")
-    a.add_argument("--eval-rounds", type=int, default=ad.eval_rounds,
-                   help="evaluation rounds per curve point (the evaluation range's first seeds)")  # fmt: skip
-    a.add_argument("--epochs", type=int, default=ad.epochs, help="fine-tuning epochs per iteration")
-    a.add_argument("--test", help="held-out data set for the test error")
-    a.add_argument(
-        "--train-arg",
-        action="append",
-        default=[],
-        metavar="FLAG",
-        help="extra flag for the fine-tuning `prediction-server train`, e.g. --train-arg=--lr=3e-4",
-    )
-    a.add_argument("--seed", type=int, default=ad.seed,
-                   help="run seed 0..99: picks the acting rounds and the training seed")  # fmt: skip
-    a.add_argument("--out", default=None, help="run directory (default runs/active-TASK-STRATEGY); reruns resume")
-    connection_options(a, model=False)
-    a.add_argument("--models-dir", help="the --predictor's models directory, holding --out (default: --out)")
-
-    u = sub.add_parser("up", help="start the simulator and prediction servers locally until Ctrl-C")
-    u.add_argument("--workers", type=int, default=1, help="simulator processes")
-    u.add_argument("--model", help="model for the predictor (default: the shipped one; 'none' for no predictor)")
-
-    d = sub.add_parser("demo", help="the whole system locally on the shipped model (the README's main job)")
-    d.add_argument("--task", default="reach_flag", help="task to show (its shipped model is models/TASK.safetensors)")
-    d.add_argument("--model", help="model file (default: the task's shipped model)")
-    d.add_argument("--rounds", type=int, default=50, help="evaluation rounds")
-    d.add_argument("--agents", type=int, default=16, help="rounds played at once, in lock-step")
-    d.add_argument("--seed", type=int, default=DEMO.start, help="round r plays seed SEED + r")
-    d.add_argument("--out", default="runs/demo", help="output directory (video, trajectories, rounds)")
-    d.add_argument("--from-scratch", action="store_true", help="collect, train and then evaluate")
-    policy_option(d)
-
-    w = sub.add_parser("watch", help="annotated rounds of a model: its probabilities, entropy against β, the teacher")
-    w.add_argument("--task", default="reach_flag", help="task to watch")
-    w.add_argument("--model", help="model file (default: the task's shipped model)")
-    w.add_argument("--seeds", help="comma-separated round seeds to watch (default: picked from --rounds evaluated)")
-    w.add_argument("--rounds", type=int, default=20,
-                   help="without --seeds: rounds evaluated first (network only) to pick from")  # fmt: skip
-    w.add_argument("--count", type=int, default=3,
-                   help="without --seeds: rounds watched (the first failed one among them, if any)")  # fmt: skip
-    w.add_argument("--seed", type=int, default=DEMO.start, help="without --seeds: evaluated round r plays SEED + r")
-    w.add_argument("--beta", type=float, default=ad.beta, help="the entropy threshold drawn on the panel")
-    w.add_argument("--out", help="output directory (default runs/watch-TASK): watch.webm, watch.mp4, report.html")
-    connection_options(w, model=False)
-    policy_option(w)
-
-    k = sub.add_parser("soak", help="N agents for M minutes against one simulator and predictor: errors, latency, RSS")
-    k.add_argument("--task", default="reach_flag", help="task the agents play")
-    k.add_argument("--model", help="model file (default: the task's shipped model)")
-    k.add_argument("--agents", type=int, default=8, help="agents, each in its own thread with its own connections")
-    k.add_argument("--minutes", type=float, default=10.0, help="how long")
-    k.add_argument("--sim", help="simulator address host:port (default: start one locally; RSS is sampled then)")
-    k.add_argument("--predictor", help="prediction server host:port (default: start one on --model)")
-
-    b = sub.add_parser("bench", help="evaluation frames/s end to end against the CNN alone, in one run")
-    b.add_argument("--task", default="reach_flag", help="task to evaluate")
-    b.add_argument("--model", help="model file (default: the task's shipped model)")
-    b.add_argument("--agents", type=int, default=16, help="lock-step agents (and the CNN's batch size)")
-    b.add_argument("--rounds", type=int, default=200, help="evaluation rounds measured")
-    b.add_argument("--seconds", type=float, default=3.0, help="time for the in-process CNN measurement")
-
-    m = sub.add_parser("compare", help="evaluations on the same seeds, round by round against the first")
-    m.add_argument("base", help="the base evaluation's per-round JSON lines (evaluate --out)")
-    m.add_argument("others", nargs="+", metavar="other", help="evaluations of the same seeds to compare with it")
-    m.add_argument(
-        "--common",
-        action="store_true",
-        help="compare on the seeds every file holds (default: files of other seeds are refused)",
-    )
-    for command in (c, e, a, d, w, k, b, m):
-        add_json_flag(command)
+    for name, (text, options) in COMMAND_OPTIONS.items():
+        command = sub.add_parser(name, help=text)
+        options(command)
+        if name != "up":  # `up` runs until stopped; every other command ends in a summary
+            add_json_flag(command)
     return parser
 
 
@@ -252,10 +290,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def evaluate_command(args: argparse.Namespace, **analysis: Any) -> dict[str, Any]:
+def evaluate_command(args: argparse.Namespace, play: Callable[..., dict[str, Any]] | None = None) -> dict[str, Any]:
     """`evaluate` with `evaluate_options`' arguments: play, print the summary, write the rounds, the sweep and the
-    page; the summary. `analysis` goes to `agent_client.evaluate.evaluate` as it is (the research wing's
-    evaluation passes its shadow and teacher options there)."""
+    page; the summary. `play` stands in for `agent_client.evaluate.evaluate`, with its arguments (the research
+    wing's evaluation with its analyses)."""
     from agent_client.demo import serving
     from agent_client.evaluate import evaluate, load_records, success_curve
     from agent_client.plots import plot_lines, write_csv
@@ -267,13 +305,15 @@ def evaluate_command(args: argparse.Namespace, **analysis: Any) -> dict[str, Any
         sims = _sims(args.sim)
         predictor = args.predictor
         if not sims or not predictor:
-            local = stack.enter_context(Stack(None if predictor else _model_or_shipped(args.model, args.task)))
+            imports = [a for module in args.imports for a in ("--import", module)]
+            model = None if predictor else _model_or_shipped(args.model, args.task)
+            local = stack.enter_context(Stack(model, predictor_args=imports))
             sims = sims or [local.simulator]
             predictor = predictor or local.predictor
         fraction = 1.0 if args.sweep else args.time_limit_fraction
-        summary = evaluate(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed, agents=args.agents,
-                           time_limit_fraction=fraction, teacher=args.teacher, policy=args.policy, out=out,
-                           resume=args.resume, **analysis)  # fmt: skip
+        summary = (play or evaluate)(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed,
+                                     agents=args.agents, time_limit_fraction=fraction, teacher=args.teacher,
+                                     policy=args.policy, out=out, resume=args.resume)  # fmt: skip
         model = serving(predictor)
     _print_summary(summary)
     base = os.path.splitext(out)[0]

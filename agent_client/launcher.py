@@ -182,13 +182,15 @@ def train_model(
     progress: bool = False,
     code_cache: str | None = None,
     recipe: dict[str, Any] | None = None,
+    imports: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Train with `prediction-server train` as a separate process (the agent wing never imports torch).
 
     Returns the summary of its last stdout line (version, best_epoch, val_error, test_error); a failed run
     is a `RuntimeError` carrying the end of what it printed. With `progress`, its bar and epoch lines show
     on stderr. `recipe` (and `code_cache`, a recurrent network's encoder codes kept in that directory) are
-    recipe fields (docs/recipes.md), handed over as a recipe file that lives as long as the run.
+    recipe fields (docs/recipes.md), handed over as a recipe file that lives as long as the run; `imports` are
+    modules that register networks (`--import`).
     """
     argv = [sys.executable, "-m", "prediction_server.cli", "train", "--out", out, "--epochs", str(epochs),
             "--seed", str(seed)]  # fmt: skip
@@ -200,6 +202,8 @@ def train_model(
         argv += ["--init", init]
     if network:
         argv += ["--network", network]
+    for module in imports:
+        argv += ["--import", module]
     table = {**(recipe or {}), **({"code_cache": code_cache} if code_cache else {})}
     argv += [*extra] if progress else [*extra, "--quiet"]
     with tempfile.TemporaryDirectory(prefix="activenav-recipe-") as tmp:

@@ -8,8 +8,8 @@ import sys
 from typing import Any
 
 from prediction_server.config import COMMAND_LINE, DEVICES, PRECISIONS, TrainConfig, device_name, recipe_fields
-from prediction_server.plugins import import_modules
-from protocol.cli import add_json_flag, emit, program_parser, run_command
+from protocol.plugins import import_modules
+from protocol.cli import add_json_flag, emit, forward_moved, program_parser, run_command
 from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 
 
@@ -58,19 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
     train_options(train)
     add_json_flag(train)
 
-    ensemble = sub.add_parser("ensemble", help="one model of several recurrent models on one frozen encoder, "
-                              "acting by their average policy (nothing is trained)")  # fmt: skip
-    ensemble.add_argument("models", nargs="+", metavar="MODEL", help="two or more model files of one recurrent "
-                          "network, trained on the same frozen encoder (train --init M --encoder-only)")  # fmt: skip
-    ensemble.add_argument("--out", required=True, help="model file to write")
-    ensemble.add_argument("--weights-dtype", choices=["float32", "float16", "bfloat16"], default="float32",
-                          help="dtype of the saved weights (default float32: each member's own)")  # fmt: skip
-    add_json_flag(ensemble)
-
     init = sub.add_parser("init", help="write an untrained model file (a starting point, or a test double)")
     init.add_argument("--network", default="paper_cnn", help="network name (the registered networks)")
     init.add_argument("--out", required=True, help="model file to write")
     init.add_argument("--seed", type=int, default=0, help="seed of the random initial weights")
+    init.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                      help="import MODULE first (it may register networks; repeatable)")  # fmt: skip
     add_json_flag(init)
 
     bench = sub.add_parser("bench", help="model throughput, served throughput and latency, training speed")
@@ -171,6 +164,10 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: a user error is one line on stderr and exit code 1 (`protocol.cli`)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    forwarded = forward_moved("prediction-server", argv, MOVED)
+    if forwarded is not None:
+        return forwarded
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -200,6 +197,7 @@ def _init(args: argparse.Namespace) -> int:
     from prediction_server.modelfile import ModelSpec, save_model
     from prediction_server.networks import NETWORKS
 
+    import_modules(args.imports)
     if args.network not in NETWORKS:
         raise ValueError(f"unknown network {args.network!r}; networks are {sorted(NETWORKS)}")
     torch.manual_seed(args.seed)
@@ -208,16 +206,6 @@ def _init(args: argparse.Namespace) -> int:
     version = save_model(args.out, spec.build(), spec)
     print(f"{args.out}: untrained {args.network}, version {version}")
     emit({"model": args.out, "network": args.network, "version": version}, args.json)
-    return 0
-
-
-def _ensemble(args: argparse.Namespace) -> int:
-    from prediction_server.ensemble import ensemble_models
-
-    summary = ensemble_models(args.models, args.out, args.weights_dtype)
-    print(f"{args.out}: {summary['network']} of {summary['heads']} members, version {summary['version']}, "
-          f"{summary['bytes'] / 1e6:.1f} MB")  # fmt: skip
-    emit(summary, args.json)
     return 0
 
 
@@ -244,7 +232,9 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"serve": _serve, "train": _train, "init": _init, "ensemble": _ensemble, "bench": _bench}
+COMMANDS = {"serve": _serve, "train": _train, "init": _init, "bench": _bench}
+# commands that moved, kept for one release (CHANGELOG): each runs its new form
+MOVED = {"ensemble": ("activenav-research", "ensemble")}
 
 
 if __name__ == "__main__":

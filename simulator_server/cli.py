@@ -10,6 +10,7 @@ import sys
 from typing import Any
 
 from protocol.cli import add_json_flag, emit, forward_moved, program_parser, run_command
+from protocol.plugins import import_modules
 from protocol.server import DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 from simulator_server.config import DEFAULT_MAX_ENVIRONMENTS, CameraConfig, WorldConfig, replace_nested
 from simulator_server.tasks import TASKS
@@ -70,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     own = ", ".join(f"{name} {task.time_limit}" for name, task in TASKS.items())
     serve.add_argument("--time-limit", action="append", default=[], metavar="TASK=FRAMES",
                        help=f"a task's time limit in frames, every round (repeatable; default: {own})")  # fmt: skip
+    serve.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                       help="import MODULE first (it may register tasks: `register_task`; repeatable)")  # fmt: skip
     serve.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     _add_camera(serve)
 
@@ -124,6 +127,7 @@ def time_limits(pairs: list[str]) -> dict[str, int]:
 def _serve(args: argparse.Namespace) -> int:
     from simulator_server.server import SimulatorServer
 
+    import_modules(args.imports)  # before the time limits are read: they may name its tasks
     config = replace_nested(_config(args), task={"time_limits": time_limits(args.time_limit)})
     if args.workers <= 1 or args.worker:
         server = SimulatorServer(config, idle_timeout=args.idle_timeout, max_connections=args.max_connections,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -12,10 +13,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+PACKAGES = ("protocol", "simulator_server", "prediction_server", "agent_client", "activenav_research")
+
+
 def test_a_wheel_installs_and_evaluates_outside_the_checkout(tmp_path: Path) -> None:
+    # built from a copy, so that the build's own folders never land in the checkout
+    source = tmp_path / "source"
+    for name in PACKAGES:
+        shutil.copytree(ROOT / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / name, source / name)
     wheels = tmp_path / "wheels"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(wheels),
-                    str(ROOT)], check=True, capture_output=True, timeout=120)  # fmt: skip
+                    str(source)], check=True, capture_output=True, timeout=120)  # fmt: skip
     (wheel,) = wheels.glob("activenav-*.whl")
     # the dependencies (torch, numpy, ...) come from this interpreter's site-packages; activenav from the wheel
     venv = tmp_path / "venv"

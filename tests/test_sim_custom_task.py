@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import inspect
+import json
+import subprocess
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -97,3 +102,31 @@ def test_task_params_are_overridable_and_unknown_ones_are_an_error(registered: s
         NavigationEnv("reach_centre", config=bad).reset(seed=0)
     with pytest.raises(ValueError, match="taken"):
         register_task(type("Impostor", (ReachCentre,), {}))
+
+
+def test_a_task_of_ones_own_is_served_over_tcp_by_import_and_collected(tmp_path: Path) -> None:
+    # the task in a module of the user's, as a stranger writes it, registered when `serve --import` imports it
+    source = "\n".join(["from dataclasses import dataclass", "import numpy as np",
+                        "from simulator_server import register_task", "from simulator_server.rooms import make_room",
+                        "from simulator_server.tasks import Outcome, Target, Task", "", "",
+                        inspect.getsource(ReachCentre), "", "register_task(ReachCentre)", ""])  # fmt: skip
+    (tmp_path / "my_tasks.py").write_text(source)
+    serve = [sys.executable, "-m", "simulator_server.cli", "serve", "--import", "my_tasks", "--workers", "2"]
+    server = subprocess.Popen(serve, cwd=tmp_path, stdout=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout is not None
+        address = server.stdout.readline().split()[-1]
+        host, port = address.rsplit(":", 1)
+        with Client(host, int(port), name="stranger") as client:
+            assert "reach_centre" in {t["name"] for t in client.request("list_tasks")["tasks"]}
+        done = subprocess.run([sys.executable, "-m", "agent_client.cli", "collect", "--task", "reach_centre",
+                               "--frames", "30", "--agents", "2", "--sim", address, "--out", str(tmp_path / "d")],
+                              capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        assert json.loads(done.stdout.strip().splitlines()[-1])["samples"] >= 30
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+    refused = subprocess.run([sys.executable, "-m", "simulator_server.cli", "serve", "--import", "no_such_tasks"],
+                             cwd=tmp_path, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert refused.returncode == 1 and "--import no_such_tasks: ModuleNotFoundError" in refused.stderr

@@ -1,4 +1,4 @@
-"""`--import MODULE`: the modules a user names to register their own networks before a command runs.
+"""`--import MODULE`: the modules a user names to register their own networks or tasks before a command runs.
 
 This is explicit trust, as `python -m` is: a module is imported only because the command line names it, never
 because a model file names a network. MODULE is found on `sys.path` plus the current directory.
