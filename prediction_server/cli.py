@@ -8,8 +8,8 @@ import sys
 from typing import Any
 
 from prediction_server.config import COMMAND_LINE, DEVICES, PRECISIONS, TrainConfig, device_name, recipe_fields
-from protocol.plugins import import_modules
 from protocol.cli import add_json_flag, emit, forward_moved, program_parser, run_command
+from protocol.plugins import import_modules
 from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 
 
