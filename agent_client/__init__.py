@@ -15,3 +15,12 @@ import gymnasium as gym
 if "ActiveNav/Remote-v0" not in gym.registry:
     gym.register(id="ActiveNav/Remote-v0", entry_point="agent_client.remote_env:RemoteEnv",
                  vector_entry_point="agent_client.remote_vec_env:RemoteVecEnv")  # fmt: skip
+
+
+def __getattr__(name: str) -> object:
+    # `from agent_client import evaluate_policy` without importing the evaluation at every `import agent_client`
+    if name == "evaluate_policy":
+        from agent_client.policy_eval import evaluate_policy
+
+        return evaluate_policy
+    raise AttributeError(f"module 'agent_client' has no attribute {name!r}")

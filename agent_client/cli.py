@@ -17,7 +17,7 @@ from contextlib import ExitStack
 from typing import Any
 
 from agent_client.active import STRATEGIES, ActiveConfig
-from agent_client.launcher import LaunchError, Stack
+from agent_client.launcher import IMPORT_ENV, LaunchError, Stack
 from agent_client.links import TIMEOUT_ENV
 from agent_client.policy import ARGMAX, Policy
 from agent_client.seeds import DEMO, EVAL, TRAIN
@@ -39,6 +39,13 @@ def _policy(value: str) -> Policy:
 SIM_ENV, PREDICTOR_ENV = "ACTIVENAV_SIM", "ACTIVENAV_PREDICTOR"
 
 
+def import_option(p: Any) -> None:
+    """`--import MODULE`: the servers a command starts import it first (`$ACTIVENAV_IMPORT`: `launcher.Stack`)."""
+    p.add_argument("--import", dest="imports", action="append", default=None, metavar="MODULE",
+                   help=f"the servers started here import MODULE first: a task or network of one's own "
+                   f"(repeatable; ${IMPORT_ENV}, comma-separated)")  # fmt: skip
+
+
 def connection_options(p: argparse.ArgumentParser, predictor: bool = True, model: bool = True) -> None:
     """The shared connection options, in one group (`--sim`, `--predictor`; `--timeout` is the program's), each
     also read from its environment variable; `--model` for a predictor started locally."""
@@ -48,17 +55,10 @@ def connection_options(p: argparse.ArgumentParser, predictor: bool = True, model
     if predictor:
         g.add_argument("--predictor", default=os.environ.get(PREDICTOR_ENV) or None, metavar="HOST:PORT",
                        help=f"prediction server (${PREDICTOR_ENV}; default: start one on --model)")  # fmt: skip
+    import_option(g)
     if model:
         p.add_argument("--model", help="model file for a locally started predictor (default: the task's shipped "
                        "models/TASK.safetensors)")  # fmt: skip
-        p.add_argument(
-            "--import",
-            dest="imports",
-            action="append",
-            default=[],
-            metavar="MODULE",
-            help="a locally started predictor imports MODULE first (it registers the model's network)",
-        )
 
 
 def evaluate_options(e: argparse.ArgumentParser) -> None:
@@ -154,12 +154,14 @@ def _active_options(p: argparse.ArgumentParser) -> None:
 
 def _up_options(p: argparse.ArgumentParser) -> None:
     """`up`'s options."""
+    import_option(p)
     p.add_argument("--workers", type=int, default=1, help="simulator processes")
     p.add_argument("--model", help="model for the predictor (default: the shipped one; 'none' for no predictor)")
 
 
 def _demo_options(p: argparse.ArgumentParser) -> None:
     """`demo`'s options."""
+    import_option(p)
     p.add_argument("--task", default="reach_flag", help="task to show (its shipped model is models/TASK.safetensors)")
     p.add_argument("--model", help="model file (default: the task's shipped model)")
     p.add_argument("--rounds", type=int, default=50, help="evaluation rounds")
@@ -260,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.timeout is not None:  # for every link of this command, and the processes it starts
         os.environ[TIMEOUT_ENV] = str(args.timeout)
+    if getattr(args, "imports", None):  # for the servers this command starts (`launcher.Stack`)
+        os.environ[IMPORT_ENV] = ",".join(args.imports)
     if args.command is None:
         parser.print_help()
         return 0
@@ -305,9 +309,8 @@ def evaluate_command(args: argparse.Namespace, play: Callable[..., dict[str, Any
         sims = _sims(args.sim)
         predictor = args.predictor
         if not sims or not predictor:
-            imports = [a for module in args.imports for a in ("--import", module)]
             model = None if predictor else _model_or_shipped(args.model, args.task)
-            local = stack.enter_context(Stack(model, predictor_args=imports))
+            local = stack.enter_context(Stack(model))
             sims = sims or [local.simulator]
             predictor = predictor or local.predictor
         fraction = 1.0 if args.sweep else args.time_limit_fraction

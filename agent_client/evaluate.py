@@ -51,7 +51,7 @@ ANALYSIS_FIELDS = ("shadow", "teacher_shadow", "scored_at", "teacher_scored_at",
 
 def evaluate(
     sims: list[str],
-    predictor: str,
+    predictor: str | PredictorLink,
     *,
     task: str,
     rounds: int,
@@ -70,6 +70,8 @@ def evaluate(
     """Play `rounds` rounds, the network acting by `policy`; returns the summary (and writes per-round JSON
     lines to `out`).
 
+    `predictor` is a prediction server's address, or a link of the caller's that answers `model_info` and
+    `predict_batch` as `PredictorLink` does (`policy_eval.PolicyLink`: a policy of one's own).
     With `teacher_rounds=False` only the network plays (half the frames; the teacher's fields are None).
     `watch()` makes the `lockstep.Watcher` of each lock-step vector (the rounds' analysis: it may replace the
     network's actions), and `record(net_info, teacher_info)` the `analysis` of each round's record from the
@@ -81,7 +83,8 @@ def evaluate(
     # one lock-step vector per simulator, the agents spread over them
     links = [SimVecLink(address, name="evaluator") for address in sims[:agents]]
     slots = spread(agents, len(links))
-    pred_link = PredictorLink(predictor, name="evaluator")
+    own = isinstance(predictor, str)  # else a link of the caller's (`policy_eval.PolicyLink`), shared and not closed
+    pred_link = PredictorLink(predictor, name="evaluator") if isinstance(predictor, str) else predictor
     info = pred_link.model_info()
     require_same_world(links[0], info)
     full_limit = links[0].time_limit(task)
@@ -124,7 +127,7 @@ def evaluate(
 
     def run(i: int) -> int:
         # its own predictor connection per simulator: predict_batch calls of two vectors interleave freely
-        pred = pred_link if i == 0 else PredictorLink(predictor, name=f"evaluator{i}")
+        pred = PredictorLink(predictor, name=f"evaluator{i}") if i and isinstance(predictor, str) else pred_link
         try:
             return play_rounds(links[i], pred, task, take, done, slots=slots[i], time_limit=limit, teacher=teacher,
                                teacher_rounds=teacher_rounds, policy=policy,
@@ -133,7 +136,7 @@ def evaluate(
             failed.set()
             raise
         finally:
-            if i:
+            if pred is not pred_link:
                 pred.close()
 
     try:
@@ -148,7 +151,7 @@ def evaluate(
         bar.close()
         if sink:
             sink.close()
-        for link in (*links, pred_link):
+        for link in (*links, *([pred_link] if own else [])):
             link.close()
     elapsed = time.perf_counter() - started
     summary = summarise(list(records.values()), task, links[0].has_success[task], limit)

@@ -114,15 +114,25 @@ def start_predictor(model: str, models_dir: str | None = None, extra: list[str] 
     return start_server("predictor", [*argv, *(extra or [])], "predictor")
 
 
+IMPORT_ENV = "ACTIVENAV_IMPORT"  # comma-separated modules both servers import (`--import`: tasks, networks)
+
+
+def imported() -> list[str]:
+    """The modules of `$ACTIVENAV_IMPORT` (what a command's `--import` set), as both servers' `--import`s."""
+    modules = [m.strip() for m in os.environ.get(IMPORT_ENV, "").split(",") if m.strip()]
+    return [arg for module in modules for arg in ("--import", module)]
+
+
 class Stack:
-    """The two servers, started together and stopped together (a context manager)."""
+    """The two servers, started together and stopped together (a context manager); both import the modules of
+    `$ACTIVENAV_IMPORT` (a command's `--import`), so that a task or network of one's own is served."""
 
     def __init__(self, model: str | None, *, workers: int = 1, predictor_args: list[str] | None = None,
                  simulator_args: list[str] | None = None) -> None:  # fmt: skip
         self.model = model
         self.workers = workers
-        self.predictor_args = predictor_args or []
-        self.simulator_args = simulator_args or []
+        self.predictor_args = [*(predictor_args or []), *imported()]
+        self.simulator_args = [*(simulator_args or []), *imported()]
         self.children: list[Child] = []
 
     def start(self) -> Stack:

@@ -75,6 +75,9 @@ def save_model(path: str | os.PathLike[str], module: nn.Module, spec: ModelSpec,
         "training": spec.training,
         "world": spec.world,
     }
+    module = NETWORKS[spec.network].module if spec.network in NETWORKS else None
+    if module and module != "prediction_server.networks":  # a plug-in's: what `--import` brings it back with
+        meta["module"] = module
     data = save_tensors(tensors, metadata={"activenav": json.dumps(meta)})
     atomic_write(path, data)
     return version_of(data)
@@ -133,9 +136,11 @@ def _read_bytes(path: Path, max_bytes: int) -> bytes:
 def _spec(path: Path, meta: dict[str, Any]) -> ModelSpec:
     """The spec a file's metadata describes, every field checked before anything is allocated."""
     if meta.get("network") not in NETWORKS:
+        module = meta.get("module")
+        needs = f"--import {module}" if isinstance(module, str) else "--import MODULE, the module that registers it"
         raise ModelFileError(f"{path} names network {meta.get('network')!r}, which is not registered here: start "
-                             f"the command with --import MODULE, the module that registers it (register_network); "
-                             f"registered: {', '.join(sorted(NETWORKS))}")  # fmt: skip
+                             f"the command with {needs} (register_network); registered: "
+                             f"{', '.join(sorted(NETWORKS))}")  # fmt: skip
     shape = meta.get("input_shape")
     if (not isinstance(shape, list) or len(shape) != 2
             or not all(isinstance(v, int) and 8 <= v <= MAX_INPUT_SIDE for v in shape)):  # fmt: skip

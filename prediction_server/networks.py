@@ -18,6 +18,7 @@ named by `--import` (the research wing's ablations among them; docs/networks.md)
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -62,6 +63,7 @@ class NetworkSpec:
     preprocessing: str
     channels: int
     defaults: dict[str, Any]
+    module: str = "prediction_server.networks"  # the module that registered it (`--import` brings it back)
 
 
 NETWORKS: dict[str, NetworkSpec] = {}  # by name: `register_network` fills it
@@ -81,12 +83,17 @@ def register_network(name: str, build: Callable[..., nn.Module], *, preprocessin
       encoder (`RecurrentNet`'s `encode` and `sequence`);
     - `defaults` are its hyperparameters, recorded in every model file of it.
 
+    The module that calls it is recorded in the network's model files (`module`): a file of a network that is
+    not registered names the `--import` it needs.
+
     A name taken is a `ValueError` unless `replace`. Returns the spec."""
     if preprocessing not in CHANNELS:
         raise ValueError(f"preprocessing {preprocessing!r} is none of {sorted(CHANNELS)}")
     if name in NETWORKS and not replace:
         raise ValueError(f"network {name!r} is registered already; pass replace=True to replace it")
-    spec = NetworkSpec(name, build, preprocessing, CHANNELS[preprocessing], dict(defaults or {}))
+    caller = inspect.currentframe()
+    module = caller.f_back.f_globals.get("__name__", "") if caller and caller.f_back else ""
+    spec = NetworkSpec(name, build, preprocessing, CHANNELS[preprocessing], dict(defaults or {}), module)
     NETWORKS[name] = spec
     return spec
 

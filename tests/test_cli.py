@@ -82,7 +82,7 @@ def test_the_summary_is_the_last_stdout_line_and_the_json_file(tmp_path: Path) -
     assert last == json.loads(out.read_text()) and last["network"] == "small_cnn" and len(last["version"]) == 12
 
 
-CONNECTION = {"--sim", "--predictor", "--timeout"}  # shared by every agent command; not counted
+CONNECTION = {"--sim", "--predictor", "--timeout", "--import"}  # shared by the agent commands; not counted
 
 
 def options(prog: str, command: str) -> list[str]:

@@ -62,7 +62,7 @@ def test_a_network_of_ones_own_trains_and_serves_through_import(plugin: Path) ->
     # without the import, the model file names a network this process does not know: a clear model error
     refused = prediction_server("serve", "--model", str(model), cwd=plugin)
     assert refused.returncode == 1
-    assert "'tiny_net'" in refused.stderr and "--import MODULE" in refused.stderr
+    assert "'tiny_net'" in refused.stderr and "--import my_networks" in refused.stderr  # the file names its module
 
     server = subprocess.Popen([sys.executable, "-m", "prediction_server.cli", "serve", "--model", str(model),
                                "--import", "my_networks", "--port", "0"], cwd=plugin, stdout=subprocess.PIPE,

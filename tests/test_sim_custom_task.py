@@ -130,3 +130,24 @@ def test_a_task_of_ones_own_is_served_over_tcp_by_import_and_collected(tmp_path:
     refused = subprocess.run([sys.executable, "-m", "simulator_server.cli", "serve", "--import", "no_such_tasks"],
                              cwd=tmp_path, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert refused.returncode == 1 and "--import no_such_tasks: ModuleNotFoundError" in refused.stderr
+
+
+def test_the_example_task_is_collected_trained_and_evaluated_through_the_launcher(tmp_path: Path) -> None:
+    examples = Path(__file__).resolve().parents[1] / "examples"
+
+    def run(*argv: str) -> dict:
+        done = subprocess.run([sys.executable, "-m", *argv], cwd=examples, capture_output=True, text=True,
+                              timeout=200)  # fmt: skip
+        assert done.returncode == 0, done.stderr[-2000:]
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    data, model = tmp_path / "centre", tmp_path / "centre.safetensors"
+    collected = run("agent_client.cli", "collect", "--task", "reach_centre", "--import", "custom_task", "--frames",
+                    "200", "--agents", "4", "--keep", "0.5", "--out", str(data))  # fmt: skip
+    assert collected["samples"] >= 200
+    run("prediction_server.cli", "train", "--data", str(data), "--network", "small_cnn", "--epochs", "1", "--quiet",
+        "--out", str(model))  # fmt: skip
+    summary = run("agent_client.cli", "evaluate", "--task", "reach_centre", "--import", "custom_task", "--model",
+                  str(model), "--rounds", "4", "--agents", "2", "--time-limit-fraction", "0.1", "--out",
+                  str(tmp_path / "rounds.jsonl"))  # fmt: skip
+    assert summary["task"] == "reach_centre" and summary["rounds"] == 4 and summary["teacher_success_rate"] is not None
