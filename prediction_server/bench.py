@@ -5,7 +5,7 @@ measured in-process at batch 1, 8, 16 and 32 in fp32 and bf16, then served by a 
 subprocess and driven by 1, 4, 16 and 64 concurrent asyncio clients (one process, one connection each,
 one frame per request), in the server's default precision (`auto`: bf16 where the CPU runs it natively, else
 fp32), which the served figures are compared with. Training speed is measured on random frames for fp32 and
-bf16 (batch 64).
+bf16 (batch 64). With the onnx extra, the same model exported to ONNX runs in ONNX Runtime at the same batches.
 """
 
 from __future__ import annotations
@@ -120,6 +120,27 @@ def training_speed(spec: ModelSpec, precision: str, seconds: float, batch: int =
     return batch / statistics.median(times)
 
 
+def onnx_in_process(path: Path, seconds: float) -> dict[str, Any] | None:
+    """The same model exported to ONNX (`prediction-server export`) and run by ONNX Runtime (fp32), at the
+    batches `in_process` measures; None without the onnx extra."""
+    try:
+        from prediction_server.export import onnx_bytes
+        from prediction_server.onnxmodel import OnnxBytes, OnnxModel
+    except ImportError:
+        return None
+    try:
+        data, _ = onnx_bytes(path)
+    except ImportError:  # onnxscript or onnx missing: the export needs them
+        return None
+    model = OnnxModel(OnnxBytes(path.with_suffix(".onnx"), data, ""))
+    out = {}
+    for batch in (1, 8, 16, 32):
+        out[f"fp32_b{batch}"] = r = in_process(model, batch, seconds)  # type: ignore[arg-type]
+        print(f"in-process onnx fp32 batch {batch:2d}: {r['frames_per_s']:7.0f} frames/s "
+              f"{r['ms_per_call']:7.2f} ms/call", flush=True)  # fmt: skip
+    return out
+
+
 def main(args: argparse.Namespace) -> dict[str, Any]:
     """Run everything, print a report, and return the figures."""
     results: dict[str, Any] = {"network": args.network}
@@ -136,6 +157,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 results["in_process"][f"{precision}_b{batch}"] = r
                 print(f"in-process {precision} batch {batch:2d}: {r['frames_per_s']:7.0f} frames/s "
                       f"{r['ms_per_call']:7.2f} ms/call", flush=True)  # fmt: skip
+        results["onnx"] = onnx_in_process(path, args.seconds / 2)
         counts = [int(c) for c in args.clients.split(",")]
         results["served"] = served(path, counts, args.seconds)
         for n, r in results["served"].items():
@@ -155,4 +177,10 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         results["served1_p50_minus_in_process_b1_ms"] = extra
         print(f"served p50 at 1 client - in-process batch-1 latency = {extra:.2f} ms (goal <= 0.5 ms)")
     print(f"training bf16 / fp32 = {results['training']['bf16'] / results['training']['fp32']:.2f} (goal >= 2)")
+    if results["onnx"]:
+        for batch in (1, 16):
+            ours = max(ip[f"{p}_b{batch}"]["frames_per_s"] for p in ("fp32", "bf16"))
+            ratio = results["onnx"][f"fp32_b{batch}"]["frames_per_s"] / ours
+            results[f"onnx_vs_best_torch_b{batch}"] = ratio
+            print(f"onnx fp32 / the faster torch precision, batch {batch}: {ratio:.2f}")
     return results

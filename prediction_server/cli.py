@@ -19,7 +19,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     serve = sub.add_parser("serve", help="serve a model to many agents with dynamic batching")
-    serve.add_argument("--model", required=True, help="model file to serve")
+    serve.add_argument("--model", required=True, help="model file to serve: ours (.safetensors), or an ONNX file "
+                       "of the contract (.onnx, PROTOCOL.md; the onnx extra)")  # fmt: skip
     serve.add_argument("--models-dir", help="directory load_model may read from (default: the model's directory)")
     serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; beyond loopback, "
                        "load_model needs --control-token)")  # fmt: skip
@@ -65,6 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
     init.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
                       help="import MODULE first (it may register networks; repeatable)")  # fmt: skip
     add_json_flag(init)
+
+    export = sub.add_parser("export", help="a model file as an ONNX file of the contract (PROTOCOL.md), checked "
+                            "against it at fp32 before it is written; needs the onnx extra")  # fmt: skip
+    export.add_argument("model", help="the model file (.safetensors) to export")
+    export.add_argument("--out", required=True, help="the ONNX file to write")
+    export.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                        help="import MODULE first (it may register the model's network; repeatable)")  # fmt: skip
+    add_json_flag(export)
 
     bench = sub.add_parser("bench", help="model throughput, served throughput and latency, training speed")
     bench.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
@@ -209,6 +218,17 @@ def _init(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from prediction_server.export import export_model
+
+    import_modules(args.imports)
+    summary = export_model(args.model, args.out)
+    print(f"{args.out}: {summary['bytes'] / 1e6:.1f} MB; on {summary['frames']} frames the largest probability "
+          f"difference is {summary['max_prob_difference']:.1e}, {summary['argmax_differs']} argmax differ")  # fmt: skip
+    emit(summary, args.json)
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from prediction_server.bench import main as bench_main
 
@@ -232,7 +252,7 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"serve": _serve, "train": _train, "init": _init, "bench": _bench}
+COMMANDS = {"serve": _serve, "train": _train, "init": _init, "export": _export, "bench": _bench}
 # commands that moved, kept for one release (CHANGELOG): each runs its new form
 MOVED = {"ensemble": ("activenav-research", "ensemble")}
 

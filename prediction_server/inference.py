@@ -62,6 +62,25 @@ def _store_bf16(module: torch.nn.Module) -> None:
                 layer.to(torch.bfloat16)
 
 
+def set_taken(state: np.ndarray, taken: list[str | None], action_names: tuple[str, ...], feeds: bool,
+              name: str) -> np.ndarray:  # fmt: skip
+    """`Model.with_taken` for a model of `action_names` whose state does (`feeds`) or does not end with its
+    answer's one-hot; `name` names it in the errors."""
+    names = list(action_names)
+    unknown = [a for a in taken if a is not None and a not in names]
+    if unknown:
+        raise ValueError(f"taken holds {unknown[0]!r}; model {name} acts by {', '.join(names)}")
+    if len(taken) != len(state):
+        raise ValueError(f"taken has {len(taken)} entries for {len(state)} state rows")
+    if not feeds or all(a is None for a in taken):
+        return state
+    state = np.array(state, dtype=np.float32)
+    for row, action in zip(state, taken, strict=True):
+        if action is not None:
+            row[-len(names) :] = np.eye(len(names), dtype=np.float32)[names.index(action)]
+    return state
+
+
 class Model:
     """A network and everything about it; `predict()` takes raw RGB uint8 frames."""
 
@@ -111,19 +130,7 @@ class Model:
         answer, which its memory reads as the action taken): the action performed after the frame that made
         the row, where it was not the model's answer. None leaves a row as it is; a model whose state carries
         no action gets `state` back as it is. A name not in `action_names` is a `ValueError`."""
-        names = list(self.spec.action_names)
-        unknown = [a for a in taken if a is not None and a not in names]
-        if unknown:
-            raise ValueError(f"taken holds {unknown[0]!r}; model {self.name} acts by {', '.join(names)}")
-        if len(taken) != len(state):
-            raise ValueError(f"taken has {len(taken)} entries for {len(state)} state rows")
-        if not feeds_argmax(self.module) or all(a is None for a in taken):
-            return state
-        state = np.array(state, dtype=np.float32)
-        for row, action in zip(state, taken, strict=True):
-            if action is not None:
-                row[-len(names) :] = np.eye(len(names), dtype=np.float32)[names.index(action)]
-        return state
+        return set_taken(state, taken, self.spec.action_names, feeds_argmax(self.module), self.name)
 
     def logits(self, frames: np.ndarray, state: np.ndarray | None = None) -> tuple[torch.Tensor, np.ndarray | None]:
         """Raw outputs for a batch of frames (N, H, W, 3) uint8, and for a recurrent model the next state

@@ -111,7 +111,7 @@ def _read_metadata(path: Path, data: bytes) -> dict[str, Any]:
     return meta
 
 
-def _read_bytes(path: Path, max_bytes: int) -> bytes:
+def read_file_bytes(path: Path, max_bytes: int) -> bytes:
     """The file's bytes: a regular file (not a FIFO or a device) of at most `max_bytes`, checked before reading."""
     try:
         info = path.stat()
@@ -186,7 +186,7 @@ def read_model_bytes(path: str | os.PathLike[str], max_bytes: int = MAX_MODEL_BY
     field in range. No torch: the prediction server reads on a thread of its own, under a deadline (a slow
     disk or a FIFO stalls no batch); `check_model` then decodes the weights on the inference thread."""
     path = Path(path)
-    data = _read_bytes(path, max_bytes)
+    data = read_file_bytes(path, max_bytes)
     return ModelBytes(path, data, _spec(path, _read_metadata(path, data)))
 
 

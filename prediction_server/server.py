@@ -19,6 +19,7 @@ import torch
 from prediction_server.batcher import Batcher
 from prediction_server.inference import Model, Prediction
 from prediction_server.modelfile import ModelBytes, ModelFileError, build_model, check_model, read_model_bytes
+from prediction_server.onnxmodel import OnnxBytes, OnnxModel, read_onnx_bytes
 from protocol import ErrorCode, ProtocolError, Server, Session, decode_image, encode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
@@ -55,7 +56,7 @@ class PredictionServer(Server):
             self.batcher.call(torch.set_num_threads, threads)
         if not isinstance(model, Model):
             path = Path(model)
-            model = self.batcher.call(_build_and_warm, read_model_bytes(path), precision, device)
+            model = self.batcher.call(_build_and_warm, read_served(path, self.models_dir), precision, device)
         self.batcher.swap(model)
         self._swap_lock: asyncio.Lock | None = None
         for op in ("predict", "predict_batch", "model_info", "load_model", "stats"):
@@ -175,7 +176,8 @@ class PredictionServer(Server):
                 # read off the inference thread (a slow disk stalls no batch), then checked and built there (torch
                 # on a second thread would slow every batch: `check_model`)
                 try:
-                    raw = await asyncio.wait_for(asyncio.to_thread(read_model_bytes, path), LOAD_DEADLINE_S)
+                    raw = await asyncio.wait_for(asyncio.to_thread(read_served, path, self.models_dir),
+                                                 LOAD_DEADLINE_S)  # fmt: skip
                 except TimeoutError:
                     raise ModelFileError(f"reading {path} took longer than {LOAD_DEADLINE_S:g} s") from None
                 model = await self.batcher.run(_build_and_warm, raw, previous.precision, previous.device)
@@ -220,10 +222,21 @@ def _loopback(host: str) -> bool:
         return False
 
 
-def _build_and_warm(raw: ModelBytes, precision: str, device: Any) -> Model:
-    """On the inference thread: the weights checked, the network built and run once."""
-    data = check_model(raw)
-    model = Model(build_model(data), data.spec, data.version, raw.path.stem, precision, device)
+def read_served(path: Path, models_dir: Path) -> ModelBytes | OnnxBytes:
+    """A model file read and checked, not yet built: ours (`.safetensors`) or an ONNX file (`.onnx`)."""
+    if path.suffix == ".onnx":
+        return read_onnx_bytes(path, models_dir)
+    return read_model_bytes(path)
+
+
+def _build_and_warm(raw: ModelBytes | OnnxBytes, precision: str, device: Any) -> Model | OnnxModel:
+    """On the inference thread: the weights checked, the network built and run once (an ONNX file: in ONNX
+    Runtime, fp32, on the CPU)."""
+    if isinstance(raw, OnnxBytes):
+        model: Model | OnnxModel = OnnxModel(raw, torch.get_num_threads())
+    else:
+        data = check_model(raw)
+        model = Model(build_model(data), data.spec, data.version, raw.path.stem, precision, device)
     model.warm_up()
     return model
 
