@@ -218,6 +218,17 @@ def _compare_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _export_options(p: argparse.ArgumentParser) -> None:
+    """`export`'s options."""
+    p.add_argument("data", help="the data set directory to export (rounds the teacher drove)")
+    p.add_argument("--minari", required=True, metavar="DIR", help="write a Minari data set under DIR (its "
+                   "MINARI_DATASETS_PATH); needs the minari extra")  # fmt: skip
+    p.add_argument("--id", help="the Minari data set id (default activenav/TASK-NAME-v0)")
+    p.add_argument("--teacher", choices=["memory", "visual"], default="memory",
+                   help="the teacher that drove the rounds (they are replayed with it)")  # fmt: skip
+    connection_options(p, predictor=False, model=False)
+
+
 COMMAND_OPTIONS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
     "collect": ("the teacher drives; store frames and actions as a data set", _collect_options),
     "evaluate": ("the network drives; success rate against the teacher on the same seeds", evaluate_options),
@@ -228,6 +239,10 @@ COMMAND_OPTIONS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]
     "soak": ("N agents for M minutes against one simulator and predictor: errors, latency, RSS", _soak_options),
     "bench": ("evaluation frames/s end to end against the CNN alone, in one run", _bench_options),
     "compare": ("evaluations on the same seeds, round by round against the first", _compare_options),
+    "export": (
+        "a data set in another format: Minari (the rounds replayed from their seeds and checked)",
+        _export_options,
+    ),
 }
 
 
@@ -444,6 +459,18 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from agent_client.minari_export import export_minari
+
+    with ExitStack() as stack:
+        sim = (_sims(args.sim) or [stack.enter_context(Stack(None)).simulator])[0]
+        result = export_minari(args.data, args.minari, sim=sim, dataset_id=args.id, teacher=args.teacher)
+    print(f"{result['dataset_id']}: {result['episodes']} episodes, {result['steps']} steps under {result['path']} "
+          f"({result['checked_frames']} stored frames checked against the replay)")  # fmt: skip
+    emit(result, args.json)
+    return 0
+
+
 def _compare(args: argparse.Namespace) -> int:
     from agent_client.compare import compare, describe
     from agent_client.evaluate import load_records
@@ -463,7 +490,8 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo,
-            "watch": _watch, "soak": _soak, "bench": _bench, "compare": _compare}  # fmt: skip
+            "watch": _watch, "soak": _soak, "bench": _bench, "compare": _compare,
+            "export": _export}  # fmt: skip
 # commands that moved, kept for one release (CHANGELOG): each runs its new form
 MOVED = {"reproduce": ("activenav-research", "reproduce"),
          "evaluate --shadow": ("activenav-research", "evaluate")}  # fmt: skip
