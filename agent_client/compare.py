@@ -10,6 +10,7 @@ the seeds they share count, as the first 200 rounds of a 1,000-round evaluation 
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -91,6 +92,13 @@ def compare(files: dict[str, list[RoundRecord]], common: bool = False) -> dict[s
     without it, files of other seeds are refused."""
     if len(files) < 2:
         raise ValueError("compare needs a base evaluation and at least one other")
+    protocols = {name: {json.dumps(r.protocol, sort_keys=True) for r in records if r.protocol is not None}
+                 for name, records in files.items()}  # fmt: skip
+    seen = set().union(*protocols.values())
+    if len(seen) > 1:
+        named = ", ".join(f"{name}: {sorted(p)}" for name, p in protocols.items())
+        raise ValueError(f"the evaluations were played under other protocols (task, time limit, teacher, world or "
+                         f"metric): {named}")  # fmt: skip
     left_out = dict.fromkeys(files, 0)
     if common:
         shared = set.intersection(*(set(by_seed(records, name)) for name, records in files.items()))

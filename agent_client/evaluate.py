@@ -43,6 +43,18 @@ class RoundRecord:
     policy: str = "argmax"  # how the network's output became actions (`agent_client.policy`)
     # what a watcher recorded of the round (`evaluate(watch=)`: the research wing's analyses), else None
     analysis: dict[str, Any] | None = None
+    # the evaluation protocol it was played under (`protocol_of`): rounds of other protocols do not compare
+    protocol: dict[str, Any] | None = None
+
+
+PROTOCOL_VERSION = 1  # of the evaluation protocol: seeds, time limits, metrics; a change to any is a new version
+
+
+def protocol_of(task: str, time_limit: int, teacher: str, world: dict[str, Any], has_success: bool) -> dict[str, Any]:
+    """What a round's figures depend on besides the policy: the protocol's version, the task, its time limit,
+    the teacher on the same seeds, the simulator's world, and the metric (success, or the score)."""
+    return {"version": PROTOCOL_VERSION, "task": task, "time_limit": time_limit, "teacher": teacher, "world": world,
+            "metric": "success" if has_success else "score"}  # fmt: skip
 
 
 # fields of the per-round files of before, now the `analysis` of their records (where not None)
@@ -89,6 +101,7 @@ def evaluate(
     require_same_world(links[0], info)
     full_limit = links[0].time_limit(task)
     limit = max(1, int(round(full_limit * time_limit_fraction)))
+    protocol = protocol_of(task, limit, teacher, links[0].world, links[0].has_success[task])
     queue: list[int] = []  # the current phase's rounds still to start
     lock = threading.Lock()
     failed = threading.Event()  # one vector failed: the others take no new rounds
@@ -117,6 +130,7 @@ def evaluate(
             ref["score"] if played else None,
             str(policy),
             record(net, ref) if record else None,
+            protocol,
         )
         with lock:
             records[r] = row

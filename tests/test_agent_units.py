@@ -328,3 +328,18 @@ def test_a_per_round_file_of_before_keeps_its_analysis(tmp_path: Path) -> None:
     first, second = load_records(str(path))
     assert first.analysis == {"shadow": {"frames": 40, "agree": 30}, "scored_at": [40]} and second.analysis is None
     assert (first.seed, first.teacher_frames, second.success) == (7, 38, True)
+
+
+def test_compare_refuses_rounds_of_another_protocol() -> None:
+    from agent_client.compare import compare
+    from agent_client.evaluate import protocol_of
+
+    def rounds(limit: int) -> list[RoundRecord]:
+        p = protocol_of("reach_flag", limit, "memory", {"version": 2}, True)
+        return [RoundRecord(i, 100 + i, i % 2 == 0, 50, 0, 0, True, 40, 0, protocol=p) for i in range(4)]
+
+    assert compare({"a": rounds(450), "b": rounds(450)})["rows"][1]["paired"]["rounds"] == 4
+    with pytest.raises(ValueError, match="other protocols"):
+        compare({"a": rounds(450), "b": rounds(90)})
+    old = [RoundRecord(i, 100 + i, True, 50, 0, 0, True, 40, 0) for i in range(4)]  # files of before: no protocol
+    assert compare({"a": rounds(450), "old": old})["rows"][1]["paired"]["rounds"] == 4
