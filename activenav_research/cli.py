@@ -137,13 +137,12 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     from activenav_research.shadow import evaluate_with_analysis
     from agent_client.cli import evaluate_command
-    from agent_client.launcher import IMPORT_ENV
+    from agent_client.launcher import importing
 
-    # the wing's networks, for the servers started here
-    os.environ[IMPORT_ENV] = ",".join([*(args.imports or []), "activenav_research.networks"])
     acts = frozenset(p for p in args.teacher_acts.split(",") if p)
     play = partial(evaluate_with_analysis, shadow=args.shadow, teacher_from=args.teacher_from, teacher_acts=acts)
-    summary = evaluate_command(args, play)
+    with importing([*(args.imports or []), "activenav_research.networks"]):  # the wing's networks, served here
+        summary = evaluate_command(args, play)
     if "shadow" in summary:
         print_shadow(summary)
     emit(summary, args.json)

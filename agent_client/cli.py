@@ -17,7 +17,7 @@ from contextlib import ExitStack
 from typing import Any
 
 from agent_client.active import STRATEGIES, ActiveConfig
-from agent_client.launcher import IMPORT_ENV, LaunchError, Stack
+from agent_client.launcher import IMPORT_ENV, LaunchError, Stack, importing
 from agent_client.links import TIMEOUT_ENV
 from agent_client.policy import ARGMAX, Policy
 from agent_client.seeds import DEMO, EVAL, TRAIN
@@ -277,12 +277,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.timeout is not None:  # for every link of this command, and the processes it starts
         os.environ[TIMEOUT_ENV] = str(args.timeout)
-    if getattr(args, "imports", None):  # for the servers this command starts (`launcher.Stack`)
-        os.environ[IMPORT_ENV] = ",".join(args.imports)
     if args.command is None:
         parser.print_help()
         return 0
-    return run_command("agent-client", args.command, lambda: COMMANDS[args.command](args), errors=(DatasetError,))
+    with importing(getattr(args, "imports", None)):  # for the servers this command starts (`launcher.Stack`)
+        return run_command("agent-client", args.command, lambda: COMMANDS[args.command](args),
+                           errors=(DatasetError,))  # fmt: skip
 
 
 def _collect(args: argparse.Namespace) -> int:

@@ -17,7 +17,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -115,6 +115,21 @@ def start_predictor(model: str, models_dir: str | None = None, extra: list[str] 
 
 
 IMPORT_ENV = "ACTIVENAV_IMPORT"  # comma-separated modules both servers import (`--import`: tasks, networks)
+
+
+@contextlib.contextmanager
+def importing(modules: Sequence[str] | None) -> Iterator[None]:
+    """For this block, the servers `Stack` starts also import `modules` (`$ACTIVENAV_IMPORT`, set and restored)."""
+    before = os.environ.get(IMPORT_ENV)
+    if modules:
+        os.environ[IMPORT_ENV] = ",".join([*(m for m in (before or "").split(",") if m), *modules])
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(IMPORT_ENV, None)
+        else:
+            os.environ[IMPORT_ENV] = before
 
 
 def imported() -> list[str]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -343,3 +344,16 @@ def test_compare_refuses_rounds_of_another_protocol() -> None:
         compare({"a": rounds(450), "b": rounds(90)})
     old = [RoundRecord(i, 100 + i, True, 50, 0, 0, True, 40, 0) for i in range(4)]  # files of before: no protocol
     assert compare({"a": rounds(450), "old": old})["rows"][1]["paired"]["rounds"] == 4
+
+
+def test_the_modules_the_servers_import_are_set_for_one_command_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    from agent_client.launcher import IMPORT_ENV, imported, importing
+
+    monkeypatch.setenv(IMPORT_ENV, "mine")
+    with importing(["custom_task"]):
+        assert imported() == ["--import", "mine", "--import", "custom_task"]
+    assert imported() == ["--import", "mine"]
+    monkeypatch.delenv(IMPORT_ENV)
+    with importing(None):
+        assert imported() == []
+    assert IMPORT_ENV not in os.environ
