@@ -65,16 +65,16 @@ def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module,
     """The network to train: the `--init` model's (its weights, version and world), or a new one of
     `cfg.network` taking frames of `input_shape` (the data's)."""
     if cfg.memory is not None and cfg.memory < 1:
-        raise ValueError(f"--memory is a recurrent network's units, at least 1, got {cfg.memory}")
+        raise ValueError(f"memory is a recurrent network's units, at least 1, got {cfg.memory}")
     hyper = {} if cfg.memory is None else {"memory": cfg.memory}
     if recurrent(cfg.network):  # its encoder (or all of it) is read from --init by `train_recurrent`
         spec = ModelSpec(cfg.network, hyper, input_shape, DEFAULT_ACTIONS)  # type: ignore[arg-type]
         return spec.build(), spec, None, None
     if cfg.encoder_only:  # a new frame network on --init's encoder (a frame or recurrent model's), all trained
         if not cfg.init or not cfg.network:
-            raise ValueError("--encoder-only takes --init's encoder into a new --network: give both")
+            raise ValueError("encoder_only takes --init's encoder into a new --network: give both")
         if cfg.memory is not None:
-            raise ValueError(f"--memory is for a recurrent network; {cfg.network} has no memory")
+            raise ValueError(f"memory is for a recurrent network; {cfg.network} has no memory")
         spec = ModelSpec(cfg.network, {}, input_shape, DEFAULT_ACTIONS)
         module = spec.build()
         version, world, _ = encoder_from(cfg.init, module, spec, encoder_only=True)
@@ -85,7 +85,7 @@ def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module,
         return spec.build(), spec, None, None
     if cfg.memory is not None:
         named = cfg.network or (init[1].network if init else "paper_cnn")
-        raise ValueError(f"--memory is for a recurrent network; {named} has no memory")
+        raise ValueError(f"memory is for a recurrent network; {named} has no memory")
     if init is not None:
         module, spec, init_version = init
         if cfg.network and cfg.network != spec.network:

@@ -164,12 +164,12 @@ def encoder_from(init: str, module: nn.Module, spec: ModelSpec,
         if theirs != mine:
             raise ValueError(f"--init {init} is a {spec.network} of {theirs} members (an ensemble), this training's "
                              f"has {mine}: go on from one of its members' files, or take its encoder alone with "
-                             "--encoder-only")  # fmt: skip
+                             "encoder_only")  # fmt: skip
         theirs, mine = getattr(source, "memory", None), getattr(module, "memory", None)
         if theirs != mine:
             raise ValueError(f"--init {init} is a {spec.network} of memory {theirs}, this training's has {mine}: "
-                             f"give --memory {theirs} to go on from it, or take its encoder alone with "
-                             "--encoder-only")  # fmt: skip
+                             f"set memory = {theirs} in the recipe to go on from it, or take its encoder alone with "
+                             "encoder_only")  # fmt: skip
         module.load_state_dict(source.state_dict())
         return version, source_spec.world, "all"
     if source_spec.preprocessing != spec.preprocessing:
@@ -245,8 +245,8 @@ def encode_rounds(dirs: list[str], module: nn.Module, spec: ModelSpec, precision
     for directory in dirs:
         manifest = read_manifest(directory)
         if goals and not manifest.get("goal"):
-            raise DatasetError(f"data set {directory} holds no teacher targets (goal), which --aux-goal, "
-                               "--unseen-weight, --steer-weight, --search-weight, --mirror and --dagger-search-weight "
+            raise DatasetError(f"data set {directory} holds no teacher targets (goal), which aux_goal, "
+                               "unseen_weight, steer_weight, search_weight, mirror and dagger_search_weight "
                                "read: collect it with --goal")  # fmt: skip
         recorded = taken and bool(manifest.get("taken"))  # else the labels must be the actions performed
         if taken and not recorded and manifest.get("noise"):
@@ -531,32 +531,32 @@ def train_recurrent(cfg: TrainConfig, module: nn.Module, spec: ModelSpec, device
     module.to(device)
     rng = np.random.default_rng(cfg.seed)
     if cfg.aux_goal < 0 or (cfg.aux_goal and not module.remember):
-        raise ValueError(f"--aux-goal is a weight >= 0 for a network with a memory, got {cfg.aux_goal} for "
+        raise ValueError(f"aux_goal is a weight >= 0 for a network with a memory, got {cfg.aux_goal} for "
                          f"{spec.network}")  # fmt: skip
     reads_actions = feeds_argmax(module)  # and in training, the actions performed (`taken`, else the labels)
     if bool(getattr(module, "tracker_part", None)) and not cfg.aux_goal:
-        raise ValueError(f"{spec.network}'s tracker learns only from --aux-goal (a weight > 0, on data collected "
+        raise ValueError(f"{spec.network}'s tracker learns only from aux_goal (a weight > 0, on data collected "
                          "with --goal)")  # fmt: skip
     if cfg.unseen_weight <= 0:
-        raise ValueError(f"--unseen-weight is a weight > 0 (1: every frame alike), got {cfg.unseen_weight}")
+        raise ValueError(f"unseen_weight is a weight > 0 (1: every frame alike), got {cfg.unseen_weight}")
     if cfg.dagger_search_weight < 0:
-        raise ValueError(f"--dagger-search-weight is a weight >= 0 (1: every frame alike), got "
+        raise ValueError(f"dagger_search_weight is a weight >= 0 (1: every frame alike), got "
                          f"{cfg.dagger_search_weight}")  # fmt: skip
     if cfg.search_weight <= 0:
-        raise ValueError(f"--search-weight is a weight > 0 (1: every frame alike), got {cfg.search_weight}")
+        raise ValueError(f"search_weight is a weight > 0 (1: every frame alike), got {cfg.search_weight}")
     if cfg.steer_weight <= 0:
-        raise ValueError(f"--steer-weight is a weight > 0 (1: every frame alike), got {cfg.steer_weight}")
+        raise ValueError(f"steer_weight is a weight > 0 (1: every frame alike), got {cfg.steer_weight}")
     if not 0 <= cfg.steer_from_deg < 180 or (cfg.steer_from_deg and cfg.steer_weight == 1):
-        raise ValueError(f"--steer-from-deg is an angle in [0, 180) degrees that narrows --steer-weight (not 1), "
-                         f"got {cfg.steer_from_deg} with --steer-weight {cfg.steer_weight}")  # fmt: skip
+        raise ValueError(f"steer_from_deg is an angle in [0, 180) degrees that narrows steer_weight (not 1), "
+                         f"got {cfg.steer_from_deg} with steer_weight {cfg.steer_weight}")  # fmt: skip
     turns = tuple(i for i, name in enumerate(spec.action_names) if name in TURNS)
     goals = (cfg.aux_goal > 0 or cfg.unseen_weight != 1 or cfg.dagger_search_weight != 1 or cfg.steer_weight != 1
              or cfg.search_weight != 1 or cfg.mirror)  # fmt: skip
     if not 0 <= cfg.action_dropout < 1 or (cfg.action_dropout and not reads_actions):
-        raise ValueError(f"--action-dropout is a probability in [0, 1) for a network that reads its previous "
+        raise ValueError(f"action_dropout is a probability in [0, 1) for a network that reads its previous "
                          f"action (rgb_gru_act), got {cfg.action_dropout} for {spec.network}")  # fmt: skip
     if not 0 <= cfg.code_dropout < 1:
-        raise ValueError(f"--code-dropout is a probability in [0, 1), got {cfg.code_dropout}")
+        raise ValueError(f"code_dropout is a probability in [0, 1), got {cfg.code_dropout}")
     hide = torch.Generator().manual_seed(cfg.seed)  # which previous actions --action-dropout hides, and codes
     rounds = encode_rounds(cfg.data, module, spec, cfg.precision, device, cfg.code_cache, goals, reads_actions)
     mirrored = None

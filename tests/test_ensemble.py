@@ -130,7 +130,7 @@ def test_an_ensemble_refuses_what_does_not_fit(tmp_path: Path) -> None:
     spec = ModelSpec("rgb_gru_track", {}, (90, 120), DEFAULT_ACTIONS)
     assert encoder_from(str(tmp_path / "ab.st"), spec.build(), spec)[2] == "encoder"
     bigger = ModelSpec("rgb_gru_track_ensemble", {"heads": 3}, (90, 120), DEFAULT_ACTIONS)
-    with pytest.raises(ValueError, match=r"of 2 members .* --encoder-only"):
+    with pytest.raises(ValueError, match=r"of 2 members .* encoder_only"):
         encoder_from(str(tmp_path / "ab.st"), bigger.build(), bigger)
 
 

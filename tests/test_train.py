@@ -284,13 +284,13 @@ def test_the_memorys_size_is_chosen_recorded_and_kept_when_training_goes_on(cue:
     _, state = served_round(Model.from_file(out, "fp32"), np.stack([s[0] for s in samples]))
     assert state is not None and state.shape == (1, 32)
     common = {"data": [str(data)], "epochs": 1, "batch_size": 8, "quiet": True}
-    with pytest.raises(ValueError, match=r"of memory 32, this training's has 128: give --memory 32"):
+    with pytest.raises(ValueError, match=r"of memory 32, this training's has 128: set memory = 32"):
         train(TrainConfig(init=str(out), out=str(tmp_path / "a.st"), **common))  # type: ignore[arg-type]
     again = train(TrainConfig(init=str(out), memory=32, out=str(tmp_path / "b.st"), **common))  # type: ignore[arg-type]
     assert again["init"]["taken"] == "all"
     with pytest.raises(ValueError, match="at least 1, got 0"):
         train(TrainConfig(network="paper_gru", init=str(encoder), memory=0, out=str(tmp_path / "c.st"), **common))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="--memory is for a recurrent network; paper_cnn has no memory"):
+    with pytest.raises(ValueError, match="memory is for a recurrent network; paper_cnn has no memory"):
         train(TrainConfig(init=str(encoder), memory=64, out=str(tmp_path / "d.st"), **common))  # type: ignore[arg-type]
     assert not any((tmp_path / name).exists() for name in ("a.st", "c.st", "d.st"))
 
@@ -318,7 +318,7 @@ def test_code_dropout_drops_codes_in_training_only_each_from_the_seed(cue: tuple
     recorded = summaries["b"]["test_error"]
     assert recorded > 0 and sequence_error(b, rounds)[0] == pytest.approx(recorded, abs=1e-5)
     once = {"data": [str(data)], "epochs": 1, "batch_size": 8, "quiet": True}
-    with pytest.raises(ValueError, match=r"--code-dropout is a probability in \[0, 1\), got 1.0"):
+    with pytest.raises(ValueError, match=r"code_dropout is a probability in \[0, 1\), got 1.0"):
         train(TrainConfig(network="paper_gru", init=str(encoder), code_dropout=1.0, out=str(tmp_path / "x.st"), **once))  # type: ignore[arg-type]
     with pytest.raises(
         ValueError, match="code_dropout: recipe fields only the recurrent trainer reads; paper_cnn has no memory"
@@ -543,7 +543,7 @@ def test_the_frames_whose_target_is_out_of_view_can_count_more(cue: tuple[Path, 
     assert "val_unseen_error" not in runs[0]["history"][0]
     assert runs[0]["history"][0]["train_loss"] != runs[1]["history"][0]["train_loss"]
     assert load_model(tmp_path / "w5.0.st")[1].training["config"]["unseen_weight"] == 5.0
-    with pytest.raises(DatasetError, match="--dagger-search-weight read: collect it with --goal"):
+    with pytest.raises(DatasetError, match="dagger_search_weight read: collect it with --goal"):
         train(TrainConfig(data=[str(data)], network="paper_gru", init=str(encoder), unseen_weight=5.0,
                           out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
     with pytest.raises(ValueError, match="is a weight > 0"):
@@ -583,7 +583,7 @@ def test_the_teachers_search_in_dagger_rounds_can_count_less(cue: tuple[Path, Pa
     runs = [train(TrainConfig(out=str(tmp_path / f"s{w}.st"), dagger_search_weight=w, **common)) for w in (1.0, 0.0)]  # type: ignore[arg-type]
     assert runs[0]["history"][0]["train_loss"] != runs[1]["history"][0]["train_loss"]
     assert load_model(tmp_path / "s0.0.st")[1].training["config"]["dagger_search_weight"] == 0.0
-    with pytest.raises(ValueError, match="--dagger-search-weight is a weight >= 0"):
+    with pytest.raises(ValueError, match="dagger_search_weight is a weight >= 0"):
         train(TrainConfig(out=str(tmp_path / "x.st"), dagger_search_weight=-1.0, **common))  # type: ignore[arg-type]
     assert not (tmp_path / "x.st").exists()
 
@@ -618,9 +618,9 @@ def test_the_teachers_turns_towards_a_target_in_view_can_count_more(cue: tuple[P
     runs = [train(TrainConfig(out=str(tmp_path / f"t{w}.st"), steer_weight=w, **common)) for w in (1.0, 5.0)]  # type: ignore[arg-type]
     assert runs[0]["history"][0]["train_loss"] != runs[1]["history"][0]["train_loss"]
     assert load_model(tmp_path / "t5.0.st")[1].training["config"]["steer_weight"] == 5.0
-    with pytest.raises(ValueError, match="--steer-weight is a weight > 0"):
+    with pytest.raises(ValueError, match="steer_weight is a weight > 0"):
         train(TrainConfig(out=str(tmp_path / "x.st"), steer_weight=0.0, **common))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="--steer-from-deg is an angle"):  # it narrows a weight, none here
+    with pytest.raises(ValueError, match="steer_from_deg is an angle"):  # it narrows a weight, none here
         train(TrainConfig(out=str(tmp_path / "x.st"), steer_from_deg=10.0, **common))  # type: ignore[arg-type]
     assert not (tmp_path / "x.st").exists()
 
@@ -652,9 +652,9 @@ def test_a_mirrored_training_learns_the_turns_its_data_shows_one_way_only(cue: t
     assert mirrored["val_samples"] == plain["val_samples"]  # validation is not mirrored
     shards = len(read_manifest(tmp_path / "left")["shards"]), len(read_manifest(tmp_path / "right")["shards"])
     assert len(list((tmp_path / "codes").glob("codes-*.npy"))) == 2 * shards[0] + shards[1]  # mirrors kept apart
-    with pytest.raises(ValueError, match="--search-weight is a weight > 0"):
+    with pytest.raises(ValueError, match="search_weight is a weight > 0"):
         train(TrainConfig(**{**common, "out": str(tmp_path / "x.st"), "search_weight": 0.0}))
-    with pytest.raises(DatasetError, match="--mirror"):
+    with pytest.raises(DatasetError, match="mirror"):
         train(TrainConfig(**{**common, "data": [str(tmp_path / "right")], "out": str(tmp_path / "x.st"),
                              "mirror": True}))  # fmt: skip
     assert not (tmp_path / "x.st").exists()
@@ -883,7 +883,7 @@ def test_a_tracker_learns_where_the_target_is_and_the_policy_reads_it_without_tr
         assert (grad is not None and bool(grad.abs().sum() > 0)) == bool(weight)
         assert net.gru.weight_ih_l0.grad is not None
     assert_served_as_played(out, load_frames(test)[0][:12])
-    with pytest.raises(ValueError, match="tracker learns only from --aux-goal"):
+    with pytest.raises(ValueError, match="tracker learns only from aux_goal"):
         train(TrainConfig(data=[str(tmp_path / "goals")], network="rgb_gru_track", init=str(encoder),
                           out=str(tmp_path / "x.st"), epochs=1, quiet=True))  # fmt: skip
 
