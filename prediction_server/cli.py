@@ -9,7 +9,7 @@ from typing import Any
 
 from prediction_server.config import COMMAND_LINE, DEVICES, PRECISIONS, TrainConfig, device_name, recipe_fields
 from protocol.cli import add_json_flag, emit, forward_moved, program_parser, run_command
-from protocol.plugins import import_modules
+from protocol.plugins import add_import_flag, import_modules
 from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 
 
@@ -41,8 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--device", type=device_name, default="cpu", metavar="|".join(DEVICES), help="auto: CUDA where present"
     )
-    serve.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                       help="import MODULE first (it may register networks; repeatable)")  # fmt: skip
+    add_import_flag(serve)
     serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
                        help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
     serve.add_argument(
@@ -63,16 +62,14 @@ def build_parser() -> argparse.ArgumentParser:
     init.add_argument("--network", default="paper_cnn", help="network name (the registered networks)")
     init.add_argument("--out", required=True, help="model file to write")
     init.add_argument("--seed", type=int, default=0, help="seed of the random initial weights")
-    init.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                      help="import MODULE first (it may register networks; repeatable)")  # fmt: skip
+    add_import_flag(init)
     add_json_flag(init)
 
     export = sub.add_parser("export", help="a model file as an ONNX file of the contract (PROTOCOL.md), checked "
                             "against it at fp32 before it is written; needs the onnx extra")  # fmt: skip
     export.add_argument("model", help="the model file (.safetensors) to export")
     export.add_argument("--out", required=True, help="the ONNX file to write")
-    export.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                        help="import MODULE first (it may register the model's network; repeatable)")  # fmt: skip
+    add_import_flag(export, "the model's network")
     add_json_flag(export)
 
     bench = sub.add_parser("bench", help="model throughput, served throughput and latency, training speed")
@@ -111,8 +108,7 @@ def train_options(train: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="a TOML recipe of the other knobs (docs/recipes.md); the options here override it",
     )
-    data.add_argument("--import", dest="imports", action="append", default=given, metavar="MODULE",
-                      help="import MODULE first (it may register networks; repeatable)")  # fmt: skip
+    add_import_flag(data)
     run = train.add_argument_group("training")
     run.add_argument("--epochs", type=int, default=given, help=f"passes over the data (default {d.epochs})")
     run.add_argument(

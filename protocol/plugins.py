@@ -10,6 +10,14 @@ import importlib
 import os
 import sys
 from collections.abc import Iterable
+from typing import Any
+
+
+def add_import_flag(parser: Any, registers: str = "networks") -> None:
+    """`--import MODULE` (repeatable) on `parser` (or an argument group): the modules `import_modules` takes, as
+    `args.imports`; `registers` says what such a module registers, in the help."""
+    parser.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                        help=f"import MODULE first (it may register {registers}; repeatable)")  # fmt: skip
 
 
 def import_modules(names: Iterable[str]) -> list[str]:

@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from protocol.cli import add_json_flag, emit, forward_moved, program_parser, run_command
-from protocol.plugins import import_modules
+from protocol.plugins import add_import_flag, import_modules
 from protocol.server import DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 from simulator_server.config import DEFAULT_MAX_ENVIRONMENTS, CameraConfig, WorldConfig, replace_nested
 from simulator_server.tasks import TASKS
@@ -71,8 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     own = ", ".join(f"{name} {task.time_limit}" for name, task in TASKS.items())
     serve.add_argument("--time-limit", action="append", default=[], metavar="TASK=FRAMES",
                        help=f"a task's time limit in frames, every round (repeatable; default: {own})")  # fmt: skip
-    serve.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                       help="import MODULE first (it may register tasks: `register_task`; repeatable)")  # fmt: skip
+    add_import_flag(serve, "tasks: `register_task`")
     serve.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     _add_camera(serve)
 
