@@ -1,77 +1,47 @@
-"""A task of one's own: defined here alone, registered, listed by the server, playable, and made by gym.make."""
+"""A task of one's own, as a user writes it (`examples/custom_task.py`, a file of its own): registered, listed by
+the server, playable, made by gym.make, served by `serve --import`, collected, trained and evaluated."""
 
 from __future__ import annotations
 
-import inspect
+import importlib.util
 import json
 import subprocess
 import sys
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 import pytest
 
 from protocol import Client
 from protocol.thread import ServerThread
 from simulator_server import TASKS, register_task
-from simulator_server.rooms import make_room
 from simulator_server.server import SimulatorServer
-from simulator_server.tasks import Outcome, Target, Task
 
-
-class ReachCentre(Task):
-    """Walk to the flag in the middle of the room.
-
-    | | |
-    |---|---|
-    | room | rectangle or L, sides 6–20 m |
-    | success | within reach of the flag: +1, terminated |
-    """
-
-    name = "reach_centre"
-    gym_name = "ReachCentre"
-    time_limit = 600
-
-    @dataclass(frozen=True)
-    class Params:
-        """Where the flag stands, as a fraction of the room's bounds."""
-
-        where: float = 0.5
-
-    def generate(self, rng: np.random.Generator) -> None:
-        room = make_room(rng, self.config.room, allow_l=False)
-        self.world.build(rng, room)
-        x0, y0, x1, y1 = room.bounds
-        w = self.params.where
-        self.flag = self.world.add_object(
-            "flag", np.array([x0 + w * (x1 - x0), y0 + w * (y1 - y0)]), 0.05, (220, 30, 30)
-        )
-        start = room.sample_point(rng, margin=0.6, avoid=[(self.flag.position, 2.0)])
-        self.world.place_agent(start, rng.uniform(0, 2 * np.pi))
-
-    def targets(self) -> list[Target]:
-        return [Target(0, self.flag.position, 0.25)]
-
-    def evaluate(self) -> Outcome:
-        if self.reached(self.flag.position, self.flag.radius):
-            return Outcome(1.0, terminated=True, success=True, events=["reached_centre"])
-        return Outcome()
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 @pytest.fixture
-def registered() -> Iterator[str]:
-    env_id = register_task(ReachCentre)
-    yield env_id
-    del TASKS[ReachCentre.name]  # other tests (and their subprocesses) see the four built-in tasks
-    del gym.registry[env_id]
+def registered() -> Iterator[tuple[str, type]]:
+    """The example imported as a user would (`import custom_task` registers it): its Gymnasium id and task class;
+    unregistered afterwards, so that other tests (and their subprocesses) see the four built-in tasks."""
+    spec = importlib.util.spec_from_file_location("custom_task", EXAMPLES / "custom_task.py")
+    assert spec and spec.loader
+    module = sys.modules["custom_task"] = importlib.util.module_from_spec(spec)  # its dataclasses look it up there
+    spec.loader.exec_module(module)
+    task = module.ReachCentre
+    yield gym_id(task), task
+    del TASKS[task.name], gym.registry[gym_id(task)], sys.modules["custom_task"]
 
 
-def test_a_fifth_task_is_listed_resettable_playable_and_made_by_gym(registered: str) -> None:
-    assert registered == "ActiveNav/ReachCentre-v1"
-    env = gym.make(registered, label=True)
+def gym_id(task: type) -> str:
+    return f"ActiveNav/{task.gym_name}-v1"
+
+
+def test_a_fifth_task_is_listed_resettable_playable_and_made_by_gym(registered: tuple[str, type]) -> None:
+    env_id, ReachCentre = registered
+    assert env_id == "ActiveNav/ReachCentre-v1" and TASKS["reach_centre"] is ReachCentre
+    env = gym.make(env_id, label=True)
     assert "middle of the room" in type(env.unwrapped).__doc__
     _, info = env.reset(seed=1)
     for _ in range(ReachCentre.time_limit):
@@ -82,12 +52,13 @@ def test_a_fifth_task_is_listed_resettable_playable_and_made_by_gym(registered: 
     with ServerThread(SimulatorServer()) as (host, port), Client(host, port, name="t") as client:
         listed = {t["name"]: t for t in client.request("list_tasks")["tasks"]}
         assert listed["reach_centre"]["time_limit"] == 600
-        assert listed["reach_centre"]["gym_id"] == registered
+        assert listed["reach_centre"]["gym_id"] == env_id
         reply = client.request("reset", task="reach_centre", seed=1, label=True)
         assert client.request("step", action=reply["info"]["teacher_action"])["info"]["frames"] == 1
 
 
-def test_task_params_are_overridable_and_unknown_ones_are_an_error(registered: str) -> None:
+def test_task_params_are_overridable_and_unknown_ones_are_an_error(registered: tuple[str, type]) -> None:
+    _, ReachCentre = registered
     from simulator_server.config import WorldConfig, replace_nested
     from simulator_server.env import NavigationEnv
 
@@ -105,14 +76,9 @@ def test_task_params_are_overridable_and_unknown_ones_are_an_error(registered: s
 
 
 def test_a_task_of_ones_own_is_served_over_tcp_by_import_and_collected(tmp_path: Path) -> None:
-    # the task in a module of the user's, as a stranger writes it, registered when `serve --import` imports it
-    source = "\n".join(["from dataclasses import dataclass", "import numpy as np",
-                        "from simulator_server import register_task", "from simulator_server.rooms import make_room",
-                        "from simulator_server.tasks import Outcome, Target, Task", "", "",
-                        inspect.getsource(ReachCentre), "", "register_task(ReachCentre)", ""])  # fmt: skip
-    (tmp_path / "my_tasks.py").write_text(source)
-    serve = [sys.executable, "-m", "simulator_server.cli", "serve", "--import", "my_tasks", "--workers", "2"]
-    server = subprocess.Popen(serve, cwd=tmp_path, stdout=subprocess.PIPE, text=True)
+    # the example's module, registered when `serve --import` imports it (run from examples/, as its docstring says)
+    serve = [sys.executable, "-m", "simulator_server.cli", "serve", "--import", "custom_task", "--workers", "2"]
+    server = subprocess.Popen(serve, cwd=EXAMPLES, stdout=subprocess.PIPE, text=True)
     try:
         assert server.stdout is not None
         address = server.stdout.readline().split()[-1]
@@ -133,10 +99,8 @@ def test_a_task_of_ones_own_is_served_over_tcp_by_import_and_collected(tmp_path:
 
 
 def test_the_example_task_is_collected_trained_and_evaluated_through_the_launcher(tmp_path: Path) -> None:
-    examples = Path(__file__).resolve().parents[1] / "examples"
-
     def run(*argv: str) -> dict:
-        done = subprocess.run([sys.executable, "-m", *argv], cwd=examples, capture_output=True, text=True,
+        done = subprocess.run([sys.executable, "-m", *argv], cwd=EXAMPLES, capture_output=True, text=True,
                               timeout=200)  # fmt: skip
         assert done.returncode == 0, done.stderr[-2000:]
         return json.loads(done.stdout.strip().splitlines()[-1])
