@@ -344,7 +344,7 @@ def evaluate_with_analysis(sims: list[str], predictor: str, *, task: str, rounds
     is a `ValueError` before anything plays. An existing `out` with rounds of other `teacher_acts` is a
     `ValueError`. `options` go to `evaluate` as they are."""
     shadow = shadow or bool(teacher_acts)
-    watcher = Shadow(teacher_acts)  # checks the phases before anything plays
+    Shadow(teacher_acts)  # checks the phases before anything plays
     acts = ",".join(sorted(teacher_acts)) or None
     scratch = None
     if out is None:  # the analyses read the rounds back
@@ -356,7 +356,7 @@ def evaluate_with_analysis(sims: list[str], predictor: str, *, task: str, rounds
             raise ValueError(f"{out} has rounds where the teacher acted in {theirs}, not {acts or 'none'}")
     common = {"task": task, "seed": seed, "agents": agents, **options}
     if shadow:
-        common.update(watch=lambda: Shadow(watcher.teacher_acts), record=shadow_record(teacher_acts))
+        common.update(watch=lambda: Shadow(teacher_acts), record=shadow_record(teacher_acts))
     try:
         if not teacher_from:
             summary = evaluate(sims, predictor, rounds=rounds, out=out, resume=resume, teacher_rounds=teacher_rounds,
@@ -395,11 +395,18 @@ def _from_earlier(sims: list[str], predictor: str, teacher_from: str, rounds: in
         raise ValueError(f"{teacher_from} has no teacher round of seed {missing[0]} ({len(missing)} of the "
                          f"{len(todo)} seeds to play are missing)")  # fmt: skip
     first, frames, wall = todo[:agents], 0.0, 0.0
-    if first:
+
+    def timed(**phase: Any) -> dict[str, Any]:
+        """One `evaluate` call; its simulator frames and seconds added to the run's."""
+        nonlocal frames, wall
         started = time.perf_counter()
-        played = evaluate(sims, predictor, rounds=first[-1] + 1, out=out, resume=resume, **common)
-        wall += time.perf_counter() - started
-        frames += (played["frames_per_s"] or 0) * (time.perf_counter() - started)
+        summary = evaluate(sims, predictor, out=out, **phase, **common)
+        took = time.perf_counter() - started
+        frames, wall = frames + (summary["frames_per_s"] or 0) * took, wall + took
+        return summary
+
+    if first:
+        timed(rounds=first[-1] + 1, resume=resume)
         replayed = {r.round: r for r in load_records(out)}
         mismatches = []
         for r in first:
@@ -411,10 +418,7 @@ def _from_earlier(sims: list[str], predictor: str, teacher_from: str, rounds: in
             raise TeacherMismatch(f"{teacher_from} does not hold this evaluation's teacher rounds (another task, "
                                   f"world, time limit or teacher?): {len(mismatches)} of the {len(first)} rounds "
                                   f"replayed differ; {mismatches[0]}")  # fmt: skip
-    started = time.perf_counter()
-    rest = evaluate(sims, predictor, rounds=rounds, out=out, resume=True, teacher_rounds=False, **common)
-    wall += time.perf_counter() - started
-    frames += (rest["frames_per_s"] or 0) * (time.perf_counter() - started)
+    rest = timed(rounds=rounds, resume=True, teacher_rounds=False)
     records = load_records(out)
     for rec in records:  # the teacher's fields from the file, where it did not play here
         if rec.teacher_success is None and rec.seed in known:

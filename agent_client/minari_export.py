@@ -26,8 +26,6 @@ from tqdm import tqdm
 from agent_client.remote_env import RemoteEnv
 from protocol.dataset import iter_shards, read_manifest
 
-ENV_ACTIONS = ("forward", "backward", "turn_left", "turn_right")
-
 
 def rounds_of(data: str) -> dict[int, dict[str, Any]]:
     """The data set's rounds by episode: task, seed, and the stored frames {sample order: (frame, label name)}
@@ -73,7 +71,7 @@ def _replay(env: RemoteEnv, episode: int, one: dict[str, Any], data: str) -> Any
     matched, done = 0, False
     while not done:
         action = info["teacher_action"]
-        if matched < len(stored) and stored[matched][1] == ENV_ACTIONS[action]:
+        if matched < len(stored) and stored[matched][1] == env.link.actions[action]:  # the env's Discrete(4)
             matched += int(np.array_equal(stored[matched][0], frame))
         frame, reward, terminated, truncated, info = env.step(action)
         frames.append(frame)

@@ -202,7 +202,6 @@ class OnnxModel:
         spec = OnnxSpec(names, (size[0], size[1]), preprocessing, world if isinstance(world, dict) else None,
                         training if isinstance(training, dict) else {},
                         feeds_argmax=meta.get(PREFIX + "state_feeds_argmax") == "true")  # fmt: skip
-        self.spec = spec
         self.frame_shape = (*spec.input_shape, 3)
         self.preprocess = None if preprocessing == "uint8" else PREPROCESSING[preprocessing]
         probs, _ = self._run(np.zeros((1, *self.frame_shape), np.uint8), None)

@@ -12,8 +12,8 @@ minari = pytest.importorskip("minari")
 
 from agent_client.collect import collect  # noqa: E402
 from agent_client.launcher import Stack  # noqa: E402
-from agent_client.minari_export import ENV_ACTIONS as ACTIONS  # noqa: E402
 from agent_client.minari_export import datasets_path, export_minari, rounds_of  # noqa: E402
+from agent_client.policy_eval import ENV_ACTIONS as ACTIONS  # noqa: E402
 from protocol.dataset import DatasetWriter  # noqa: E402
 
 
