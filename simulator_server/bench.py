@@ -140,24 +140,47 @@ def _tcp_client(args: tuple[int, str, float, int]) -> float:
     return rate
 
 
-def vector(task: str, seconds: float, config: WorldConfig, num_envs: int = 16) -> float:
-    """Steps/s (environment steps, auto-resets counted) of the native vector env of `num_envs` in this process."""
+def vector(task: str, seconds: float, config: WorldConfig, num_envs: int = 16, workers: int | None = None) -> float:
+    """Steps/s (environment steps, auto-resets counted) of the native vector env of `num_envs` on `workers`
+    processes (default: `auto_workers`)."""
     from simulator_server.vector_env import NavigationVectorEnv
 
-    return _vector_rate(NavigationVectorEnv(task, num_envs, config=config), seconds)
+    envs = NavigationVectorEnv(task, num_envs, config=config, workers=workers)
+    try:
+        return _vector_rate(envs, seconds)
+    finally:
+        envs.close()
 
 
 def _vector_rate(envs: Any, seconds: float) -> float:
-    """Environment steps/s of a vector env under the random policy, auto-resets counted."""
+    """Environment steps/s of a vector env under the random policy, auto-resets counted. The actions are
+    drawn 64 steps at a time, as `in_process` draws them."""
     envs.reset(seed=0)
     rng = np.random.default_rng(0)
 
     def step() -> tuple[int, float]:
-        envs.step(rng.choice(4, envs.num_envs, p=POLICY))
-        return envs.num_envs, 0.0
+        for actions in rng.choice(4, (64, envs.num_envs), p=POLICY):
+            envs.step(actions)
+        return 64 * envs.num_envs, 0.0
 
     rate, _ = _windows(step, seconds, count_resets=True)
     return rate
+
+
+def vector_scaling(task: str, seconds: float, config: WorldConfig, sizes: tuple[int, ...] = (2, 4, 8, 16, 32)) -> dict:
+    """The native vector env against one environment (`in_process`, resets counted), in the same run: for each
+    size its steps/s on `auto_workers` processes and on one, and the ratios; medians of 0.25 s windows."""
+    from simulator_server.vector_env import auto_workers
+
+    single = in_process(task, seconds, config)["steps_per_s_with_resets"]
+    rows = {}
+    for n in sizes:
+        workers = auto_workers(n)
+        pooled = vector(task, seconds, config, n, workers)
+        alone = pooled if workers == 1 else vector(task, seconds, config, n, 1)
+        rows[n] = {"workers": workers, "steps_per_s": pooled, "one_process_steps_per_s": alone,
+                   "vs_single": pooled / single, "vs_one_process": pooled / alone}  # fmt: skip
+    return {"single_steps_per_s": single, "sizes": rows}
 
 
 def _remote_vector_client(args: tuple[list[int], str, float, int]) -> float:
@@ -300,7 +323,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             f"{task:22s} 120x90: {row['steps_per_s_with_resets']:6.0f} steps/s with resets,"
             f" {row['steps_per_s']:6.0f} without | 160x120: {row['steps_per_s_with_resets_160x120']:6.0f},"
             f" {row['steps_per_s_160x120']:6.0f} | render {row['render_us']:4.0f} us  reset {row['reset_ms']:5.2f} ms"
-            f" | vector of 16: {row['vector16_steps_per_s']:6.0f} ({row['vector16_vs_single']:.2f}x)"
+            f" | vector of 16 on every core: {row['vector16_steps_per_s']:6.0f} ({row['vector16_vs_single']:.2f}x)"
             f" | the teacher labelling: {row['labelled_steps_per_s']:6.0f}, with its goal"
             f" {row['labelled_goal_steps_per_s']:6.0f}"
         )
@@ -328,6 +351,19 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             )
         results["tasks"][task] = row
         print(line, flush=True)
+    first = args.tasks.split(",")[0]
+    scaling = results["vector_scaling"] = {"task": first, **vector_scaling(first, args.seconds, base)}
+    print(
+        f"native vector env, {first}, against one env ({scaling['single_steps_per_s']:.0f} steps/s, resets"
+        " counted), same run:",
+        flush=True,
+    )
+    for n, r in scaling["sizes"].items():
+        print(
+            f"  N={n:<3d} {r['workers']} process(es): {r['steps_per_s']:6.0f} steps/s = {r['vs_single']:.2f}x"
+            f" one env, {r['vs_one_process']:.2f}x the same vector in one process",
+            flush=True,
+        )
     return results
 
 

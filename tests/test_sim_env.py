@@ -364,14 +364,15 @@ def test_a_visual_teacher_that_loses_its_target_round_an_obstacle_walks_elsewher
     assert info["success"] and info["frames"] < 500
 
 
-@pytest.mark.parametrize("task", ["follow_line", "eat_disks"])
-def test_the_native_vector_env_returns_what_separate_envs_return(task: str) -> None:
+@pytest.mark.parametrize(("task", "workers"), [("follow_line", 1), ("eat_disks", 1), ("follow_line", 3)])
+def test_the_native_vector_env_returns_what_separate_envs_return(task: str, workers: int) -> None:
     from simulator_server.vector_env import NavigationVectorEnv
 
     env_id = f"simulator_server:ActiveNav/{TASKS[task].gym_name}-v1"
-    native = gym.make_vec(env_id, num_envs=4, vectorization_mode="vector_entry_point", label=True)
+    native = gym.make_vec(env_id, num_envs=4, vectorization_mode="vector_entry_point", label=True, workers=workers)
     separate = gym.make_vec(env_id, num_envs=4, vectorization_mode="sync", label=True)
     assert isinstance(native, NavigationVectorEnv)
+    assert native.unwrapped.workers == workers  # 3 shards of 4: sizes 1, 2, 1 (two worker processes)
     try:
         assert native.observation_space == separate.observation_space
         got, want = native.reset(seed=[1, 2, 3, 4]), separate.reset(seed=[1, 2, 3, 4])
@@ -390,6 +391,30 @@ def test_the_native_vector_env_returns_what_separate_envs_return(task: str) -> N
     finally:
         native.close()
         separate.close()
+
+
+def test_a_vector_env_on_worker_processes_answers_calls_raises_their_errors_and_stops_them() -> None:
+    from simulator_server.vector_env import NavigationVectorEnv, auto_workers
+
+    assert auto_workers(2, cores=2) == 1 and auto_workers(16, cores=2) == 2 and auto_workers(16, cores=1) == 1
+    with pytest.raises(ValueError, match=r"workers must be in 1\.\.num_envs"):
+        NavigationVectorEnv("reach_flag", 2, workers=3)
+    envs = NavigationVectorEnv("reach_flag", 4, label=True, workers=2)
+    processes = [process for process, _ in envs._remote]
+    try:
+        _, info = envs.reset(seed=10)
+        assert envs.call("teacher_action") == tuple(info["teacher_action"])
+        assert envs.get_attr("task_name") == ("reach_flag",) * 4
+        with pytest.raises(AttributeError, match="no_such_method"):
+            envs.call("no_such_method")  # raised in a worker, re-raised here; the worker goes on
+        assert len(envs.step([0, 0, 0, 0])[0]) == 4
+        processes[0].kill()
+        processes[0].join()
+        with pytest.raises(RuntimeError, match=r"worker 1 .* died"):
+            envs.step([0, 0, 0, 0])
+    finally:
+        envs.close()
+    assert not any(process.is_alive() for process in processes)
 
 
 def assert_infos_equal(got: dict, want: dict) -> None:
