@@ -207,6 +207,16 @@ def _bench_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=3.0, help="time for the in-process CNN measurement")
 
 
+def _gate_options(p: argparse.ArgumentParser) -> None:
+    """`gate`'s options."""
+    p.add_argument("--task", required=True, help="the task the model plays")
+    p.add_argument("--model", help="model file (default: the task's shipped model)")
+    p.add_argument("--backends", default="torch,compile,onnx,int8",
+                   help="comma-separated backends to measure against torch in fp32 (docs/backends.md)")  # fmt: skip
+    p.add_argument("--frames", type=int, default=5000, help="held-out teacher frames for the argmax agreement")
+    p.add_argument("--rounds", type=int, default=1000, help="evaluation rounds per backend, the same seeds")
+
+
 def _compare_options(p: argparse.ArgumentParser) -> None:
     """`compare`'s options."""
     p.add_argument("base", help="the base evaluation's per-round JSON lines (evaluate --out)")
@@ -238,6 +248,7 @@ COMMAND_OPTIONS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]
     "watch": ("annotated rounds of a model: its probabilities, entropy against β, the teacher", _watch_options),
     "soak": ("N agents for M minutes against one simulator and predictor: errors, latency, RSS", _soak_options),
     "bench": ("evaluation frames/s end to end against the CNN alone, in one run", _bench_options),
+    "gate": ("which backend may serve a model here: agreement, success and speed against fp32", _gate_options),
     "compare": ("evaluations on the same seeds, round by round against the first", _compare_options),
     "export": (
         "a data set in another format: Minari (the rounds replayed from their seeds and checked)",
@@ -459,6 +470,26 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _gate(args: argparse.Namespace) -> int:
+    from agent_client.gate import gate
+
+    r = gate(_model_or_shipped(args.model, args.task), task=args.task, frames=args.frames, rounds=args.rounds,
+             backends=[b for b in args.backends.split(",") if b])  # fmt: skip
+    print(f"{r['cpu']}: {r['frames']} frames, {r['rounds']} rounds; reference {r['reference']} success "
+          f"{r['reference_success']:.3f}")  # fmt: skip
+    for key, row in r["backends"].items():
+        if "error" in row:
+            print(f"  {key:14s} did not serve: {row['error']}")
+            continue
+        print(
+            f"  {key:14s} {row['frames_per_s']:7.0f} frames/s  agreement {row['agreement']:.4f}  success "
+            f"{row['success']:.3f} (won {row['won']}, lost {row['lost']})  {'passed' if row['passed'] else 'FAILED'}"
+        )
+    print(f"choice: {r['choice']} (written to {r['gate']}; serve --backend auto reads it)")
+    emit(r, args.json)
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from agent_client.minari_export import export_minari
 
@@ -491,7 +522,7 @@ def _compare(args: argparse.Namespace) -> int:
 
 COMMANDS = {"collect": _collect, "evaluate": _evaluate, "active": _active, "up": _up, "demo": _demo,
             "watch": _watch, "soak": _soak, "bench": _bench, "compare": _compare,
-            "export": _export}  # fmt: skip
+            "export": _export, "gate": _gate}  # fmt: skip
 # commands that moved, kept for one release (CHANGELOG): each runs its new form
 MOVED = {"reproduce": ("activenav-research", "reproduce"),
          "evaluate --shadow": ("activenav-research", "evaluate")}  # fmt: skip

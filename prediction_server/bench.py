@@ -6,6 +6,12 @@ subprocess and driven by 1, 4, 16 and 64 concurrent asyncio clients (one process
 one frame per request), in the server's default precision (`auto`: bf16 where the CPU runs it natively, else
 fp32), which the served figures are compared with. Training speed is measured on random frames for fp32 and
 bf16 (batch 64). With the onnx extra, the same model exported to ONNX runs in ONNX Runtime at the same batches.
+
+Then every backend (`backends`) at batch 16 against the machine: the network's FLOPs per frame (convolutions
+and matmuls, `torch.utils.flop_counter`), the machine's peak for each precision (a 2048³ matmul: fp32 and
+bf16 in torch, int8 by `torch._int_mm`, medians), and each backend's frames/s as a % of its precision's
+peak. The fastest is printed; `serve --backend auto` serves it only once `agent-client gate` has passed it
+for a trained model (the int8 figure here is calibrated on noise: a speed, not an accuracy).
 """
 
 from __future__ import annotations
@@ -141,6 +147,73 @@ def onnx_in_process(path: Path, seconds: float) -> dict[str, Any] | None:
     return out
 
 
+def flops_per_frame(model: Model) -> float:
+    """The FLOPs of one frame's forward pass (convolutions and matmuls, as `torch.utils.flop_counter` counts)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model.predict(np.zeros((1, *model.frame_shape), dtype=np.uint8))
+    return float(counter.get_total_flops())
+
+
+def peaks(size: int = 2048, repeats: int = 15) -> dict[str, float | None]:
+    """The machine's matmul rate, GFLOPS (int8: GOPS), per precision: the median of `repeats` size³ products
+    (None where this torch has no int8 matmul on the CPU)."""
+    out: dict[str, float | None] = {}
+    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16), ("int8", torch.int8)):
+        if dtype == torch.int8:
+            a = torch.randint(-128, 128, (size, size), dtype=torch.int8)
+            product = getattr(torch, "_int_mm", None)
+        else:
+            a = torch.randn(size, size).to(dtype)
+            product = torch.mm
+        try:
+            times = []
+            for i in range(repeats + 2):
+                t0 = time.perf_counter()
+                product(a, a)  # type: ignore[misc]
+                if i >= 2:
+                    times.append(time.perf_counter() - t0)
+            out[name] = 2 * size**3 / statistics.median(times) / 1e9
+        except (RuntimeError, TypeError):
+            out[name] = None
+    return out
+
+
+def backends_at_16(path: Path, flops: float, seconds: float) -> dict[str, Any]:
+    """Every backend at batch 16 (`backends.build` of the model at `path`), its frames/s and % of the peak of
+    the precision it computes in; the fastest."""
+    from prediction_server.backends import BACKENDS, build
+    from prediction_server.modelfile import load_model
+
+    machine = peaks()
+    noise = np.random.default_rng(2).integers(0, 256, (64, 90, 120, 3), dtype=np.uint8)
+    rows: dict[str, Any] = {}
+    for backend in BACKENDS:
+        for precision in ("fp32", "bf16") if backend in ("torch", "compile") else ("fp32",):
+            module, spec, version = load_model(path)
+            try:
+                model = build(module, spec, version, path.stem, backend, precision, calibration=noise)
+            except (ImportError, ValueError) as exc:  # no onnx extra; bf16 refused where not native
+                rows[f"{backend}:{precision}"] = {"error": str(exc)[:200]}
+                continue
+            rate = in_process(model, 16, seconds)["frames_per_s"]  # type: ignore[arg-type]
+            peak = machine.get(model.precision)
+            key = f"{backend}:{model.precision}"
+            rows[key] = {"frames_per_s": rate, "gflops": rate * flops / 1e9,
+                         "percent_of_peak": None if not peak else 100 * rate * flops / 1e9 / peak}  # fmt: skip
+            line = f"batch 16, {key:13s} {rate:7.0f} frames/s = {rate * flops / 1e9:6.1f} GFLOPS"
+            print(line + ("" if not peak else f" = {rows[key]['percent_of_peak']:4.1f}% of the {model.precision} "
+                          f"peak ({peak:.0f})"), flush=True)  # fmt: skip
+    measured = {k: r for k, r in rows.items() if "frames_per_s" in r}
+    fastest = max(measured, key=lambda k: measured[k]["frames_per_s"])
+    today = measured[f"torch:{resolve_precision('auto', 'cpu')}"]  # what `serve` runs by default
+    speedup = measured[fastest]["frames_per_s"] / today["frames_per_s"]
+    print(f"fastest here: {fastest}, {speedup:.2f}x the torch path", flush=True)
+    return {"peaks_gflops": machine, "backends": rows, "fastest": fastest, "fastest_vs_torch": speedup}
+
+
 def main(args: argparse.Namespace) -> dict[str, Any]:
     """Run everything, print a report, and return the figures."""
     results: dict[str, Any] = {"network": args.network}
@@ -158,6 +231,9 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 print(f"in-process {precision} batch {batch:2d}: {r['frames_per_s']:7.0f} frames/s "
                       f"{r['ms_per_call']:7.2f} ms/call", flush=True)  # fmt: skip
         results["onnx"] = onnx_in_process(path, args.seconds / 2)
+        results["flops_per_frame"] = flops = flops_per_frame(Model.from_file(path, "fp32"))
+        print(f"{args.network}: {flops / 1e6:.1f} MFLOP a frame", flush=True)
+        results["at_batch_16"] = backends_at_16(path, flops, args.seconds / 2)
         counts = [int(c) for c in args.clients.split(",")]
         results["served"] = served(path, counts, args.seconds)
         for n, r in results["served"].items():

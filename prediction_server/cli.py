@@ -7,7 +7,15 @@ import os
 import sys
 from typing import Any
 
-from prediction_server.config import COMMAND_LINE, DEVICES, PRECISIONS, TrainConfig, device_name, recipe_fields
+from prediction_server.config import (
+    BACKENDS,
+    COMMAND_LINE,
+    DEVICES,
+    PRECISIONS,
+    TrainConfig,
+    device_name,
+    recipe_fields,
+)
 from protocol.cli import add_json_flag, emit, forward_moved, program_parser, run_command
 from protocol.plugins import add_import_flag, import_modules
 from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
@@ -41,6 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--device", type=device_name, default="cpu", metavar="|".join(DEVICES), help="auto: CUDA where present"
     )
+    serve.add_argument("--backend", choices=("auto", *BACKENDS), default="torch",
+                       help="how the network runs (docs/backends.md); auto: the fastest that passed this model's "
+                       "gate on this CPU (agent-client gate), else torch")  # fmt: skip
+    serve.add_argument("--calibration", metavar="DATASET",
+                       help="teacher frames (a data set of agent-client collect) that the int8 backend is "
+                       "calibrated on")  # fmt: skip
     add_import_flag(serve)
     serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
                        help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
@@ -233,6 +247,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from prediction_server.backends import calibration_frames
     from prediction_server.server import PredictionServer
 
     import_modules(args.imports)
@@ -242,7 +257,8 @@ def _serve(args: argparse.Namespace) -> int:
         args.model, models_dir=models_dir, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
         precision=args.precision, threads=args.threads, idle_timeout=args.idle_timeout,
         max_connections=args.max_connections, device=args.device, model_control=args.model_control,
-        control_token=args.control_token,
+        control_token=args.control_token, backend=args.backend,
+        calibration=None if args.calibration is None else calibration_frames(args.calibration),
     )  # fmt: skip
     server.run(args.host, args.port)
     return 0

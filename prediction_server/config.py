@@ -6,6 +6,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 PRECISIONS = ("auto", "bf16", "fp32")  # what a user may ask for; `auto` resolves to one of the other two
+BACKENDS = ("torch", "compile", "onnx", "int8")  # how a model runs: `backends`
 DEVICES = ("auto", "cpu", "cuda", "cuda:N")  # auto: CUDA where present
 
 

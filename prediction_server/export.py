@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from prediction_server.inference import Model
-from prediction_server.modelfile import load_model
+from prediction_server.modelfile import ModelSpec, load_model
 from prediction_server.networks import feeds_argmax, state_size
 from prediction_server.onnxmodel import PREFIX, OnnxBytes, OnnxModel
 from protocol.atomicfile import atomic_write
@@ -38,6 +38,14 @@ def onnx_bytes(path: str | os.PathLike[str]) -> tuple[bytes, Model]:
     """The ONNX file of the model file at `path` (float frames, preprocessed as the model's network does), and
     the model as it is served in fp32."""
     module, spec, version = load_model(path)
+    name = os.path.splitext(os.path.basename(os.fspath(path)))[0]
+    data = module_onnx_bytes(module, spec, version, os.path.basename(os.fspath(path)))
+    return data, Model(module, spec, version, name, "fp32", "cpu")
+
+
+def module_onnx_bytes(module: nn.Module, spec: ModelSpec, version: str, source: str) -> bytes:
+    """The ONNX file of network `module` of a model file (`spec`, `version`; `source` names the file in the
+    metadata), as `onnx_bytes` writes it."""
     module.eval()
     channels = 1 if spec.preprocessing == "luminance" else 3
     frames = torch.zeros(2, channels, *spec.input_shape)
@@ -60,15 +68,14 @@ def onnx_bytes(path: str | os.PathLike[str]) -> tuple[bytes, Model]:
     proto = program.model_proto
     meta = {"action_names": ",".join(spec.action_names), "preprocessing": spec.preprocessing,
             "state_feeds_argmax": "true" if feeds_argmax(module) else "false",
-            "training": json.dumps({"exported_from": os.path.basename(os.fspath(path)), "version": version,
+            "training": json.dumps({"exported_from": source, "version": version,
                                     "network": spec.network, "command": spec.training.get("command")})}  # fmt: skip
     if spec.world is not None:
         meta["world"] = json.dumps(spec.world)
     for key, value in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = PREFIX + key, value
-    name = os.path.splitext(os.path.basename(os.fspath(path)))[0]
-    return proto.SerializeToString(), Model(module, spec, version, name, "fp32", "cpu")
+    return proto.SerializeToString()
 
 
 def compare(model: Model, exported: OnnxModel, frames: np.ndarray, chunk: int = 16) -> dict[str, Any]:

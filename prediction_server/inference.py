@@ -84,6 +84,8 @@ def set_taken(state: np.ndarray, taken: list[str | None], action_names: tuple[st
 class Model:
     """A network and everything about it; `predict()` takes raw RGB uint8 frames."""
 
+    backend = "torch"  # how it runs (`backends`): set by `backends.build` for the others
+
     def __init__(self, module: torch.nn.Module, spec: ModelSpec, version: str, name: str, precision: str = "auto",
                  device: str | torch.device = "cpu"):  # fmt: skip
         self.device = resolve_device(device)
@@ -98,6 +100,9 @@ class Model:
         self.preprocess = PREPROCESSING[spec.preprocessing]
         self.frame_shape = (*spec.input_shape, 3)
         self.state_size = state_size(module)  # 0: a feed-forward network
+        # frames to logits, or a recurrent network's frames to the features its memory reads (`backends`
+        # may compile it)
+        self.forward = self.module.encode if self.state_size else self.module
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str], precision: str = "auto", device: str = "cpu") -> Model:
@@ -116,6 +121,7 @@ class Model:
             "input_shape": list(self.frame_shape),
             "preprocessing": self.spec.preprocessing,
             "precision": self.precision,
+            "backend": self.backend,
             "device": str(self.device),
             "training": self.spec.training,
             "world": self.spec.world,
@@ -138,7 +144,7 @@ class Model:
         x = self.preprocess(frames).contiguous(memory_format=torch.channels_last).to(self.device)
         with torch.inference_mode():
             with precision_context(self.precision, self.device.type):
-                out = self.module(x) if not self.state_size else self.module.encode(x)
+                out = self.forward(x)
             if not self.state_size:
                 return out.float(), None
             # the memory in fp32, as it was trained (`train_recurrent`)

@@ -131,6 +131,8 @@ def _nodes(graph: Any, proto: Any) -> list[Any]:
 class OnnxModel:
     """An ONNX file served as `inference.Model` serves ours: `predict` takes raw RGB uint8 frames."""
 
+    backend = "onnx"
+
     def __init__(self, raw: OnnxBytes, threads: int | None = None) -> None:
         import onnxruntime
 
@@ -240,9 +242,10 @@ class OnnxModel:
 
     def info(self) -> dict[str, Any]:
         """What `model_info` reports."""
-        return {"name": self.name, "version": self.version, "network": "onnx", "format": "onnx",
+        return {"name": self.name, "version": self.version, "network": self.spec.network, "format": "onnx",
                 "action_names": list(self.spec.action_names), "input_shape": list(self.frame_shape),
-                "preprocessing": self.spec.preprocessing, "precision": self.precision, "device": "cpu",
+                "preprocessing": self.spec.preprocessing, "precision": self.precision, "backend": self.backend,
+                "device": "cpu",
                 "training": self.spec.training, "world": self.spec.world, "state_size": self.state_size,
                 "state_feeds_argmax": self.spec.feeds_argmax}  # fmt: skip
 

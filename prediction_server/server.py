@@ -6,6 +6,7 @@ Ops (see PROTOCOL.md): `hello`, `predict`, `predict_batch`, `model_info`, `load_
 from __future__ import annotations
 
 import asyncio
+import functools
 import hmac
 import ipaddress
 import os
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from prediction_server.backends import BACKENDS, build, choose, cpu_key, gate_entry
 from prediction_server.batcher import Batcher
 from prediction_server.inference import Model, Prediction
 from prediction_server.modelfile import ModelBytes, ModelFileError, build_model, check_model, read_model_bytes
@@ -44,9 +46,16 @@ class PredictionServer(Server):
         model_control: bool = False,
         control_token: str | None = None,
         device: str = "cpu",
+        backend: str = "torch",
+        calibration: np.ndarray | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
+        if backend not in ("auto", *BACKENDS):
+            raise ValueError(f"backend {backend!r} is not auto or one of {', '.join(BACKENDS)}")
+        # how every model it loads runs (a hot swap's too): `backends`
+        self.build = functools.partial(_build_and_warm, precision=precision, device=device, backend=backend,
+                                       calibration=calibration)  # fmt: skip
         self.model_control = model_control  # load_model on at all (Triton's explicit model control)
         self.control_token = control_token or None  # then, if set, load_model must carry it
         self.exposed = False  # bound beyond loopback (set by `start`)
@@ -56,7 +65,7 @@ class PredictionServer(Server):
             self.batcher.call(torch.set_num_threads, threads)
         if not isinstance(model, Model):
             path = Path(model)
-            model = self.batcher.call(_build_and_warm, read_served(path, self.models_dir), precision, device)
+            model = self.batcher.call(self.build, read_served(path, self.models_dir), self.models_dir)
         self.batcher.swap(model)
         self._swap_lock: asyncio.Lock | None = None
         for op in ("predict", "predict_batch", "model_info", "load_model", "stats"):
@@ -144,8 +153,9 @@ class PredictionServer(Server):
         return reply
 
     def op_model_info(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
-        """The serving model's name, version, network, actions, input, training metadata."""
-        return self.model.info()
+        """The serving model's name, version, network, actions, input, training metadata, how it runs
+        (`backend`, `precision`) and on which CPU (`cpu`, as the gates key it)."""
+        return {**self.model.info(), "cpu": cpu_key()}
 
     def _control_refusal(self) -> str | None:
         """Why control ops are refused on this server, or None when they are allowed (with the token, if set)."""
@@ -180,7 +190,7 @@ class PredictionServer(Server):
                                                  LOAD_DEADLINE_S)  # fmt: skip
                 except TimeoutError:
                     raise ModelFileError(f"reading {path} took longer than {LOAD_DEADLINE_S:g} s") from None
-                model = await self.batcher.run(_build_and_warm, raw, previous.precision, previous.device)
+                model = await self.batcher.run(self.build, raw, self.models_dir)
             except ModelFileError as exc:
                 message = f"{exc}; still serving {previous.name} {previous.version}"
                 raise ProtocolError(ErrorCode.MODEL_ERROR, message) from None
@@ -229,16 +239,27 @@ def read_served(path: Path, models_dir: Path) -> ModelBytes | OnnxBytes:
     return read_model_bytes(path)
 
 
-def _build_and_warm(raw: ModelBytes | OnnxBytes, precision: str, device: Any) -> Model | OnnxModel:
-    """On the inference thread: the weights checked, the network built and run once (an ONNX file: in ONNX
-    Runtime, fp32, on the CPU)."""
+def _build_and_warm(raw: ModelBytes | OnnxBytes, models_dir: Path, *, precision: str, device: Any, backend: str,
+                    calibration: np.ndarray | None) -> Model | OnnxModel:  # fmt: skip
+    """On the inference thread: the weights checked, the network built on `backend` and run once (an ONNX
+    file: in ONNX Runtime, fp32, on the CPU). `auto` serves what this model's gate chose for this CPU
+    (`backends.choose`; int8 only with `calibration` frames), else `torch`."""
     if isinstance(raw, OnnxBytes):
+        if backend not in ("auto", "torch", "onnx"):
+            raise ModelFileError(f"{raw.path.name} is an ONNX file: it runs in ONNX Runtime as it is, not on {backend}")
         model: Model | OnnxModel = OnnxModel(raw, torch.get_num_threads())
-    else:
-        data = check_model(raw)
-        model = Model(build_model(data), data.spec, data.version, raw.path.stem, precision, device)
-    model.warm_up()
-    return model
+        model.warm_up()
+        return model
+    data = check_model(raw)
+    name = raw.path.stem
+    if backend == "auto":
+        skip = () if calibration is not None else ("int8",)
+        backend, chosen = choose(gate_entry(models_dir, name, data.version), skip)
+        precision = chosen or precision
+    try:
+        return build(build_model(data), data.spec, data.version, name, backend, precision, device, calibration)
+    except ImportError as exc:
+        raise ModelFileError(f"the {backend} backend needs the onnx extra ({exc.name} is missing)") from None
 
 
 def _result(prediction: Prediction, i: int, model: Model) -> dict[str, Any]:
