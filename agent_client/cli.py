@@ -23,6 +23,7 @@ from agent_client.policy import ARGMAX, Policy
 from agent_client.seeds import DEMO, EVAL, TRAIN
 from protocol.cli import add_json_flag, command_line, emit, forward_moved, program_parser, run_command
 from protocol.dataset import DatasetError
+from protocol.security import ACCESS_TOKEN_ENV, TLS_CA_ENV, TLS_ENV
 
 
 def _sims(value: str | None) -> list[str] | None:
@@ -205,6 +206,7 @@ def _bench_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agents", type=int, default=16, help="lock-step agents (and the CNN's batch size)")
     p.add_argument("--rounds", type=int, default=200, help="evaluation rounds measured")
     p.add_argument("--seconds", type=float, default=3.0, help="time for the in-process CNN measurement")
+    p.add_argument("--backend", default="auto", help="the predictor's --backend (docs/backends.md)")
 
 
 def _gate_options(p: argparse.ArgumentParser) -> None:
@@ -267,6 +269,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help=f"seconds to wait for one reply from a server (default ${TIMEOUT_ENV}, else 60)",
     )
+    parser.add_argument("--tls-ca", metavar="FILE",
+                        help=f"speak TLS to the servers, trusting the CA in FILE (default ${TLS_CA_ENV}; "
+                        f"${TLS_ENV}=1: the system's CAs); the servers want ${ACCESS_TOKEN_ENV} if they "
+                        "ask for a token")  # fmt: skip
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (text, options) in COMMAND_OPTIONS.items():
         command = sub.add_parser(name, help=text)
@@ -288,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.timeout is not None:  # for every link of this command, and the processes it starts
         os.environ[TIMEOUT_ENV] = str(args.timeout)
+    if args.tls_ca is not None:  # as for the timeout: every connection of this command and its children
+        os.environ[TLS_CA_ENV] = args.tls_ca
     if args.command is None:
         parser.print_help()
         return 0
@@ -460,12 +468,13 @@ def _bench(args: argparse.Namespace) -> int:
     from agent_client.bench import bench
 
     r = bench(task=args.task, model=_model_or_shipped(args.model, args.task), agents=args.agents, rounds=args.rounds,
-              seconds=args.seconds)  # fmt: skip
+              seconds=args.seconds, backend=args.backend)  # fmt: skip
     print(f"evaluation, {r['agents']} lock-step agents, network only: {r['evaluation_frames_per_s']:.0f} frames/s "
           f"({r['rounds']} rounds in {r['evaluation_seconds']} s; with the teacher's rounds "
-          f"{r['evaluation_with_teacher_frames_per_s']:.0f}/s)\nthe CNN alone, in-process {r['cnn_precision']} "
-          f"batch {r['agents']}: "
-          f"{r['cnn_in_process_frames_per_s']:.0f} frames/s\nratio {r['ratio']:.2f} (goal >= {r['goal']})")  # fmt: skip
+          f"{r['evaluation_with_teacher_frames_per_s']:.0f}/s)\nthe CNN alone, in-process {r['backend']} "
+          f"batch {r['agents']}: {r['cnn_in_process_frames_per_s']:.0f} frames/s\nratio {r['ratio']:.2f}")  # fmt: skip
+    parts = ", ".join(f"{k} {ms:.2f} ms ({r['tick_share'][k]:.0%})" for k, ms in r["tick_ms"].items())
+    print(f"a tick ({r['ticks']} of them): {parts}")
     emit(r, args.json)
     return 0
 

@@ -6,9 +6,18 @@
 //
 //   node examples/node_client.js SIM_HOST:PORT PREDICTOR_HOST:PORT [--task reach_flag] [--seed 1000000]
 //                                [--rounds 3]
+//
+// Over TLS where $ACTIVENAV_TLS_CA names the CA that signed the servers' certificates ($ACTIVENAV_TLS=1: the
+// system's CAs), and with $ACTIVENAV_ACCESS_TOKEN in every hello where it is set (PROTOCOL.md, "Security").
 
 "use strict";
+const fs = require("fs");
 const net = require("net");
+const tls = require("tls");
+
+const CA = process.env.ACTIVENAV_TLS_CA;
+const TLS = Boolean(CA) || ["1", "true", "yes"].includes(process.env.ACTIVENAV_TLS || "");
+const TOKEN = process.env.ACTIVENAV_ACCESS_TOKEN;
 
 // ---- msgpack: nil, bool, int (64-bit, BigInt past 2^53), float64, str, bin, array, map -----------------
 function encode(value) {
@@ -121,16 +130,21 @@ class Connection {
   static open(address, name) {
     const [host, port] = address.split(":");
     return new Promise((resolve, reject) => {
-      const socket = net.connect({ host, port: Number(port) }, async () => {
+      const options = { host, port: Number(port) };
+      const greet = async () => {
         socket.setNoDelay(true); // PROTOCOL.md: TCP_NODELAY, and each message in one write
         const conn = new Connection(socket);
         try {
-          conn.hello = await conn.request("hello", { protocol: 1, client: name });
+          conn.hello = await conn.request("hello", { protocol: 1, client: name, ...(TOKEN ? { access_token: TOKEN } : {}) });
           resolve(conn);
         } catch (err) {
           reject(err);
         }
-      });
+      };
+      // TLS checks the server's certificate against the CA (its name or IP address included)
+      const socket = TLS
+        ? tls.connect({ ...options, servername: net.isIP(host) ? undefined : host, ca: CA ? fs.readFileSync(CA) : undefined }, greet)
+        : net.connect(options, greet);
       socket.once("error", reject);
     });
   }

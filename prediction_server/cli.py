@@ -18,6 +18,7 @@ from prediction_server.config import (
 )
 from protocol.cli import add_json_flag, emit, forward_moved, program_parser, run_command
 from protocol.plugins import add_import_flag, import_modules
+from protocol.security import add_server_flags, server_options
 from protocol.server import CONTROL_TOKEN_ENV, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 
 
@@ -56,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="teacher frames (a data set of agent-client collect) that the int8 backend is "
                        "calibrated on")  # fmt: skip
     add_import_flag(serve)
+    add_server_flags(serve)
     serve.add_argument("--idle-timeout", type=float, default=DEFAULT_IDLE_TIMEOUT,
                        help=f"close connections idle this long, s (default {DEFAULT_IDLE_TIMEOUT:g})")  # fmt: skip
     serve.add_argument(
@@ -257,7 +259,7 @@ def _serve(args: argparse.Namespace) -> int:
         args.model, models_dir=models_dir, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
         precision=args.precision, threads=args.threads, idle_timeout=args.idle_timeout,
         max_connections=args.max_connections, device=args.device, model_control=args.model_control,
-        control_token=args.control_token, backend=args.backend,
+        control_token=args.control_token, backend=args.backend, **server_options(args),
         calibration=None if args.calibration is None else calibration_frames(args.calibration),
     )  # fmt: skip
     server.run(args.host, args.port)

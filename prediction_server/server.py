@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import functools
 import hmac
-import ipaddress
 import os
 import sys
 from pathlib import Path
@@ -25,6 +24,7 @@ from prediction_server.onnxmodel import OnnxBytes, OnnxModel, read_onnx_bytes
 from protocol import ErrorCode, ProtocolError, Server, Session, decode_image, encode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
+from protocol.security import is_loopback
 
 LOAD_DEADLINE_S = 30.0  # longest a load_model may spend reading and checking its file
 
@@ -77,7 +77,7 @@ class PredictionServer(Server):
         self.batcher.start()
         self._swap_lock = asyncio.Lock()
         address = await super().start(host, port, reuse_port=reuse_port)
-        self.exposed = not _loopback(address[0])
+        self.exposed = not is_loopback(address[0])
         if self.exposed and self.model_control and not self.control_token:
             print(f"predictor: bound to {address[0]}, beyond loopback, with --model-control but no --control-token: "
                   "anyone who reaches it could swap the model, so load_model is refused", file=sys.stderr,
@@ -223,13 +223,6 @@ class PredictionServer(Server):
         if os.path.commonpath([path, self.models_dir]) != str(self.models_dir):
             raise bad_argument(f"model path {raw!r} is outside the models directory {self.models_dir}")
         return path
-
-
-def _loopback(host: str) -> bool:
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def read_served(path: Path, models_dir: Path) -> ModelBytes | OnnxBytes:

@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import itertools
 import socket
+import ssl
 from typing import Any
 
 from protocol.envelope import PROTOCOL_VERSION
@@ -22,6 +23,7 @@ from protocol.framing import (
     send_message,
     write_message,
 )
+from protocol.security import access_token, client_context, speaks_tls
 
 
 def parse_address(address: str, default_host: str = "127.0.0.1") -> tuple[str, int]:
@@ -41,6 +43,24 @@ def _check_hello(reply: dict[str, Any], address: str, expect: str | None) -> dic
     return reply
 
 
+def _hello(name: str, token: str | None) -> dict[str, Any]:
+    token = token or access_token()
+    return {"protocol": PROTOCOL_VERSION, "client": name, **({"access_token": token} if token else {})}
+
+
+def _speaks_tls(address: str) -> str:
+    return (f"{address} speaks TLS: connect with --tls-ca FILE (or $ACTIVENAV_TLS_CA) naming the CA that signed its "
+            "certificate, or $ACTIVENAV_TLS=1 for the system's CAs")  # fmt: skip
+
+
+def _tls_failure(address: str, exc: BaseException) -> str:
+    if isinstance(exc, ssl.SSLCertVerificationError):
+        return (f"TLS with {address} failed: its certificate did not verify ({exc.verify_message}); --tls-ca "
+                "(or $ACTIVENAV_TLS_CA) must name the CA that signed it")  # fmt: skip
+    reason = getattr(exc, "reason", None) or str(exc)
+    return f"TLS with {address} failed: {reason} (does it speak TLS? a plaintext server does not answer in TLS)"
+
+
 class Client:
     """A blocking connection to one server.
 
@@ -58,14 +78,26 @@ class Client:
         connect_timeout: float = 5.0,
         max_message: int = DEFAULT_MAX_MESSAGE,
         expect: str | None = None,
+        tls: ssl.SSLContext | bool | None = True,
+        access_token: str | None = None,
     ) -> None:
+        """`tls`: a context, True for `security.client_context()` (TLS where `$ACTIVENAV_TLS_CA` or
+        `$ACTIVENAV_TLS` asks for it), None or False for plaintext; `access_token` (default
+        `$ACTIVENAV_ACCESS_TOKEN`) goes in `hello`."""
         self.address = f"{host}:{port}"
         self.label = f"the {expect} at {self.address}" if expect else self.address  # for messages
         self.max_message = max_message
+        context = client_context() if tls is True else tls or None
         try:
             self.sock = socket.create_connection((host, port), timeout=connect_timeout)
         except OSError as exc:
             raise ConnectionError(f"cannot connect to {self.address}: {exc.strerror or exc}") from None
+        if context is not None:
+            try:
+                self.sock = context.wrap_socket(self.sock, server_hostname=host)
+            except (ssl.SSLError, OSError) as exc:
+                self.sock.close()
+                raise ConnectionError(_tls_failure(self.address, exc)) from None
         self.sock.settimeout(timeout)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._reader = SocketReader(self.sock, max_message)
@@ -73,9 +105,12 @@ class Client:
         self._stash: dict[int, dict[str, Any]] = {}
         self._ops: dict[int, str] = {}  # the op of each request not answered yet
         try:
-            self.server_info = _check_hello(
-                self.request("hello", protocol=PROTOCOL_VERSION, client=name), self.address, expect
-            )
+            self.server_info = _check_hello(self.request("hello", **_hello(name, access_token)), self.address, expect)
+        except ConnectionError:
+            self.sock.close()
+            if context is None and speaks_tls(host, port):
+                raise ConnectionError(_speaks_tls(self.address)) from None
+            raise
         except BaseException:
             self.sock.close()
             raise
@@ -161,19 +196,29 @@ class AsyncClient:
         connect_timeout: float = 5.0,
         max_message: int = DEFAULT_MAX_MESSAGE,
         expect: str | None = None,
+        tls: ssl.SSLContext | bool | None = True,
+        access_token: str | None = None,
     ) -> AsyncClient:
-        """Open a connection and say hello."""
+        """Open a connection and say hello (`tls` and `access_token` as for `Client`)."""
         address = f"{host}:{port}"
+        context = client_context() if tls is True else tls or None
         try:
             async with asyncio.timeout(connect_timeout):
-                reader, writer = await asyncio.open_connection(host, port, limit=2**16)
+                reader, writer = await asyncio.open_connection(host, port, limit=2**16, ssl=context,
+                                                               server_hostname=host if context else None)  # fmt: skip
+        except ssl.SSLError as exc:
+            raise ConnectionError(_tls_failure(address, exc)) from None
         except (OSError, TimeoutError) as exc:
             raise ConnectionError(f"cannot connect to {address}: {exc}") from None
         client = cls(reader, writer, address, max_message)
         try:
-            client.server_info = _check_hello(
-                await client.request("hello", protocol=PROTOCOL_VERSION, client=name), address, expect
-            )
+            client.server_info = _check_hello(await client.request("hello", **_hello(name, access_token)), address,
+                                              expect)  # fmt: skip
+        except ConnectionError:
+            await client.close()
+            if context is None and await asyncio.to_thread(speaks_tls, host, port):
+                raise ConnectionError(_speaks_tls(address)) from None
+            raise
         except BaseException:
             await client.close()
             raise

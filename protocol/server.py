@@ -18,6 +18,7 @@ import collections
 import inspect
 import signal
 import socket
+import ssl
 import sys
 import traceback
 from collections import Counter
@@ -28,6 +29,7 @@ from protocol.codec import unpack
 from protocol.envelope import PROTOCOL_VERSION, error_reply, field, ok_reply, parse_request
 from protocol.errors import ErrorCode, ProtocolError
 from protocol.framing import DEFAULT_MAX_MESSAGE, HEADER, frame, too_large
+from protocol.security import is_loopback, token_matches
 
 Reply = dict[str, Any] | None
 Handler = Callable[[Any, dict[str, Any]], Reply | Awaitable[Reply]]
@@ -89,7 +91,11 @@ class Server:
         idle_timeout: float = DEFAULT_IDLE_TIMEOUT,
         max_connections: int = DEFAULT_MAX_CONNECTIONS,
         hello_timeout: float = HELLO_TIMEOUT,
+        tls: ssl.SSLContext | None = None,
+        access_token: str | None = None,
     ) -> None:
+        self.tls = tls  # `protocol.security.server_context`: every connection speaks TLS
+        self.access_token = access_token or None  # every hello must carry it (`access_token`)
         self.max_message = max_message
         self.idle_timeout = idle_timeout
         self.max_connections = max_connections
@@ -135,10 +141,14 @@ class Server:
         """Bind and start accepting; returns the bound `(host, port)` (port 0 picks a free one)."""
         loop = asyncio.get_running_loop()
         self._server = await loop.create_server(
-            lambda: _Connection(self), host, port, reuse_port=reuse_port or None, backlog=512
+            lambda: _Connection(self), host, port, reuse_port=reuse_port or None, backlog=512, ssl=self.tls
         )
         sockname = self._server.sockets[0].getsockname()
         self.address = (sockname[0], sockname[1])
+        if not is_loopback(self.address[0]) and self.tls is None and self.access_token is None:
+            print(f"{self.kind}: bound to {self.address[0]}, beyond loopback, with neither TLS (--tls-cert, --tls-key) "
+                  "nor an access token (--access-token): anyone who reaches it can use it, in the clear",
+                  file=sys.stderr, flush=True)  # fmt: skip
         return self.address
 
     async def shutdown(self, grace: float = 10.0) -> None:
@@ -223,6 +233,10 @@ class Server:
                 "upgrade the older side",
             )
         session.client = field(request, "client", str)
+        if self.access_token is not None and not token_matches(self.access_token, request.get("access_token")):
+            self.counters["refused_tokens"] += 1
+            raise ProtocolError(ErrorCode.NOT_ALLOWED, f"this {self.kind} wants an access token in hello "
+                                "(field 'access_token'; clients send $ACTIVENAV_ACCESS_TOKEN)")  # fmt: skip
         session.greeted = True
         return {
             "server": self.kind,

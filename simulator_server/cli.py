@@ -11,6 +11,7 @@ from typing import Any
 
 from protocol.cli import add_json_flag, emit, forward_moved, program_parser, run_command
 from protocol.plugins import add_import_flag, import_modules
+from protocol.security import add_server_flags, server_options
 from protocol.server import DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS
 from simulator_server.config import DEFAULT_MAX_ENVIRONMENTS, CameraConfig, WorldConfig, replace_nested
 from simulator_server.tasks import TASKS
@@ -73,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"a task's time limit in frames, every round (repeatable; default: {own})")  # fmt: skip
     add_import_flag(serve, "tasks: `register_task`")
     serve.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    add_server_flags(serve)
     _add_camera(serve)
 
     bench = sub.add_parser("bench", help="steps/s in-process and over TCP")
@@ -130,7 +132,7 @@ def _serve(args: argparse.Namespace) -> int:
     config = replace_nested(_config(args), task={"time_limits": time_limits(args.time_limit)})
     if args.workers <= 1 or args.worker:
         server = SimulatorServer(config, idle_timeout=args.idle_timeout, max_connections=args.max_connections,
-                                 max_environments=args.max_environments)  # fmt: skip
+                                 max_environments=args.max_environments, **server_options(args))  # fmt: skip
         server.run(args.host, args.port, reuse_port=args.worker, announce=True)
         return 0
     return _serve_workers(args)

@@ -7,12 +7,14 @@ import os
 import threading
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import pytest
 
 from protocol import Server, Session, decode_image, encode_image
 from protocol.errors import bad_argument
+from protocol.security import TLS_CA_ENV, server_context
 from protocol.thread import ServerThread
 
 
@@ -86,9 +88,41 @@ class ToyServer(Server):
         return {"slept": True}
 
 
-@pytest.fixture
-def toy_server() -> Iterator[tuple[str, int]]:
-    """A running ToyServer's address."""
-    thread = ServerThread(ToyServer(idle_timeout=30.0))
+@dataclass(frozen=True)
+class Certificates:
+    """A certificate authority of the tests and a server certificate it signed for 127.0.0.1 and localhost,
+    as PEM files; and a second authority that signed nothing of ours."""
+
+    ca: str
+    cert: str
+    key: str
+    other_ca: str
+
+
+@pytest.fixture(scope="session")
+def certificates(tmp_path_factory: pytest.TempPathFactory) -> Certificates:
+    """TLS files for the tests (trustme, a dev dependency)."""
+    trustme = pytest.importorskip("trustme")
+    folder = tmp_path_factory.mktemp("tls")
+    ca, other = trustme.CA(), trustme.CA()
+    issued = ca.issue_cert("127.0.0.1", "localhost")
+    paths = Certificates(*(str(folder / name) for name in ("ca.pem", "cert.pem", "key.pem", "other-ca.pem")))
+    ca.cert_pem.write_to_path(paths.ca)
+    issued.cert_chain_pems[0].write_to_path(paths.cert)
+    issued.private_key_pem.write_to_path(paths.key)
+    other.cert_pem.write_to_path(paths.other_ca)
+    return paths
+
+
+@pytest.fixture(params=["plaintext", "tls"])
+def toy_server(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[str, int]]:
+    """A running ToyServer's address, once in plaintext and once over TLS (then `$ACTIVENAV_TLS_CA` names its
+    CA, so every client of the test speaks TLS to it, as a user configures it once)."""
+    tls = None
+    if request.param == "tls":
+        files = request.getfixturevalue("certificates")
+        monkeypatch.setenv(TLS_CA_ENV, files.ca)
+        tls = server_context(files.cert, files.key)
+    thread = ServerThread(ToyServer(idle_timeout=30.0, tls=tls))
     yield thread.start()
     thread.stop()

@@ -375,8 +375,12 @@ def test_collection_with_goal_keeps_the_teachers_target_beside_the_same_frames(t
 
 
 def test_the_end_to_end_bench_measures_both_sides(capsys: pytest.CaptureFixture[str]) -> None:
-    assert agent_main(["bench", "--rounds", "4", "--agents", "2", "--seconds", "0.3"]) == 0
+    assert agent_main(["bench", "--rounds", "4", "--agents", "2", "--seconds", "0.3", "--backend", "torch"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["evaluation_frames_per_s"] > 0 and result["cnn_in_process_frames_per_s"] > 0
     ratio = result["evaluation_frames_per_s"] / result["cnn_in_process_frames_per_s"]
     assert result["ratio"] == pytest.approx(ratio, rel=0.02, abs=0.01)
+    assert result["backend"] == "torch:" + result["cnn_precision"] and result["ticks"] > 0
+    shares = result["tick_share"]  # where the run's wall time went: the parts add up to it
+    assert set(shares) == {"cnn", "predict_protocol", "step_many", "reset_many", "agent"}
+    assert sum(shares.values()) == pytest.approx(1.0, abs=0.01) and shares["cnn"] > 0

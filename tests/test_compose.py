@@ -37,6 +37,15 @@ def test_the_three_services_exist_and_build_from_one_dockerfile() -> None:
     assert (ROOT / "Dockerfile").exists()
 
 
+def test_every_service_passes_tls_and_the_access_token_through_off_by_default() -> None:
+    from protocol.security import ACCESS_TOKEN_ENV, TLS_CA_ENV, TLS_CERT_ENV, TLS_KEY_ENV
+
+    for name, service in COMPOSE["services"].items():
+        env = service["environment"]
+        for key in (ACCESS_TOKEN_ENV, TLS_CERT_ENV, TLS_KEY_ENV, TLS_CA_ENV):
+            assert env[key] == f"${{{key}:-}}", (name, key)  # empty unless the user sets it: plaintext, no token
+
+
 def test_server_commands_parse_and_listen_on_all_interfaces() -> None:
     services = COMPOSE["services"]
     sim = parse(services["simulator"]["command"])

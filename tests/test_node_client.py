@@ -15,6 +15,8 @@ from agent_client.demo import shipped_model
 from agent_client.launcher import Stack
 from agent_client.links import PredictorLink, SimLink
 from agent_client.lockstep import play_policy_round
+from protocol.security import ACCESS_TOKEN_ENV, TLS_CA_ENV, TLS_CERT_ENV, TLS_KEY_ENV
+from tests.conftest import Certificates
 
 NODE = shutil.which("node")
 CLIENT = Path(__file__).resolve().parent.parent / "examples" / "node_client.js"
@@ -39,6 +41,22 @@ def test_the_node_client_plays_the_rounds_the_python_agent_plays(task: str) -> N
     assert [(r["success"], r["frames"], r["collisions"]) for r in rounds] == [
         (e["success"], e["frames"], e["collisions"]) for e in expected
     ]
+
+
+@pytest.mark.skipif(NODE is None, reason="node is not installed")
+def test_the_node_client_plays_over_tls_with_an_access_token(certificates: Certificates,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    for name, value in ((TLS_CERT_ENV, certificates.cert), (TLS_KEY_ENV, certificates.key),
+                        (TLS_CA_ENV, certificates.ca), (ACCESS_TOKEN_ENV, "s3cret")):  # fmt: skip
+        monkeypatch.setenv(name, value)
+    with Stack(shipped_model("follow_line")) as stack:
+        command = [NODE, str(CLIENT), stack.simulator, stack.predictor, "--task", "follow_line", "--rounds", "1"]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=50)
+        assert done.returncode == 0, done.stderr
+        assert json.loads(done.stdout.strip().splitlines()[-1])["rounds"][0]["success"]
+        monkeypatch.setenv(ACCESS_TOKEN_ENV, "guess")
+        refused = subprocess.run(command, capture_output=True, text=True, timeout=50)
+        assert refused.returncode == 1 and "not_allowed" in refused.stderr
 
 
 @pytest.mark.skipif(NODE is None, reason="node is not installed")

@@ -17,12 +17,17 @@ import pytest
 
 from protocol import PROTOCOL_VERSION, AsyncClient, Client, ErrorCode, ProtocolError, encode_image, pack
 from protocol.framing import HEADER, ConnectionClosed, recv_message, send_message
+from protocol.security import client_context
 from protocol.thread import ServerThread
 from tests.conftest import ToyServer
 
 
 def raw(address: tuple[str, int], greet: bool = True) -> socket.socket:
+    """A socket to the server, in TLS where the test's clients speak it (`toy_server`'s tls run)."""
     sock = socket.create_connection(address, timeout=5)
+    context = client_context()
+    if context is not None:
+        sock = context.wrap_socket(sock, server_hostname=address[0])
     if greet:
         send_message(sock, {"id": 0, "op": "hello", "protocol": PROTOCOL_VERSION, "client": "raw"})
         assert recv_message(sock)["ok"]
