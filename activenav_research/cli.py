@@ -28,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default=None, help="workspace directory shared by the experiments "
                    "(default runs/reproduce-SCALE)")  # fmt: skip
     r.add_argument("--resume", action="store_true", help="continue the workspace: only what is missing runs")
+    r.add_argument("--ray", metavar="auto|ADDRESS|local", help="run the servers and the collections' and "
+                   "evaluations' agents on a Ray cluster (the workspace on a filesystem all nodes mount)")  # fmt: skip
     r.add_argument("--report", action="store_true",
                    help="run nothing: write the outputs from the finished steps (fig8: its finished runs)")  # fmt: skip
     r.add_argument("--export", metavar="DIR", help="then copy the workspace without its data sets and models to DIR "
@@ -106,7 +108,8 @@ def _reproduce(args: argparse.Namespace) -> int:
 
     experiments = list(EXPERIMENTS) if args.experiment == "all" else [args.experiment]
     out = args.out or os.path.join("runs", f"reproduce-{args.scale}")
-    results = reproduce(experiments, scale=args.scale, out=out, resume=args.resume, report_only=args.report)
+    results = reproduce(experiments, scale=args.scale, out=out, resume=args.resume, report_only=args.report,
+                        ray=args.ray)  # fmt: skip
     for name, result in results.items():
         print(f"{name}: {result['outputs']}/{name}.md ({result['wall_s'] / 60:.1f} min of steps; "
               f"{result['this_run_s']:.0f} s this run)")  # fmt: skip

@@ -9,12 +9,15 @@
 
 Every strategy gets the same label budget per iteration: the agents act until `labels_per_iteration`
 frames were queried (or `max_frames_per_iteration` frames were visited, for a network that is never unsure).
-Baselines, chosen with `strategy`: `random` queries with the probability entropy would have queried at (the
-running fraction of visited frames above beta in this iteration), and `dagger` labels every visited state
-while the agent keeps acting with its own argmax (the one strategy for a recurrent model: its rounds' every
-frame, in order, is what it trains on). K agents act in lock-step (one `step_many` and one
-`predict_batch` per tick); their rounds' seeds come from the active-learning range of `agent_client.seeds`,
-and the curve's evaluation rounds are the evaluation range's first `eval_rounds` seeds, the same for every
+The strategies (`agent_client.strategies`, a registry: docs/strategies.md) decide which frames are queried:
+the paper's entropy; `random`, which queries with the probability entropy would have queried at (the
+running fraction of visited frames above beta in this iteration); `dagger`, which labels every visited
+state while the agent keeps acting with its own argmax (the one strategy for a recurrent model: its rounds'
+every frame, in order, is what it trains on); `margin`; and those a user registers. Each iteration counts
+its labels and its teacher interventions: a run of consecutive queried frames of one round counts once. K
+agents act in lock-step (one `step_many` and one `predict_batch` per tick); their rounds' seeds come from
+the active-learning range of `agent_client.seeds`, and the curve's evaluation rounds are the evaluation
+range's first `eval_rounds` seeds, the same for every
 strategy, run seed and iteration (paired). Training runs as a `prediction-server train --init` process;
 every output lives in the run directory (the curve as `curve.csv`, `curve.png`, `report.html` and TensorBoard
 scalars under `tensorboard/`), and a rerun continues after the last finished iteration.
@@ -42,12 +45,11 @@ from agent_client.lockstep import PredictorLost, goal_row, step_or_reconnect
 from agent_client.plots import plot_lines, write_csv
 from agent_client.report import Report, percent
 from agent_client.seeds import EVAL, active_seed
+from agent_client.strategies import STRATEGIES, make_strategy
 from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.cli import command_line
 from protocol.dataset import DatasetWriter, read_manifest
 from protocol.tbevents import write_scalars
-
-STRATEGIES = ("entropy", "random", "dagger")
 
 
 @dataclass
@@ -69,6 +71,7 @@ class ActiveConfig:
     epochs: int = 3
     test: str | None = None
     train_args: tuple[str, ...] = ()
+    params: tuple[tuple[str, float], ...] = ()  # the strategy's parameters (`--param NAME=VALUE`)
 
     @property
     def frame_cap(self) -> int:
@@ -76,31 +79,22 @@ class ActiveConfig:
         return self.max_frames_per_iteration or 20 * self.labels_per_iteration
 
 
-def should_query(strategy: str, entropy: float, beta: float, rng: np.random.Generator, rate: float) -> bool:
-    """The gate: ask the teacher for this frame? (`rate`: entropy's query rate so far, for `random`.)"""
-    if strategy == "entropy":
-        return entropy > beta
-    if strategy == "random":
-        return bool(rng.random() < rate)
-    if strategy == "dagger":
-        return True
-    raise ValueError(f"strategy {strategy!r} is not one of {STRATEGIES}")
-
-
 def act_and_query(
     sim: SimVecLink, predictor: PredictorLink, writer: DatasetWriter, cfg: ActiveConfig, iteration: int, progress: bool
 ) -> dict[str, float]:
     """`cfg.agents` agents act in lock-step until the label budget (or the frame cap) is reached; queried
-    frames go into `writer`, each with the action performed (the teacher's where entropy or random queried,
-    the network's with `dagger`; if `writer.taken`) and the teacher's target (if `writer.goals`). Returns
-    frames visited, labels queried and entropy's rate above beta. A recurrent model's memory is each agent's
-    own and starts empty with each round (with `dagger`, every frame of a round is written in order: whole
+    frames go into `writer`, each with the action performed (the teacher's where the strategy hands control
+    to it, the network's with `dagger`; if `writer.taken`) and the teacher's target (if `writer.goals`).
+    Returns frames visited, labels queried, teacher interventions and entropy's rate above beta. A recurrent
+    model's memory is each agent's own and starts empty with each round (with `dagger`, every frame of a
+    round is written in order: whole
     rounds, the last ones cut where the budget ends)."""
-    rng = np.random.default_rng([cfg.seed, iteration])
+    strategy = make_strategy(cfg.strategy, np.random.default_rng([cfg.seed, iteration]), cfg.beta, dict(cfg.params))
     n = cfg.agents
     episodes = itertools.count()
     seeds = [active_seed(cfg.seed, iteration, next(episodes)) for _ in range(n)]
-    visited = queried = above_beta = 0
+    visited = queried = above_beta = interventions = 0
+    asked = [False] * n  # whether each agent's previous frame of this round was queried
     budget, cap = cfg.labels_per_iteration, cfg.frame_cap
     bar = tqdm(total=budget, desc=f"iteration {iteration} querying", unit="label", disable=not progress)
 
@@ -112,6 +106,9 @@ def act_and_query(
     def start_all() -> tuple[np.ndarray, list[dict[str, Any]], list[int]]:
         """Every agent's round (re)started: frames, infos (the teacher's labels and targets), steps played."""
         frames, infos = start(None)
+        for i in range(n):
+            strategy.round_started(i)
+            asked[i] = False
         return frames.copy(), infos, [0] * n
 
     frames, infos, steps = start_all()
@@ -130,15 +127,19 @@ def act_and_query(
             visited += 1
             above_beta += prediction["entropy"] > cfg.beta
             action, label = prediction["action"], infos[i]["teacher_action"]
-            if should_query(cfg.strategy, prediction["entropy"], cfg.beta, rng, above_beta / visited):
-                if cfg.strategy != "dagger":  # entropy and random perform the teacher's action
+            if strategy.query(i, prediction):
+                if strategy.teacher_acts:
                     action = label
-                writer.add(frames[i], sim.actions.index(label), task=cfg.task, source=_source(cfg.strategy),
+                interventions += not asked[i]
+                asked[i] = True
+                writer.add(frames[i], sim.actions.index(label), task=cfg.task, source=strategy.source,
                            seed=seeds[i], episode=seeds[i], step=steps[i],
                            goal=goal_row(infos[i].get("teacher_goal")) if writer.goals else None,
                            taken=sim.actions.index(action) if writer.taken else None)  # fmt: skip
                 queried += 1
                 bar.update(1)
+            else:
+                asked[i] = False
             actions[i] = action
         if queried >= budget or visited >= cap:
             break
@@ -157,6 +158,8 @@ def act_and_query(
             if terminated[i] or truncated[i]:
                 seeds[i], steps[i], memory[i] = active_seed(cfg.seed, iteration, next(episodes)), 0, None
                 restart.append(i)
+                strategy.round_started(i)
+                asked[i] = False
             else:
                 infos[i] = stepped[i]
         if restart:
@@ -166,11 +169,8 @@ def act_and_query(
         writer.maybe_flush()
     bar.close()
     writer.close()
-    return {"visited": visited, "queried": queried, "entropy_rate": above_beta / max(visited, 1)}
-
-
-def _source(strategy: str) -> str:
-    return {"entropy": "active", "random": "random", "dagger": "dagger"}[strategy]
+    return {"visited": visited, "queried": queried, "interventions": interventions,
+            "entropy_rate": above_beta / max(visited, 1)}  # fmt: skip
 
 
 def fine_tune(data_dirs: list[str], init: str, out: str, cfg: ActiveConfig) -> dict[str, Any]:
@@ -197,8 +197,7 @@ def run_active(
     after the last finished iteration; a rerun whose configuration differs (other than in `iterations`) is a
     `ValueError`.
     """
-    if cfg.strategy not in STRATEGIES:
-        raise ValueError(f"strategy {cfg.strategy!r} is not one of {STRATEGIES}")
+    strategy = make_strategy(cfg.strategy, np.random.default_rng(0), cfg.beta, dict(cfg.params))  # checks it
     os.makedirs(cfg.run_dir, exist_ok=True)
     remove_leftovers(cfg.run_dir, recursive=True)  # of writes a kill interrupted
     state_path = os.path.join(cfg.run_dir, "state.json")
@@ -223,10 +222,11 @@ def run_active(
         pred_link.load_model(ref(state["model"]))  # resume from the last finished iteration's model
         info = pred_link.model_info()
         require_same_world(sim_link, info)
-        if info.get("state_size") and cfg.strategy != "dagger":
+        if info.get("state_size") and not strategy.recurrent:
+            suits = ", ".join(n for n, c in STRATEGIES.items() if c.recurrent)
             raise ValueError(
                 f"{info['name']} is a recurrent network ({info['network']}), which trains on whole rounds: "
-                f"{cfg.strategy} queries single frames; dagger labels every frame of the rounds it plays"
+                f"{cfg.strategy} queries single frames; {suits} label every frame of the rounds they play"
             )
         if not state["curve"]:
             state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, 0, progress,
@@ -251,7 +251,8 @@ def run_active(
         with closing(PredictorLink(predictor, name="active")) as pred_link:
             pred_link.load_model(ref(model_name))  # hot swap: the server keeps serving its other connections
             state["curve"].append(_point(cfg, sim, predictor, pred_link, iteration, labels, acted["queried"],
-                                         acted["visited"], progress, acted["entropy_rate"]))  # fmt: skip
+                                         acted["visited"], progress, acted["entropy_rate"],
+                                         interventions=acted["interventions"]))  # fmt: skip
         state["model"] = model_name
         _save(state_path, state, cfg)
     return state["curve"]
@@ -275,7 +276,7 @@ def _settings(cfg: ActiveConfig) -> dict[str, Any]:
 
 def _point(cfg: ActiveConfig, sim: str, predictor: str, pred_link: PredictorLink, iteration: int, labels: int,
            queried: int, visited: int, progress: bool, entropy_rate: float | None = None,
-           result: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
+           result: dict[str, Any] | None = None, interventions: int = 0) -> dict[str, Any]:  # fmt: skip
     info = pred_link.model_info()  # first: the connection is idle while the evaluation below runs on its own
     # the teacher's rounds on the same seeds are played once, with the starting model's point
     if result is None:
@@ -290,6 +291,7 @@ def _point(cfg: ActiveConfig, sim: str, predictor: str, pred_link: PredictorLink
         "iteration": iteration,
         "labels": labels,
         "queried": queried,
+        "interventions": interventions,
         "visited": visited,
         "query_rate": entropy_rate if entropy_rate is not None else "",
         "success_rate": score,
@@ -334,6 +336,7 @@ def _report(cfg: ActiveConfig, state: dict[str, Any]) -> str:
             "iteration": row["iteration"],
             "labels": row["labels"],
             "queried": row["queried"],
+            "interventions": row.get("interventions", ""),
             "frames visited": row["visited"],
             "entropy > β rate": percent(row["query_rate"]),
             "success (95 % CI)": _score(row),

@@ -16,11 +16,12 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from typing import Any
 
-from agent_client.active import STRATEGIES, ActiveConfig
+from agent_client.active import ActiveConfig
 from agent_client.launcher import IMPORT_ENV, LaunchError, Stack, importing
 from agent_client.links import TIMEOUT_ENV
 from agent_client.policy import ARGMAX, Policy
 from agent_client.seeds import DEMO, EVAL, TRAIN
+from agent_client.strategies import STRATEGIES
 from protocol.cli import add_json_flag, command_line, emit, forward_moved, program_parser, run_command
 from protocol.dataset import DatasetError
 from protocol.security import ACCESS_TOKEN_ENV, TLS_CA_ENV, TLS_ENV
@@ -57,6 +58,9 @@ def connection_options(p: argparse.ArgumentParser, predictor: bool = True, model
         g.add_argument("--predictor", default=os.environ.get(PREDICTOR_ENV) or None, metavar="HOST:PORT",
                        help=f"prediction server (${PREDICTOR_ENV}; default: start one on --model)")  # fmt: skip
     import_option(g)
+    g.add_argument("--ray", metavar="auto|ADDRESS|local",
+                   help="run the servers and the agents on a Ray cluster: auto joins $RAY_ADDRESS's, local starts "
+                   "one here (the ray extra; docs/deployment.md)")  # fmt: skip
     if model:
         p.add_argument("--model", help="model file for a locally started predictor (default: the task's shipped "
                        "models/TASK.safetensors)")  # fmt: skip
@@ -132,8 +136,11 @@ def _active_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames-per-iteration", type=int, default=ad.max_frames_per_iteration,
                    help="stop acting after this many frames, budget spent or not (default 20x the budget)")  # fmt: skip
     p.add_argument("--agents", type=int, default=ad.agents, help="agents acting (and evaluating) in lock-step")
-    p.add_argument("--strategy", choices=list(STRATEGIES), default=ad.strategy,
-                   help="entropy (the paper), random at entropy's query rate, or dagger")  # fmt: skip
+    p.add_argument("--strategy", default=ad.strategy, metavar="NAME",
+                   help=f"which frames the teacher labels: {', '.join(STRATEGIES)} (docs/strategies.md), or one "
+                   "an --import registers")  # fmt: skip
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a parameter of the strategy, e.g. margin=0.1 (repeatable)")  # fmt: skip
     p.add_argument("--teacher", choices=["memory", "visual"], default=ad.teacher, help="the teacher that answers")
     p.add_argument("--eval-rounds", type=int, default=ad.eval_rounds,
                    help="evaluation rounds per curve point (the evaluation range's first seeds)")  # fmt: skip
@@ -307,11 +314,21 @@ def main(argv: list[str] | None = None) -> int:
 def _collect(args: argparse.Namespace) -> int:
     from agent_client.collect import collect
 
+    players = None
     with ExitStack() as stack:
-        sims = _sims(args.sim) or [stack.enter_context(Stack(None, workers=min(args.agents, 2))).simulator]
+        if args.ray:
+            from agent_client.ray_backend import cluster
+
+            ray = stack.enter_context(cluster(args.ray))
+            sims = ray.simulators
+            options = {"teacher": args.teacher, "noise": args.noise, "keep": args.keep, "goal": args.goal,
+                       "noise_run": args.noise_run}  # fmt: skip
+            players = ray.episode_players(args.task, args.seed, options)
+        sims = sims if args.ray else _sims(args.sim) or [
+            stack.enter_context(Stack(None, workers=min(args.agents, 2))).simulator]  # fmt: skip
         result = collect(sims, task=args.task, frames=args.frames, seed=args.seed, out=args.out,
                          teacher=args.teacher, agents=args.agents, resume=args.resume, noise=args.noise,
-                         keep=args.keep, goal=args.goal, noise_run=args.noise_run)  # fmt: skip
+                         keep=args.keep, goal=args.goal, noise_run=args.noise_run, players=players)  # fmt: skip
     print(f"{result['samples']} frames in {args.out} ({result['new_episodes']} new episodes)")
     emit(result, args.json)
     return 0
@@ -339,9 +356,16 @@ def evaluate_command(args: argparse.Namespace, play: Callable[..., dict[str, Any
 
     out = args.out or os.path.join("runs", f"eval-{args.task}.jsonl")
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    players = None
     with ExitStack() as stack:
         sims = _sims(args.sim)
         predictor = args.predictor
+        if args.ray:
+            from agent_client.ray_backend import cluster
+
+            ray = stack.enter_context(cluster(args.ray, model=_model_or_shipped(args.model, args.task)))
+            sims, predictor = ray.simulators, ray.predictor
+            players = ray.round_players(args.task, teacher=args.teacher, teacher_rounds=True, policy=args.policy)
         if not sims or not predictor:
             model = None if predictor else _model_or_shipped(args.model, args.task)
             local = stack.enter_context(Stack(model))
@@ -350,7 +374,8 @@ def evaluate_command(args: argparse.Namespace, play: Callable[..., dict[str, Any
         fraction = 1.0 if args.sweep else args.time_limit_fraction
         summary = (play or evaluate)(sims, predictor, task=args.task, rounds=args.rounds, seed=args.seed,
                                      agents=args.agents, time_limit_fraction=fraction, teacher=args.teacher,
-                                     policy=args.policy, out=out, resume=args.resume)  # fmt: skip
+                                     policy=args.policy, out=out, resume=args.resume,
+                                     **({"players": players} if players else {}))  # fmt: skip
         model = serving(predictor)
     _print_summary(summary)
     base = os.path.splitext(out)[0]
@@ -385,14 +410,25 @@ def _print_summary(s: dict) -> None:
 
 def _active(args: argparse.Namespace) -> int:
     from agent_client.active import run_active
+    from protocol.plugins import import_modules
 
+    import_modules(args.imports or [])  # here too: a strategy of one's own registers itself in this process
+    params = []
+    for pair in args.param:
+        name, sep, value = pair.partition("=")
+        try:
+            params.append((name.strip(), float(value)))
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise ValueError(f"--param {pair!r} is not NAME=NUMBER")
     run_dir = args.out or os.path.join("runs", f"active-{args.task}-{args.strategy}")
     cfg = ActiveConfig(task=args.task, data=args.data, run_dir=run_dir, beta=args.beta, iterations=args.iterations,
                        labels_per_iteration=args.labels_per_iteration,
                        max_frames_per_iteration=args.max_frames_per_iteration, strategy=args.strategy,
                        teacher=args.teacher, seed=args.seed, eval_rounds=args.eval_rounds, agents=args.agents,
-                       epochs=args.epochs, test=args.test,
-                       train_args=tuple(args.train_arg))  # fmt: skip
+                       epochs=args.epochs, test=args.test, train_args=tuple(args.train_arg),
+                       params=tuple(params))  # fmt: skip
     os.makedirs(run_dir, exist_ok=True)
     with ExitStack() as stack:
         sims, predictor = _sims(args.sim), args.predictor

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Callable, Sequence
 
 from tqdm import tqdm
 
+from agent_client.evaluate import take_some
 from agent_client.links import SimVecLink
 from agent_client.lockstep import Episode, in_threads, record_rounds, spread
 from protocol.dataset import MANIFEST, DatasetWriter, read_manifest
@@ -34,9 +36,12 @@ def collect(
     goal: bool = False,
     noise_run: int = 1,
     progress: bool = True,
+    players: Sequence[Callable[[list[int]], list[Episode]]] | None = None,
 ) -> dict:
     """Collect at least `frames` teacher frames of `task` into the data set `out` (with `goal`, each frame's
-    teacher target too: the data set's `goal` field; with `noise` > 0, the action performed: its `taken`)."""
+    teacher target too: the data set's `goal` field; with `noise` > 0, the action performed: its `taken`).
+    With `players`, those play the episodes (their indices, `agents` at a time each; elsewhere:
+    `ray_backend`) instead of this process's vectors: the data set is the same."""
     # two vectors per simulator: a server started with --workers 2 then gets a connection per worker (the
     # kernel spreads connections), and one vector steps while the other's reply is on its way
     addresses = [sims[i % len(sims)] for i in range(min(agents, 2 * len(sims)))]
@@ -116,8 +121,17 @@ def collect(
             failed.set()
             raise
 
+    def remote(i: int) -> None:
+        try:
+            while indices := take_some(take, agents):
+                for episode in players[i](indices):  # type: ignore[index]
+                    finish(episode)
+        except BaseException:
+            failed.set()
+            raise
+
     try:
-        in_threads(len(links), agent)
+        in_threads(len(players), remote) if players else in_threads(len(links), agent)
     finally:
         writer.close()
         progress_bar.close()

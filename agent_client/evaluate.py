@@ -15,9 +15,9 @@ import json
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from tqdm import tqdm
 
@@ -25,6 +25,12 @@ from agent_client.links import PredictorLink, SimVecLink, require_same_world
 from agent_client.lockstep import WATCH_NOTHING, PredictorLost, Watcher, in_threads, play_rounds, spread
 from agent_client.policy import ARGMAX, Policy
 from agent_client.stats import wilson_interval
+
+T = TypeVar("T")
+Job = tuple[int, int]  # (round index, seed)
+Finished = tuple[int, int, dict[str, Any], dict[str, Any] | None]  # what `play_rounds` hands to `done`
+RoundPlayer = Callable[[list[Job], int], tuple[list[Finished], int]]
+"""Plays jobs at a time limit elsewhere (`ray_backend`): the rounds' final infos, and the frames played."""
 
 
 @dataclass
@@ -78,6 +84,7 @@ def evaluate(
     progress: bool = True,
     watch: Callable[[], Watcher] | None = None,
     record: Callable[[dict[str, Any], dict[str, Any] | None], dict[str, Any] | None] | None = None,
+    players: Sequence[RoundPlayer] | None = None,
 ) -> dict[str, Any]:
     """Play `rounds` rounds, the network acting by `policy`; returns the summary (and writes per-round JSON
     lines to `out`).
@@ -87,9 +94,12 @@ def evaluate(
     With `teacher_rounds=False` only the network plays (half the frames; the teacher's fields are None).
     `watch()` makes the `lockstep.Watcher` of each lock-step vector (the rounds' analysis: it may replace the
     network's actions), and `record(net_info, teacher_info)` the `analysis` of each round's record from the
-    infos the watcher finished. An existing `out` without `resume`, or with rounds of another policy, is a
-    `ValueError`.
+    infos the watcher finished. With `players`, those play the rounds, `agents` at a time each, instead of
+    this process's lock-step vectors (the same rounds: each is a function of its seed). An existing `out`
+    without `resume`, or with rounds of another policy, is a `ValueError`.
     """
+    if players and (watch or record):
+        raise ValueError("an analysis (watch, record) runs in this process: play without players")
     records = _resumed(out, resume, policy)
     todo = [r for r in range(rounds) if r not in records]
     # one lock-step vector per simulator, the agents spread over them
@@ -139,6 +149,20 @@ def evaluate(
                 sink.flush()
             bar.update(1)
 
+    def run_remote(i: int) -> int:
+        """Player i plays `agents` rounds at a time (elsewhere: `ray_backend`) until none is left."""
+        steps = 0
+        try:
+            while jobs := take_some(take, agents):
+                finished, played = players[i](jobs, limit)  # type: ignore[index]
+                for args in finished:
+                    done(*args)
+                steps += played
+        except BaseException:
+            failed.set()
+            raise
+        return steps
+
     def run(i: int) -> int:
         # its own predictor connection per simulator: predict_batch calls of two vectors interleave freely
         pred = PredictorLink(predictor, name=f"evaluator{i}") if i and isinstance(predictor, str) else pred_link
@@ -155,7 +179,7 @@ def evaluate(
 
     try:
         queue[:] = todo
-        steps = sum(in_threads(len(links), run))
+        steps = sum(in_threads(len(players), run_remote) if players else in_threads(len(links), run))
     except Exception as exc:  # Ctrl-C and the like pass through as they are
         where = f"; {len(records)} finished rounds are in {out}, rerun with --resume" if out else ""
         if isinstance(exc, PredictorLost):
@@ -173,6 +197,14 @@ def evaluate(
     # simulator frames (the network's rounds and the teacher's) per second of this run
     summary["frames_per_s"] = steps / elapsed if elapsed > 0 and steps else None
     return summary
+
+
+def take_some(take: Callable[[], T | None], most: int) -> list[T]:
+    """Up to `most` items from `take()`, stopping at its first None."""
+    items = []
+    while len(items) < most and (item := take()) is not None:
+        items.append(item)
+    return items
 
 
 def _resumed(out: str | None, resume: bool, policy: Policy) -> dict[int, RoundRecord]:

@@ -142,10 +142,8 @@ class PredictionServer(Server):
         elif request.get("taken") is not None:
             raise bad_argument("taken sets the action in a state: send it with the state rows it changes")
         prediction, model, reset = await self.batcher.predict(frames, id(session), state, version)
-        reply: dict[str, Any] = (
-            _result(prediction, 0, model) if single else {"results": [_result(prediction, i, model)
-                                                                      for i in range(len(frames))]}
-        )  # fmt: skip
+        results = _results(prediction, model)
+        reply: dict[str, Any] = results[0] if single else {"results": results}
         reply["model"] = {"name": model.name, "version": model.version}
         if prediction.state is not None:
             reply["state"] = encode_image(np.ascontiguousarray(prediction.state, dtype=np.float32))
@@ -255,10 +253,10 @@ def _build_and_warm(raw: ModelBytes | OnnxBytes, models_dir: Path, *, precision:
         raise ModelFileError(f"the {backend} backend needs the onnx extra ({exc.name} is missing)") from None
 
 
-def _result(prediction: Prediction, i: int, model: Model) -> dict[str, Any]:
+def _results(prediction: Prediction, model: Model) -> list[dict[str, Any]]:
+    """One result per frame: the action, its probabilities by name, the entropy (one conversion of each array
+    to Python floats for the batch, not one per number)."""
     names = model.spec.action_names
-    return {
-        "action": prediction.actions[i],
-        "probs": {name: float(p) for name, p in zip(names, prediction.probs[i], strict=True)},
-        "entropy": float(prediction.entropy[i]),
-    }
+    return [{"action": action, "probs": dict(zip(names, probs, strict=True)), "entropy": entropy}
+            for action, probs, entropy in zip(prediction.actions, prediction.probs.tolist(),
+                                              prediction.entropy.tolist(), strict=True)]  # fmt: skip

@@ -24,6 +24,7 @@ SHA-256) and name the file that is wrong.
 from __future__ import annotations
 
 import hashlib
+import re
 import io
 import json
 import os
@@ -39,7 +40,8 @@ from protocol.atomicfile import atomic_write, remove_leftovers
 
 FORMAT = "activenav-dataset"
 VERSION = 1
-SOURCES = ("demo", "active", "dagger", "random")
+SOURCES = ("demo", "active", "dagger", "random")  # the built-in ones; a query strategy names its own
+SOURCE_NAME = re.compile(r"[a-z][a-z0-9_]{0,31}")
 MANIFEST = "manifest.json"
 
 
@@ -174,8 +176,9 @@ class DatasetWriter:
         """Buffer one sample; `goal` (distance, bearing, frames unseen; `NO_GOAL` while the teacher searches)
         is given if and only if the writer was made with `goals`, `taken` (the index of the action performed)
         if and only if it was made with `taken`."""
-        if source not in SOURCES:
-            raise ValueError(f"source {source!r} is not one of {SOURCES}")
+        if not isinstance(source, str) or not SOURCE_NAME.fullmatch(source):
+            raise ValueError(f"source {source!r} is not a name of lowercase letters, digits and _ (such as "
+                             f"{', '.join(SOURCES)})")  # fmt: skip
         if tuple(frame.shape) != tuple(self.manifest["frame_shape"]) or frame.dtype != np.uint8:
             raise ValueError(
                 f"frame has shape {frame.shape} {frame.dtype}, expected {self.manifest['frame_shape']} uint8"

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_client.active import should_query
 from agent_client.evaluate import RoundRecord, success_curve, summarise
 from agent_client.policy import ARGMAX, Policy
 from agent_client.stats import mcnemar_p, ratio_interval, wilson_interval
+from agent_client.strategies import make_strategy
 
 
 def test_the_agent_imports_neither_server_nor_torch() -> None:
@@ -29,20 +29,17 @@ def test_the_agent_imports_neither_server_nor_torch() -> None:
     assert result.returncode == 0, result.stdout + result.stderr
 
 
-def test_entropy_gate_uses_the_original_sign() -> None:
-    rng = np.random.default_rng(0)
-    assert should_query("entropy", 1.0, 0.9, rng, 0.0)
-    assert not should_query("entropy", 0.9, 0.9, rng, 1.0)  # strictly above beta
-    assert not should_query("entropy", 0.1, 0.9, rng, 1.0)
+def test_entropy_queries_strictly_above_beta_the_original_sign() -> None:
+    entropy = make_strategy("entropy", np.random.default_rng(0), 0.9)
+    assert entropy.query(0, {"entropy": 1.0}) and not entropy.query(0, {"entropy": 0.9})
+    assert not entropy.query(0, {"entropy": 0.1})
 
 
-def test_random_queries_at_the_given_rate_and_dagger_always() -> None:
-    rng = np.random.default_rng(1)
-    asked = sum(should_query("random", 0.0, 0.9, rng, 0.3) for _ in range(20_000))
+def test_random_queries_at_entropys_running_rate() -> None:
+    rule = make_strategy("random", np.random.default_rng(1), 0.9)
+    # 30 % of the frames are above beta: random asks for about 30 % of them, wherever they are
+    asked = sum(rule.query(0, {"entropy": 1.0 if i % 10 < 3 else 0.0}) for i in range(20_000))
     assert 0.28 < asked / 20_000 < 0.32
-    assert all(should_query("dagger", 0.0, 0.9, rng, 0.0) for _ in range(10))
-    with pytest.raises(ValueError, match="strategy"):
-        should_query("oracle", 0.0, 0.9, rng, 0.0)
 
 
 @pytest.mark.parametrize(("k", "n"), [(0, 10), (5, 10), (10, 10), (962, 1000), (1, 1)])

@@ -1,9 +1,12 @@
-"""docker-compose.yml, checked against the real command-line parsers (no Docker engine runs here)."""
+"""docker-compose.yml, deploy/kuberay.yaml and deploy/slurm.sh, checked against the real command-line parsers (no
+Docker engine, Kubernetes or SLURM runs here)."""
 
 from __future__ import annotations
 
 import argparse
 import re
+import shlex
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -87,3 +90,31 @@ def test_health_checks_use_hello_on_the_served_port(service: str, kind: str) -> 
     health = health_parser().parse_args(test[4:])
     assert health.expect == kind
     assert health.address.endswith(f":{parse(entry['command']).port}")
+
+
+def test_the_kuberay_manifest_runs_the_image_with_ray_and_a_job_that_parses() -> None:
+    from activenav_research.cli import build_parser as research_parser
+
+    cluster, job = yaml.safe_load_all((ROOT / "deploy" / "kuberay.yaml").read_text())
+    assert cluster["kind"] == "RayCluster" and job["kind"] == "RayJob"
+    groups = [cluster["spec"]["headGroupSpec"], *cluster["spec"]["workerGroupSpecs"]]
+    for group in groups:
+        (container,) = group["template"]["spec"]["containers"]
+        assert container["image"] == "activenav:ray"  # the Dockerfile with EXTRAS=ray
+        assert {"name": "shared", "mountPath": "/shared"} in container["volumeMounts"]
+    assert job["spec"]["clusterSelector"]["ray.io/cluster"] == cluster["metadata"]["name"]
+    program, *argv = shlex.split(job["spec"]["entrypoint"])
+    args = research_parser().parse_args(argv)
+    assert program == "activenav-research" and args.ray == "auto" and args.out.startswith("/shared/")
+    assert "EXTRAS" in (ROOT / "Dockerfile").read_text()
+
+
+def test_the_slurm_recipe_starts_ray_and_runs_an_experiment_on_it() -> None:
+    from activenav_research.cli import build_parser as research_parser
+
+    script = (ROOT / "deploy" / "slurm.sh").read_text()
+    assert subprocess.run(["bash", "-n", str(ROOT / "deploy" / "slurm.sh")]).returncode == 0
+    assert "ray start --head" in script and 'ray start --address="$head:$port"' in script
+    (line,) = [x for x in script.splitlines() if x.startswith("activenav-research")]
+    args = research_parser().parse_args(shlex.split(line)[1:])
+    assert args.ray == "auto" and args.command == "reproduce"

@@ -77,8 +77,9 @@ def test_bad_samples_are_refused(tmp_path: Path) -> None:
         writer.add(np.zeros((4, 5, 4), np.uint8), 0, task="t", source="demo", seed=0, episode=0, step=0)
     with pytest.raises(ValueError, match="not an index"):
         writer.add(np.zeros((4, 5, 3), np.uint8), 9, task="t", source="demo", seed=0, episode=0, step=0)
-    with pytest.raises(ValueError, match="source"):
-        writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source="dream", seed=0, episode=0, step=0)
+    for source in ("Dream", "", "a b", "x" * 40, None):  # a strategy names its own source, but as a short name
+        with pytest.raises(ValueError, match="source"):
+            writer.add(np.zeros((4, 5, 3), np.uint8), 0, task="t", source=source, seed=0, episode=0, step=0)
 
 
 def test_a_data_set_records_its_world_and_refuses_another_on_resume(tmp_path: Path) -> None:

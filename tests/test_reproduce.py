@@ -12,6 +12,7 @@ import csv
 import itertools
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +85,25 @@ def test_table2(workspace: Path, capsys: pytest.CaptureFixture) -> None:
         assert int(r["rounds"]) == 4 and int(r["train_frames"]) >= 240
     md = (workspace / "table2" / "table2.md").read_text()
     assert "| reach_correct_object |" in md and "53.1 %" in md  # the paper's figure beside ours
+
+
+def test_table2s_evaluations_on_a_ray_cluster_give_the_same_table(workspace: Path, tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture) -> None:  # fmt: skip
+    pytest.importorskip("ray")
+    copy = tmp_path / "on-ray"
+    shutil.copytree(workspace, copy)
+    state = json.loads((copy / "steps.json").read_text())
+    evaluations = [name for name in state["steps"] if name.startswith("eval:")]
+    assert evaluations
+    for name in evaluations:  # made again, their agents as Ray tasks against the servers as actors
+        del state["steps"][name]
+    (copy / "steps.json").write_text(json.dumps(state))
+    shutil.rmtree(copy / "evals")
+    code = main(["reproduce", "table2", "--scale", "quick", "--out", str(copy), "--resume", "--ray", "local"])
+    assert code == 0, capsys.readouterr().err.strip().splitlines()[-3:]
+    remade = json.loads((copy / "steps.json").read_text())["steps"]
+    assert all(name in remade for name in evaluations)
+    assert rows(copy / "table2" / "table2.csv") == rows(workspace / "table2" / "table2.csv")
 
 
 def test_a_rerun_resumes_and_a_fresh_run_refuses_to_mix(workspace: Path, capsys: pytest.CaptureFixture) -> None:

@@ -70,9 +70,10 @@ RUNNERS: dict[str, Callable[[Workspace], dict[str, Any]]] = {
 
 
 def reproduce(experiments: list[str], *, scale: str, out: str, resume: bool, progress: bool = True,
-              report_only: bool = False) -> dict[str, Any]:  # fmt: skip
+              report_only: bool = False, ray: str | None = None) -> dict[str, Any]:  # fmt: skip
     """Run the named experiments (in the order given) in the workspace `out`; returns their summaries.
-    `report_only`: make nothing, write the outputs from the steps finished so far (fig8: the runs finished)."""
+    `report_only`: make nothing, write the outputs from the steps finished so far (fig8: the runs finished).
+    `ray`: the servers and the collections' and evaluations' agents on that Ray cluster (`--ray`)."""
     unknown = [e for e in experiments if e not in RUNNERS]
     if unknown or scale not in SCALES:
         raise ValueError(
@@ -81,7 +82,7 @@ def reproduce(experiments: list[str], *, scale: str, out: str, resume: bool, pro
         )
     results = {}
     with Workspace(out, SCALES[scale], resume=resume or report_only, progress=progress,
-                   report_only=report_only) as ws:  # fmt: skip
+                   report_only=report_only, ray=ray) as ws:  # fmt: skip
         for name in experiments:
             started = time.perf_counter()
             ws.used = []

@@ -8,11 +8,12 @@ from typing import Any
 
 from activenav_research.reproduce.scales import DEMONSTRATIONS
 from activenav_research.reproduce.workspace import StepMissing, Workspace, markdown_table, write_outputs
-from agent_client.active import STRATEGIES
 from agent_client.evaluate import load_records, summarise
 from agent_client.plots import plot_lines
 from agent_client.report import percent
 from agent_client.stats import wilson_interval
+
+STRATEGIES = ("entropy", "random", "dagger")  # the paper's Figure 8 (the strategies table has the others)
 
 
 def pooled(curves: list[list[dict[str, Any]]], rounds: int) -> list[dict[str, Any]]:

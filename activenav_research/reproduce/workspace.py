@@ -39,8 +39,12 @@ class Workspace:
     """
 
     def __init__(self, root: str, scale: Scale, *, resume: bool = False, progress: bool = True,
-                 report_only: bool = False) -> None:  # fmt: skip
+                 report_only: bool = False, ray: str | None = None) -> None:  # fmt: skip
         self.root = os.path.abspath(root)
+        # on a Ray cluster (`agent_client.ray_backend`): the servers are actors, the collections' and
+        # evaluations' agents its tasks; the workspace is on a filesystem every node mounts
+        self.ray_address = ray
+        self._ray: Any = None
         self.report_only = report_only  # make nothing: a step not made yet is `StepMissing`
         self.scale = scale
         self.progress = progress
@@ -77,12 +81,35 @@ class Workspace:
         """The simulator's address (two worker processes, started on first use)."""
         if self._sim is None:
             limits = [f"--time-limit={task}={frames}" for task, frames in self.scale.time_limits]
-            self._sim = self._stack.enter_context(Stack(None, workers=2, simulator_args=limits)).simulator
+            if self.ray_address:
+                self._sim = self.cluster.start_simulators(2, limits)[0]
+            else:
+                self._sim = self._stack.enter_context(Stack(None, workers=2, simulator_args=limits)).simulator
         return self._sim
+
+    @property
+    def cluster(self) -> Any:
+        """The Ray cluster's servers (`ray_backend.Cluster`), joined on first use."""
+        if self._ray is None:
+            from agent_client.ray_backend import cluster
+
+            self._ray = self._stack.enter_context(cluster(self.ray_address, simulators=0))
+        return self._ray
+
+    def _players(self, kind: str, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        """`players=` for a collection (`episode`) or an evaluation (`round`) on the Ray cluster; none here."""
+        if not self.ray_address:
+            return {}
+        self.sim  # noqa: B018 - the simulators start on first use
+        return {"players": getattr(self.cluster, f"{kind}_players")(*args, **kwargs)}
 
     def predictor(self, model: str) -> str:
         """The predictor's address (reading models from the workspace), serving the model file `model`."""
-        if self._predictor is None:
+        if self._predictor is None and self.ray_address:
+            self._predictor = self.cluster.start_predictor(model, ["--import", WING_NETWORKS, "--model-control"],
+                                                           models_dir=self.root)  # fmt: skip
+            self._serving = model
+        elif self._predictor is None:
             child = start_predictor(model, models_dir=self.root, extra=["--import", WING_NETWORKS])
             self._stack.callback(stop_process, child.process)
             self._predictor, self._serving = child.address, model
@@ -164,8 +191,10 @@ class Workspace:
         out = self.path("data", name)
 
         def make() -> dict[str, Any]:
+            players = self._players("episode", task, first, {"teacher": teacher, "keep": keep})
             result = collect([self.sim], task=task, frames=frames, seed=first, out=out, teacher=teacher,
-                             agents=self.scale.agents, resume=True, keep=keep, progress=self.progress)  # fmt: skip
+                             agents=self.scale.agents, resume=True, keep=keep, progress=self.progress,
+                             **players)  # fmt: skip
             manifest = read_manifest(out)
             return {"path": out, "samples": manifest["samples"], "rounds": len(episodes(manifest)),
                     "teacher_successes": result["teacher_successes"]}  # fmt: skip
@@ -200,9 +229,11 @@ class Workspace:
         out = self.path("evals", f"{name}.jsonl")
 
         def make() -> dict[str, Any]:
-            summary = evaluate([self.sim], self.predictor(self.file(model)), task=task, rounds=rounds,
-                               seed=EVAL.start, agents=self.scale.agents, teacher_rounds=teacher_rounds,
-                               policy=policy, out=out, resume=True, progress=self.progress)  # fmt: skip
+            predictor = self.predictor(self.file(model))
+            players = self._players("round", task, teacher="memory", teacher_rounds=teacher_rounds, policy=policy)
+            summary = evaluate([self.sim], predictor, task=task, rounds=rounds, seed=EVAL.start,
+                               agents=self.scale.agents, teacher_rounds=teacher_rounds, policy=policy, out=out,
+                               resume=True, progress=self.progress, **players)  # fmt: skip
             return {"path": out, "model_version": model["version"], **summary}
 
         settings: dict[str, Any] = {"rounds": rounds, "teacher_rounds": teacher_rounds}

@@ -1,0 +1,126 @@
+"""Query strategies of `agent-client active`: which visited frames the teacher labels, and who acts on them.
+
+A strategy is a class registered by name (`register_strategy`); `active` makes one per iteration and asks
+it, frame by frame and agent by agent, whether to query. The contract a plug-in meets (docs/strategies.md):
+
+- `name`, and `source`: what the data set records as its queried frames' `source`;
+- `teacher_acts`: a queried frame is performed with the teacher's action (the paper's), or with the
+  network's (DAgger: the network keeps control, the teacher labels);
+- `recurrent`: whether it suits a recurrent model, which trains on whole rounds (only strategies that label
+  every frame of the rounds they play do);
+- `parameters`: its knobs and their defaults, set with `active --param NAME=VALUE` (the paper's `--beta`
+  is entropy's and random's);
+- `query(agent, prediction) -> bool`, called once per visited frame in visiting order, with the network's
+  answer for that frame (`action`, `probs` by action name, `entropy`); `round_started(agent)` before the
+  first frame of each round an agent plays. It may keep state across calls; its random draws come from
+  `self.rng`, seeded by the run seed and the iteration.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+
+class Strategy:
+    """The base of every strategy: query nothing. Subclass, set the class attributes, override `query`."""
+
+    name: ClassVar[str] = ""
+    source: ClassVar[str] = ""
+    teacher_acts: ClassVar[bool] = True
+    recurrent: ClassVar[bool] = False
+    parameters: ClassVar[dict[str, float]] = {}
+    summary: ClassVar[str] = ""  # the one formula it computes, for `--help` and the docs
+
+    def __init__(self, rng: np.random.Generator, beta: float, **params: float) -> None:
+        unknown = sorted(set(params) - set(self.parameters))
+        if unknown:
+            known = ", ".join(self.parameters) or "none"
+            raise ValueError(f"strategy {self.name} has no parameter {unknown[0]!r} (its parameters: {known})")
+        self.rng = rng
+        self.beta = beta
+        self.params = {**self.parameters, **{k: float(v) for k, v in params.items()}}
+
+    def query(self, agent: int, prediction: dict[str, Any]) -> bool:
+        """Whether the teacher labels this frame of `agent`'s round."""
+        return False
+
+    def round_started(self, agent: int) -> None:
+        """`agent` starts a new round."""
+
+
+STRATEGIES: dict[str, type[Strategy]] = {}
+"""Every registered strategy by name: `active --strategy NAME` offers exactly these."""
+
+
+def register_strategy(cls: type[Strategy]) -> type[Strategy]:
+    """List `cls` under its `name` (usable as a class decorator); another class under a taken name is an error."""
+    if not cls.name or not cls.source:
+        raise ValueError(f"{cls.__name__} needs the class attributes `name` and `source`")
+    known = STRATEGIES.get(cls.name)
+    if known is not None and known is not cls:
+        raise ValueError(f"strategy name {cls.name!r} is taken by {known.__module__}.{known.__qualname__}")
+    STRATEGIES[cls.name] = cls
+    return cls
+
+
+def make_strategy(name: str, rng: np.random.Generator, beta: float, params: dict[str, float] | None = None) -> Strategy:
+    """The registered strategy `name` with its `params`; an unknown name or parameter is a `ValueError`."""
+    cls = STRATEGIES.get(name)
+    if cls is None:
+        raise ValueError(f"strategy {name!r} is not one of {sorted(STRATEGIES)}")
+    return cls(rng, beta, **(params or {}))
+
+
+@register_strategy
+class Entropy(Strategy):
+    """Hussein et al.'s rule: query where the network is unsure."""
+
+    name, source = "entropy", "active"
+    summary = "H(p) = -sum_a p_a ln p_a > beta"
+
+    def query(self, agent: int, prediction: dict[str, Any]) -> bool:
+        return prediction["entropy"] > self.beta
+
+
+@register_strategy
+class Random(Strategy):
+    """The paper's baseline: query at random, as often as entropy would have so far in this iteration."""
+
+    name, source = "random", "random"
+    summary = "u < (frames so far with H > beta) / (frames so far), u ~ U(0, 1)"
+
+    def __init__(self, rng: np.random.Generator, beta: float, **params: float) -> None:
+        super().__init__(rng, beta, **params)
+        self.visited = self.above = 0
+
+    def query(self, agent: int, prediction: dict[str, Any]) -> bool:
+        self.visited += 1
+        self.above += prediction["entropy"] > self.beta
+        return bool(self.rng.random() < self.above / self.visited)
+
+
+@register_strategy
+class DAgger(Strategy):
+    """Ross et al. 2011: the network keeps control, the teacher labels every frame it visits."""
+
+    name, source = "dagger", "dagger"
+    teacher_acts, recurrent = False, True
+    summary = "every frame"
+
+    def query(self, agent: int, prediction: dict[str, Any]) -> bool:
+        return True
+
+
+@register_strategy
+class Margin(Strategy):
+    """Scheffer et al. 2001: query where the two likeliest actions are close."""
+
+    name, source = "margin", "margin"
+    parameters: ClassVar[dict[str, float]] = {"margin": 0.2}
+    summary = "p_(1) - p_(2) < margin (the top two probabilities)"
+
+    def query(self, agent: int, prediction: dict[str, Any]) -> bool:
+        top = sorted(prediction["probs"].values(), reverse=True)
+        return top[0] - top[1] < self.params["margin"]
