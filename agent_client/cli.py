@@ -432,13 +432,20 @@ def _active(args: argparse.Namespace) -> int:
     os.makedirs(run_dir, exist_ok=True)
     with ExitStack() as stack:
         sims, predictor = _sims(args.sim), args.predictor
+        models_dir = args.models_dir if args.predictor else None
+        if args.ray:  # the servers on the cluster; the run directory on a filesystem its nodes share
+            from agent_client.ray_backend import cluster
+
+            ray = stack.enter_context(cluster(args.ray))
+            predictor = ray.start_predictor(args.init, ["--model-control"], models_dir=run_dir)
+            sims, models_dir = ray.simulators, run_dir
         if not sims or not predictor:
             # a predictor started here reads new models from the run directory (its --models-dir)
             local = stack.enter_context(
                 Stack(None if predictor else args.init, predictor_args=["--models-dir", run_dir])
             )
             sims, predictor = sims or [local.simulator], predictor or local.predictor
-        curve = run_active(cfg, sims[0], predictor, args.init, models_dir=args.models_dir if args.predictor else None)
+        curve = run_active(cfg, sims[0], predictor, args.init, models_dir=models_dir)
     for row in curve:
         print(f"iteration {row['iteration']}: labels {row['labels']}, queried {row['queried']}, "
               f"success {row['success_rate']}, test error {row['test_error']}")  # fmt: skip

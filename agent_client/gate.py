@@ -5,8 +5,10 @@ For the model file and its task, on servers it starts here:
 1. teacher frames: `--frames` held out (the test seed range) and 256 for calibration (the training range);
 2. for the reference (`torch` in fp32) and each candidate backend (`prediction-server serve --backend B`):
    - the argmax on every held-out frame, a recurrent model's memory carried through each round;
-   - served frames/s: one connection sending `predict_batch` of 16 held-out frames, median of 0.1 s windows;
    - `--rounds` evaluation rounds, the network alone, on the same seeds for every backend;
+   - served frames/s: one connection sending `predict_batch` of 16 held-out frames, median of 0.1 s windows,
+     measured once all the backends are up, in turns (three rounds of them), so that the speeds compared come
+     from the same minutes of a machine whose speed drifts;
 3. a candidate passes when its argmax agrees with the reference's on at least 99.5 % of the frames and its
    success rate lies inside the reference's 95 % interval (Wilson); the reference passes by definition.
 
@@ -84,28 +86,43 @@ def served_rate(link: PredictorLink, frames: np.ndarray, seconds: float = 2.0, b
 
 
 def measure(model: str, backend: str, precision: str, sim: str, *, task: str, rounds: list[np.ndarray],
-            calibration: str, eval_rounds: int, workdir: str) -> dict[str, Any]:  # fmt: skip
-    """One backend's figures (see the module docstring); `error` where its server would not start."""
+            calibration: str, eval_rounds: int, workdir: str) -> tuple[dict[str, Any], Any]:  # fmt: skip
+    """One backend's answers (see the module docstring), and its predictor, left running for the speed turns
+    (None, and `error` in the figures, where it would not start)."""
     extra = ["--backend", backend, "--precision", precision, "--calibration", calibration]
     try:
         child = start_predictor(model, extra=extra)
     except LaunchError as exc:
-        return {"error": str(exc).strip().splitlines()[-1][:300], "passed": False}
+        return {"error": str(exc).strip().splitlines()[-1][:300], "passed": False}, None
     try:
         link = PredictorLink(child.address, name="gate")
         info = link.model_info()
         figures: dict[str, Any] = {"backend": info["backend"], "precision": info["precision"], "cpu": info["cpu"],
                                    "version": info["version"]}  # fmt: skip
         figures["argmax"] = argmaxes(link, rounds)
-        figures["frames_per_s"] = served_rate(link, np.concatenate(rounds))
         out = os.path.join(workdir, f"{backend}-{precision}.jsonl")
         evaluate([sim], link, task=task, rounds=eval_rounds, seed=EVAL.start, teacher_rounds=False, out=out,
                  progress=False)  # fmt: skip
         figures["successes"] = [r.success for r in sorted(load_records(out), key=lambda r: r.round)]
         link.close()
-        return figures
-    finally:
+        return figures, child
+    except BaseException:
         stop_process(child.process)
+        raise
+
+
+def speeds(children: dict[str, Any], frames: np.ndarray, turns: int = 3, seconds: float = 1.0) -> dict[str, float]:
+    """Each running predictor's served frames/s (`served_rate`), measured in `turns` turns; the medians."""
+    links = {k: PredictorLink(child.address, name="gate-speed") for k, child in children.items()}
+    try:
+        rates: dict[str, list[float]] = {k: [] for k in links}
+        for _ in range(turns):
+            for key, link in links.items():
+                rates[key].append(served_rate(link, frames, seconds))
+        return {k: statistics.median(v) for k, v in rates.items()}
+    finally:
+        for link in links.values():
+            link.close()
 
 
 def judge(reference: dict[str, Any], candidate: dict[str, Any]) -> dict[str, Any]:
@@ -139,15 +156,24 @@ def gate(model: str, *, task: str, frames: int = 5000, rounds: int = 1000, backe
             collect([simulator.address], task=task, frames=CALIBRATION_FRAMES, seed=TRAIN.start, out=calibration,
                     agents=16, progress=False)  # fmt: skip
             played = episodes_of(held_out)
-            figures = {}
-            for candidate in (REFERENCE, *backends):
-                backend, _, precision = candidate.partition(":")
-                started = time.perf_counter()
-                figures[candidate] = measure(model, backend, precision or "auto", simulator.address, task=task,
-                                             rounds=played, calibration=calibration, eval_rounds=rounds,
-                                             workdir=tmp)  # fmt: skip
-                if progress:
-                    print(f"gate {name}: {candidate} measured in {time.perf_counter() - started:.0f} s", flush=True)
+            figures, children = {}, {}
+            try:
+                for candidate in (REFERENCE, *backends):
+                    backend, _, precision = candidate.partition(":")
+                    started = time.perf_counter()
+                    figures[candidate], child = measure(model, backend, precision or "auto", simulator.address,
+                                                        task=task, rounds=played, calibration=calibration,
+                                                        eval_rounds=rounds, workdir=tmp)  # fmt: skip
+                    if child is not None:
+                        children[candidate] = child
+                    if progress:
+                        print(f"gate {name}: {candidate} measured in {time.perf_counter() - started:.0f} s",
+                              flush=True)  # fmt: skip
+                for candidate, rate in speeds(children, np.concatenate(played)).items():
+                    figures[candidate]["frames_per_s"] = rate
+            finally:
+                for child in children.values():
+                    stop_process(child.process)
     finally:
         stop_process(simulator.process)
     reference = figures[REFERENCE]

@@ -24,10 +24,10 @@ SHA-256) and name the file that is wrong.
 from __future__ import annotations
 
 import hashlib
-import re
 import io
 import json
 import os
+import re
 import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass

@@ -18,11 +18,12 @@ from agent_client.stats import mcnemar_p, ratio_interval, wilson_interval
 from agent_client.strategies import make_strategy
 
 
-def test_the_agent_imports_neither_server_nor_torch() -> None:
+def test_the_agent_imports_neither_server_nor_torch_nor_ray() -> None:
     code = (
         "import sys, agent_client.cli, agent_client.collect, agent_client.evaluate, agent_client.active, "
-        "agent_client.demo, agent_client.remote_env, agent_client.launcher;"
-        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'simulator_server', 'prediction_server')];"
+        "agent_client.demo, agent_client.remote_env, agent_client.launcher, agent_client.gate;"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'simulator_server', 'prediction_server', "
+        "'ray')];"
         "print(bad); sys.exit(1 if bad else 0)"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
