@@ -23,7 +23,7 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Iterator
-from contextlib import contextmanager, suppress
+from contextlib import contextmanager, nullcontext, suppress
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -223,3 +223,52 @@ def cluster(address: str, *, simulators: int = 1, model: str | None = None, pred
         servers.stop()
         if started:
             ray.shutdown()
+
+
+def overhead(task: str = "follow_line", rounds: int = 24, frames: int = 2000, agents: int = 16) -> dict[str, Any]:
+    """The Ray backend's cost on one node (BENCHMARKS.md): the same evaluation and collection run locally
+    (servers started here, lock-step vectors in this process) and with `--ray local` (servers as actors,
+    agents as tasks), wall time each, with and without starting the servers or the cluster."""
+    import tempfile
+    import time
+
+    from agent_client.collect import collect
+    from agent_client.evaluate import evaluate
+    from agent_client.launcher import Stack
+    from agent_client.policy import ARGMAX
+    from agent_client.seeds import EVAL, TRAIN
+
+    model = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models", f"{task}.safetensors")
+    out: dict[str, Any] = {"task": task, "rounds": rounds, "frames": frames, "agents": agents}
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in ("local", "ray"):
+            t0 = time.perf_counter()
+            with nullcontext() if mode == "local" else cluster("local", model=model) as c:
+                stack = Stack(model).start() if c is None else None
+                try:
+                    sims = [stack.simulator] if stack else c.simulators
+                    predictor = stack.predictor if stack else c.predictor
+                    ready = time.perf_counter()
+                    kw = {} if c is None else {"players": c.round_players(task, teacher="memory", teacher_rounds=True,
+                                                                          policy=ARGMAX)}  # fmt: skip
+                    evaluate(sims, predictor, task=task, rounds=rounds, seed=EVAL.start, agents=agents,
+                             progress=False, **kw)  # fmt: skip
+                    evaluated = time.perf_counter()
+                    kw = {} if c is None else {"players": c.episode_players(task, TRAIN.start, {})}
+                    collect(sims, task=task, frames=frames, seed=TRAIN.start, out=os.path.join(tmp, mode),
+                            agents=agents, progress=False, **kw)  # fmt: skip
+                    collected = time.perf_counter()
+                finally:
+                    if stack:
+                        stack.stop()
+            out[mode] = {"start_s": ready - t0, "evaluate_s": evaluated - ready, "collect_s": collected - evaluated,
+                         "total_s": time.perf_counter() - t0}  # fmt: skip
+    for phase in ("evaluate_s", "collect_s", "total_s"):
+        out[f"ray_over_local_{phase[:-2]}"] = out["ray"][phase] / out["local"][phase]
+    return out
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(overhead(), indent=1))

@@ -124,3 +124,34 @@ class Margin(Strategy):
     def query(self, agent: int, prediction: dict[str, Any]) -> bool:
         top = sorted(prediction["probs"].values(), reverse=True)
         return top[0] - top[1] < self.params["margin"]
+
+
+@register_strategy
+class Gated(Strategy):
+    """Gated interactive imitation in the way of EnsembleDAgger and ThriftyDAgger (Menda et al. 2019, Hoque et
+    al. 2021), on the network's entropy: the teacher takes over when the network grows unsure, drives (every
+    frame labelled) until the network, looking at the teacher's states, is sure again, and hands back."""
+
+    name, source = "gated", "gated"
+    parameters: ClassVar[dict[str, float]] = {"close": 0.5, "min_frames": 5}
+    summary = "take over when H > beta; hand back when H < close, after at least min_frames frames"
+
+    def __init__(self, rng: np.random.Generator, beta: float, **params: float) -> None:
+        super().__init__(rng, beta, **params)
+        if self.params["close"] > beta:
+            raise ValueError(f"gated's close ({self.params['close']:g}) must be at most beta ({beta:g})")
+        self.driving: dict[int, int] = {}  # agents the teacher drives: frames it has driven
+
+    def round_started(self, agent: int) -> None:
+        self.driving.pop(agent, None)
+
+    def query(self, agent: int, prediction: dict[str, Any]) -> bool:
+        entropy = prediction["entropy"]
+        if agent not in self.driving:
+            if entropy <= self.beta:
+                return False
+            self.driving[agent] = 0
+        self.driving[agent] += 1
+        if self.driving[agent] >= self.params["min_frames"] and entropy < self.params["close"]:
+            del self.driving[agent]  # handed back: this frame is the teacher's last
+        return True

@@ -21,7 +21,8 @@ NAMES = ("turn_left", "turn_right", "forward")
 
 
 class ToyPredictor:
-    """Seeded random probabilities for every frame (a Dirichlet draw), logged in the order asked."""
+    """Seeded random probabilities for every frame (a Dirichlet draw), logged in the order asked, with whether
+    the frame starts a round (the agent sends no memory: it answers one, which a new round drops)."""
 
     def __init__(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
@@ -29,10 +30,11 @@ class ToyPredictor:
 
     def predict_batch(self, frames: np.ndarray, memory: Any = None, taken: Any = None) -> list[dict[str, Any]]:
         out = []
-        for frame in frames:
+        for i, frame in enumerate(frames):
             p = self.rng.dirichlet([0.6, 0.6, 0.6])
             answer = {"action": NAMES[int(p.argmax())], "probs": dict(zip(NAMES, p.tolist(), strict=True)),
-                      "entropy": float(-(p * np.log(p)).sum()), "memory": None, "frame": frame.copy()}  # fmt: skip
+                      "entropy": float(-(p * np.log(p)).sum()), "memory": "seen", "frame": frame.copy(),
+                      "agent": i, "first": memory is None or memory[i] is None}  # fmt: skip
             out.append(answer)
         self.answers += out
         return out
@@ -76,6 +78,29 @@ def test_a_rule_queries_exactly_the_frames_it_selects_within_an_exact_budget(
     assert name != "dagger" or result["visited"] == 25  # dagger labels every frame it visits
 
 
+def test_the_gated_strategy_drives_runs_that_open_above_beta_and_close_below_close(simulator: str,
+                                                                                   tmp_path: Path) -> None:  # fmt: skip
+    answers, result, samples = play(simulator, tmp_path, "gated", budget=40, params={"close": 0.7})
+    assert result["queried"] == len(samples) == 40
+    # the rule replayed on the answers, agent by agent in visiting order: the same frames
+    driving: dict[int, int] = {}
+    chosen = []
+    for answer in answers:
+        agent, h = answer["agent"], answer["entropy"]
+        if answer["first"]:
+            driving.pop(agent, None)
+        if agent not in driving and h <= 0.9:
+            continue
+        driving[agent] = driving.get(agent, 0) + 1
+        chosen.append(answer)
+        if driving[agent] >= 5 and h < 0.7:
+            del driving[agent]
+    np.testing.assert_array_equal(samples.frames, np.stack([a["frame"] for a in chosen[:40]]))
+    assert result["interventions"] < 40 / 5 + 4  # runs of at least 5 frames (the last ones cut by the budget)
+    with pytest.raises(ValueError, match="at most beta"):
+        make_strategy("gated", np.random.default_rng(0), 0.5, {"close": 0.8})
+
+
 def test_random_queries_at_entropys_running_rate_and_the_others_refuse_bad_input(simulator: str,
                                                                                   tmp_path: Path) -> None:  # fmt: skip
     answers, result, samples = play(simulator, tmp_path, "random", budget=30)
@@ -85,7 +110,7 @@ def test_random_queries_at_entropys_running_rate_and_the_others_refuse_bad_input
         make_strategy("oracle", np.random.default_rng(0), 0.9)
     with pytest.raises(ValueError, match="no parameter 'margn'"):
         make_strategy("margin", np.random.default_rng(0), 0.9, {"margn": 0.1})
-    assert {"entropy", "random", "dagger", "margin"} <= set(STRATEGIES)
+    assert {"entropy", "random", "dagger", "margin", "gated"} <= set(STRATEGIES)
 
 
 class EveryKth(Strategy):
