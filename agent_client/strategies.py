@@ -22,6 +22,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from protocol.plugins import register_class
+
 
 class Strategy:
     """The base of every strategy: query nothing. Subclass, set the class attributes, override `query`."""
@@ -56,12 +58,7 @@ STRATEGIES: dict[str, type[Strategy]] = {}
 
 def register_strategy(cls: type[Strategy]) -> type[Strategy]:
     """List `cls` under its `name` (usable as a class decorator); another class under a taken name is an error."""
-    if not cls.name or not cls.source:
-        raise ValueError(f"{cls.__name__} needs the class attributes `name` and `source`")
-    known = STRATEGIES.get(cls.name)
-    if known is not None and known is not cls:
-        raise ValueError(f"strategy name {cls.name!r} is taken by {known.__module__}.{known.__qualname__}")
-    STRATEGIES[cls.name] = cls
+    register_class(STRATEGIES, cls, "strategy", "name", "source")
     return cls
 
 

@@ -32,3 +32,16 @@ def import_modules(names: Iterable[str]) -> list[str]:
         except Exception as exc:  # a plug-in's own error, whatever it is, is the user's to read
             raise ValueError(f"--import {name}: {type(exc).__name__}: {exc}") from exc
     return names
+
+
+def register_class(registry: dict[str, Any], cls: type, kind: str, *needed: str) -> None:
+    """List plug-in class `cls` in `registry` under its `name`: the class attributes `needed` (its `name` first)
+    must be set; the same class again is a no-op; another class under a taken name is a `ValueError`."""
+    missing = [a for a in needed if not getattr(cls, a, None)]
+    if missing:
+        raise ValueError(f"{cls.__name__} needs the class attributes {', '.join(f'`{a}`' for a in needed)}")
+    name = cls.name  # type: ignore[attr-defined]
+    known = registry.get(name)
+    if known is not None and known is not cls:
+        raise ValueError(f"{kind} name {name!r} is taken by {known.__module__}.{known.__qualname__}")
+    registry[name] = cls

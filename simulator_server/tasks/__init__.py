@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from protocol.plugins import register_class
 from simulator_server.tasks.base import Outcome, Target, Task
 from simulator_server.tasks.eat_disks import EatDisks
 from simulator_server.tasks.follow_line import FollowLine
@@ -17,12 +18,7 @@ def register_task(cls: type[Task]) -> str:
 
     Registering the same class again is a no-op; another class under a taken name is an error.
     """
-    if not cls.name or not cls.gym_name:
-        raise ValueError(f"{cls.__name__} needs the class attributes `name` and `gym_name`")
-    known = TASKS.get(cls.name)
-    if known is not None and known is not cls:
-        raise ValueError(f"task name {cls.name!r} is taken by {known.__module__}.{known.__qualname__}")
-    TASKS[cls.name] = cls
+    register_class(TASKS, cls, "task", "name", "gym_name")
     from simulator_server.env import register_env  # env imports this module: register lazily
 
     return register_env(cls)
