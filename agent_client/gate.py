@@ -20,7 +20,6 @@ backend that passed.
 from __future__ import annotations
 
 import datetime
-import json
 import os
 import statistics
 import tempfile
@@ -36,8 +35,8 @@ from agent_client.launcher import LaunchError, start_predictor, start_simulator,
 from agent_client.links import PredictorLink
 from agent_client.seeds import EVAL, TEST, TRAIN
 from agent_client.stats import mcnemar_p, wilson_interval
-from protocol.atomicfile import atomic_write
 from protocol.dataset import load_dataset
+from protocol.gates import choose, write_entry
 
 CANDIDATES = ("torch", "compile", "onnx", "int8")
 REFERENCE = "torch:fp32"
@@ -184,17 +183,8 @@ def gate(model: str, *, task: str, frames: int = 5000, rounds: int = 1000, backe
         key = candidate if "error" in measured else f"{measured['backend']}:{measured['precision']}"
         rows[key] = judge(reference, measured)
     rows[REFERENCE]["passed"] = True
-    passed = {k: r for k, r in rows.items() if r.get("passed")}
     entry = {"measured": datetime.date.today().isoformat(), "task": task, "frames": int(len(reference["argmax"])),
              "rounds": rounds, "reference": REFERENCE, "reference_success": rows[REFERENCE]["success"],
-             "backends": rows, "choice": max(passed, key=lambda k: passed[k]["frames_per_s"])}  # fmt: skip
-    path = os.path.join(models_dir, "gates", f"{name}.json")
-    try:
-        with open(path, encoding="utf-8") as fh:
-            gates = json.load(fh)
-    except (OSError, ValueError):
-        gates = {}
-    gates.setdefault(reference["version"], {})[reference["cpu"]] = entry
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    atomic_write(path, (json.dumps(gates, indent=1, sort_keys=True) + "\n").encode())
-    return {"model": model, "gate": path, "cpu": reference["cpu"], **entry}
+             "backends": rows, "choice": ":".join(filter(None, choose({"backends": rows}))) or REFERENCE}  # fmt: skip
+    path = write_entry(models_dir, name, reference["version"], reference["cpu"], entry)
+    return {"model": model, "gate": str(path), "cpu": reference["cpu"], **entry}

@@ -104,6 +104,13 @@ def _play(sim: str, predictor: str, task: str, jobs: list[tuple[int, int]], limi
     return finished, frames
 
 
+def _warm() -> None:
+    """A Ray task that imports what an agent task does, so the agents' worker processes are ready (their
+    imports take about a second) before the first round is handed out."""
+    import agent_client.links
+    import agent_client.lockstep  # noqa: F401
+
+
 def _record(sim: str, task: str, seed: int, indices: list[int], options: dict[str, Any]) -> list[Episode]:
     """A Ray task: the teacher's episodes `indices` of a collection with `seed`, as `record_rounds` plays them."""
     from agent_client.links import SimVecLink
@@ -214,10 +221,14 @@ def cluster(address: str, *, simulators: int = 1, model: str | None = None, pred
             ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
     servers = Cluster(ray, resources or Resources())
     try:
+        # the agents' workers start (and import) while the servers do
+        warm = ray.remote(num_cpus=servers.resources.agent_cpus)(_warm)
+        warming = [warm.remote() for _ in range(2 * max(simulators, 1))]
         if simulators:
             servers.start_simulators(simulators)
         if model is not None:
             servers.start_predictor(model, predictor_args)
+        ray.get(warming)
         yield servers
     finally:
         servers.stop()

@@ -11,13 +11,13 @@
 A backend other than `torch` is only worth serving where it is faster *and* answers as the fp32 model does.
 `agent-client gate` measures both on the machine at hand (argmax agreement on held-out frames, success on
 paired rounds, served frames/s) and writes the result to `MODELS_DIR/gates/NAME.json`, one entry per model
-version and CPU (`cpu_key`). `serve --backend auto` reads that entry and serves the fastest backend that
-passed; with no entry for this model and CPU it serves `torch`, as before.
+version and CPU (`cpu_key`; the file's format: `protocol.gates`). `serve --backend auto` reads that entry
+and serves what `protocol.gates.choose` picks: torch, unless another backend that passed served at least
+10 % faster; with no entry for this model and CPU it serves `torch`, as before.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import tempfile
@@ -30,6 +30,7 @@ import torch
 from prediction_server.config import BACKENDS
 from prediction_server.inference import Model
 from prediction_server.onnxmodel import OnnxBytes, OnnxModel
+from protocol.gates import read_entry
 
 CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
 """The instruction sets that decide which backend wins: a gate measured on one CPU holds for another with the
@@ -55,31 +56,9 @@ def cpu_key() -> str:
     return f"{name} | {' '.join(have) or 'no avx'} | {torch.get_num_threads()} threads"
 
 
-def gate_path(models_dir: str | os.PathLike[str], name: str) -> Path:
-    """Where the gate results of model `name` (its file's stem) are kept."""
-    return Path(models_dir) / "gates" / f"{name}.json"
-
-
 def gate_entry(models_dir: str | os.PathLike[str], name: str, version: str, cpu: str | None = None) -> dict | None:
-    """The gate's entry for model `name` at `version` on `cpu` (default: this one), or None."""
-    path = gate_path(models_dir, name)
-    try:
-        gates = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    entry = gates.get(version, {}).get(cpu or cpu_key()) if isinstance(gates, dict) else None
-    return entry if isinstance(entry, dict) else None
-
-
-def choose(entry: dict | None, exclude: tuple[str, ...] = ()) -> tuple[str, str | None]:
-    """(backend, precision) to serve from a gate entry: the fastest that passed, leaving out the backends in
-    `exclude`; ("torch", None: the asked precision) without an entry or where none passed."""
-    results = (entry or {}).get("backends", {})
-    passed = [(r["frames_per_s"], k) for k, r in results.items() if r.get("passed") and k.split(":")[0] not in exclude]
-    if not passed:
-        return "torch", None
-    backend, _, precision = max(passed)[1].partition(":")
-    return backend, precision or None
+    """The gate's entry for model `name` at `version` on `cpu` (default: this one), or None (`protocol.gates`)."""
+    return read_entry(models_dir, name, version, cpu or cpu_key())
 
 
 def build(module: torch.nn.Module, spec: Any, version: str, name: str, backend: str, precision: str = "auto",

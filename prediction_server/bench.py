@@ -157,27 +157,29 @@ def flops_per_frame(model: Model) -> float:
     return float(counter.get_total_flops())
 
 
-def peaks(size: int = 2048, repeats: int = 15) -> dict[str, float | None]:
-    """The machine's matmul rate, GFLOPS (int8: GOPS), per precision: the median of `repeats` size³ products
-    (None where this torch has no int8 matmul on the CPU)."""
+def peaks(sizes: tuple[int, ...] = (512, 1024, 2048), repeats: int = 10) -> dict[str, float | None]:
+    """The machine's matmul rate, GFLOPS (int8: GOPS), per precision: for each square size, the median of
+    `repeats` products; the best size's (None where this torch has no int8 matmul on the CPU). A measured
+    rate, not the silicon's: oneDNN's fp32 convolutions can beat MKL's sgemm on some CPUs, so a network may
+    run above 100 % of it."""
     out: dict[str, float | None] = {}
     for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16), ("int8", torch.int8)):
-        if dtype == torch.int8:
-            a = torch.randint(-128, 128, (size, size), dtype=torch.int8)
-            product = getattr(torch, "_int_mm", None)
-        else:
-            a = torch.randn(size, size).to(dtype)
-            product = torch.mm
-        try:
-            times = []
-            for i in range(repeats + 2):
-                t0 = time.perf_counter()
-                product(a, a)  # type: ignore[misc]
-                if i >= 2:
-                    times.append(time.perf_counter() - t0)
-            out[name] = 2 * size**3 / statistics.median(times) / 1e9
-        except (RuntimeError, TypeError):
-            out[name] = None
+        product = getattr(torch, "_int_mm", None) if dtype == torch.int8 else torch.mm
+        rates = []
+        for size in sizes:
+            a = torch.randint(-128, 128, (size, size), dtype=torch.int8) if dtype == torch.int8 else (
+                torch.randn(size, size).to(dtype))  # fmt: skip
+            try:
+                times = []
+                for i in range(repeats + 2):
+                    t0 = time.perf_counter()
+                    product(a, a)  # type: ignore[misc]
+                    if i >= 2:
+                        times.append(time.perf_counter() - t0)
+            except (RuntimeError, TypeError):
+                break
+            rates.append(2 * size**3 / statistics.median(times) / 1e9)
+        out[name] = max(rates) if rates else None
     return out
 
 
@@ -204,8 +206,9 @@ def backends_at_16(path: Path, flops: float, seconds: float) -> dict[str, Any]:
             rows[key] = {"frames_per_s": rate, "gflops": rate * flops / 1e9,
                          "percent_of_peak": None if not peak else 100 * rate * flops / 1e9 / peak}  # fmt: skip
             line = f"batch 16, {key:13s} {rate:7.0f} frames/s = {rate * flops / 1e9:6.1f} GFLOPS"
-            print(line + ("" if not peak else f" = {rows[key]['percent_of_peak']:4.1f}% of the {model.precision} "
-                          f"peak ({peak:.0f})"), flush=True)  # fmt: skip
+            if peak:
+                line += f" = {rows[key]['percent_of_peak']:4.1f}% of the {model.precision} matmul rate ({peak:.0f})"
+            print(line, flush=True)
     measured = {k: r for k, r in rows.items() if "frames_per_s" in r}
     fastest = max(measured, key=lambda k: measured[k]["frames_per_s"])
     today = measured[f"torch:{resolve_precision('auto', 'cpu')}"]  # what `serve` runs by default

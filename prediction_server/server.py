@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from prediction_server.backends import BACKENDS, build, choose, cpu_key, gate_entry
+from prediction_server.backends import BACKENDS, build, cpu_key, gate_entry
 from prediction_server.batcher import Batcher
 from prediction_server.inference import Model, Prediction
 from prediction_server.modelfile import ModelBytes, ModelFileError, build_model, check_model, read_model_bytes
@@ -24,6 +24,7 @@ from prediction_server.onnxmodel import OnnxBytes, OnnxModel, read_onnx_bytes
 from protocol import ErrorCode, ProtocolError, Server, Session, decode_image, encode_image
 from protocol.envelope import field
 from protocol.errors import bad_argument
+from protocol.gates import choose
 from protocol.security import is_loopback
 
 LOAD_DEADLINE_S = 30.0  # longest a load_model may spend reading and checking its file

@@ -15,9 +15,10 @@ pytest.importorskip("onnxscript")
 
 from agent_client.launcher import LaunchError, start_predictor, stop_process
 from agent_client.links import PredictorLink
-from prediction_server.backends import build, choose, cpu_key
+from prediction_server.backends import build, cpu_key
 from prediction_server.inference import Model
 from prediction_server.modelfile import load_model
+from protocol.gates import choose
 from tests.test_onnx import teacher_frames
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,6 +33,10 @@ def test_the_choice_is_the_fastest_backend_that_passed() -> None:
     entry["backends"]["int8:int8"]["passed"] = True
     assert choose(entry) == ("int8", "int8")
     assert choose(entry, exclude=("int8",)) == ("torch", "bf16")  # int8 without calibration frames
+    entry["backends"]["compile:bf16"] = {"frames_per_s": 1600, "passed": True}  # 7 % faster: within the noise
+    assert choose(entry, exclude=("int8",)) == ("torch", "bf16")
+    entry["backends"]["compile:bf16"]["frames_per_s"] = 1700  # 13 % faster
+    assert choose(entry, exclude=("int8",)) == ("compile", "bf16")
     assert choose(None) == ("torch", None) and choose({"backends": {}}) == ("torch", None)
 
 
