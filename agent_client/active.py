@@ -226,7 +226,8 @@ def run_active(
             suits = ", ".join(n for n, c in STRATEGIES.items() if c.recurrent)
             raise ValueError(
                 f"{info['name']} is a recurrent network ({info['network']}), which trains on whole rounds: "
-                f"{cfg.strategy} queries single frames; {suits} label every frame of the rounds they play"
+                f"{cfg.strategy} queries single frames; the strategies that label every frame of the rounds they "
+                f"play suit it: {suits}"
             )
         if not state["curve"]:
             state["curve"].append(_point(cfg, sim, predictor, pred_link, 0, base_labels, 0, 0, progress,

@@ -143,8 +143,10 @@ class Cluster:
 
     def start_simulators(self, count: int, argv: list[str] | None = None) -> list[str]:
         """`count` simulator actors (in parallel); their addresses, also added to `simulators`."""
-        actors = [self.ray.remote(_Server).options(num_cpus=self.resources.simulator_cpus).remote(
-            "simulator_server.cli", argv or [], {}) for _ in range(count)]  # fmt: skip
+        # spread over the nodes: each simulator a node's cores
+        options = {"num_cpus": self.resources.simulator_cpus, "scheduling_strategy": "SPREAD"}
+        actors = [self.ray.remote(_Server).options(**options).remote("simulator_server.cli", argv or [], {})
+                  for _ in range(count)]  # fmt: skip
         self.actors += actors
         addresses = self.ray.get([a.where.remote() for a in actors])
         self.simulators += addresses

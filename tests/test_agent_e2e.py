@@ -203,7 +203,8 @@ def test_active_learning_refuses_single_frame_queries_for_a_recurrent_model(
                        "--iterations", "1", "--labels-per-iteration", "10", "--eval-rounds", "1", "--epochs", "1",
                        "--out", str(tmp_path / "run")])  # fmt: skip
     err = capsys.readouterr().err
-    assert code == 1 and "is a recurrent network (paper_gru)" in err and "dagger labels every frame" in err
+    assert code == 1 and "is a recurrent network (paper_gru)" in err and "every frame of the rounds" in err
+    assert err.strip().endswith("suit it: dagger")
 
 
 def test_active_learning_outlasts_the_servers_idle_timeout(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

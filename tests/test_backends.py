@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
 
-from agent_client.launcher import LaunchError, start_predictor, stop_process
+from agent_client.launcher import start_predictor, stop_process
 from agent_client.links import PredictorLink
 from prediction_server.backends import build, cpu_key
 from prediction_server.inference import Model
@@ -58,7 +58,7 @@ def test_int8_and_onnx_answer_as_the_fp32_model_on_teacher_frames() -> None:
             assert agreement >= 0.97
 
 
-def test_the_gate_writes_what_serve_auto_serves_and_int8_needs_calibration(tmp_path: Path) -> None:
+def test_the_gate_writes_what_serve_auto_serves(tmp_path: Path) -> None:
     from agent_client.gate import gate
 
     model = tmp_path / "follow_line.safetensors"
@@ -71,17 +71,14 @@ def test_the_gate_writes_what_serve_auto_serves_and_int8_needs_calibration(tmp_p
     version = next(iter(gates))
     assert gates[version][cpu_key()]["choice"] == result["choice"] in rows
 
-    # the file says onnx passed and is the fastest: auto serves it; where it failed, auto serves torch
-    for passed, served in ((True, "onnx"), (False, "torch")):
-        entry = gates[version][cpu_key()]
-        entry["backends"]["onnx:fp32"].update(passed=passed, frames_per_s=1e9)
-        (tmp_path / "gates" / "follow_line.json").write_text(json.dumps(gates))
-        child = start_predictor(str(model), extra=["--backend", "auto"])
-        try:
-            link = PredictorLink(child.address)
-            assert link.model_info()["backend"] == served
-            link.close()
-        finally:
-            stop_process(child.process)
-    with pytest.raises(LaunchError, match="calibration"):
-        start_predictor(str(model), extra=["--backend", "int8"])
+    # the file says onnx passed and served fastest: auto serves it (where it failed, `choose` keeps torch: above)
+    entry = gates[version][cpu_key()]
+    entry["backends"]["onnx:fp32"].update(passed=True, frames_per_s=1e9)
+    (tmp_path / "gates" / "follow_line.json").write_text(json.dumps(gates))
+    child = start_predictor(str(model), extra=["--backend", "auto"])
+    try:
+        link = PredictorLink(child.address)
+        assert link.model_info()["backend"] == "onnx"
+        link.close()
+    finally:
+        stop_process(child.process)

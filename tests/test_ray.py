@@ -1,6 +1,6 @@
 """The Ray backend (the `ray` extra) on a local two-node cluster: an evaluation plays the rounds the local run
-plays, a collection writes the same data set, and the command line's `--ray local` runs the same evaluation.
-Skipped without ray."""
+plays, a collection writes the same data set, and the command line's `--ray ADDRESS` runs an evaluation there
+(`--ray local`, which starts a cluster of its own, is `tests/test_reproduce.py`'s). Skipped without ray."""
 
 from __future__ import annotations
 
@@ -28,9 +28,9 @@ SMALL = Resources(simulator_cpus=0.5, predictor_cpus=0.5, agent_cpus=0.5)
 
 @pytest.fixture(scope="module")
 def two_nodes() -> Iterator[str]:
-    """A Ray cluster of two nodes on this machine (a head and a worker, 1 logical CPU each), joined."""
-    nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
-    nodes.add_node(num_cpus=1)
+    """A Ray cluster of two nodes on this machine (a head and a worker, 2 logical CPUs each), joined."""
+    nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 2, "include_dashboard": False})
+    nodes.add_node(num_cpus=2)
     ray.init(address=nodes.address, log_to_driver=False)
     yield nodes.address
     ray.shutdown()
@@ -50,6 +50,9 @@ def test_an_evaluation_and_a_collection_on_two_nodes_are_the_local_ones(two_node
                 progress=False)  # fmt: skip
     with cluster(two_nodes, simulators=2, model=MODEL, resources=SMALL) as remote:
         assert len(set(remote.simulators)) == 2 and remote.predictor
+        nodes = {a["Address"]["NodeID"] for a in ray.util.state.list_actors(filters=[("state", "=", "ALIVE")])
+                 if a["class_name"] == "_Server"} if hasattr(ray.util, "state") else set()  # fmt: skip
+        assert len(nodes) in (0, 2)  # the simulators spread over the two nodes (where Ray's state API tells)
         players = remote.round_players("follow_line", teacher="memory", teacher_rounds=True, policy=_argmax(),
                                        per_simulator=1)  # fmt: skip
         summary = evaluate(remote.simulators, remote.predictor, task="follow_line", rounds=5, seed=1_000_000,
@@ -67,15 +70,13 @@ def test_an_evaluation_and_a_collection_on_two_nodes_are_the_local_ones(two_node
     assert shards[0] == shards[1]  # the same files, hashes included
 
 
-def test_the_command_line_evaluates_on_a_local_ray_cluster(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    if ray.is_initialized():
-        ray.shutdown()  # the two-node cluster of the other test: --ray local starts its own
+def test_the_command_line_evaluates_on_a_ray_cluster(two_nodes: str, tmp_path: Path) -> None:
     out = tmp_path / "eval.jsonl"
-    assert agent_main(["evaluate", "--task", "follow_line", "--rounds", "3", "--agents", "2", "--ray", "local",
+    assert agent_main(["evaluate", "--task", "follow_line", "--rounds", "3", "--agents", "2", "--ray", two_nodes,
                        "--out", str(out), "--json", str(tmp_path / "summary.json")]) == 0  # fmt: skip
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["rounds"] == 3 and [r[0] for r in rounds_of(out)] == [0, 1, 2]
-    assert not ray.is_initialized()  # the cluster it started is gone
+    assert ray.is_initialized()  # a cluster it joined (not one it started) stays up
 
 
 def _argmax():
