@@ -135,7 +135,10 @@ def _serve_shard(conn: Connection, memory: str, shape: tuple[int, ...], lo: int,
                 reply = getattr(shard, command)(*args)
             conn.send(("ok", reply))
         except Exception as error:
-            conn.send(("error", error))
+            try:
+                conn.send(("error", error))
+            except Exception:  # an exception that does not pickle: its text does
+                conn.send(("error", RuntimeError(f"{type(error).__name__}: {error}")))
 
 
 def _died(k: int, process: mp.process.BaseProcess) -> RuntimeError:

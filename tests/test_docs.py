@@ -24,6 +24,7 @@ def test_results_and_benchmarks_open_with_their_summary() -> None:
 
 def test_every_docs_page_the_readme_links_exists() -> None:
     text = (ROOT / "README.md").read_text()
-    for page in ("docs/tasks.md", "docs/networks.md", "docs/recipes.md", "docs/experiments.md", "docs/tools.md",
-                 "docs/deployment.md", "LICENSE", "CITATION.cff"):  # fmt: skip
+    pages = ("docs/tasks.md", "docs/networks.md", "docs/recipes.md", "docs/experiments.md", "docs/tools.md",
+             "docs/deployment.md", "docs/strategies.md", "docs/backends.md", "LICENSE", "CITATION.cff")  # fmt: skip
+    for page in pages:
         assert page in text and (ROOT / page).exists(), page
