@@ -246,12 +246,13 @@ def overhead(task: str = "follow_line", rounds: int = 24, frames: int = 2000, ag
     import time
 
     from agent_client.collect import collect
+    from agent_client.demo import shipped_model
     from agent_client.evaluate import evaluate
     from agent_client.launcher import Stack
     from agent_client.policy import ARGMAX
     from agent_client.seeds import EVAL, TRAIN
 
-    model = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models", f"{task}.safetensors")
+    model = shipped_model(task)
     out: dict[str, Any] = {"task": task, "rounds": rounds, "frames": frames, "agents": agents}
     with tempfile.TemporaryDirectory() as tmp:
         for mode in ("local", "ray"):

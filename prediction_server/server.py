@@ -54,9 +54,6 @@ class PredictionServer(Server):
         super().__init__(**kwargs)
         if backend not in ("auto", *BACKENDS):
             raise ValueError(f"backend {backend!r} is not auto or one of {', '.join(BACKENDS)}")
-        # how every model it loads runs (a hot swap's too): `backends`
-        self.build = functools.partial(_build_and_warm, precision=precision, device=device, backend=backend,
-                                       calibration=calibration)  # fmt: skip
         self.model_control = model_control  # load_model on at all (Triton's explicit model control)
         self.control_token = control_token or None  # then, if set, load_model must carry it
         self.exposed = False  # bound beyond loopback (set by `start`)
@@ -64,6 +61,10 @@ class PredictionServer(Server):
         self.batcher = Batcher(None, max_batch=max_batch, max_wait_ms=max_wait_ms)  # type: ignore[arg-type]
         if threads:
             self.batcher.call(torch.set_num_threads, threads)
+        self.cpu = self.batcher.call(cpu_key)  # as the inference thread sees it (its torch threads), once
+        # how every model it loads runs (a hot swap's too): `backends`
+        self.build = functools.partial(_build_and_warm, precision=precision, device=device, backend=backend,
+                                       calibration=calibration, cpu=self.cpu)  # fmt: skip
         if not isinstance(model, Model):
             path = Path(model)
             model = self.batcher.call(self.build, read_served(path, self.models_dir), self.models_dir)
@@ -154,7 +155,7 @@ class PredictionServer(Server):
     def op_model_info(self, session: Session, request: dict[str, Any]) -> dict[str, Any]:
         """The serving model's name, version, network, actions, input, training metadata, how it runs
         (`backend`, `precision`) and on which CPU (`cpu`, as the gates key it)."""
-        return {**self.model.info(), "cpu": cpu_key()}
+        return {**self.model.info(), "cpu": self.cpu}
 
     def _control_refusal(self) -> str | None:
         """Why control ops are refused on this server, or None when they are allowed (with the token, if set)."""
@@ -232,7 +233,7 @@ def read_served(path: Path, models_dir: Path) -> ModelBytes | OnnxBytes:
 
 
 def _build_and_warm(raw: ModelBytes | OnnxBytes, models_dir: Path, *, precision: str, device: Any, backend: str,
-                    calibration: np.ndarray | None) -> Model | OnnxModel:  # fmt: skip
+                    calibration: np.ndarray | None, cpu: str) -> Model | OnnxModel:  # fmt: skip
     """On the inference thread: the weights checked, the network built on `backend` and run once (an ONNX
     file: in ONNX Runtime, fp32, on the CPU). `auto` serves what this model's gate chose for this CPU
     (`backends.choose`; int8 only with `calibration` frames), else `torch`."""
@@ -246,7 +247,7 @@ def _build_and_warm(raw: ModelBytes | OnnxBytes, models_dir: Path, *, precision:
     name = raw.path.stem
     if backend == "auto":
         skip = () if calibration is not None else ("int8",)
-        backend, chosen = choose(gate_entry(models_dir, name, data.version), skip)
+        backend, chosen = choose(gate_entry(models_dir, name, data.version, cpu), skip)
         precision = chosen or precision
     try:
         return build(build_model(data), data.spec, data.version, name, backend, precision, device, calibration)
