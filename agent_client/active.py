@@ -116,7 +116,7 @@ def act_and_query(
     retried = False
     while queried < budget and visited < cap:
         try:
-            predictions = predictor.predict_batch(frames, memory=memory)
+            predictions = predictor.predict_batch(frames, memory=memory, scores=strategy.request())
         except ConnectionError as exc:
             raise PredictorLost(str(exc)) from None
         actions: list[str | None] = [None] * n

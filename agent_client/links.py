@@ -223,18 +223,20 @@ class PredictorLink:
 
     def predict_batch(self, frames: np.ndarray, max_batch: int | None = None,
                       memory: list[Memory | None] | None = None,
-                      taken: list[str | None] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+                      taken: list[str | None] | None = None,
+                      scores: dict[str, Any] | None = None) -> list[dict[str, Any]]:  # fmt: skip
         """`action`, `probs`, `entropy` and `memory` for each frame of (N, H, W, 3), in order (in chunks of the
         server's `max_batch`); `memory` holds each row's last one (None: a round's first frame), and `taken`
         the action performed after that row's last frame where it was not the model's answer (None: it was;
-        the server's `taken`, for a model whose state carries the action taken)."""
+        the server's `taken`, for a model whose state carries the action taken). `scores`, the request's
+        opt-in fields (`{"scores": ["bald"], "passes": 16}`, PROTOCOL.md), adds each frame's `scores` by name."""
         step = max_batch or self.max_batch
         results: list[dict[str, Any]] = []
         for i in range(0, len(frames), step):
             rows = None if memory is None else memory[i : i + step]
             acted = None if taken is None else taken[i : i + step]
-            reply = self.client.request("predict_batch", **_with_memory({"images": encode_image(frames[i : i + step])},
-                                                                        rows, acted))  # fmt: skip
+            request = {"images": encode_image(frames[i : i + step]), **(scores or {})}
+            reply = self.client.request("predict_batch", **_with_memory(request, rows, acted))
             got = reply["results"]
             results += [{**r, "memory": m} for r, m in zip(got, _memories(reply, len(got)), strict=True)]
         return results

@@ -11,9 +11,13 @@ it, frame by frame and agent by agent, whether to query. The contract a plug-in 
 - `parameters`: its knobs and their defaults, set with `active --param NAME=VALUE` (the paper's `--beta`
   is entropy's and random's);
 - `query(agent, prediction) -> bool`, called once per visited frame in visiting order, with the network's
-  answer for that frame (`action`, `probs` by action name, `entropy`); `round_started(agent)` before the
-  first frame of each round an agent plays. It may keep state across calls; its random draws come from
-  `self.rng`, seeded by the run seed and the iteration.
+  answer for that frame (`action`, `probs` by action name, `entropy`, and `scores` by name where it asks for
+  them); `round_started(agent)` before the first frame of each round an agent plays;
+- `request()`: the opt-in fields of its `predict_batch` requests, e.g. `{"scores": ["bald"], "passes": 16}`:
+  uncertainty the prediction server computes with several forward passes (PROTOCOL.md); none by default.
+
+It may keep state across calls; its random draws come from `self.rng`, seeded by the run seed and the
+iteration.
 """
 
 from __future__ import annotations
@@ -47,6 +51,10 @@ class Strategy:
     def query(self, agent: int, prediction: dict[str, Any]) -> bool:
         """Whether the teacher labels this frame of `agent`'s round."""
         return False
+
+    def request(self) -> dict[str, Any]:
+        """The opt-in fields of the `predict_batch` requests whose answers `query` reads."""
+        return {}
 
     def round_started(self, agent: int) -> None:
         """`agent` starts a new round."""
@@ -152,3 +160,42 @@ class Gated(Strategy):
         if self.driving[agent] >= self.params["min_frames"] and entropy < self.params["close"]:
             del self.driving[agent]  # handed back: this frame is the teacher's last
         return True
+
+
+@register_strategy
+class Ensemble(Strategy):
+    """Query by committee (Seung et al. 1992) with the committee's KL to its consensus (McCallum and Nigam
+    1998), the members being K heads on one encoder, each trained on its own bootstrap half of the data (a
+    model trained with the recipe field `heads`): query where the members disagree."""
+
+    name, source = "ensemble", "ensemble"
+    parameters: ClassVar[dict[str, float]] = {"threshold": 0.02}
+    summary = "H(mean_k p_k) - mean_k H(p_k) > threshold, over the K heads"
+
+    def request(self) -> dict[str, Any]:
+        return {"scores": ["disagreement"]}
+
+    def query(self, agent: int, prediction: dict[str, Any]) -> bool:
+        return prediction["scores"]["disagreement"] > self.params["threshold"]
+
+
+@register_strategy
+class Bald(Strategy):
+    """BALD (Houlsby et al. 2011) with MC dropout (Gal, Islam and Ghahramani 2017): query where T dropout masks'
+    answers disagree, the information a label would give about the weights (a model trained with the recipe
+    field `dropout`)."""
+
+    name, source = "bald", "bald"
+    parameters: ClassVar[dict[str, float]] = {"threshold": 0.02, "passes": 16}
+    summary = "H(mean_t p_t) - mean_t H(p_t) > threshold, over T = passes dropout masks"
+
+    def __init__(self, rng: np.random.Generator, beta: float, **params: float) -> None:
+        super().__init__(rng, beta, **params)
+        if int(self.params["passes"]) != self.params["passes"] or not 2 <= self.params["passes"] <= 256:
+            raise ValueError(f"bald's passes is a count of dropout masks, 2 to 256, got {self.params['passes']:g}")
+
+    def request(self) -> dict[str, Any]:
+        return {"scores": ["bald"], "passes": int(self.params["passes"])}
+
+    def query(self, agent: int, prediction: dict[str, Any]) -> bool:
+        return prediction["scores"]["bald"] > self.params["threshold"]

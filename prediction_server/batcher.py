@@ -39,6 +39,8 @@ class _Request:
     future: asyncio.Future[tuple[Prediction, Model, bool]]
     state: np.ndarray | None = None  # (N, state_size) float32, from the model of version `state_version`
     state_version: str | None = None
+    scores: tuple[str, ...] = ()  # the uncertainty scores asked for (`inference.SCORES`), over `passes` masks
+    passes: int = 0
     queued_at: float = field(default_factory=time.perf_counter)
 
     def state_for(self, model: Model) -> np.ndarray | None:
@@ -91,12 +93,15 @@ class Batcher:
         self.model = model
 
     async def predict(self, frames: np.ndarray, client: int, state: np.ndarray | None = None,
-                      state_version: str | None = None) -> tuple[Prediction, Model, bool]:  # fmt: skip
+                      state_version: str | None = None, scores: tuple[str, ...] = (),
+                      passes: int = 0) -> tuple[Prediction, Model, bool, dict[str, np.ndarray]]:  # fmt: skip
         """Queue frames (N, H, W, 3) from `client`, with a recurrent model's state rows (N, state_size) and the
-        version of the model that made them; resolves to the prediction, the model that made it, and whether a
-        state that was sent could not be used (another model made it)."""
-        future: asyncio.Future[tuple[Prediction, Model, bool]] = asyncio.get_running_loop().create_future()
-        self.queue.append(_Request(frames, client, future, state, state_version))
+        version of the model that made them, and the uncertainty `scores` it asks for; resolves to the
+        prediction, the model that made it, whether a state that was sent could not be used (another model made
+        it), and the scores by name ((N,) each). A model that cannot give the scores fails this request alone,
+        with its `ValueError`."""
+        future: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+        self.queue.append(_Request(frames, client, future, state, state_version, scores, passes))
         self.last_seen[client] = time.monotonic()
         assert self._wake is not None
         self._wake.set()
@@ -145,7 +150,7 @@ class Batcher:
                                         for r, s in zip(batch, states, strict=True)])  # fmt: skip
             started = time.perf_counter()
             try:
-                prediction = await loop.run_in_executor(self.executor, model.predict, frames, state)
+                prediction, scored = await loop.run_in_executor(self.executor, _infer, model, frames, state, batch)
             except Exception as exc:
                 for request in batch:
                     if not request.future.done():
@@ -162,8 +167,12 @@ class Batcher:
                 part = prediction.rows(offset, offset + n)
                 offset += n
                 reset = bool(model.state_size) and request.state is not None and states[j] is None
-                if not request.future.done():
-                    request.future.set_result((part, model, reset))
+                if request.future.done():
+                    continue
+                if isinstance(scored.get(j), Exception):
+                    request.future.set_exception(scored[j])
+                else:
+                    request.future.set_result((part, model, reset, scored.get(j, {})))
 
     def _pending_frames(self) -> int:
         return sum(len(r.frames) for r in self.queue)
@@ -184,3 +193,24 @@ class Batcher:
             "queue_ms": percentiles(self.queue_times),
             "compute_ms": percentiles(self.compute_times),
         }
+
+
+def _infer(model: Model, frames: np.ndarray, state: np.ndarray | None,
+           batch: list[_Request]) -> tuple[Prediction, dict[int, Any]]:  # fmt: skip
+    """One batch's prediction, and the scores of each request that asked for them (by its index in `batch`: the
+    scores by name, or the `ValueError` of a model that cannot give them)."""
+    prediction = model.predict(frames, state, keep_hidden=any(r.scores for r in batch))
+    scored: dict[int, Any] = {}
+    offset = 0
+    for j, request in enumerate(batch):
+        n = len(request.frames)
+        if request.scores:
+            try:
+                part = prediction.rows(offset, offset + n)
+                if part.hidden is None:
+                    raise ValueError(model.score_refusal(list(request.scores)) or "no hidden layer was kept")
+                scored[j] = model.scores(request.frames, part.hidden, list(request.scores), request.passes)
+            except ValueError as exc:
+                scored[j] = exc
+        offset += n
+    return prediction, scored

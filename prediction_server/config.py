@@ -79,6 +79,8 @@ class TrainConfig:
         0.0
     )  # a recurrent network: chance each number of a frozen code is dropped in training
     memory: int | None = None  # a recurrent network: units of each GRU (default: the network's, 128)
+    heads: int | None = None  # a new frame network: output layers on its hidden layer (default 1; `convnets`)
+    dropout: float | None = None  # a new frame network: dropout rate before its output layer(s) (default 0)
 
 
 # what `prediction-server train` takes on its command line; the rest is a recipe's (`--recipe FILE`)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import zlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,11 +24,30 @@ class Prediction:
     entropy: np.ndarray
     actions: list[str]
     state: np.ndarray | None = None
+    hidden: torch.Tensor | None = None  # a frame network's hidden layer, kept where scores were asked for
 
     def rows(self, start: int, stop: int) -> Prediction:
         """Rows `start` .. `stop - 1`."""
         state = None if self.state is None else self.state[start:stop]
-        return Prediction(self.probs[start:stop], self.entropy[start:stop], self.actions[start:stop], state)
+        hidden = None if self.hidden is None else self.hidden[start:stop]
+        return Prediction(self.probs[start:stop], self.entropy[start:stop], self.actions[start:stop], state, hidden)
+
+
+SCORES = ("bald", "disagreement")
+"""The uncertainty scores a request may ask for (`Model.scores`), each a mutual information in nats:
+
+- `disagreement`: among a network's heads (K ≥ 2), H(mean_k p_k) − mean_k H(p_k), query by committee's KL of the
+  members to their consensus (McCallum and Nigam 1998);
+- `bald`: among T dropout masks (dropout > 0), the same over the network's answers p_t under each mask (Houlsby
+  et al. 2011, with MC dropout as Gal, Islam and Ghahramani 2017). A frame's masks are drawn from a generator
+  seeded by the frame's bytes: its score does not depend on what else its batch held."""
+PASSES = (2, 256)  # the fewest and most dropout masks a request may ask for
+DEFAULT_PASSES = 16
+
+
+def mutual_information(probs: np.ndarray) -> np.ndarray:
+    """H(mean_s p_s) − mean_s H(p_s) for samples (N, S, A) of each row's distribution; ≥ 0, 0 where they agree."""
+    return np.maximum(entropy(probs.mean(axis=1)) - entropy(probs).mean(axis=1), 0.0)
 
 
 def entropy(probs: np.ndarray) -> np.ndarray:
@@ -79,6 +99,11 @@ def set_taken(state: np.ndarray, taken: list[str | None], action_names: tuple[st
         if action is not None:
             row[-len(names) :] = np.eye(len(names), dtype=np.float32)[names.index(action)]
     return state
+
+
+def _frame_generator(frame: np.ndarray) -> torch.Generator:
+    """A generator seeded by a frame's bytes (CRC-32): the same frame draws the same dropout masks."""
+    return torch.Generator().manual_seed(zlib.crc32(np.ascontiguousarray(frame).data))
 
 
 class Model:
@@ -152,12 +177,57 @@ class Model:
             logits, h = self.module.sequence(out.float()[:, None], h)
             return logits[:, 0], h.cpu().numpy()
 
-    def predict(self, frames: np.ndarray, state: np.ndarray | None = None) -> Prediction:
-        """Probabilities, entropies and argmax actions for a batch (and the next state: `logits`)."""
-        logits, next_state = self.logits(frames, state)
+    def predict(self, frames: np.ndarray, state: np.ndarray | None = None, keep_hidden: bool = False) -> Prediction:
+        """Probabilities, entropies and argmax actions for a batch (and the next state: `logits`);
+        `keep_hidden`: also a frame network's hidden layer, which `scores` reads."""
+        hidden = None
+        if keep_hidden and self.score_refusal([]) is None:
+            x = self.preprocess(frames).contiguous(memory_format=torch.channels_last).to(self.device)
+            with torch.inference_mode(), precision_context(self.precision, self.device.type):
+                hidden = self.module.hidden(x)
+                # the torch backend's answer from the same activations (`forward` is `act(hidden(x))`)
+                logits = (self.module.act(hidden) if self.forward is self.module else self.forward(x)).float()
+            next_state = None
+        else:
+            logits, next_state = self.logits(frames, state)
         probs = torch.softmax(logits, dim=1).cpu().numpy()
         names = self.spec.action_names
-        return Prediction(probs, entropy(probs), [names[i] for i in probs.argmax(axis=1)], next_state)
+        return Prediction(probs, entropy(probs), [names[i] for i in probs.argmax(axis=1)], next_state, hidden)
+
+    def score_refusal(self, names: list[str]) -> str | None:
+        """Why this model cannot give the scores `names` (None: it can): a recurrent network gives none,
+        `disagreement` needs two or more heads, `bald` a dropout rate."""
+        if self.state_size or not hasattr(self.module, "answers"):
+            return f"model {self.name} ({self.spec.network}) gives no scores: they are a frame network's"
+        if "disagreement" in names and self.module.heads < 2:
+            return (f"disagreement is among a network's heads; model {self.name} has one (train it with the "
+                    "recipe field heads = K, K >= 2)")  # fmt: skip
+        if "bald" in names and self.module.dropout <= 0:
+            return (f"bald draws dropout masks; model {self.name} has no dropout (train it with the recipe field "
+                    "dropout = p, 0 < p < 1)")  # fmt: skip
+        return None
+
+    def scores(self, frames: np.ndarray, hidden: torch.Tensor, names: list[str], passes: int) -> dict[str, np.ndarray]:
+        """The scores `names` (`SCORES`) of each frame (N,), from `hidden`, what `predict(frames,
+        keep_hidden=True)` kept for them; `bald` over `passes` dropout masks. A `ValueError` says why a model
+        cannot give them (`score_refusal`)."""
+        refusal = self.score_refusal(names)
+        if refusal:
+            raise ValueError(refusal)
+        module, out = self.module, {}
+        with torch.inference_mode(), precision_context(self.precision, self.device.type):
+            if "disagreement" in names:
+                members = module.members(hidden).float().softmax(-1)
+                out["disagreement"] = mutual_information(members.cpu().numpy())
+            if "bald" in names:
+                keep = 1.0 - module.dropout
+                masks = torch.stack([
+                    torch.bernoulli(torch.full((passes, hidden.shape[1]), keep), generator=_frame_generator(frame))
+                    for frame in frames
+                ]).to(self.device) / keep  # fmt: skip
+                answers = module.answers(hidden, masks).float().softmax(-1)
+                out["bald"] = mutual_information(answers.cpu().numpy())
+        return out
 
     def warm_up(self, batch: int = 1) -> None:
         """One forward pass, so the first real request does not pay for lazy initialisation."""

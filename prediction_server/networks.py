@@ -6,6 +6,7 @@
 | | | pool 2 (tanh after each pooling, as the original code), fc 500 + ReLU, 3 outputs |
 | `rgb_cnn` | 3×90×120 RGB | the same layers on colour |
 | `small_cnn` | 1×90×120 luminance | conv 16@5×5 stride 2, conv 32@3×3/2, conv 32@3×3/2 (ReLU), fc 128, 3 outputs |
+| | | (the three frame networks take `heads`, K output layers, and `dropout` before them: `convnets`) |
 | `paper_gru` | 1×90×120 luminance + state | `paper_cnn`'s encoder (frozen), the `gru` memory (128), a linear head |
 | `rgb_gru` | 3×90×120 RGB + state | the same on colour |
 | `rgb_gru_track` | 3×90×120 RGB + state | `rgb_gru` beside the `action_gru` tracker of the teacher's target |
@@ -129,9 +130,10 @@ def build_network(
 
 
 RECURRENT_DEFAULTS = {"hidden": 500, "memory": 128}
-register_network("paper_cnn", PaperCNN, preprocessing="luminance", defaults={"hidden": 500})
-register_network("rgb_cnn", PaperCNN, preprocessing="rgb", defaults={"hidden": 500})
-register_network("small_cnn", SmallCNN, preprocessing="luminance", defaults={"hidden": 128})
+HEAD_DEFAULTS = {"dropout": 0.0, "heads": 1}  # a frame network's head: one member, no dropout (`convnets`)
+register_network("paper_cnn", PaperCNN, preprocessing="luminance", defaults={"hidden": 500, **HEAD_DEFAULTS})
+register_network("rgb_cnn", PaperCNN, preprocessing="rgb", defaults={"hidden": 500, **HEAD_DEFAULTS})
+register_network("small_cnn", SmallCNN, preprocessing="luminance", defaults={"hidden": 128, **HEAD_DEFAULTS})
 register_network("paper_gru", compose(), preprocessing="luminance", defaults=RECURRENT_DEFAULTS)
 register_network("rgb_gru", compose(), preprocessing="rgb", defaults=RECURRENT_DEFAULTS)
 register_network("rgb_gru_track", compose(tracker="action_gru"), preprocessing="rgb", defaults=RECURRENT_DEFAULTS)

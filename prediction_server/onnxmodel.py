@@ -226,13 +226,18 @@ class OnnxModel:
         probs = (scores / scores.sum(axis=1, keepdims=True)).astype(np.float32)
         return probs, (np.asarray(out[1], np.float32) if self.state_size else None)
 
-    def predict(self, frames: np.ndarray, state: np.ndarray | None = None) -> Any:
-        """Probabilities, entropies and argmax actions for a batch (and the next state), as `Model.predict`."""
+    def predict(self, frames: np.ndarray, state: np.ndarray | None = None, keep_hidden: bool = False) -> Any:
+        """Probabilities, entropies and argmax actions for a batch (and the next state), as `Model.predict` (an
+        ONNX graph keeps no hidden layer: it gives no scores)."""
         from prediction_server.inference import Prediction, entropy
 
         probs, next_state = self._run(frames, state)
         names = self.spec.action_names
         return Prediction(probs, entropy(probs), [names[i] for i in probs.argmax(axis=1)], next_state)
+
+    def score_refusal(self, names: list[str]) -> str:
+        """Why it gives no uncertainty scores (`Model.scores`)."""
+        return f"model {self.name} is an ONNX graph: it gives no scores (they need a frame network's heads or dropout)"
 
     def with_taken(self, state: np.ndarray, taken: list[str | None]) -> np.ndarray:
         """As `Model.with_taken`: where the state ends with the model's answer, the action taken instead."""

@@ -24,14 +24,13 @@ where the agent acts by argmax, as `evaluate` does); training, the actions recor
 from __future__ import annotations
 
 import itertools
-import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
 from torch import nn
 
-from prediction_server.convnets import PaperCNN
+from prediction_server.convnets import PaperCNN, mean_policy
 
 GOAL_OUTPUTS = 3  # where the teacher's target is, as a tracker says it (`train_recurrent.goal_targets`)
 Layers = Mapping[str, nn.Module]
@@ -315,11 +314,3 @@ def run_members(
     kept = [h[0] for states in hs for h in states if h is not None]
     kept += [last] if last is not None else []
     return logits, reads, torch.cat(kept, dim=-1) if kept else codes.new_zeros(codes.shape[0], 0)
-
-
-def mean_policy(logits: list[torch.Tensor]) -> torch.Tensor:
-    """The members' average policy: the log of the mean of their softmaxes (…, outputs); a lone member's
-    logits as they are."""
-    if len(logits) == 1:
-        return logits[0]
-    return torch.stack([x.log_softmax(-1) for x in logits]).logsumexp(0) - math.log(len(logits))

@@ -18,7 +18,7 @@ import torch
 
 from prediction_server.backends import BACKENDS, build, cpu_key, gate_entry
 from prediction_server.batcher import Batcher
-from prediction_server.inference import Model, Prediction
+from prediction_server.inference import DEFAULT_PASSES, PASSES, SCORES, Model, Prediction
 from prediction_server.modelfile import ModelBytes, ModelFileError, build_model, check_model, read_model_bytes
 from prediction_server.onnxmodel import OnnxBytes, OnnxModel, read_onnx_bytes
 from protocol import ErrorCode, ProtocolError, Server, Session, decode_image, encode_image
@@ -143,8 +143,17 @@ class PredictionServer(Server):
                         raise bad_argument(str(exc)) from None
         elif request.get("taken") is not None:
             raise bad_argument("taken sets the action in a state: send it with the state rows it changes")
-        prediction, model, reset = await self.batcher.predict(frames, id(session), state, version)
+        scores, passes = _asked_scores(request)
+        try:
+            prediction, model, reset, scored = await self.batcher.predict(frames, id(session), state, version,
+                                                                          scores, passes)  # fmt: skip
+        except ValueError as exc:  # the model cannot give the scores asked for
+            raise bad_argument(str(exc)) from None
         results = _results(prediction, model)
+        if scores:
+            columns = {name: values.tolist() for name, values in scored.items()}
+            for i, result in enumerate(results):
+                result["scores"] = {name: values[i] for name, values in columns.items()}
         reply: dict[str, Any] = results[0] if single else {"results": results}
         reply["model"] = {"name": model.name, "version": model.version}
         if prediction.state is not None:
@@ -253,6 +262,23 @@ def _build_and_warm(raw: ModelBytes | OnnxBytes, models_dir: Path, *, precision:
         return build(build_model(data), data.spec, data.version, name, backend, precision, device, calibration)
     except ImportError as exc:
         raise ModelFileError(f"the {backend} backend needs the onnx extra ({exc.name} is missing)") from None
+
+
+def _asked_scores(request: dict[str, Any]) -> tuple[tuple[str, ...], int]:
+    """The request's `scores` (names of `inference.SCORES`; none when absent) and `passes` (bald's dropout
+    masks, default 16), checked."""
+    names = request.get("scores")
+    if names is None:
+        return (), 0
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names) or not names:
+        raise bad_argument(f"scores must be a non-empty list of score names, some of {', '.join(SCORES)}")
+    unknown = [n for n in names if n not in SCORES]
+    if unknown:
+        raise bad_argument(f"no score {unknown[0]!r}; the scores are {', '.join(SCORES)}")
+    passes = request.get("passes", DEFAULT_PASSES)
+    if isinstance(passes, bool) or not isinstance(passes, int) or not PASSES[0] <= passes <= PASSES[1]:
+        raise bad_argument(f"passes must be an integer from {PASSES[0]} to {PASSES[1]}, got {passes!r}")
+    return tuple(dict.fromkeys(names)), passes
 
 
 def _results(prediction: Prediction, model: Model) -> list[dict[str, Any]]:

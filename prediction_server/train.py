@@ -67,6 +67,8 @@ def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module,
     if cfg.memory is not None and cfg.memory < 1:
         raise ValueError(f"memory is a recurrent network's units, at least 1, got {cfg.memory}")
     hyper = {} if cfg.memory is None else {"memory": cfg.memory}
+    if (cfg.heads is not None or cfg.dropout is not None) and (recurrent(cfg.network) or cfg.encoder_only):
+        raise ValueError("heads and dropout shape a new frame network's head (not a recurrent one, nor encoder_only)")
     if recurrent(cfg.network):  # its encoder (or all of it) is read from --init by `train_recurrent`
         spec = ModelSpec(cfg.network, hyper, input_shape, DEFAULT_ACTIONS)  # type: ignore[arg-type]
         return spec.build(), spec, None, None
@@ -86,6 +88,9 @@ def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module,
     if cfg.memory is not None:
         named = cfg.network or (init[1].network if init else "paper_cnn")
         raise ValueError(f"memory is for a recurrent network; {named} has no memory")
+    head = {k: v for k, v in (("heads", cfg.heads), ("dropout", cfg.dropout)) if v is not None}
+    if init is not None and head:
+        raise ValueError(f"{', '.join(head)} shape a new network; --init {cfg.init} keeps its own")
     if init is not None:
         module, spec, init_version = init
         if cfg.network and cfg.network != spec.network:
@@ -97,8 +102,34 @@ def _network(cfg: TrainConfig, input_shape: tuple[int, int]) -> tuple[nn.Module,
     name = cfg.network or "paper_cnn"
     if name not in NETWORKS:
         raise ValueError(f"unknown network {name!r}; networks are {sorted(NETWORKS)}")
-    spec = ModelSpec(name, {}, input_shape, DEFAULT_ACTIONS)
+    unknown = sorted(set(head) - set(NETWORKS[name].defaults))
+    if unknown:
+        known = ", ".join(sorted(NETWORKS[name].defaults))
+        raise ValueError(f"{name} has no hyperparameter {unknown[0]}; its hyperparameters: {known}")
+    spec = ModelSpec(name, head, input_shape, DEFAULT_ACTIONS)
     return spec.build(), spec, None, None
+
+
+def bootstrap(indices: torch.Tensor, heads: int, seed: int) -> torch.Tensor:
+    """Which members learn from which samples (float (N, heads), each 0 or 1): about half of all samples each, a
+    fixed draw per (sample, member, seed) from a hash of the three, so every epoch shows a member the same half
+    (the bootstrap that keeps several heads on one encoder apart, Osband et al. 2016)."""
+    members = torch.arange(1, heads + 1, dtype=torch.int64)
+    mixed = (indices.to(torch.int64)[:, None] * 2654435761 + members * 40503 + seed * 2246822519) % (1 << 32)
+    mixed = (mixed ^ (mixed >> 15)) * 2246822507 % (1 << 32)
+    return ((mixed >> 13) & 1).float()
+
+
+def member_loss(logits: torch.Tensor, y: torch.Tensor, indices: torch.Tensor, seed: int) -> torch.Tensor:
+    """Cross-entropy of `logits`: (N, outputs), or every member's (N, heads, outputs), each member on its own
+    bootstrap half of the samples (`bootstrap`)."""
+    if logits.dim() == 2:
+        return nn.functional.cross_entropy(logits.float(), y)
+    n, heads, outputs = logits.shape
+    losses = nn.functional.cross_entropy(logits.float().reshape(n * heads, outputs), y.repeat_interleave(heads),
+                                         reduction="none").view(n, heads)  # fmt: skip
+    weights = bootstrap(indices, heads, seed).to(losses.device)
+    return (losses * weights).sum() / weights.sum().clamp(min=1.0)
 
 
 def _split(samples: Samples, val_split: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +185,6 @@ def _epoch(cfg: TrainConfig, epoch: int, module: nn.Module, preprocess: Any, fra
     all ranks, seconds."""
     dist = dist or Dist()
     module.train()
-    loss_fn = nn.CrossEntropyLoss()
     total, seen = 0.0, 0
     started = time.perf_counter()
     starts = [i for i in range(0, len(order), cfg.batch_size) if len(order[i : i + cfg.batch_size]) >= dist.world]
@@ -171,7 +201,7 @@ def _epoch(cfg: TrainConfig, epoch: int, module: nn.Module, preprocess: Any, fra
         x = x.contiguous(memory_format=torch.channels_last).to(dist.device)
         with precision_context(cfg.precision, dist.device.type):
             logits = module(x)
-        loss = loss_fn(logits.float(), y.to(dist.device))
+        loss = member_loss(logits, y.to(dist.device), idx, cfg.seed)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

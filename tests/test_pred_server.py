@@ -139,6 +139,36 @@ def test_hot_swap_under_load(served: tuple) -> None:
         ("predict_batch", {"images": encode_image(np.zeros((17, 90, 120, 3), np.uint8))}, "bad_argument", "1 to 16"),
         ("load_model", {"path": "../../etc/passwd"}, "bad_argument", "outside the models directory"),
         ("load_model", {"path": "absent.safetensors"}, "model_error", "does not exist"),
+        (
+            "predict",
+            {"image": encode_image(np.zeros((90, 120, 3), np.uint8)), "scores": ["bald"]},
+            "bad_argument",
+            "no dropout",
+        ),
+        (
+            "predict",
+            {"image": encode_image(np.zeros((90, 120, 3), np.uint8)), "scores": ["disagreement"]},
+            "bad_argument",
+            "has one",
+        ),
+        (
+            "predict",
+            {"image": encode_image(np.zeros((90, 120, 3), np.uint8)), "scores": ["vibes"]},
+            "bad_argument",
+            "no score 'vibes'",
+        ),
+        (
+            "predict",
+            {"image": encode_image(np.zeros((90, 120, 3), np.uint8)), "scores": "bald"},
+            "bad_argument",
+            "list of score names",
+        ),
+        (
+            "predict",
+            {"image": encode_image(np.zeros((90, 120, 3), np.uint8)), "scores": ["bald"], "passes": 1},
+            "bad_argument",
+            "passes must be",
+        ),
     ],
 )
 def test_bad_input_is_typed_and_the_connection_goes_on(

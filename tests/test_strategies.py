@@ -22,19 +22,25 @@ NAMES = ("turn_left", "turn_right", "forward")
 
 class ToyPredictor:
     """Seeded random probabilities for every frame (a Dirichlet draw), logged in the order asked, with whether
-    the frame starts a round (the agent sends no memory: it answers one, which a new round drops)."""
+    the frame starts a round (the agent sends no memory: it answers one, which a new round drops), and, where a
+    request asks for them, seeded scores by name (an exponential draw, mean 0.03); it keeps what was asked."""
 
     def __init__(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
         self.answers: list[dict[str, Any]] = []
+        self.asked: list[dict[str, Any] | None] = []
 
-    def predict_batch(self, frames: np.ndarray, memory: Any = None, taken: Any = None) -> list[dict[str, Any]]:
+    def predict_batch(self, frames: np.ndarray, memory: Any = None, taken: Any = None,
+                      scores: dict[str, Any] | None = None) -> list[dict[str, Any]]:  # fmt: skip
         out = []
+        self.asked.append(scores)
         for i, frame in enumerate(frames):
             p = self.rng.dirichlet([0.6, 0.6, 0.6])
             answer = {"action": NAMES[int(p.argmax())], "probs": dict(zip(NAMES, p.tolist(), strict=True)),
                       "entropy": float(-(p * np.log(p)).sum()), "memory": "seen", "frame": frame.copy(),
                       "agent": i, "first": memory is None or memory[i] is None}  # fmt: skip
+            if scores:
+                answer["scores"] = {name: float(self.rng.exponential(0.03)) for name in scores["scores"]}
             out.append(answer)
         self.answers += out
         return out
@@ -59,6 +65,8 @@ def play(simulator: str, tmp_path: Path, strategy: str, budget: int, params: dic
     finally:
         link.close()
     samples, _ = load_dataset(tmp_path / strategy)
+    wanted = make_strategy(strategy, np.random.default_rng(0), cfg.beta, params).request()
+    assert all(asked == wanted for asked in toy.asked)  # every request carried the strategy's opt-in fields
     return toy.answers[: result["visited"]], result, samples
 
 
@@ -66,6 +74,8 @@ def play(simulator: str, tmp_path: Path, strategy: str, budget: int, params: dic
     ("entropy", lambda a: a["entropy"] > 0.9),
     ("margin", lambda a: np.subtract(*sorted(a["probs"].values(), reverse=True)[:2]) < 0.2),
     ("dagger", lambda a: True),
+    ("ensemble", lambda a: a["scores"]["disagreement"] > 0.02),
+    ("bald", lambda a: a["scores"]["bald"] > 0.02),
 ])  # fmt: skip
 def test_a_rule_queries_exactly_the_frames_it_selects_within_an_exact_budget(
     simulator: str, tmp_path: Path, name: str, rule: Any
@@ -110,7 +120,9 @@ def test_random_queries_at_entropys_running_rate_and_the_others_refuse_bad_input
         make_strategy("oracle", np.random.default_rng(0), 0.9)
     with pytest.raises(ValueError, match="no parameter 'margn'"):
         make_strategy("margin", np.random.default_rng(0), 0.9, {"margn": 0.1})
-    assert {"entropy", "random", "dagger", "margin", "gated"} <= set(STRATEGIES)
+    with pytest.raises(ValueError, match="passes is a count"):
+        make_strategy("bald", np.random.default_rng(0), 0.9, {"passes": 1})
+    assert {"entropy", "random", "dagger", "margin", "gated", "ensemble", "bald"} <= set(STRATEGIES)
 
 
 class EveryKth(Strategy):
