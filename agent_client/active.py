@@ -17,10 +17,10 @@ every frame, in order, is what it trains on); `margin`; and those a user registe
 its labels and its teacher interventions: a run of consecutive queried frames of one round counts once. K
 agents act in lock-step (one `step_many` and one `predict_batch` per tick); their rounds' seeds come from
 the active-learning range of `agent_client.seeds`, and the curve's evaluation rounds are the evaluation
-range's first `eval_rounds` seeds, the same for every
-strategy, run seed and iteration (paired). Training runs as a `prediction-server train --init` process;
-every output lives in the run directory (the curve as `curve.csv`, `curve.png`, `report.html` and TensorBoard
-scalars under `tensorboard/`), and a rerun continues after the last finished iteration.
+range's first `eval_rounds` seeds, the same for every strategy, run seed and iteration (paired; each point's
+rounds in `rounds-NN.jsonl`). Training runs as a `prediction-server train --init` process; every output lives
+in the run directory (the curve as `curve.csv`, `curve.png`, `report.html` and TensorBoard scalars under
+`tensorboard/`), and a rerun continues after the last finished iteration.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import itertools
 import json
 import os
 import shutil
+import time
 from collections.abc import Iterator
 from contextlib import closing, contextmanager
 from dataclasses import asdict, dataclass
@@ -45,7 +46,7 @@ from agent_client.lockstep import PredictorLost, goal_row, step_or_reconnect
 from agent_client.plots import plot_lines, write_csv
 from agent_client.report import Report, percent
 from agent_client.seeds import EVAL, active_seed
-from agent_client.strategies import STRATEGIES, make_strategy
+from agent_client.strategies import STRATEGIES, Strategy, make_strategy
 from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.cli import command_line
 from protocol.dataset import DatasetWriter, read_manifest
@@ -80,7 +81,13 @@ class ActiveConfig:
 
 
 def act_and_query(
-    sim: SimVecLink, predictor: PredictorLink, writer: DatasetWriter, cfg: ActiveConfig, iteration: int, progress: bool
+    sim: SimVecLink,
+    predictor: PredictorLink,
+    writer: DatasetWriter,
+    cfg: ActiveConfig,
+    iteration: int,
+    progress: bool,
+    strategy: Strategy | None = None,
 ) -> dict[str, float]:
     """`cfg.agents` agents act in lock-step until the label budget (or the frame cap) is reached; queried
     frames go into `writer`, each with the action performed (the teacher's where the strategy hands control
@@ -88,8 +95,10 @@ def act_and_query(
     Returns frames visited, labels queried, teacher interventions and entropy's rate above beta. A recurrent
     model's memory is each agent's own and starts empty with each round (with `dagger`, every frame of a
     round is written in order: whole
-    rounds, the last ones cut where the budget ends)."""
-    strategy = make_strategy(cfg.strategy, np.random.default_rng([cfg.seed, iteration]), cfg.beta, dict(cfg.params))
+    rounds, the last ones cut where the budget ends). `strategy`: an instance to ask instead of `cfg.strategy`'s."""
+    if strategy is None:
+        strategy = make_strategy(cfg.strategy, np.random.default_rng([cfg.seed, iteration]), cfg.beta,
+                                 dict(cfg.params))  # fmt: skip
     n = cfg.agents
     episodes = itertools.count()
     seeds = [active_seed(cfg.seed, iteration, next(episodes)) for _ in range(n)]
@@ -234,6 +243,7 @@ def run_active(
                                          result=start_evaluation))  # fmt: skip
             _save(state_path, state, cfg)
     for iteration in range(len(state["curve"]), cfg.iterations + 1):
+        started = time.perf_counter()
         active_dir = os.path.join(cfg.run_dir, f"active-{iteration:02d}")
         if os.path.exists(active_dir):
             shutil.rmtree(active_dir)  # a half-finished iteration starts over
@@ -245,7 +255,9 @@ def run_active(
                                    taken=True)  # fmt: skip
             acted = act_and_query(sim_link, pred_link, writer, cfg, iteration, progress)
         data_dirs = [cfg.data] + [os.path.join(cfg.run_dir, f"active-{i:02d}") for i in range(1, iteration + 1)]
-        data_dirs = [d for d in data_dirs if read_manifest(d)["samples"] > 0]
+        # an iteration that queried nothing (a network sure of every frame it visited) wrote no data set
+        data_dirs = [d for d in data_dirs if os.path.exists(os.path.join(d, "manifest.json"))
+                     and read_manifest(d)["samples"] > 0]  # fmt: skip
         model_name = f"model-{iteration:02d}.safetensors"
         fine_tune(data_dirs, os.path.join(cfg.run_dir, state["model"]), os.path.join(cfg.run_dir, model_name), cfg)
         labels = base_labels + sum(read_manifest(d)["samples"] for d in data_dirs[1:])
@@ -254,6 +266,7 @@ def run_active(
             state["curve"].append(_point(cfg, sim, predictor, pred_link, iteration, labels, acted["queried"],
                                          acted["visited"], progress, acted["entropy_rate"],
                                          interventions=acted["interventions"]))  # fmt: skip
+        state["curve"][-1]["wall_s"] = round(time.perf_counter() - started, 1)  # acting, fine-tune, evaluation
         state["model"] = model_name
         _save(state_path, state, cfg)
     return state["curve"]
@@ -272,6 +285,7 @@ def _settings(cfg: ActiveConfig) -> dict[str, Any]:
     for key in ("iterations", "run_dir", "data", "test"):
         settings.pop(key)
     settings["train_args"] = list(cfg.train_args)
+    settings["params"] = [list(p) for p in cfg.params]  # as JSON keeps it, to compare with a rerun's
     return settings
 
 
@@ -280,10 +294,15 @@ def _point(cfg: ActiveConfig, sim: str, predictor: str, pred_link: PredictorLink
            result: dict[str, Any] | None = None, interventions: int = 0) -> dict[str, Any]:  # fmt: skip
     info = pred_link.model_info()  # first: the connection is idle while the evaluation below runs on its own
     # the teacher's rounds on the same seeds are played once, with the starting model's point
+    rounds_file = ""
     if result is None:
+        rounds_file = f"rounds-{iteration:02d}.jsonl"  # each round's outcome, for paired comparisons
+        out = os.path.join(cfg.run_dir, rounds_file)
+        if os.path.exists(out):
+            os.remove(out)  # of an iteration that did not finish: its model is made again
         result = evaluate([sim], predictor, task=cfg.task, rounds=cfg.eval_rounds, seed=EVAL.start,
                           agents=cfg.agents, teacher=cfg.teacher, teacher_rounds=iteration == 0,
-                          progress=progress)  # fmt: skip
+                          progress=progress, out=out)  # fmt: skip
     elif result["rounds"] != cfg.eval_rounds:
         raise ValueError(f"the starting evaluation has {result['rounds']} rounds, the curve {cfg.eval_rounds}")
     score = result.get("success_rate", result.get("disks_per_round"))
@@ -300,6 +319,7 @@ def _point(cfg: ActiveConfig, sim: str, predictor: str, pred_link: PredictorLink
         "teacher_success_rate": "" if teacher is None else teacher,
         "test_error": info["training"].get("test_error", ""),
         "model_version": info["version"],
+        "rounds_file": rounds_file,
     }
 
 

@@ -13,10 +13,11 @@ import numpy as np
 
 
 def write_csv(path: str, rows: Sequence[dict[str, Any]]) -> None:
-    """Rows of dicts to CSV (columns from the first row)."""
+    """Rows of dicts to CSV (columns: every row's keys, in the order first seen; a row without one leaves it
+    empty)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(fh, fieldnames=list(dict.fromkeys(k for row in rows for k in row)), restval="")
         writer.writeheader()
         writer.writerows(rows)
 

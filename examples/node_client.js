@@ -193,16 +193,21 @@ class Connection {
 }
 
 // ---- one round, the network driving ------------------------------------------------------------------
-async function playRound(sim, predictor, task, seed) {
+async function playRound(sim, predictor, task, seed, ask) {
   let reply = await sim.request("reset", { task, seed });
   // a recurrent model's state (PROTOCOL.md, "A recurrent model's state"): none at a round's start, then the
   // row each answer leaves goes out with the next frame, with the version of the model that made it
   let memory = {};
-  for (;;) {
-    const answer = await predictor.request("predict", { image: reply.frame, ...memory });
+  const sums = {}; // the uncertainty scores asked for (PROTOCOL.md, "Uncertainty scores"), summed over frames
+  for (let n = 1; ; n++) {
+    const answer = await predictor.request("predict", { image: reply.frame, ...memory, ...ask });
     if (answer.state) memory = { state: answer.state, state_version: answer.model.version };
+    for (const [name, value] of Object.entries(answer.scores || {})) sums[name] = (sums[name] || 0) + value;
     reply = await sim.request("step", { action: answer.action });
-    if (reply.terminated || reply.truncated) return reply.info;
+    if (reply.terminated || reply.truncated) {
+      const means = Object.fromEntries(Object.entries(sums).map(([name, sum]) => [name, sum / n]));
+      return { ...reply.info, scores: means };
+    }
   }
 }
 
@@ -214,12 +219,17 @@ async function main() {
   };
   const [simAddress, predictorAddress] = args.filter((a, i) => !a.startsWith("--") && !args[i - 1]?.startsWith("--"));
   if (!simAddress || !predictorAddress) {
-    console.error("usage: node node_client.js SIM_HOST:PORT PREDICTOR_HOST:PORT [--task T] [--seed S] [--rounds N]");
+    console.error(
+      "usage: node node_client.js SIM_HOST:PORT PREDICTOR_HOST:PORT [--task T] [--seed S] [--rounds N] " +
+        "[--scores disagreement,bald]",
+    );
     process.exit(1);
   }
   const task = option("--task", "reach_flag");
   const first = Number(option("--seed", "1000000"));
   const rounds = Number(option("--rounds", "3"));
+  const scores = option("--scores", "");
+  const ask = scores ? { scores: scores.split(",") } : {};
   const sim = await Connection.open(simAddress, "node-example");
   const predictor = await Connection.open(predictorAddress, "node-example");
   if (sim.hello.server !== "simulator" || predictor.hello.server !== "predictor") {
@@ -229,9 +239,10 @@ async function main() {
   const started = Date.now();
   let frames = 0;
   for (let r = 0; r < rounds; r++) {
-    const info = await playRound(sim, predictor, task, first + r);
+    const info = await playRound(sim, predictor, task, first + r, ask);
     frames += info.frames;
-    results.push({ seed: first + r, success: info.success, frames: info.frames, collisions: info.collisions });
+    const round = { seed: first + r, success: info.success, frames: info.frames, collisions: info.collisions };
+    results.push(scores ? { ...round, mean_scores: info.scores } : round);
     console.log(`seed ${first + r}: ${info.success ? "success" : "failure"} after ${info.frames} frames`);
   }
   sim.close();

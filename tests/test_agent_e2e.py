@@ -175,10 +175,10 @@ def test_active_learning_runs_and_writes_its_curve(tmp_path: Path) -> None:
         collect([stack.simulator], task="follow_line", frames=150, seed=0, out=str(tmp_path / "demo"),
                 progress=False)  # fmt: skip
     run = tmp_path / "run"
-    code = agent_main(["active", "--task", "follow_line", "--model", str(model), "--data", str(tmp_path / "demo"),
-                       "--iterations", "2", "--labels-per-iteration", "30", "--eval-rounds", "2", "--epochs", "1",
-                       "--beta", "0.5", "--out", str(run)])  # fmt: skip
-    assert code == 0
+    argv = ["active", "--task", "follow_line", "--model", str(model), "--data", str(tmp_path / "demo"),
+            "--labels-per-iteration", "30", "--eval-rounds", "2", "--epochs", "1", "--beta", "0.5",
+            "--out", str(run)]  # fmt: skip
+    assert agent_main([*argv, "--iterations", "2"]) == 0
     state = json.loads((run / "state.json").read_text())
     assert [row["iteration"] for row in state["curve"]] == [0, 1, 2]
     base = state["curve"][0]["labels"]
@@ -190,6 +190,11 @@ def test_active_learning_runs_and_writes_its_curve(tmp_path: Path) -> None:
     page = (run / "report.html").read_text()
     assert "curve.png" in page and all(v in page for v in versions)
     assert len(list((run / "tensorboard").glob("events.out.tfevents.*"))) == 3  # one per curve point
+    rounds = [len((run / row["rounds_file"]).read_text().splitlines()) for row in state["curve"]]
+    assert rounds == [2, 2, 2]  # each point's rounds, kept for paired comparisons
+    # a rerun with one more iteration goes on after the last (its settings, read back from JSON, are the same)
+    assert agent_main([*argv, "--iterations", "3"]) == 0
+    assert [row["iteration"] for row in json.loads((run / "state.json").read_text())["curve"]] == [0, 1, 2, 3]
 
 
 def test_active_learning_refuses_single_frame_queries_for_a_recurrent_model(

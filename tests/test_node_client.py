@@ -10,11 +10,13 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import torch
 
 from agent_client.demo import shipped_model
 from agent_client.launcher import Stack
 from agent_client.links import PredictorLink, SimLink
 from agent_client.lockstep import play_policy_round
+from prediction_server.modelfile import ModelSpec, save_model
 from protocol.security import ACCESS_TOKEN_ENV, TLS_CA_ENV, TLS_CERT_ENV, TLS_KEY_ENV
 from tests.conftest import Certificates
 
@@ -57,6 +59,25 @@ def test_the_node_client_plays_over_tls_with_an_access_token(certificates: Certi
         monkeypatch.setenv(ACCESS_TOKEN_ENV, "guess")
         refused = subprocess.run(command, capture_output=True, text=True, timeout=50)
         assert refused.returncode == 1 and "not_allowed" in refused.stderr
+
+
+@pytest.mark.skipif(NODE is None, reason="node is not installed")
+def test_the_node_client_asks_for_uncertainty_scores(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    spec = ModelSpec("paper_cnn", {"heads": 2, "dropout": 0.3})
+    save_model(tmp_path / "committee.safetensors", spec.build(), spec)
+    with Stack(str(tmp_path / "committee.safetensors")) as stack:
+        command = [NODE, str(CLIENT), stack.simulator, stack.predictor, "--task", "follow_line", "--rounds", "1",
+                   "--scores", "disagreement,bald"]  # fmt: skip
+        done = subprocess.run(command, capture_output=True, text=True, timeout=50)
+    assert done.returncode == 0, done.stderr
+    means = json.loads(done.stdout.strip().splitlines()[-1])["rounds"][0]["mean_scores"]
+    assert set(means) == {"disagreement", "bald"} and all(v > 0 for v in means.values())
+    with Stack(shipped_model("follow_line")) as stack:  # one head: the server says why, in one line
+        done = subprocess.run([NODE, str(CLIENT), stack.simulator, stack.predictor, "--task", "follow_line",
+                               "--rounds", "1", "--scores", "disagreement"], capture_output=True, text=True,
+                              timeout=50)  # fmt: skip
+    assert done.returncode == 1 and "has one" in done.stderr
 
 
 @pytest.mark.skipif(NODE is None, reason="node is not installed")

@@ -15,6 +15,7 @@ import torch
 
 import activenav_research.networks  # noqa: F401  (the wing's networks: ablations trained here as the product's)
 from prediction_server.modelfile import ModelSpec, load_model, save_model
+from prediction_server.preprocess import luminance
 from prediction_server.train import TrainConfig, train
 from protocol.dataset import NO_GOAL, DatasetError, DatasetWriter, read_manifest
 
@@ -58,6 +59,32 @@ def test_training_learns_a_separable_toy_problem(toy: tuple[Path, Path], tmp_pat
     _, spec, version = load_model(out)
     assert spec.training["best_epoch"] == summary["best_epoch"] and version == summary["version"]
     assert spec.training["test_error"] == summary["test_error"]
+
+
+def test_a_committee_with_dropout_learns_each_member_and_keeps_its_shape_when_fine_tuned(
+    toy: tuple[Path, Path], tmp_path: Path
+) -> None:
+    out = tmp_path / "committee.safetensors"
+    summary = train(TrainConfig(data=[str(toy[0])], test=[str(toy[1])], network="small_cnn", out=str(out), epochs=4,
+                                batch_size=32, seed=3, quiet=True, heads=3, dropout=0.2))  # fmt: skip
+    assert summary["test_error"] <= 0.1
+    module, spec, _ = load_model(out)
+    assert spec.hyperparameters == {"heads": 3, "dropout": 0.2}
+    x = luminance(load_frames(toy[1])[0])
+    module.eval()
+    with torch.no_grad():
+        members = module.members(module.hidden(x)).argmax(-1)
+        acted = module(x).argmax(-1)  # the committee's mean policy, right on >= 90 % of the test frames
+    assert all((members[:, k] == acted).float().mean() >= 0.9 for k in range(3))  # each head learnt it too
+    weights = module.head[3].weight.view(3, -1, module.head[3].in_features)
+    assert not torch.allclose(weights[0], weights[1])  # from their own draws, on their own halves
+    again = tmp_path / "again.safetensors"
+    train(TrainConfig(data=[str(toy[0])], out=str(again), init=str(out), epochs=1, quiet=True))
+    assert load_model(again)[1].hyperparameters == spec.hyperparameters  # fine-tuning keeps the head
+    with pytest.raises(ValueError, match="keeps its own"):
+        train(TrainConfig(data=[str(toy[0])], out=str(again), init=str(out), epochs=1, quiet=True, heads=2))
+    with pytest.raises(ValueError, match="dropout is a rate"):
+        train(TrainConfig(data=[str(toy[0])], network="small_cnn", out=str(again), epochs=1, quiet=True, dropout=1.5))
 
 
 def test_same_seed_same_weights(toy: tuple[Path, Path], tmp_path: Path) -> None:

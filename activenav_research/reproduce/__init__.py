@@ -15,6 +15,8 @@ rewrites `OUT/report.html`, one page with every finished experiment):
 - `recipes`: direct imitation again where table2 (table3) missed its goal, with a change or two each (the
   visual teacher's demonstrations, twice the demonstrations, the RGB network, another training seed, or the
   network acting by a draw from its output), on the same evaluation rounds as the table's row.
+- `strategies`: every query strategy of `agent-client active` against more demonstrations at equal labels,
+  on all four tasks, several run seeds, paired rounds (`strategies`).
 
 Every step (a data set, a model, an evaluation, an active-learning run) is cached in `OUT/steps.json` with
 its wall time once finished, and is itself resumable (collection and evaluation append, active learning
@@ -23,7 +25,8 @@ steps (fig8 and fig9 use table2's models and rounds). Seeds come from `agent_cli
 `quick` runs everything end to end in small numbers; `paper` is the paper's protocol.
 
 Modules: `scales` (the scales and the recipes' rows), `workspace` (cached, resumable steps and the
-servers), one module per experiment (`table2`, `table3`, `fig8`, `fig9`, `search`, `recipes`); this one
+servers), one module per experiment (`table2`, `table3`, `fig8`, `fig9`, `search`, `recipes`,
+`strategies`); this one
 runs them.
 """
 
@@ -40,6 +43,7 @@ from activenav_research.reproduce.fig9 import fig9
 from activenav_research.reproduce.recipes import recipes
 from activenav_research.reproduce.scales import EXPERIMENTS, SCALES, Recipe, Scale
 from activenav_research.reproduce.search import by_teacher_length, search
+from activenav_research.reproduce.strategies import strategies
 from activenav_research.reproduce.table2 import table2
 from activenav_research.reproduce.table3 import table3
 from activenav_research.reproduce.workspace import StepMissing, Workspace, export_workspace
@@ -66,6 +70,7 @@ RUNNERS: dict[str, Callable[[Workspace], dict[str, Any]]] = {
     "fig9": fig9,
     "search": search,
     "recipes": recipes,
+    "strategies": strategies,
 }
 
 

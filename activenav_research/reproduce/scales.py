@@ -108,6 +108,29 @@ ED_VISUAL_RGB_X2 = Recipe("eat_disks", teacher="visual", frames_multiple=2, netw
 
 
 @dataclass(frozen=True)
+class StrategiesScale:
+    """The sizes of `strategies`, the table of query strategies against more demonstrations."""
+
+    tasks: tuple[tuple[str, str], ...]  # (task, frame network): the task's best frame network
+    base_frames: int  # every task's starting set (teacher frames kept with the scale's `keep`)
+    budget: int  # labels per iteration, for every strategy and for the demonstrations
+    iterations: int
+    seeds: int  # run seeds per cell (the demonstrations: their rounds' and their training's seed)
+    curve_rounds: int  # paired evaluation rounds per point
+    test_frames: int  # the held-out set of the test error
+    heads: int = 5  # the starting network's members (the `ensemble` strategy's committee)
+    dropout: float = 0.3  # and its dropout rate (`bald`'s masks); every strategy starts from that model
+    # the strategies compared (each beside more demonstrations); None: every one `active` ships (`TABLE`)
+    strategies: tuple[str, ...] | None = None
+    calibration_frames: int = 2_000  # frames the starting model plays to set the thresholds (`calibrate`)
+    query_rate: float = 0.2  # the share of those frames each thresholded strategy queries (`calibrate`)
+
+
+STRATEGY_TASKS = (("follow_line", "paper_cnn"), ("reach_flag", "rgb_cnn"), ("reach_correct_object", "rgb_cnn"),
+                  ("eat_disks", "rgb_cnn"))  # fmt: skip
+
+
+@dataclass(frozen=True)
 class Scale:
     """The sizes of one scale of the experiments."""
 
@@ -139,6 +162,7 @@ class Scale:
     recurrent_args: tuple[str, ...]
     recurrent_dagger_budget: int  # labels per DAgger iteration of a recurrent recipe (`Recipe.dagger`)
     recurrent_fine_tune_epochs: int
+    strategies: StrategiesScale | None = None  # `strategies`' sizes (None: the experiment is not at this scale)
     sweep: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
     # (task, frames): the simulator's time limits where they are not the task's own, for every round played
     time_limits: tuple[tuple[str, int], ...] = ()
@@ -228,6 +252,9 @@ SCALES = {
         recurrent_args=("--batch-size", "16"),
         recurrent_dagger_budget=20_000,
         recurrent_fine_tune_epochs=5,
+        strategies=StrategiesScale(
+            STRATEGY_TASKS, base_frames=500, budget=150, iterations=2, seeds=3, curve_rounds=30, test_frames=1_000
+        ),  # ~90 min on 2 cores (docs: RESULTS.md, the strategies section)
     ),
     "quick": Scale(
         "quick",
@@ -255,6 +282,19 @@ SCALES = {
         recurrent_args=("--batch-size", "4"),
         recurrent_dagger_budget=120,
         recurrent_fine_tune_epochs=1,
+        # both measures (success, disks) and the server's scores, end to end; the others have their own tests
+        strategies=StrategiesScale(
+            (("follow_line", "paper_cnn"), ("eat_disks", "rgb_cnn")),
+            base_frames=60,
+            budget=12,
+            iterations=1,
+            seeds=1,
+            curve_rounds=2,
+            test_frames=60,
+            heads=2,
+            strategies=("entropy", "bald"),
+            calibration_frames=80,
+        ),
         # a third of the tasks' own: an untrained network plays every round to the limit. Some of the teacher's
         # rounds end there too (reach_flag's four quick evaluation rounds take it 106-201 frames): quick
         # numbers say that the steps run, not what they measure
@@ -280,4 +320,4 @@ PAPER = {
 TABLE2_TASKS = ("reach_flag", "reach_correct_object", "follow_line")
 SEARCH_TASKS = ("reach_flag", "reach_correct_object")
 DEMONSTRATIONS = "demonstrations"  # Figure 8's baseline without active learning: the labels as demonstrations
-EXPERIMENTS = ("table2", "table3", "fig8", "fig9", "search", "recipes")
+EXPERIMENTS = ("table2", "table3", "fig8", "fig9", "search", "recipes", "strategies")

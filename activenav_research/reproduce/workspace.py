@@ -202,10 +202,11 @@ class Workspace:
         return self.step(f"data:{name}", make)
 
     def model(self, name: str, data: list[dict], test: list[dict], epochs: int, network: str = "paper_cnn",
-              seed: int = 0, init: dict | None = None, extra: tuple[str, ...] = ()) -> dict[str, Any]:  # fmt: skip
+              seed: int = 0, init: dict | None = None, extra: tuple[str, ...] = (),
+              recipe: dict[str, Any] | None = None) -> dict[str, Any]:  # fmt: skip
         """`network` trained from scratch (training seed `seed`) with `prediction-server train` on the data-set
-        steps `data`; `init`, a model step, gives its starting weights (a recurrent network: its encoder), and
-        `extra` more flags."""
+        steps `data`; `init`, a model step, gives its starting weights (a recurrent network: its encoder),
+        `extra` more flags and `recipe` recipe fields (docs/recipes.md)."""
         out = self.path("models", f"{name}.safetensors")
 
         def make() -> dict[str, Any]:
@@ -213,13 +214,15 @@ class Workspace:
             cache = self.path("cache", "codes") if recurrent(network) else None
             summary = train_model([self.file(d) for d in data], out, network=network, epochs=epochs, seed=seed,
                                   test=[self.file(t) for t in test], init=self.file(init) if init else None,
-                                  extra=extra, progress=self.progress, code_cache=cache,
+                                  extra=extra, progress=self.progress, code_cache=cache, recipe=recipe,
                                   imports=[WING_NETWORKS])  # fmt: skip
             return {"path": out, "samples": sum(d["samples"] for d in data), **summary}
 
         settings: dict[str, Any] = {"epochs": epochs, "network": network, "seed": seed}
         if init is not None or extra:  # the steps made before these existed keep their settings
             settings.update(init=None if init is None else init["version"], extra=list(extra))
+        if recipe:
+            settings["recipe"] = recipe
         return self.step(f"model:{name}", make, settings)
 
     def evaluation(self, name: str, task: str, model: dict, rounds: int, teacher_rounds: bool = True,
@@ -243,22 +246,28 @@ class Workspace:
 
     def active(self, name: str, task: str, model: dict, data: dict, test: dict, *, strategy: str, teacher: str,
                seed: int, budget: int, iterations: int, start: dict | None = None, epochs: int | None = None,
-               train_args: tuple[str, ...] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+               train_args: tuple[str, ...] | None = None, params: dict[str, float] | None = None,
+               rounds: int | None = None, beta: float | None = None) -> list[dict[str, Any]]:  # fmt: skip
         """An active-learning run from the model step `model` and the data-set step `data` (its directory
         `OUT/NAME`), resumable by iteration within a workspace; one whose models are gone starts over.
-        `start`: the evaluation step of `model` on the curve's seeds, shared by runs from the same model."""
+        `start`: the evaluation step of `model` on the curve's seeds, shared by runs from the same model;
+        `params`: the strategy's (`active --param`); `rounds`: a curve point's and `beta` the entropy threshold
+        (default the scale's)."""
         run_dir = os.path.join(self.root, name)
         fine_tune_epochs = self.scale.fine_tune_epochs if epochs is None else epochs
         fine_tune_args = self.scale.fine_tune_args if train_args is None else train_args
+        curve_rounds = self.scale.curve_rounds if rounds is None else rounds
+        beta = self.scale.beta if beta is None else beta
 
         def make() -> dict[str, Any]:
             s = self.scale
             if not run_resumable(run_dir):
                 shutil.rmtree(run_dir, ignore_errors=True)  # a copied workspace without its models: start over
-            cfg = ActiveConfig(task=task, data=self.file(data), run_dir=run_dir, beta=s.beta, iterations=iterations,
+            cfg = ActiveConfig(task=task, data=self.file(data), run_dir=run_dir, beta=beta, iterations=iterations,
                                labels_per_iteration=budget, strategy=strategy, teacher=teacher, seed=seed,
-                               eval_rounds=s.curve_rounds, agents=s.agents, epochs=fine_tune_epochs,
-                               test=self.file(test), train_args=fine_tune_args)  # fmt: skip
+                               eval_rounds=curve_rounds, agents=s.agents, epochs=fine_tune_epochs,
+                               test=self.file(test), train_args=fine_tune_args,
+                               params=tuple(sorted((params or {}).items())))  # fmt: skip
             first = self.file(model)
             predictor = self.predictor(first)
             self._serving = None  # the run swaps its own models in
@@ -268,10 +277,11 @@ class Workspace:
                 )
             }
 
-        s = self.scale
-        settings = {"beta": s.beta, "budget": budget, "strategy": strategy, "teacher": teacher, "seed": seed,
-                    "eval_rounds": s.curve_rounds, "epochs": fine_tune_epochs,
+        settings = {"beta": beta, "budget": budget, "strategy": strategy, "teacher": teacher, "seed": seed,
+                    "eval_rounds": curve_rounds, "epochs": fine_tune_epochs,
                     "train_args": fine_tune_args}  # fmt: skip
+        if params:  # the steps made before strategies took parameters keep their settings
+            settings["params"] = dict(sorted(params.items()))
         return self.step(f"active:{name}", make, settings, done=lambda r: len(r["curve"]) > iterations)["curve"]
 
     def direct(self, task: str) -> dict[str, Any]:
