@@ -45,13 +45,12 @@ class ConvNet(nn.Module):
 
     def members(self, hidden: torch.Tensor) -> torch.Tensor:
         """Every member's logits (N, heads, outputs) from `hidden` (dropout applied in training mode only)."""
-        return self.head[3](self.drop(hidden)).view(len(hidden), self.heads, self.outputs)
+        return self.head[3](self.drop(hidden)).unflatten(-1, (self.heads, self.outputs))  # no fixed batch (ONNX)
 
     def answers(self, hidden: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
         """The network's answers (N, T, outputs) under T dropout masks (N, T, hidden) of 0 and 1/(1 - p): the log
         of its members' mean softmax (the logits themselves for one member) for each mask."""
-        n, t, _ = masks.shape
-        members = self.head[3](hidden[:, None] * masks).view(n, t, self.heads, self.outputs)
+        members = self.head[3](hidden[:, None] * masks).unflatten(-1, (self.heads, self.outputs))
         return mean_policy(list(members.unbind(2)))
 
     def act(self, hidden: torch.Tensor) -> torch.Tensor:

@@ -58,6 +58,20 @@ def test_every_shipped_model_exports_and_answers_as_it_does(task: str, tmp_path:
     assert served.state_size == (0 if task == "follow_line" else served.state_size) and served.spec.action_names
 
 
+def test_a_committee_exports_as_its_mean_policy(tmp_path: Path) -> None:
+    """A frame network with heads and dropout exports as it acts (the members' mean policy, no dropout), for
+    any batch size."""
+    from prediction_server.export import export_model
+    from prediction_server.modelfile import ModelSpec, save_model
+
+    spec = ModelSpec("small_cnn", {"heads": 3, "dropout": 0.3})
+    save_model(tmp_path / "committee.safetensors", spec.build(), spec)
+    figures = export_model(tmp_path / "committee.safetensors", tmp_path / "committee.onnx")
+    assert figures["max_prob_difference"] <= 1e-4 and figures["argmax_differs"] == 0
+    served = OnnxModel(read_onnx_bytes(tmp_path / "committee.onnx"))
+    assert served.predict(np.zeros((5, 90, 120, 3), np.uint8)).probs.shape == (5, 3)
+
+
 def tiny(path: Path, *, domain: str = "", frames_shape: tuple = ("n", 90, 120, 3), meta: dict | None = None,
          external: str | None = None) -> Path:  # fmt: skip
     """A small ONNX file made with onnx's own helpers, no code of ours: uint8 frames, their mean colour times a

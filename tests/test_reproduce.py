@@ -182,6 +182,39 @@ def test_fig8_equal_budgets(workspace: Path, capsys: pytest.CaptureFixture) -> N
     assert (workspace / "fig8" / "fig8.csv").read_text() == csv_text  # the same outputs from the cached runs
 
 
+def test_strategies_against_more_demonstrations(workspace: Path, capsys: pytest.CaptureFixture) -> None:
+    """The whole table at the quick scale: every arm beside more demonstrations on both measures, equal labels,
+    intervals around their scores, paired differences where the design makes them, the same outputs again
+    from the cached runs."""
+    run(workspace, "strategies", capsys)
+    st = SCALES["quick"].strategies
+    tasks = [t for t, _ in st.tasks]
+    summary = check_outputs(workspace, "strategies", [f"{t}{s}.png" for t in tasks for s in ("", "-interventions")])
+    table = rows(workspace / "strategies" / "strategies.csv")
+    assert {(r["task"], r["strategy"]) for r in table} == {(t, s) for t in tasks
+                                                          for s in (*st.strategies, "demonstrations")}  # fmt: skip
+    for r in table:
+        budget = st.budget * int(r["iteration"])  # every arm's labels: demonstrations exactly, a strategy at most
+        # (it stops at 20 frames visited per label: a network too sure of itself asks for fewer)
+        assert float(r["queried"]) == budget if r["strategy"] == "demonstrations" else float(r["queried"]) <= budget
+        assert float(r["ci_low"]) <= float(r["score"]) <= float(r["ci_high"])
+        if r["task"] != "eat_disks":
+            rate(r["score"])
+        paired = int(r["iteration"]) > 0 and r["strategy"] != "demonstrations"
+        assert bool(r.get("p")) == paired
+        if paired:
+            assert float(r["diff_low"]) <= float(r["difference"]) <= float(r["diff_high"]) and rate(r["p"])
+            assert int(r["pairs"]) == st.seeds * st.curve_rounds
+    starts = {(r["task"], r["score"]) for r in table if r["iteration"] == "0"}
+    assert len(starts) == len(tasks)  # one starting model per task, on the same paired rounds
+    for task in tasks:  # each threshold set where the starting model's frames are queried at one rate
+        calibration = summary["starts"][task]["calibration"]
+        assert calibration["frames"] >= st.calibration_frames and set(calibration["params"]) >= {"bald", "margin"}
+    text = (workspace / "strategies" / "strategies.md").read_text()
+    assert main(["reproduce", "strategies", "--scale", "quick", "--out", str(workspace), "--report"]) == 0
+    assert (workspace / "strategies" / "strategies.md").read_text() == text  # the same from the cached runs
+
+
 def test_a_model_missing_from_an_export_is_retrained_the_same(workspace: Path, tmp_path: Path) -> None:
     copy = tmp_path / "exported"
     export_workspace(str(workspace), str(copy))
