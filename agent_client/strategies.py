@@ -186,7 +186,7 @@ class Bald(Strategy):
     field `dropout`)."""
 
     name, source = "bald", "bald"
-    parameters: ClassVar[dict[str, float]] = {"threshold": 0.02, "passes": 16}
+    parameters: ClassVar[dict[str, float]] = {"threshold": 0.005, "passes": 16}
     summary = "H(mean_t p_t) - mean_t H(p_t) > threshold, over T = passes dropout masks"
 
     def __init__(self, rng: np.random.Generator, beta: float, **params: float) -> None:

@@ -75,7 +75,7 @@ def play(simulator: str, tmp_path: Path, strategy: str, budget: int, params: dic
     ("margin", lambda a: np.subtract(*sorted(a["probs"].values(), reverse=True)[:2]) < 0.2),
     ("dagger", lambda a: True),
     ("ensemble", lambda a: a["scores"]["disagreement"] > 0.02),
-    ("bald", lambda a: a["scores"]["bald"] > 0.02),
+    ("bald", lambda a: a["scores"]["bald"] > 0.005),
 ])  # fmt: skip
 def test_a_rule_queries_exactly_the_frames_it_selects_within_an_exact_budget(
     simulator: str, tmp_path: Path, name: str, rule: Any

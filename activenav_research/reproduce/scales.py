@@ -253,8 +253,8 @@ SCALES = {
         recurrent_dagger_budget=20_000,
         recurrent_fine_tune_epochs=5,
         strategies=StrategiesScale(
-            STRATEGY_TASKS, base_frames=500, budget=150, iterations=2, seeds=3, curve_rounds=30, test_frames=1_000
-        ),  # ~90 min on 2 cores (docs: RESULTS.md, the strategies section)
+            STRATEGY_TASKS, base_frames=500, budget=150, iterations=1, seeds=3, curve_rounds=30, test_frames=1_000
+        ),  # ~65 min on 2 cores: 96 runs of one iteration (RESULTS.md, the strategies section)
     ),
     "quick": Scale(
         "quick",
