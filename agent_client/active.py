@@ -13,7 +13,8 @@ The strategies (`agent_client.strategies`, a registry: docs/strategies.md) decid
 the paper's entropy; `random`, which queries with the probability entropy would have queried at (the
 running fraction of visited frames above beta in this iteration); `dagger`, which labels every visited
 state while the agent keeps acting with its own argmax (the one strategy for a recurrent model: its rounds'
-every frame, in order, is what it trains on); `margin`; and those a user registers. Each iteration counts
+every frame, in order, is what it trains on); `margin`; `ensemble` and `bald`, which read the prediction
+server's uncertainty scores; `gated`; and those a user registers. Each iteration counts
 its labels and its teacher interventions: a run of consecutive queried frames of one round counts once. K
 agents act in lock-step (one `step_many` and one `predict_batch` per tick); their rounds' seeds come from
 the active-learning range of `agent_client.seeds`, and the curve's evaluation rounds are the evaluation

@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -217,6 +218,38 @@ def backends_at_16(path: Path, flops: float, seconds: float) -> dict[str, Any]:
     return {"peaks_gflops": machine, "backends": rows, "fastest": fastest, "fastest_vs_torch": speedup}
 
 
+def scores_at_16(network: str, seconds: float) -> dict[str, float]:
+    """What the uncertainty scores cost at batch 16 (the precision `auto` serves): frames/s of `predict` alone on
+    the network with 5 heads and dropout 0.3, and each score's frames/s (the same pass keeping its hidden
+    layer, then `Model.scores`) as a ratio of it, in one run."""
+    spec = ModelSpec(network, {"heads": 5, "dropout": 0.3})
+    torch.manual_seed(0)
+    model = Model(spec.build().eval(), spec, "bench", "committee")
+    frames = np.random.default_rng(0).integers(0, 256, (16, *model.frame_shape), dtype=np.uint8)
+
+    def scored(names: list[str]) -> Callable[[], None]:
+        def run() -> None:
+            kept = model.predict(frames, keep_hidden=True)
+            model.scores(frames, kept.hidden, names, 16)
+
+        return run
+
+    calls = {"predict": lambda: model.predict(frames), "disagreement": scored(["disagreement"]),
+             "bald_16_passes": scored(["bald"]), "both": scored(["disagreement", "bald"])}  # fmt: skip
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:  # in turns, so that a drifting CPU moves every figure alike
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - t0)
+    rate = {name: 16 / statistics.median(t) for name, t in times.items()}
+    out = {"predict_frames_per_s": rate["predict"], **{f"{n}_ratio": rate[n] / rate["predict"] for n in calls}}
+    print(f"scores at batch 16 ({model.precision}, 5 heads, dropout 0.3): predict {rate['predict']:.0f} frames/s; "
+          + ", ".join(f"{n} {out[f'{n}_ratio']:.2f}x" for n in list(calls)[1:]), flush=True)  # fmt: skip
+    return out
+
+
 def main(args: argparse.Namespace) -> dict[str, Any]:
     """Run everything, print a report, and return the figures."""
     results: dict[str, Any] = {"network": args.network}
@@ -237,6 +270,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         results["flops_per_frame"] = flops = flops_per_frame(Model.from_file(path, "fp32"))
         print(f"{args.network}: {flops / 1e6:.1f} MFLOP a frame", flush=True)
         results["at_batch_16"] = backends_at_16(path, flops, args.seconds / 2)
+        results["scores_at_16"] = scores_at_16(args.network, args.seconds)
         counts = [int(c) for c in args.clients.split(",")]
         results["served"] = served(path, counts, args.seconds)
         for n, r in results["served"].items():

@@ -345,7 +345,7 @@ def test_recipes_report_only_needs_a_finished_row(tmp_path: Path, capsys: pytest
     assert not (tmp_path / "empty" / "recipes").exists()
 
 
-@pytest.mark.parametrize("experiment", ["table2", "table3"])
+@pytest.mark.parametrize("experiment", ["table2", "table3", "strategies"])
 def test_the_committed_paper_workspace_gives_its_committed_figures(experiment: str, tmp_path: Path) -> None:
     # the paper-scale tables, re-read from the committed workspace (nothing re-made): the same markdown
     import shutil

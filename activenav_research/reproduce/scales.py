@@ -253,8 +253,8 @@ SCALES = {
         recurrent_dagger_budget=20_000,
         recurrent_fine_tune_epochs=5,
         strategies=StrategiesScale(
-            STRATEGY_TASKS, base_frames=500, budget=150, iterations=1, seeds=3, curve_rounds=30, test_frames=1_000
-        ),  # ~65 min on 2 cores: 96 runs of one iteration (RESULTS.md, the strategies section)
+            STRATEGY_TASKS, base_frames=500, budget=150, iterations=2, seeds=3, curve_rounds=30, test_frames=1_000
+        ),  # ~85 min on 2 cores: 96 runs of two iterations (RESULTS.md, the strategies section)
     ),
     "quick": Scale(
         "quick",
@@ -282,7 +282,8 @@ SCALES = {
         recurrent_args=("--batch-size", "4"),
         recurrent_dagger_budget=120,
         recurrent_fine_tune_epochs=1,
-        # both measures (success, disks) and the server's scores, end to end; the others have their own tests
+        # both measures (success, disks), the server's scores and the demonstrations, end to end (each strategy
+        # has its own test)
         strategies=StrategiesScale(
             (("follow_line", "paper_cnn"), ("eat_disks", "rgb_cnn")),
             base_frames=60,
@@ -292,7 +293,7 @@ SCALES = {
             curve_rounds=2,
             test_frames=60,
             heads=2,
-            strategies=("entropy", "bald"),
+            strategies=("bald",),
             calibration_frames=80,
         ),
         # a third of the tasks' own: an untrained network plays every round to the limit. Some of the teacher's

@@ -17,8 +17,8 @@ labels every frame it visits.
 
 Per task: `TASK.png` (success, or disks relative to the teacher, against labels queried; one line per
 strategy with its pooled 95 % band), `TASK-interventions.png` (against teacher interventions: a run of
-consecutive queried frames, or a demonstrated round, counts once); and one table, `strategies.md`, of the
-last point: labels, interventions, score (pooled over the seeds' rounds), the paired difference with more
+consecutive queried frames, or a demonstrated round, counts once); and `strategies.md`, a table per
+iteration: labels, interventions, score (pooled over the seeds' rounds), the paired difference with more
 demonstrations (its 95 % interval, McNemar's p for success, a paired z for disks), the smallest difference
 the design would detect (80 % power), test error and wall time.
 """
@@ -340,7 +340,7 @@ def _markdown(ws: Workspace, st: StrategiesScale, starts: dict[str, dict], rows:
             out["mde"] = fmt(r["detectable"]).lstrip("+")
         return out
 
-    last = [cell(r) for r in rows if r["iteration"] == max(x["iteration"] for x in rows if x["task"] == r["task"])]
+    iterations = sorted({r["iteration"] for r in rows} - {0})
     starting = [{"task": t, "network": s["network"], "frames": s["frames"], "beta": f"{s['calibration']['beta']:.3f}",
                  "thresholds": ", ".join(f"{k} {next(iter(v.values())):.3g}"
                                          for k, v in s["calibration"]["params"].items()),
@@ -368,8 +368,13 @@ def _markdown(ws: Workspace, st: StrategiesScale, starts: dict[str, dict], rows:
         "eat_disks: paired z), and the smallest difference this design detects with 80 % power.\n\n"
         "## Starting models\n\n"
         + markdown_table(starting, start_columns)
-        + "\n## The last iteration\n\n"
-        + markdown_table(last, columns)
+        + "".join(
+            f"\n## After iteration {k} ({k * st.budget} labels each)\n\n"
+            + markdown_table([cell(r) for r in rows if r["iteration"] == k], columns)
+            for k in iterations
+        )
+        + "\nA strategy that visited 20 frames per label without spending its budget (its network sure of them "
+        "by the calibrated threshold) stopped there: its labels queried say so.\n"
     )
     if missing:
         text += f"\nRuns not finished yet: {len(missing)} (the table holds the seeds finished).\n"
