@@ -237,7 +237,8 @@ class OnnxModel:
 
     def score_refusal(self, names: list[str]) -> str:
         """Why it gives no uncertainty scores (`Model.scores`)."""
-        return f"model {self.name} is an ONNX graph: it gives no scores (they need a frame network's heads or dropout)"
+        return (f"model {self.name} runs as an ONNX graph (backend {self.backend}): it gives no scores (they need a "
+                "frame network's heads or dropout, served with --backend torch)")  # fmt: skip
 
     def with_taken(self, state: np.ndarray, taken: list[str | None]) -> np.ndarray:
         """As `Model.with_taken`: where the state ends with the model's answer, the action taken instead."""

@@ -70,6 +70,7 @@ def test_a_committee_exports_as_its_mean_policy(tmp_path: Path) -> None:
     assert figures["max_prob_difference"] <= 1e-4 and figures["argmax_differs"] == 0
     served = OnnxModel(read_onnx_bytes(tmp_path / "committee.onnx"))
     assert served.predict(np.zeros((5, 90, 120, 3), np.uint8)).probs.shape == (5, 3)
+    assert "runs as an ONNX graph" in served.score_refusal(["bald"])  # the graph keeps no hidden layer
 
 
 def tiny(path: Path, *, domain: str = "", frames_shape: tuple = ("n", 90, 120, 3), meta: dict | None = None,
