@@ -57,7 +57,7 @@ def strategies(ws: Workspace) -> dict[str, Any]:
     if st is None:
         raise ValueError(f"strategies has no sizes at the {ws.scale.name} scale")
     starts = {task: _start(ws, st, task, network) for task, network in st.tasks}
-    curves: dict[str, dict[str, list[list[dict[str, Any]]]]] = {t: {} for t in starts}
+    curves: dict[str, dict[str, dict[int, list[dict[str, Any]]]]] = {t: {} for t in starts}  # by arm, by seed
     missing: list[str] = []
     for seed in range(st.seeds):  # seed by seed: a run stopped part-way has whole comparisons so far
         for task, start in starts.items():
@@ -70,7 +70,7 @@ def strategies(ws: Workspace) -> dict[str, Any]:
                 except StepMissing as exc:  # report-only: the runs finished so far
                     missing.append(str(exc.args[0]))
                     continue
-                curves[task].setdefault(strategy, []).append(curve)
+                curves[task].setdefault(strategy, {})[seed] = curve
     rows = []
     for task, start in starts.items():
         if DEMONSTRATIONS not in curves[task]:
@@ -273,12 +273,14 @@ def paired(task: str, mine: list[dict], theirs: list[dict], teacher_disks: np.nd
 
 
 def _task_rows(ws: Workspace, st: StrategiesScale, task: str, start: dict,
-               curves: dict[str, list[list[dict]]]) -> list[dict[str, Any]]:  # fmt: skip
+               curves: dict[str, dict[int, list[dict]]]) -> list[dict[str, Any]]:  # fmt: skip
     """Every point of every arm of one task, pooled over its seeds, with the paired difference against more
     demonstrations of the same seeds at the same iteration."""
     teacher = np.array([r.teacher_score or 0 for r in sorted(start["records"], key=lambda r: r.round)], np.float64)
     rows = []
-    for strategy, runs in curves.items():
+    demonstrations = curves[DEMONSTRATIONS]
+    for strategy, by_seed in curves.items():
+        runs = list(by_seed.values())
         seeds = len(runs)
         for k in range(min(len(c) for c in runs)):
             points = [c[k] for c in runs]
@@ -292,11 +294,9 @@ def _task_rows(ws: Workspace, st: StrategiesScale, task: str, start: dict,
                 "test_error": _mean([p["test_error"] for p in points]),
                 "wall_s": _mean([p.get("wall_s", "") for p in points]),
             }  # fmt: skip
-            if k > 0 and strategy != DEMONSTRATIONS:
-                # the demonstration runs of the same seeds (run seed r of both is the same rounds' seed)
-                theirs = [c[k] for c in curves[DEMONSTRATIONS][:seeds] if len(c) > k]
-                if len(theirs) == seeds:
-                    row.update(paired(task, points, theirs, teacher))
+            # against the demonstration runs of the same seeds (run seed r of both is the same rounds' seed)
+            if k > 0 and strategy != DEMONSTRATIONS and all(len(demonstrations.get(r, ())) > k for r in by_seed):
+                row.update(paired(task, points, [demonstrations[r][k] for r in by_seed], teacher))
             rows.append(row)
     return rows
 
