@@ -50,7 +50,7 @@ from agent_client.seeds import EVAL, active_seed
 from agent_client.strategies import STRATEGIES, Strategy, make_strategy
 from protocol.atomicfile import atomic_write, remove_leftovers
 from protocol.cli import command_line
-from protocol.dataset import DatasetWriter, read_manifest
+from protocol.dataset import MANIFEST, DatasetWriter, read_manifest
 from protocol.tbevents import write_scalars
 
 
@@ -257,7 +257,7 @@ def run_active(
             acted = act_and_query(sim_link, pred_link, writer, cfg, iteration, progress)
         data_dirs = [cfg.data] + [os.path.join(cfg.run_dir, f"active-{i:02d}") for i in range(1, iteration + 1)]
         # an iteration that queried nothing (a network sure of every frame it visited) wrote no data set
-        data_dirs = [d for d in data_dirs if os.path.exists(os.path.join(d, "manifest.json"))
+        data_dirs = [d for d in data_dirs if os.path.exists(os.path.join(d, MANIFEST))
                      and read_manifest(d)["samples"] > 0]  # fmt: skip
         model_name = f"model-{iteration:02d}.safetensors"
         fine_tune(data_dirs, os.path.join(cfg.run_dir, state["model"]), os.path.join(cfg.run_dir, model_name), cfg)

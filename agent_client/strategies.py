@@ -118,6 +118,12 @@ class DAgger(Strategy):
         return True
 
 
+def margin(prediction: dict[str, Any]) -> float:
+    """The gap between the answer's two likeliest actions, p_(1) - p_(2)."""
+    top = sorted(prediction["probs"].values(), reverse=True)
+    return top[0] - top[1]
+
+
 @register_strategy
 class Margin(Strategy):
     """Scheffer et al. 2001: query where the two likeliest actions are close."""
@@ -127,8 +133,7 @@ class Margin(Strategy):
     summary = "p_(1) - p_(2) < margin (the top two probabilities)"
 
     def query(self, agent: int, prediction: dict[str, Any]) -> bool:
-        top = sorted(prediction["probs"].values(), reverse=True)
-        return top[0] - top[1] < self.params["margin"]
+        return margin(prediction) < self.params["margin"]
 
 
 @register_strategy

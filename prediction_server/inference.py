@@ -163,10 +163,14 @@ class Model:
         no action gets `state` back as it is. A name not in `action_names` is a `ValueError`."""
         return set_taken(state, taken, self.spec.action_names, feeds_argmax(self.module), self.name)
 
+    def _input(self, frames: np.ndarray) -> torch.Tensor:
+        """Raw frames (N, H, W, 3) uint8 as the network's input, preprocessed, channels last, on its device."""
+        return self.preprocess(frames).contiguous(memory_format=torch.channels_last).to(self.device)
+
     def logits(self, frames: np.ndarray, state: np.ndarray | None = None) -> tuple[torch.Tensor, np.ndarray | None]:
         """Raw outputs for a batch of frames (N, H, W, 3) uint8, and for a recurrent model the next state
         (N, state_size) float32 from `state` (None: every row starts a round; a feed-forward model ignores it)."""
-        x = self.preprocess(frames).contiguous(memory_format=torch.channels_last).to(self.device)
+        x = self._input(frames)
         with torch.inference_mode():
             with precision_context(self.precision, self.device.type):
                 out = self.forward(x)
@@ -182,7 +186,7 @@ class Model:
         `keep_hidden`: also a frame network's hidden layer, which `scores` reads."""
         hidden = None
         if keep_hidden and self.score_refusal([]) is None:
-            x = self.preprocess(frames).contiguous(memory_format=torch.channels_last).to(self.device)
+            x = self._input(frames)
             with torch.inference_mode(), precision_context(self.precision, self.device.type):
                 hidden = self.module.hidden(x)
                 # the torch backend's answer from the same activations (`forward` is `act(hidden(x))`)

@@ -44,7 +44,7 @@ from agent_client.plots import plot_lines
 from agent_client.report import percent
 from agent_client.seeds import active_seed
 from agent_client.stats import mcnemar_p, ratio_interval, wilson_interval
-from agent_client.strategies import Strategy
+from agent_client.strategies import Strategy, margin
 from protocol.dataset import DatasetWriter, load_dataset, world_of
 
 TABLE = ("entropy", "random", "dagger", "margin", "ensemble", "bald", "gated")  # every strategy `active` ships
@@ -119,8 +119,7 @@ class _Probe(Strategy):
         return {"scores": ["disagreement", "bald"], "passes": int(self.params["passes"])}
 
     def query(self, agent: int, prediction: dict[str, Any]) -> bool:
-        top = sorted(prediction["probs"].values(), reverse=True)
-        for key, value in (("entropy", prediction["entropy"]), ("margin", top[0] - top[1]),
+        for key, value in (("entropy", prediction["entropy"]), ("margin", margin(prediction)),
                            *prediction["scores"].items()):  # fmt: skip
             self.seen[key].append(value)
         return False
